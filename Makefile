@@ -1,0 +1,53 @@
+# tsgm: the whole set-up is `make demo` (main job) and `make test` (tests).
+# Both work on a fresh Debian/Ubuntu machine as root from a clean clone: they create .venv,
+# install the EGL + Mesa libraries MuJoCo's CPU rendering needs, and the package.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.tsgm-installed
+APT_PACKAGES := libegl1 libopengl0 libgl1-mesa-dri
+# torch/torchvision pinned to the builds that lie on this project's machines (see README)
+TORCH_PINS := torch==2.14.1 torchvision==0.29.1
+export MUJOCO_GL ?= egl
+
+.PHONY: demo test test-all lint system-deps install episodes bench clean
+
+system-deps:
+	@if ! dpkg -s $(APT_PACKAGES) >/dev/null 2>&1; then \
+	  echo "installing $(APT_PACKAGES)"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $(APT_PACKAGES) >/dev/null; \
+	fi
+
+$(STAMP): pyproject.toml
+	@$(MAKE) --no-print-directory system-deps
+	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q $(TORCH_PINS)
+	$(PY) -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+demo: install
+	$(VENV)/bin/tsgm-explore
+
+test: install
+	$(VENV)/bin/pytest -m "not slow" -q
+
+test-all: install
+	$(VENV)/bin/pytest -q
+
+lint: install
+	$(VENV)/bin/ruff check src tests benchmarks
+
+episodes: install
+	$(VENV)/bin/tsgm-episodes generate-all
+
+bench: install
+	$(PY) benchmarks/env_fps.py
+
+clean:
+	rm -rf $(VENV) outputs/* .pytest_cache

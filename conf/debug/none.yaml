@@ -1,0 +1,1 @@
+# no debug preset (the default)

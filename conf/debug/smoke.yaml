@@ -1,0 +1,1 @@
+# tiny, fast, CPU: selects conf/preset/<stage>/smoke.yaml of the stage being run

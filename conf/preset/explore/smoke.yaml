@@ -1,0 +1,3 @@
+# @package _global_
+num_episodes: 1
+difficulty: easy

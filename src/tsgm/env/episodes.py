@@ -1,0 +1,361 @@
+"""Image-goal episodes: sampling by difficulty, straight/curved labels, fixed JSON sets.
+
+Difficulty by geodesic length (the paper, after ANS/VGM): easy [1.5, 3) m, medium [3, 5) m,
+hard [5, 10] m. Path type (NRNS, which the paper's Table 2 uses): *straight* if
+geodesic / euclidean <= 1.2 and the heading difference between the start pose and the goal pose
+is <= 45 deg, else *curved*. Episodes of a set are spread over its houses in proportion to each
+house's navigable area (the paper's appendix), with at most ``starts_per_goal`` starts sharing
+a goal.
+
+File format (``schema_version`` 1)::
+
+    {"schema_version": 1, "generator_version": <house generator>, "name": "test",
+     "split": "test", "agent_radius": 0.18, "nav_resolution": 0.05,
+     "episodes": [{"episode_id": "test-00000", "house_seed": 3000,
+                   "start_position": [x, y], "start_heading": rad,
+                   "goal_position": [x, y], "goal_heading": rad,
+                   "geodesic_distance": m, "euclidean_distance": m,
+                   "difficulty": "easy", "path_type": "straight"}, ...]}
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tsgm.sim import GENERATOR_VERSION
+from tsgm.sim.house import House
+from tsgm.sim.motion import wrap_angle
+
+SCHEMA_VERSION = 1
+DIFFICULTIES: dict[str, tuple[float, float]] = {
+    "easy": (1.5, 3.0),
+    "medium": (3.0, 5.0),
+    "hard": (5.0, 10.0),
+}
+PATH_TYPES = ("straight", "curved")
+STRAIGHT_RATIO = 1.2
+STRAIGHT_HEADING = math.radians(45.0)
+EPISODES_DIR = Path(__file__).resolve().parents[3] / "data" / "episodes"
+
+
+class EpisodeFileError(ValueError):
+    """A malformed, corrupt or incompatible episode file; the message names file and field."""
+
+
+@dataclass(frozen=True)
+class Episode:
+    episode_id: str
+    house_seed: int
+    start_position: tuple[float, float]
+    start_heading: float
+    goal_position: tuple[float, float]
+    goal_heading: float
+    geodesic_distance: float
+    euclidean_distance: float
+    difficulty: str
+    path_type: str
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["start_position"] = list(self.start_position)
+        d["goal_position"] = list(self.goal_position)
+        return d
+
+
+def difficulty_of(geodesic: float) -> str | None:
+    for name, (lo, hi) in DIFFICULTIES.items():
+        if lo <= geodesic < hi or (name == "hard" and geodesic == hi):
+            return name
+    return None
+
+
+def path_type_of(geodesic: float, euclidean: float, start_heading: float,
+                 goal_heading: float) -> str:
+    ratio = geodesic / max(euclidean, 1e-9)
+    turn = abs(wrap_angle(goal_heading - start_heading))
+    return "straight" if ratio <= STRAIGHT_RATIO and turn <= STRAIGHT_HEADING else "curved"
+
+
+def _r(x: float) -> float:
+    return float(round(float(x), 3))
+
+
+def sample_episodes(house: House, count: int, difficulty: str, rng: np.random.Generator,
+                    starts_per_goal: int = 3, id_prefix: str = "ep", first_index: int = 0,
+                    max_goals: int | None = None) -> list[Episode]:
+    """Sample ``count`` episodes of ``difficulty`` in ``house`` (its reachable free space).
+
+    A goal is drawn uniformly over free space, its geodesic field computed once, and up to
+    ``starts_per_goal`` starts drawn among the cells in the difficulty's distance band.
+    Coordinates are rounded to mm and re-checked against the field after rounding.
+    """
+    if difficulty not in DIFFICULTIES:
+        raise ValueError(f"unknown difficulty {difficulty!r}; choose one of {list(DIFFICULTIES)}")
+    lo, hi = DIFFICULTIES[difficulty]
+    grid = house.navgrid
+    free = house.free_space
+    rows, cols = grid.shape
+    centres_y = grid.origin[1] + (np.arange(rows) + 0.5) * grid.resolution
+    centres_x = grid.origin[0] + (np.arange(cols) + 0.5) * grid.resolution
+    episodes: list[Episode] = []
+    goals_tried = 0
+    max_goals = max_goals if max_goals is not None else 50 * count + 100
+    while len(episodes) < count:
+        goals_tried += 1
+        if goals_tried > max_goals:
+            raise RuntimeError(f"house {house.seed}: could not sample {count} {difficulty} "
+                               f"episodes (got {len(episodes)} from {max_goals} goals)")
+        goal = np.round(grid.sample_navigable(rng, component=free), 3)
+        if not grid.is_navigable(goal):
+            continue
+        field = grid.geodesic_field(goal)
+        band = free & (field.distances >= lo + 0.05) & (field.distances < hi - 0.05)
+        cells = np.flatnonzero(band)
+        if cells.size == 0:
+            continue
+        picks = rng.choice(cells, size=min(starts_per_goal, cells.size, count - len(episodes)),
+                           replace=False)
+        goal_heading = _r(rng.uniform(-math.pi, math.pi))
+        for cell in picks:
+            r, c = divmod(int(cell), cols)
+            start = np.round(np.array([centres_x[c], centres_y[r]])
+                             + rng.uniform(-0.4, 0.4, 2) * grid.resolution, 3)
+            if not grid.is_navigable(start):
+                continue
+            geo = float(field.distance(start))
+            if difficulty_of(geo) != difficulty or not math.isfinite(geo):
+                continue
+            heading = _r(rng.uniform(-math.pi, math.pi))
+            euc = float(np.hypot(*(goal - start)))
+            episodes.append(Episode(
+                episode_id=f"{id_prefix}-{first_index + len(episodes):05d}",
+                house_seed=int(house.seed),
+                start_position=(float(start[0]), float(start[1])), start_heading=heading,
+                goal_position=(float(goal[0]), float(goal[1])), goal_heading=goal_heading,
+                geodesic_distance=_r(geo), euclidean_distance=_r(euc), difficulty=difficulty,
+                path_type=path_type_of(geo, euc, heading, goal_heading),
+            ))
+    return episodes
+
+
+def area_quotas(areas: Sequence[float], total: int) -> list[int]:
+    """Split ``total`` over houses in proportion to area (largest remainder, sums exactly)."""
+    a = np.asarray(areas, dtype=float)
+    raw = a / a.sum() * total
+    quota = np.floor(raw).astype(int)
+    for i in np.argsort(-(raw - quota), kind="stable")[: total - quota.sum()]:
+        quota[i] += 1
+    return quota.tolist()
+
+
+def generate_episode_set(houses: Sequence[House], per_difficulty: int, seed: int,
+                         name: str, split: str | None = None) -> EpisodeSet:
+    """``per_difficulty`` episodes of each difficulty over ``houses``, in proportion to area."""
+    quotas = area_quotas([h.navgrid.navigable_area() for h in houses], per_difficulty)
+    episodes: list[Episode] = []
+    for d_index, difficulty in enumerate(DIFFICULTIES):
+        for house, q in zip(houses, quotas, strict=True):
+            if q == 0:
+                continue
+            rng = np.random.default_rng([seed, house.seed, d_index])
+            episodes += sample_episodes(house, q, difficulty, rng, id_prefix=name,
+                                        first_index=len(episodes))
+    return EpisodeSet(name=name, split=split or name, episodes=tuple(episodes),
+                      agent_radius=houses[0].agent_radius,
+                      nav_resolution=houses[0].nav_resolution)
+
+
+@dataclass(frozen=True)
+class EpisodeSet:
+    name: str
+    split: str
+    episodes: tuple[Episode, ...]
+    agent_radius: float = 0.18
+    nav_resolution: float = 0.05
+    generator_version: int = GENERATOR_VERSION
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def __getitem__(self, i: int) -> Episode:
+        return self.episodes[i]
+
+    def to_json(self) -> dict:
+        return {"schema_version": SCHEMA_VERSION, "generator_version": self.generator_version,
+                "name": self.name, "split": self.split, "agent_radius": self.agent_radius,
+                "nav_resolution": self.nav_resolution,
+                "episodes": [e.to_json() for e in self.episodes]}
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(self.to_json(), indent=None, separators=(",", ":"))
+        # one episode per line: diffs of committed sets stay readable
+        text = text.replace('},{"episode_id"', '},\n{"episode_id"')
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(text + "\n")
+        tmp.replace(path)
+        return path
+
+    def subset(self, per_difficulty: int, name: str) -> EpisodeSet:
+        """The first ``per_difficulty`` episodes of each difficulty, round-robin over houses
+        so a small subset still covers many houses."""
+        chosen: list[Episode] = []
+        for difficulty in DIFFICULTIES:
+            by_house: dict[int, list[Episode]] = {}
+            for e in self.episodes:
+                if e.difficulty == difficulty:
+                    by_house.setdefault(e.house_seed, []).append(e)
+            queues = [by_house[s] for s in sorted(by_house)]
+            picked: list[Episode] = []
+            while len(picked) < per_difficulty and any(queues):
+                for q in queues:
+                    if q and len(picked) < per_difficulty:
+                        picked.append(q.pop(0))
+            chosen += picked
+        return EpisodeSet(name=name, split=self.split, episodes=tuple(chosen),
+                          agent_radius=self.agent_radius, nav_resolution=self.nav_resolution,
+                          generator_version=self.generator_version)
+
+    def summary(self) -> dict:
+        eps = self.episodes
+        return {
+            "name": self.name, "split": self.split, "episodes": len(eps),
+            "houses": len({e.house_seed for e in eps}),
+            "difficulty": dict(Counter(e.difficulty for e in eps)),
+            "path_type": dict(Counter(e.path_type for e in eps)),
+            "by_difficulty_and_type": {f"{d}/{t}": n for (d, t), n in sorted(
+                Counter((e.difficulty, e.path_type) for e in eps).items())},
+            "mean_geodesic_m": round(float(np.mean([e.geodesic_distance for e in eps])), 3)
+            if eps else 0.0,
+        }
+
+
+# ------------------------------------------------------------------------------------------
+# Loading with validation
+# ------------------------------------------------------------------------------------------
+_FIELDS: dict[str, type | tuple[type, ...]] = {
+    "episode_id": str, "house_seed": int, "start_position": list, "start_heading": (int, float),
+    "goal_position": list, "goal_heading": (int, float), "geodesic_distance": (int, float),
+    "euclidean_distance": (int, float), "difficulty": str, "path_type": str,
+}
+
+
+def _fail(path: Path | str, where: str, msg: str) -> EpisodeFileError:
+    return EpisodeFileError(f"{path}: {where}: {msg}")
+
+
+def _parse_episode(path: Path | str, i: int, raw: object) -> Episode:
+    where = f"episodes[{i}]"
+    if not isinstance(raw, dict):
+        raise _fail(path, where, f"expected an object, got {type(raw).__name__}")
+    for key, typ in _FIELDS.items():
+        if key not in raw:
+            raise _fail(path, f"{where}.{key}", "missing field")
+        v = raw[key]
+        if isinstance(v, bool) or not isinstance(v, typ):
+            raise _fail(path, f"{where}.{key}", f"expected {typ}, got {v!r}")
+    extra = set(raw) - set(_FIELDS)
+    if extra:
+        raise _fail(path, where, f"unknown field(s) {sorted(extra)}")
+    for key in ("start_position", "goal_position"):
+        v = raw[key]
+        if len(v) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                  and math.isfinite(x) for x in v):
+            raise _fail(path, f"{where}.{key}", f"expected [x, y] finite numbers, got {v!r}")
+    for key in ("start_heading", "goal_heading", "geodesic_distance", "euclidean_distance"):
+        if not math.isfinite(raw[key]):
+            raise _fail(path, f"{where}.{key}", f"not finite: {raw[key]!r}")
+    if raw["difficulty"] not in DIFFICULTIES:
+        raise _fail(path, f"{where}.difficulty",
+                    f"{raw['difficulty']!r} is not one of {list(DIFFICULTIES)}")
+    if raw["path_type"] not in PATH_TYPES:
+        raise _fail(path, f"{where}.path_type", f"{raw['path_type']!r} is not one of {PATH_TYPES}")
+    if raw["geodesic_distance"] <= 0:
+        raise _fail(path, f"{where}.geodesic_distance", f"must be > 0, got {raw['geodesic_distance']}")
+    return Episode(
+        episode_id=raw["episode_id"], house_seed=raw["house_seed"],
+        start_position=(float(raw["start_position"][0]), float(raw["start_position"][1])),
+        start_heading=float(raw["start_heading"]),
+        goal_position=(float(raw["goal_position"][0]), float(raw["goal_position"][1])),
+        goal_heading=float(raw["goal_heading"]),
+        geodesic_distance=float(raw["geodesic_distance"]),
+        euclidean_distance=float(raw["euclidean_distance"]),
+        difficulty=raw["difficulty"], path_type=raw["path_type"],
+    )
+
+
+def load_episode_set(path: str | Path) -> EpisodeSet:
+    """Load and validate an episode file; errors name the file and the offending field."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"episode file not found: {path}")
+    try:
+        doc = json.loads(path.read_text())
+    except UnicodeDecodeError as e:
+        raise EpisodeFileError(f"{path}: not UTF-8 text ({e})") from None
+    except json.JSONDecodeError as e:
+        raise EpisodeFileError(f"{path}: corrupt or truncated JSON at line {e.lineno} "
+                               f"column {e.colno}: {e.msg}") from None
+    if not isinstance(doc, dict):
+        raise EpisodeFileError(f"{path}: top level must be an object")
+    version = doc.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise _fail(path, "schema_version", f"expected {SCHEMA_VERSION}, got {version!r}")
+    gen = doc.get("generator_version")
+    if gen != GENERATOR_VERSION:
+        raise _fail(path, "generator_version",
+                    f"made with house generator {gen!r}, this code has {GENERATOR_VERSION}: "
+                    "regenerate the set with tsgm-episodes generate")
+    for key, typ in (("name", str), ("split", str), ("episodes", list),
+                     ("agent_radius", (int, float)), ("nav_resolution", (int, float))):
+        if key not in doc:
+            raise _fail(path, key, "missing field")
+        if not isinstance(doc[key], typ) or isinstance(doc[key], bool):
+            raise _fail(path, key, f"expected {typ}, got {doc[key]!r}")
+    if not doc["episodes"]:
+        raise _fail(path, "episodes", "empty")
+    episodes = tuple(_parse_episode(path, i, raw) for i, raw in enumerate(doc["episodes"]))
+    dup = [k for k, n in Counter(e.episode_id for e in episodes).items() if n > 1]
+    if dup:
+        raise _fail(path, "episodes", f"duplicate episode_id(s) {dup[:5]}")
+    return EpisodeSet(name=doc["name"], split=doc["split"], episodes=episodes,
+                      agent_radius=float(doc["agent_radius"]),
+                      nav_resolution=float(doc["nav_resolution"]), generator_version=gen)
+
+
+def resolve_episode_file(name_or_path: str | Path) -> Path:
+    """``"test"``, ``"test_mini"``, ... name a committed set under data/episodes; else a path."""
+    p = Path(name_or_path)
+    if p.suffix == ".json" or p.exists():
+        return p
+    candidate = EPISODES_DIR / f"{name_or_path}.json"
+    if not candidate.exists():
+        known = sorted(f.stem for f in EPISODES_DIR.glob("*.json"))
+        raise FileNotFoundError(f"no episode set named {name_or_path!r} in {EPISODES_DIR}; "
+                                f"known sets: {known}")
+    return candidate
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def check_episode_in_house(episode: Episode, house: House) -> None:
+    """Raise a ValueError naming the episode if its start or goal is not navigable."""
+    grid = house.navgrid
+    for key in ("start_position", "goal_position"):
+        xy = getattr(episode, key)
+        if not grid.is_navigable(np.asarray(xy)):
+            raise ValueError(f"episode {episode.episode_id}: {key} {xy} is not navigable in "
+                             f"house {house.seed} (episode file from another generator?)")
+
+

@@ -1,0 +1,294 @@
+"""``tsgm/ImageGoalNav-v0``: image-goal navigation in procedural MuJoCo houses.
+
+Two ways to get episodes:
+
+- ``split="test" | "val" | "test_mini" | ...`` (or ``episodes=<path>``): play a fixed episode set
+  in order. ``reset()`` moves to the next episode (wrapping around); ``reset(seed=s)`` restarts
+  the sequence at its first episode (seeding the noise); ``reset(options={"episode_index": i})``
+  plays episode ``i``. ``episode_indices=[...]`` restricts the env to a subset (sharding over
+  vector envs).
+- ``house_seed=<any int>``: build that house and sample an episode of ``difficulty`` at every
+  reset from the env's RNG (``reset(seed=s)`` makes it reproducible).
+
+Observations (Dict; no pose unless ``include_pose=True`` - TSGM uses none):
+``rgb`` (H, W, 3) uint8 and ``depth`` (H, W) float32 metres of the current panorama,
+``goal_rgb``/``goal_depth`` rendered at the goal pose, and detections for both
+(``det_*`` / ``goal_det_*``, see :mod:`tsgm.env.detectors`).
+
+Reward (the paper's, used by PPO): geodesic progress ``d_{t-1} - d_t`` minus a small per-step
+slack, plus ``success_reward`` (10) on a successful stop. Success = STOP within
+``success_distance`` (1 m, geodesic). SPL = S * l / max(p, l). Soft SPL (habitat) =
+(1 - d_T / d_0) * l / max(p, l). The episode ends on STOP, or is truncated after ``max_steps``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from tsgm.env.detectors import Detections, DetectorNoise, make_detector
+from tsgm.env.episodes import (
+    DIFFICULTIES,
+    Episode,
+    EpisodeSet,
+    check_episode_in_house,
+    load_episode_set,
+    path_type_of,
+    resolve_episode_file,
+    sample_episodes,
+)
+from tsgm.sim.actions import NUM_ACTIONS, Action, parse_action
+from tsgm.sim.catalog import NUM_COCO_CLASSES
+from tsgm.sim.mjcf import ZFAR, CameraRig
+from tsgm.sim.motion import ActuationNoise, apply_action
+from tsgm.sim.oracle import ShortestPathFollower
+from tsgm.sim.simulator import Simulator
+from tsgm.sim.splits import SPLITS
+
+MAX_INSTANCE_ID = 10_000
+
+
+class ImageGoalNavEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        split: str | None = "test",
+        episodes: str | Path | EpisodeSet | None = None,
+        house_seed: int | None = None,
+        difficulty: str = "medium",
+        episode_indices: list[int] | None = None,
+        rig: CameraRig | dict | None = None,
+        detector: str = "gt",
+        detector_noise: DetectorNoise | dict | None = None,
+        max_detections: int = 32,
+        min_detection_pixels: int = 12,
+        include_pose: bool = False,
+        max_steps: int = 500,
+        success_distance: float = 1.0,
+        success_reward: float = 10.0,
+        slack_reward: float = -0.01,
+        forward_step: float = 0.25,
+        turn_angle_deg: float = 10.0,
+        actuation_noise: ActuationNoise | dict | None = None,
+        oracle_stop_radius: float = 0.5,
+        agent_radius: float = 0.18,
+        render_mode: str | None = None,
+    ) -> None:
+        super().__init__()
+        if isinstance(rig, dict):
+            rig = CameraRig(**rig)
+        if isinstance(actuation_noise, dict):
+            actuation_noise = ActuationNoise(**actuation_noise)
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self.rig = rig or CameraRig()
+        self.sim = Simulator(self.rig, agent_radius=agent_radius)
+        self.detector = make_detector(detector, max_detections, min_detection_pixels,
+                                      detector_noise)
+        self.include_pose = include_pose
+        self.max_steps = int(max_steps)
+        self.success_distance = float(success_distance)
+        self.success_reward = float(success_reward)
+        self.slack_reward = float(slack_reward)
+        self.forward_step = float(forward_step)
+        self.turn_angle = math.radians(turn_angle_deg)
+        self.actuation_noise = actuation_noise
+        self.oracle_stop_radius = float(oracle_stop_radius)
+
+        # --- where the episodes come from ---
+        self.episode_set: EpisodeSet | None = None
+        self.house_seed: int | None = None
+        if house_seed is not None:
+            if isinstance(house_seed, bool) or not isinstance(house_seed, (int, np.integer)):
+                raise ValueError(f"house_seed must be an int, got {house_seed!r}")
+            if difficulty not in DIFFICULTIES:
+                raise ValueError(f"unknown difficulty {difficulty!r}; choose one of "
+                                 f"{list(DIFFICULTIES)}")
+            self.house_seed = int(house_seed)
+            self.difficulty = difficulty
+        else:
+            if isinstance(episodes, EpisodeSet):
+                self.episode_set = episodes
+            else:
+                source = episodes if episodes is not None else split
+                if source is None:
+                    raise ValueError("give split=, episodes= or house_seed=")
+                if episodes is None and split not in SPLITS and not str(split).endswith("_mini"):
+                    known = sorted(SPLITS) + ["test_mini", "val_mini"]
+                    raise ValueError(f"unknown split {split!r}; choose one of {known}, or pass "
+                                     "episodes=<file> or house_seed=<int>")
+                self.episode_set = load_episode_set(resolve_episode_file(source))
+            n = len(self.episode_set)
+            self._indices = list(range(n)) if episode_indices is None else list(episode_indices)
+            bad = [i for i in self._indices if not 0 <= i < n]
+            if bad or not self._indices:
+                raise ValueError(f"episode_indices {bad or '[]'} out of range for "
+                                 f"{self.episode_set.name} ({n} episodes)")
+            self._cursor = -1
+
+        # --- spaces ---
+        h, w = self.rig.height, self.rig.pano_width
+        k = self.detector.max_detections
+        obs: dict[str, spaces.Space] = {}
+        for prefix in ("", "goal_"):
+            obs[f"{prefix}rgb"] = spaces.Box(0, 255, (h, w, 3), np.uint8)
+            obs[f"{prefix}depth"] = spaces.Box(0.0, np.float32(ZFAR), (h, w), np.float32)
+            obs[f"{prefix}det_boxes"] = spaces.Box(0.0, float(max(h, w)), (k, 4), np.float32)
+            obs[f"{prefix}det_categories"] = spaces.Box(0, NUM_COCO_CLASSES - 1, (k,), np.int64)
+            obs[f"{prefix}det_scores"] = spaces.Box(0.0, 1.0, (k,), np.float32)
+            obs[f"{prefix}det_instance_ids"] = spaces.Box(-1, MAX_INSTANCE_ID, (k,), np.int64)
+            obs[f"{prefix}det_mask"] = spaces.Box(0, 1, (k,), np.int8)
+        if include_pose:
+            obs["pose"] = spaces.Box(-np.inf, np.inf, (3,), np.float32)
+        self.observation_space = spaces.Dict(obs)
+        self.action_space = spaces.Discrete(NUM_ACTIONS)
+
+        self.episode: Episode | None = None
+        self._goal_obs: dict[str, np.ndarray] | None = None
+
+    # ------------------------------------------------------------------------------------
+    def _next_episode(self, seed: int | None, options: dict | None) -> Episode:
+        options = options or {}
+        if self.episode_set is not None:
+            if "episode_index" in options:
+                idx = options["episode_index"]
+                if not isinstance(idx, (int, np.integer)) or not 0 <= idx < len(self.episode_set):
+                    raise ValueError(f"options['episode_index']={idx!r} out of range for "
+                                     f"{self.episode_set.name} ({len(self.episode_set)} episodes)")
+                return self.episode_set[int(idx)]
+            self._cursor = 0 if seed is not None else (self._cursor + 1) % len(self._indices)
+            return self.episode_set[self._indices[self._cursor]]
+        difficulty = options.get("difficulty", self.difficulty)
+        house = self.sim.get_house(self.house_seed)
+        (ep,) = sample_episodes(house, 1, difficulty, self.np_random, starts_per_goal=1,
+                                id_prefix=f"house{self.house_seed}", max_goals=200)
+        return ep
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        ep = self._next_episode(seed, options)
+        house = self.sim.load_house(ep.house_seed)
+        check_episode_in_house(ep, house)
+        self.detector.set_house(house)
+        self.episode = ep
+        self._field = house.navgrid.geodesic_field(np.asarray(ep.goal_position))
+        self._oracle: ShortestPathFollower | None = None
+        # goal observation, rendered once at the goal pose
+        gx, gy = ep.goal_position
+        goal_pano = self.sim.render_at(gx, gy, ep.goal_heading)
+        goal_det = self.detector(goal_pano.instance, rng=self.np_random)
+        self._goal_obs = {"goal_rgb": goal_pano.rgb, "goal_depth": goal_pano.depth,
+                          **_det_obs(goal_det, "goal_det_")}
+        self.position = np.array(ep.start_position, dtype=np.float64)
+        self.heading = float(ep.start_heading)
+        self.steps = 0
+        self.collisions = 0
+        self.path_length = 0.0
+        self.stopped = False
+        self._collided = False
+        self._start_distance = float(self._field.distance(self.position))
+        self._distance = self._start_distance
+        self._success = False
+        obs = self._observe()
+        return obs, self._info()
+
+    def step(self, action):
+        if self.episode is None:
+            raise RuntimeError("step() before reset()")
+        if self.stopped or self.steps >= self.max_steps:
+            raise RuntimeError("step() after the episode ended; call reset()")
+        try:
+            act = parse_action(action)
+        except ValueError as e:
+            raise ValueError(f"{e} (action space: Discrete({NUM_ACTIONS}), ids "
+                             f"{[(a.value, a.name) for a in Action]})") from None
+        prev = self._distance
+        result = apply_action(self.sim.house.navgrid, self.position, self.heading, act,
+                              forward_step=self.forward_step, turn_angle=self.turn_angle,
+                              rng=self.np_random, noise=self.actuation_noise)
+        self.path_length += float(np.hypot(*(result.position - self.position)))
+        self.position, self.heading = result.position, result.heading
+        self._collided = result.collided
+        self.collisions += int(result.collided)
+        self.steps += 1
+        self._distance = float(self._field.distance(self.position))
+        reward = (prev - self._distance) + self.slack_reward
+        terminated = act == Action.STOP
+        if terminated:
+            self.stopped = True
+            self._success = self._distance <= self.success_distance
+            if self._success:
+                reward += self.success_reward
+        truncated = not terminated and self.steps >= self.max_steps
+        obs = self._observe()
+        return obs, float(reward), bool(terminated), bool(truncated), self._info()
+
+    # ------------------------------------------------------------------------------------
+    def _observe(self) -> dict[str, np.ndarray]:
+        pano = self.sim.render_at(self.position[0], self.position[1], self.heading)
+        det = self.detector(pano.instance, rng=self.np_random)
+        obs = {"rgb": pano.rgb, "depth": pano.depth, **_det_obs(det, "det_"), **self._goal_obs}
+        if self.include_pose:
+            obs["pose"] = np.array([*self.position, self.heading], dtype=np.float32)
+        self._last_rgb = pano.rgb
+        return obs
+
+    def _info(self) -> dict[str, Any]:
+        ep = self.episode
+        l_opt = ep.geodesic_distance
+        done = self.stopped or self.steps >= self.max_steps
+        eff = l_opt / max(self.path_length, l_opt)
+        success = self._success
+        return {
+            "episode_id": ep.episode_id, "house_seed": ep.house_seed,
+            "difficulty": ep.difficulty, "path_type": ep.path_type,
+            "geodesic_distance": l_opt,
+            "distance_to_goal": self._distance,
+            "success": bool(success),
+            "spl": float(success) * eff if done else 0.0,
+            "soft_spl": max(0.0, 1.0 - self._distance / max(self._start_distance, 1e-9)) * eff
+            if done else 0.0,
+            "collisions": self.collisions, "collided": self._collided,
+            "path_length": self.path_length, "steps": self.steps,
+            "agent_position": (float(self.position[0]), float(self.position[1])),
+            "agent_heading": float(self.heading),
+            "progress": float(np.clip(1.0 - self._distance / max(self._start_distance, 1e-9),
+                                      0.0, 1.0)),
+            "goal_sensor": bool(self._distance < self.success_distance),
+        }
+
+    def oracle_action(self) -> int:
+        """The shortest-path follower's next action from the current pose."""
+        if self.episode is None:
+            raise RuntimeError("oracle_action() before reset()")
+        if self._oracle is None:
+            self._oracle = ShortestPathFollower(
+                self.sim.house.navgrid, self._field, forward_step=self.forward_step,
+                turn_angle=self.turn_angle, stop_radius=self.oracle_stop_radius)
+        return int(self._oracle.next_action(self.position, self.heading))
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self._last_rgb
+        return None
+
+    def close(self) -> None:
+        self.sim.close()
+
+
+def _det_obs(det: Detections, prefix: str) -> dict[str, np.ndarray]:
+    return {f"{prefix}boxes": det.boxes, f"{prefix}categories": det.categories,
+            f"{prefix}scores": det.scores, f"{prefix}instance_ids": det.instance_ids,
+            f"{prefix}mask": det.mask}
+
+
+# path_type_of / replace are re-exported for convenience of callers building custom episodes
+__all__ = ["ImageGoalNavEnv", "path_type_of", "replace"]

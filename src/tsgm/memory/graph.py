@@ -1,0 +1,759 @@
+"""Topological semantic graph memory (Algorithm 1 of Kim et al., CoRL 2022), batched over envs.
+
+One :class:`GraphBuilder` holds the graphs of ``B`` environments as padded tensors and applies
+one step of Algorithm 1 to all of them at once (``update``), on whatever device its tensors live.
+The same code serves data collection, behaviour cloning, PPO rollouts and evaluation.
+
+Representation (see ``docs/memory.md`` for the reasoning and the measured costs):
+
+* image nodes: ``image_features (B, N, Di)`` (L2-normalised) + ``image_mask`` + creation and
+  last-visit steps; ``A_im (B, N, N)`` is a dense bool matrix. A step writes O(1) entries of it
+  and reads one row (O(N)); nothing per step touches the N x N block.
+* image-object edges ``A_c`` are stored as adjacency lists ``node_objects (B, N, Kn)`` (object
+  ids, -1 padded). This is exact: Algorithm 1 only creates image-object edges when an image node
+  is created, from that step's (at most ``Kn = max_objects_per_node``) detections, so every row
+  of ``A_c`` has at most ``Kn`` ones. Dense ``A_c (B, N, M)`` is materialised on demand.
+* ``A_ob = A_c^T (A_im + I) A_c`` (binarised) is computed on demand (``GraphState.A_ob``), never
+  inside ``update``; the update rules only need image-object lists.
+
+Per step the work is O(N * Di) for the image similarity search plus a bounded amount of object
+work (candidates x objects-per-node x detections), independent of M.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+from typing import Any, Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["GraphBuilder", "GraphConfig", "GraphEvent", "GraphState", "Stat"]
+
+CapacityPolicy = Literal["drop", "replace_lru"]
+CoMode = Literal["detections", "memory"]
+
+
+class GraphEvent(enum.IntEnum):
+    """What ``GraphBuilder.update`` did for one environment (the returned per-env codes)."""
+
+    INACTIVE = 0  #: env masked out by ``active``: nothing changed, step counter not advanced
+    STAY = 1  #: similar to the current node (> tau_i) but no node passed the localisation test
+    LOCALIZED = 2  #: an existing node passed sim >= tau_i and CO > co_threshold: feature updated
+    NEW_NODE = 3  #: a new image node was added (and this step's detections were processed)
+    DROPPED = 4  #: a new node was due but the image memory is full (capacity_policy="drop")
+
+
+class Stat(enum.IntEnum):
+    """Columns of ``GraphState.stats`` (per-env counters since the last reset)."""
+
+    DROPPED_IMAGE_NODES = 0  #: new image nodes not added because N was full ("drop")
+    DROPPED_OBJECT_NODES = 1  #: new object nodes not added because M was full
+    EVICTED_IMAGE_NODES = 2  #: image nodes replaced by a new node ("replace_lru")
+    EVICTED_OBJECT_NODES = 3  #: object nodes replaced by a new object ("replace_lru")
+    DROPPED_DETECTIONS = 4  #: valid detections beyond max_objects_per_node (lowest scores)
+    TRUNCATED_CANDIDATES = 5  #: steps with > num_candidates nodes at sim >= tau_i, none passing CO
+    TRUNCATED_NEIGHBORS = 6  #: new-node steps whose last node had > max_neighbor_nodes neighbours
+
+
+# Fill value of every state field in an empty graph (used by reset).
+_EMPTY: dict[str, float | int | bool] = {
+    "image_features": 0.0,
+    "image_mask": False,
+    "image_created": -1,
+    "image_last_visit": -1,
+    "A_im": False,
+    "node_objects": -1,
+    "object_features": 0.0,
+    "object_categories": -1,
+    "object_scores": 0.0,
+    "object_mask": False,
+    "object_last_seen": -1,
+    "current_node": -1,
+    "step": 0,
+    "stats": 0,
+}
+
+
+@dataclass
+class GraphState:
+    """The graphs of B environments as padded tensors (leading dim = env).
+
+    Shapes below are for a batched state; ``state[i]`` / ``GraphState.stack`` add or remove
+    leading dims like tensor indexing does, and the derived ``A_c`` / ``A_ob`` follow.
+    """
+
+    image_features: Tensor  #: (B, N, Di) float, L2-normalised, zero where empty
+    image_mask: Tensor  #: (B, N) bool, valid image nodes (always a prefix-free set, see docs)
+    image_created: Tensor  #: (B, N) long, step at which the node was created, -1 empty
+    image_last_visit: Tensor  #: (B, N) long, last step the node was the agent's node, -1 empty
+    A_im: Tensor  #: (B, N, N) bool, symmetric image affinity, zero diagonal
+    node_objects: Tensor  #: (B, N, Kn) long, object ids connected to each node (A_c rows), -1 pad
+    object_features: Tensor  #: (B, M, Do) float, L2-normalised
+    object_categories: Tensor  #: (B, M) long, -1 empty
+    object_scores: Tensor  #: (B, M) float, detection score of the stored feature
+    object_mask: Tensor  #: (B, M) bool, valid object nodes
+    object_last_seen: Tensor  #: (B, M) long, last step the object was detected, -1 empty
+    current_node: Tensor  #: (B,) long, last localised image node, -1 for an empty graph
+    step: Tensor  #: (B,) long, number of updates applied since the last reset
+    stats: Tensor  #: (B, len(Stat)) long, capacity / truncation counters, see ``Stat``
+
+    @classmethod
+    def empty(
+        cls,
+        num_envs: int,
+        max_image_nodes: int,
+        max_object_nodes: int,
+        max_objects_per_node: int,
+        image_dim: int,
+        object_dim: int,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> GraphState:
+        B, N, M, Kn = num_envs, max_image_nodes, max_object_nodes, max_objects_per_node
+        shapes: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
+            "image_features": ((B, N, image_dim), dtype),
+            "image_mask": ((B, N), torch.bool),
+            "image_created": ((B, N), torch.long),
+            "image_last_visit": ((B, N), torch.long),
+            "A_im": ((B, N, N), torch.bool),
+            "node_objects": ((B, N, Kn), torch.long),
+            "object_features": ((B, M, object_dim), dtype),
+            "object_categories": ((B, M), torch.long),
+            "object_scores": ((B, M), dtype),
+            "object_mask": ((B, M), torch.bool),
+            "object_last_seen": ((B, M), torch.long),
+            "current_node": ((B,), torch.long),
+            "step": ((B,), torch.long),
+            "stats": ((B, len(Stat)), torch.long),
+        }
+        return cls(
+            **{
+                name: torch.full(shape, _EMPTY[name], dtype=dt, device=device)
+                for name, (shape, dt) in shapes.items()
+            }
+        )
+
+    # -- container utilities -------------------------------------------------------------------
+
+    def apply(self, fn: Callable[[Tensor], Tensor]) -> GraphState:
+        """A new state with ``fn`` applied to every tensor field."""
+        return GraphState(**{f.name: fn(getattr(self, f.name)) for f in fields(self)})
+
+    def to(self, *args: Any, **kwargs: Any) -> GraphState:
+        """Like ``Tensor.to``; dtype conversions only touch the floating-point fields."""
+        device = kwargs.pop("device", None)
+        dtype = kwargs.pop("dtype", None)
+        for a in args:
+            if isinstance(a, torch.dtype):
+                dtype = a
+            else:
+                device = a
+        return self.apply(
+            lambda t: t.to(
+                device=device,
+                dtype=dtype if dtype is not None and t.is_floating_point() else None,
+                **kwargs,
+            )
+        )
+
+    def clone(self) -> GraphState:
+        return self.apply(torch.clone)
+
+    def __getitem__(self, index: Any) -> GraphState:
+        """Index the env dimension (int, slice, bool mask or index tensor), like a tensor."""
+        return self.apply(lambda t: t[index])
+
+    @staticmethod
+    def cat(states: Sequence[GraphState], dim: int = 0) -> GraphState:
+        """Concatenate states along the env dimension (e.g. merge two vector envs' graphs)."""
+        return GraphState(
+            **{f.name: torch.cat([getattr(s, f.name) for s in states], dim) for f in fields(GraphState)}
+        )
+
+    @staticmethod
+    def stack(states: Sequence[GraphState], dim: int = 0) -> GraphState:
+        """Stack states along a new leading dimension (e.g. a rollout's per-step snapshots)."""
+        return GraphState(
+            **{
+                f.name: torch.stack([getattr(s, f.name) for s in states], dim)
+                for f in fields(GraphState)
+            }
+        )
+
+    @property
+    def device(self) -> torch.device:
+        return self.image_features.device
+
+    @property
+    def num_image_nodes(self) -> Tensor:
+        """(B,) long number of image nodes."""
+        return self.image_mask.sum(-1)
+
+    @property
+    def num_object_nodes(self) -> Tensor:
+        """(B,) long number of object nodes."""
+        return self.object_mask.sum(-1)
+
+    # -- derived affinities (computed on demand; compute once per step and reuse) ----------------
+
+    @property
+    def A_c(self) -> Tensor:
+        """(B, N, M) bool image-object affinity, materialised from ``node_objects``."""
+        no = self.node_objects
+        M = self.object_mask.shape[-1]
+        dense = torch.zeros(*no.shape[:-1], M + 1, dtype=torch.bool, device=no.device)
+        dense.scatter_(-1, torch.where(no >= 0, no, M), True)  # column M collects the padding
+        return dense[..., :M]
+
+    @property
+    def A_ob(self) -> Tensor:
+        """(B, M, M) bool object affinity ``A_c^T (A_im + I) A_c > 0`` (appendix B).
+
+        Costs O(N^2 M + N M^2) per env (a few ms at N=100, M=500, B=16 on 2 CPU cores); it is
+        never computed by ``update``.
+        """
+        ac = self.A_c.to(torch.float32)
+        N = ac.shape[-2]
+        a_im = self.A_im.to(torch.float32) + torch.eye(N, device=ac.device)
+        return (ac.transpose(-1, -2) @ (a_im @ ac)) > 0
+
+    def stat(self, which: Stat) -> Tensor:
+        """One counter column of ``stats``."""
+        return self.stats[..., int(which)]
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Rules of Algorithm 1 and the choices where the paper is ambiguous (see GraphBuilder)."""
+
+    max_image_nodes: int = 100
+    max_object_nodes: int = 500
+    image_threshold: float = 0.75
+    object_threshold: float = 0.8
+    max_objects_per_node: int = 32
+    co_threshold: float = 0.1
+    co_mode: CoMode = "detections"
+    empty_co_passes: bool = False
+    num_candidates: int = 8
+    neighbor_hops: int = 1
+    max_neighbor_nodes: int = 8
+    connect_matched_objects: bool = True
+    relocalize_updates_current: bool = True
+    capacity_policy: CapacityPolicy = "drop"
+
+    def __post_init__(self) -> None:
+        if self.max_image_nodes < 1 or self.max_object_nodes < 1 or self.max_objects_per_node < 1:
+            raise ValueError("max_image_nodes, max_object_nodes, max_objects_per_node must be >= 1")
+        if self.co_mode not in ("detections", "memory"):
+            raise ValueError(f"co_mode must be 'detections' or 'memory', got {self.co_mode!r}")
+        if self.capacity_policy not in ("drop", "replace_lru"):
+            raise ValueError(f"capacity_policy must be 'drop' or 'replace_lru', got "
+                             f"{self.capacity_policy!r}")
+        if self.neighbor_hops not in (0, 1):
+            raise ValueError(f"neighbor_hops must be 0 or 1, got {self.neighbor_hops}")
+        if self.num_candidates < 1 or self.max_neighbor_nodes < 0:
+            raise ValueError("num_candidates must be >= 1 and max_neighbor_nodes >= 0")
+
+
+class GraphBuilder(nn.Module):
+    """Builds the topological semantic graph of Algorithm 1 for ``num_envs`` envs at once.
+
+    Encoders are not part of it: ``update`` takes already-encoded features. Cosines are computed
+    on L2-normalised features, and features are stored normalised. Everything runs under
+    ``torch.no_grad`` (the memory is built from frozen pretrained encoders).
+
+    One step, per env (``t`` = ``state.step``, ``l`` = ``state.current_node`` before the step):
+
+    1. **Localise.** Among the ``num_candidates`` image nodes most similar to the current image
+       feature, take the most similar one with cosine >= ``image_threshold`` *and*
+       ``CO(x_m, x_t) > co_threshold``. Its feature is replaced by the current feature, it is
+       connected to ``l`` (no self loop when it *is* ``l``) and -- with
+       ``relocalize_updates_current`` (default) -- it becomes the current node. Algorithm 1 does
+       not reassign ``I_l`` in this branch; ``relocalize_updates_current=False`` is that literal
+       reading. Objects are not touched (Algorithm 1 processes detections only for new nodes).
+    2. **New node.** Otherwise, if the graph is empty or cos(F_l, F_t) <= ``image_threshold``:
+       add an image node connected to ``l``, make it current, and process the detections (sorted
+       by score, highest first, at most ``max_objects_per_node``):
+
+       * a detection *matches* the object node of ``O_l`` with the highest cosine among those
+         with cosine >= ``object_threshold`` and the same category. ``O_l`` ("neighbouring
+         objects") = objects connected to ``l`` and, with ``neighbor_hops=1`` (default), to
+         ``l``'s image neighbours (at most ``max_neighbor_nodes``, most recently visited first).
+         Objects elsewhere in the graph are never matched.
+       * a matched object's feature and score are replaced only when the detection's score is
+         strictly higher; with ``connect_matched_objects`` (default) it is connected to the new
+         node either way (the object is seen from here). ``connect_matched_objects=False`` is the
+         literal Algorithm 1: only newly added objects get an edge.
+       * an unmatched detection becomes a new object node connected to the new image node.
+       * Matching is against the memory as it was at the start of the step ("snapshot"): when
+         several detections match the same object, the highest-scoring one is the only candidate
+         for replacement and one edge is made. (Algorithm 1 loops over detections; with sorted
+         scores this gives the same graph except when a replacement would change whether a later,
+         lower-scoring detection matches -- the snapshot makes the step order-free and batched.)
+         ``O_l`` does not include objects added in the same step, as in Algorithm 1.
+    3. **Stay.** Otherwise nothing changes except ``image_last_visit`` of ``l``.
+
+    ``CO(x_m, x_t) = |O(x_m) & O(x_t)| / |O(x_m) | O(x_t)|``; ``O(x_m)`` are the objects connected
+    to node ``m``. ``O(x_t)`` (the current view is not a node yet) depends on ``co_mode``:
+
+    * ``"detections"`` (default): the current detections, a detection being identified with an
+      object of ``m`` it matches (cosine >= ``object_threshold``, same category). Intersection =
+      objects of ``m`` matched by at least one detection; union = |O(x_m)| + detections matching
+      no object of ``m``. Local to the candidate node, O(candidates) work.
+    * ``"memory"``: the memory objects (anywhere in the graph) matched by at least one detection;
+      unmatched detections do not count. Costs an O(K * M) similarity per step.
+
+    With nothing on either side (union 0) the gate fails -- "two image nodes represent different
+    locations when there are no similar items between them" -- unless ``empty_co_passes``.
+
+    **Capacity.** ``capacity_policy="drop"`` (default): when N is full a new node is not added
+    (event ``DROPPED``, the agent stays localised at ``l``, detections are ignored); when M is
+    full new objects are not added (not connected either). Both are counted in ``state.stats``.
+    ``"replace_lru"``: the image node with the oldest ``image_last_visit`` (never ``l``) is
+    replaced -- its edges are removed; its objects stay in memory -- and new objects replace the
+    object nodes seen longest ago (never one matched this step), removing them from every node's
+    list. Lowest-scoring detections lose first in both policies.
+
+    ``num_candidates`` bounds the CO test to the most similar nodes: exact unless more than that
+    many nodes pass the similarity threshold and none of them passes CO (counted in
+    ``Stat.TRUNCATED_CANDIDATES``). ``max_neighbor_nodes`` bounds ``O_l`` likewise
+    (``Stat.TRUNCATED_NEIGHBORS``).
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        max_image_nodes: int = 100,
+        max_object_nodes: int = 500,
+        image_threshold: float = 0.75,
+        object_threshold: float = 0.8,
+        *,
+        image_dim: int | None = None,
+        object_dim: int | None = None,
+        max_objects_per_node: int = 32,
+        co_threshold: float = 0.1,
+        co_mode: CoMode = "detections",
+        empty_co_passes: bool = False,
+        num_candidates: int = 8,
+        neighbor_hops: int = 1,
+        max_neighbor_nodes: int = 8,
+        connect_matched_objects: bool = True,
+        relocalize_updates_current: bool = True,
+        capacity_policy: CapacityPolicy = "drop",
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        super().__init__()
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.num_envs = num_envs
+        self.config = GraphConfig(
+            max_image_nodes=max_image_nodes,
+            max_object_nodes=max_object_nodes,
+            image_threshold=image_threshold,
+            object_threshold=object_threshold,
+            max_objects_per_node=max_objects_per_node,
+            co_threshold=co_threshold,
+            co_mode=co_mode,
+            empty_co_passes=empty_co_passes,
+            num_candidates=num_candidates,
+            neighbor_hops=neighbor_hops,
+            max_neighbor_nodes=max_neighbor_nodes,
+            connect_matched_objects=connect_matched_objects,
+            relocalize_updates_current=relocalize_updates_current,
+            capacity_policy=capacity_policy,
+        )
+        self.image_dim = image_dim
+        self.object_dim = object_dim
+        self.dtype = dtype
+        self._device = torch.device(device) if device is not None else None
+        self._state: GraphState | None = None
+        self._consts: dict[str, Tensor] = {}
+        if image_dim is not None and object_dim is not None:
+            self._allocate(self._device or torch.device("cpu"))
+
+    # -- state handling ------------------------------------------------------------------------
+
+    def _allocate(self, device: torch.device) -> None:
+        assert self.image_dim is not None and self.object_dim is not None
+        c = self.config
+        self._state = GraphState.empty(
+            self.num_envs,
+            c.max_image_nodes,
+            c.max_object_nodes,
+            c.max_objects_per_node,
+            self.image_dim,
+            self.object_dim,
+            device=device,
+            dtype=self.dtype,
+        )
+        self._make_consts(device)
+
+    def _make_consts(self, device: torch.device) -> None:
+        K = self.config.max_objects_per_node
+        self._consts = {
+            "bix": torch.arange(self.num_envs, device=device),
+            # [k, k'] is True when k' < k: "an earlier (higher-scoring) detection"
+            "earlier": torch.ones(K, K, dtype=torch.bool, device=device).tril(-1),
+        }
+
+    @property
+    def state(self) -> GraphState:
+        """The live state (updated in place by ``update``; ``clone()`` it for a snapshot)."""
+        if self._state is None:
+            raise RuntimeError(
+                "graph not allocated yet: pass image_dim and object_dim or call update() first"
+            )
+        return self._state
+
+    @state.setter
+    def state(self, value: GraphState) -> None:
+        c = self.config
+        B, N, M, Kn = self.num_envs, c.max_image_nodes, c.max_object_nodes, c.max_objects_per_node
+        expected = {
+            "image_mask": (B, N),
+            "A_im": (B, N, N),
+            "node_objects": (B, N, Kn),
+            "object_mask": (B, M),
+            "current_node": (B,),
+        }
+        for name, shape in expected.items():
+            if tuple(getattr(value, name).shape) != shape:
+                raise ValueError(f"state.{name} has shape {tuple(getattr(value, name).shape)}, "
+                                 f"this builder needs {shape}")
+        self.image_dim = value.image_features.shape[-1]
+        self.object_dim = value.object_features.shape[-1]
+        self._state = value
+        self._make_consts(value.device)
+
+    @property
+    def device(self) -> torch.device:
+        if self._state is not None:
+            return self._state.device
+        return self._device or torch.device("cpu")
+
+    def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> GraphBuilder:
+        # Makes .to(device) / .cuda() / .cpu() move the graph like module buffers.
+        super()._apply(fn, recurse)
+        if self._state is not None:
+            self._state = self._state.apply(fn)
+            self._make_consts(self._state.device)
+            self._device = self._state.device
+        return self
+
+    @torch.no_grad()
+    def reset(self, env_mask: Tensor | None = None) -> None:
+        """Clear the graphs of the envs where ``env_mask`` (bool (B,)) is True; all if None."""
+        if self._state is None:
+            return
+        s = self._state
+        if env_mask is None:
+            idx: Tensor | slice = slice(None)
+        else:
+            env_mask = torch.as_tensor(env_mask, device=s.device, dtype=torch.bool)
+            if env_mask.shape != (self.num_envs,):
+                raise ValueError(f"env_mask must have shape ({self.num_envs},)")
+            idx = env_mask.nonzero().squeeze(1)
+        for f in fields(s):
+            getattr(s, f.name)[idx] = _EMPTY[f.name]
+
+    # -- the update ----------------------------------------------------------------------------
+
+    def forward(self, *args: Any, **kwargs: Any) -> Tensor:
+        return self.update(*args, **kwargs)
+
+    @torch.no_grad()
+    def update(
+        self,
+        image_features: Tensor,
+        object_features: Tensor,
+        object_categories: Tensor,
+        object_scores: Tensor,
+        object_mask: Tensor,
+        active: Tensor | None = None,
+    ) -> Tensor:
+        """Apply one step of Algorithm 1 to every env.
+
+        Args:
+            image_features: (B, Di) current image embeddings (any scale; normalised here).
+            object_features: (B, K, Do) detection embeddings (K may be 0).
+            object_categories: (B, K) long detector categories.
+            object_scores: (B, K) detection scores.
+            object_mask: (B, K) bool, valid detections.
+            active: optional (B,) bool; envs where it is False are left untouched.
+
+        Returns:
+            (B,) long ``GraphEvent`` codes.
+        """
+        B = self.num_envs
+        if image_features.ndim != 2 or image_features.shape[0] != B:
+            raise ValueError(f"image_features must be (B={B}, Di), got {tuple(image_features.shape)}")
+        if object_features.ndim != 3 or object_features.shape[0] != B:
+            raise ValueError(f"object_features must be (B={B}, K, Do), got "
+                             f"{tuple(object_features.shape)}")
+        K = object_features.shape[1]
+        for name, x in (("object_categories", object_categories), ("object_scores", object_scores),
+                        ("object_mask", object_mask)):
+            if tuple(x.shape) != (B, K):
+                raise ValueError(f"{name} must be (B={B}, K={K}), got {tuple(x.shape)}")
+        if self._state is None:
+            self.image_dim = self.image_dim or image_features.shape[1]
+            self.object_dim = self.object_dim or object_features.shape[2]
+            self._allocate(self._device or image_features.device)
+        s = self.state
+        if image_features.shape[1] != s.image_features.shape[-1]:
+            raise ValueError(f"image_features dim {image_features.shape[1]} != {self.image_dim}")
+        if object_features.shape[2] != s.object_features.shape[-1]:
+            raise ValueError(f"object_features dim {object_features.shape[2]} != {self.object_dim}")
+
+        c = self.config
+        dev = s.device
+        N, M = c.max_image_nodes, c.max_object_nodes
+        bix = self._consts["bix"]
+        t = s.step
+        last = s.current_node  # l, before this step
+        last0 = last.clamp(min=0)
+        act = (torch.ones(B, dtype=torch.bool, device=dev) if active is None
+               else active.to(dev, torch.bool))
+
+        f = F.normalize(image_features.to(dev, self.dtype), dim=-1)
+        det_f, det_c, det_s, det_m, n_dropped_det = self._prepare_detections(
+            object_features, object_categories, object_scores, object_mask
+        )
+
+        # ---- 1. localisation: sim >= tau_i and CO > co_threshold, most similar first
+        n_img = s.image_mask.sum(1)
+        empty = n_img == 0
+        sims = torch.bmm(f[:, None, :], s.image_features.transpose(1, 2)).squeeze(1)  # (B, N)
+        sims = sims.masked_fill(~s.image_mask, float("-inf"))
+        C = min(c.num_candidates, N)
+        cand_sim, cand = sims.topk(C, dim=1)  # sorted, most similar first
+        co = self._common_objects(s, cand, det_f, det_c, det_m)
+        loc_ok = (cand_sim >= c.image_threshold) & (co > c.co_threshold)
+        has_loc = act & loc_ok.any(1)
+        loc_node = cand.gather(1, loc_ok.to(torch.uint8).argmax(1, keepdim=True)).squeeze(1)
+        n_similar = (sims >= c.image_threshold).sum(1)
+        truncated_cand = act & ~has_loc & (n_similar > C)
+
+        # ---- 2. new node when the view is not similar to the last localised node
+        sim_last = sims.gather(1, last0[:, None]).squeeze(1)
+        is_new = act & ~has_loc & (empty | (sim_last <= c.image_threshold))
+        stay = act & ~has_loc & ~is_new
+
+        full = n_img >= N
+        slot = n_img.clamp(max=N - 1)
+        evicted = torch.zeros_like(act)
+        if c.capacity_policy == "replace_lru" and bool((is_new & full).any()):
+            big = torch.iinfo(torch.long).max
+            key = s.image_last_visit.masked_fill(~s.image_mask, big)
+            key[bix, last0] = big  # never evict the node the agent is at
+            vkey, victim = key.min(1)
+            evicted = is_new & full & (vkey < big)
+            slot = torch.where(full, victim, slot)
+            eb = evicted.nonzero().squeeze(1)
+            s.A_im[eb, slot[eb], :] = False
+            s.A_im[eb, :, slot[eb]] = False
+        added = is_new & (~full | evicted)
+        dropped = is_new & ~added
+
+        # ---- objects of the new node (A_c row), matched against the neighbourhood of l
+        row, n_dropped_obj, n_evicted_obj, truncated_nb = self._process_objects(
+            s, added, empty, last0, t, det_f, det_c, det_s, det_m
+        )
+
+        # ---- image-node writes
+        write = has_loc | added
+        target = torch.where(has_loc, loc_node, slot)
+        wb = write.nonzero().squeeze(1)
+        s.image_features[wb, target[wb]] = f[wb]
+        s.image_last_visit[wb, target[wb]] = t[wb]
+        ab = added.nonzero().squeeze(1)
+        s.image_mask[ab, slot[ab]] = True
+        s.image_created[ab, slot[ab]] = t[ab]
+        s.node_objects[ab, slot[ab]] = row[ab]
+        eb = (write & ~empty & (target != last)).nonzero().squeeze(1)
+        s.A_im[eb, target[eb], last[eb]] = True
+        s.A_im[eb, last[eb], target[eb]] = True
+        sb = stay.nonzero().squeeze(1)
+        s.image_last_visit[sb, last[sb]] = t[sb]
+        moved = added | has_loc if c.relocalize_updates_current else added
+        s.current_node.copy_(torch.where(moved, target, last))
+
+        s.stats += torch.stack(
+            [
+                dropped.long(),
+                n_dropped_obj,
+                evicted.long(),
+                n_evicted_obj,
+                n_dropped_det * act,
+                truncated_cand.long(),
+                truncated_nb.long(),
+            ],
+            dim=1,
+        )
+        s.step += act.long()
+
+        events = torch.full((B,), int(GraphEvent.INACTIVE), dtype=torch.long, device=dev)
+        events[stay] = int(GraphEvent.STAY)
+        events[has_loc] = int(GraphEvent.LOCALIZED)
+        events[added] = int(GraphEvent.NEW_NODE)
+        events[dropped] = int(GraphEvent.DROPPED)
+        return events
+
+    # -- helpers -------------------------------------------------------------------------------
+
+    def _prepare_detections(
+        self, feats: Tensor, cats: Tensor, scores: Tensor, mask: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """Sort detections by score (highest first) and keep at most max_objects_per_node."""
+        dev = self.device
+        Kn = self.config.max_objects_per_node
+        B, K, Do = feats.shape
+        mask = mask.to(dev, torch.bool)
+        scores = scores.to(dev, self.dtype)
+        if K == 0:  # keep one always-invalid detection so every shape stays non-empty
+            feats = torch.zeros(B, 1, Do, device=dev, dtype=self.dtype)
+            cats = torch.zeros(B, 1, dtype=torch.long, device=dev)
+            scores = torch.zeros(B, 1, device=dev, dtype=self.dtype)
+            mask = torch.zeros(B, 1, dtype=torch.bool, device=dev)
+            K = 1
+        order = scores.masked_fill(~mask, float("-inf")).argsort(dim=1, descending=True, stable=True)
+        n_dropped = (mask.sum(1) - Kn).clamp(min=0)
+        order = order[:, :Kn]
+        det_f = F.normalize(feats.to(dev, self.dtype).gather(1, order[..., None].expand(-1, -1, Do)),
+                            dim=-1)
+        det_c = cats.to(dev, torch.long).gather(1, order)
+        det_s = scores.gather(1, order)
+        det_m = mask.gather(1, order)
+        return det_f, det_c, det_s, det_m, n_dropped
+
+    def _object_matches(
+        self, s: GraphState, ids: Tensor, det_f: Tensor, det_c: Tensor, det_m: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Cosines (B, P, K) between objects ``ids`` (B, P) (-1 = none) and the detections, and
+        whether they match (cosine >= object_threshold, same category, both valid)."""
+        bix = self._consts["bix"][:, None]
+        ids0 = ids.clamp(min=0)
+        cos = torch.bmm(s.object_features[bix, ids0], det_f.transpose(1, 2))
+        same = s.object_categories[bix, ids0][:, :, None] == det_c[:, None, :]
+        valid = (ids >= 0)[:, :, None] & det_m[:, None, :]
+        return cos, (cos >= self.config.object_threshold) & same & valid
+
+    def _common_objects(
+        self, s: GraphState, cand: Tensor, det_f: Tensor, det_c: Tensor, det_m: Tensor
+    ) -> Tensor:
+        """(B, C) CO(x_m, x_t) for the candidate image nodes ``cand`` (see class docstring)."""
+        c = self.config
+        B, C = cand.shape
+        Kn = c.max_objects_per_node
+        bix = self._consts["bix"][:, None]
+        ids = s.node_objects[bix, cand]  # (B, C, Kn)
+        n_m = (ids >= 0).sum(2)  # |O(x_m)|
+        if c.co_mode == "detections":
+            _, match = self._object_matches(s, ids.view(B, C * Kn), det_f, det_c, det_m)
+            match = match.view(B, C, Kn, -1)
+            inter = match.any(3).sum(2)
+            unmatched = (det_m[:, None, :] & ~match.any(2)).sum(2)
+            union = n_m + unmatched
+        else:
+            cos = torch.bmm(det_f, s.object_features.transpose(1, 2))  # (B, K, M)
+            same = det_c[:, :, None] == s.object_categories[:, None, :]
+            ok = (cos >= c.object_threshold) & same & det_m[:, :, None] & s.object_mask[:, None, :]
+            seen = ok.any(1)  # (B, M): O(x_t) as memory objects
+            inter = (seen.gather(1, ids.view(B, -1).clamp(min=0)).view(B, C, Kn) & (ids >= 0)).sum(2)
+            union = n_m + seen.sum(1, keepdim=True) - inter
+        empty_value = 1.0 if c.empty_co_passes else 0.0
+        return torch.where(union > 0, inter / union.clamp(min=1), empty_value)
+
+    def _process_objects(
+        self,
+        s: GraphState,
+        added: Tensor,
+        empty: Tensor,
+        last0: Tensor,
+        t: Tensor,
+        det_f: Tensor,
+        det_c: Tensor,
+        det_s: Tensor,
+        det_m: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Match / add the detections of the envs that add a node; write the object tensors.
+
+        Returns the new node's ``node_objects`` row (B, Kn), the numbers of dropped and evicted
+        object nodes (B,) and whether ``O_l`` was truncated (B,).
+        """
+        c = self.config
+        B, K = det_m.shape
+        M, Kn = c.max_object_nodes, c.max_objects_per_node
+        bix = self._consts["bix"]
+        has_last = ~empty
+
+        # O_l: objects of l and (neighbor_hops=1) of up to H image neighbours of l
+        pool_nodes, pool_ok = last0[:, None], has_last[:, None]
+        truncated_nb = torch.zeros_like(added)
+        H = min(c.max_neighbor_nodes, c.max_image_nodes)
+        if c.neighbor_hops == 1 and H > 0:
+            nb = s.A_im[bix, last0]  # (B, N)
+            recency = s.image_last_visit.masked_fill(~nb, -1)
+            nb_visit, nb_idx = recency.topk(H, dim=1)
+            pool_nodes = torch.cat([pool_nodes, nb_idx], 1)
+            pool_ok = torch.cat([pool_ok, (nb_visit >= 0) & has_last[:, None]], 1)
+            truncated_nb = added & (nb.sum(1) > H)
+        pool = torch.where(pool_ok[:, :, None], s.node_objects[bix[:, None], pool_nodes], -1)
+        pool = pool.view(B, -1)  # (B, P) object ids, duplicates harmless
+
+        # each detection's most similar matching object of O_l
+        cos, match = self._object_matches(s, pool, det_f, det_c, det_m)  # (B, P, K)
+        best = cos.masked_fill(~match, float("-inf")).argmax(1)  # (B, K)
+        matched = match.any(1) & added[:, None]
+        obj_id = torch.where(matched, pool.gather(1, best), -1)
+
+        # several detections on one object: the first (highest score) is its only candidate
+        same = (obj_id[:, :, None] == obj_id[:, None, :]) & matched[:, None, :]
+        winner = matched & ~(same & self._consts["earlier"][:K, :K]).any(2)
+        replace = winner & (det_s > s.object_scores[bix[:, None], obj_id.clamp(min=0)])
+
+        # new object slots, highest score first
+        new = det_m & ~matched & added[:, None]
+        oslot = s.object_mask.sum(1, keepdim=True) + new.long().cumsum(1) - 1
+        fits = oslot < M
+        n_evicted = torch.zeros(B, dtype=torch.long, device=det_m.device)
+        overflow = new & ~fits
+        if c.capacity_policy == "replace_lru" and bool(overflow.any()):
+            big = torch.iinfo(torch.long).max
+            key = s.object_last_seen.masked_fill(~s.object_mask, big)
+            mb, mk = matched.nonzero(as_tuple=True)
+            key[mb, obj_id[mb, mk]] = big  # never evict an object seen this step
+            kk = min(K, M)
+            vkey, victims = key.topk(kk, dim=1, largest=False)
+            r = (oslot - M).clamp(0, kk - 1)
+            evict = overflow & (vkey.gather(1, r) < big)
+            oslot = torch.where(evict, victims.gather(1, r), oslot)
+            fits = fits | evict
+            # remove evicted objects from every image node's list
+            gone = torch.zeros(B, M + 1, dtype=torch.bool, device=det_m.device)
+            eb, ek = evict.nonzero(as_tuple=True)
+            gone[eb, oslot[eb, ek]] = True
+            no = s.node_objects
+            no.masked_fill_(gone.gather(1, torch.where(no >= 0, no, M).view(B, -1)).view_as(no), -1)
+            n_evicted = evict.sum(1)
+        new_ok = new & fits
+        target = torch.where(matched, obj_id, oslot)
+
+        wb, wk = (replace | new_ok).nonzero(as_tuple=True)
+        wt = target[wb, wk]
+        s.object_features[wb, wt] = det_f[wb, wk]
+        s.object_scores[wb, wt] = det_s[wb, wk]
+        s.object_categories[wb, wt] = det_c[wb, wk]
+        s.object_mask[wb, wt] = True
+        vb, vk = (matched | new_ok).nonzero(as_tuple=True)
+        s.object_last_seen[vb, target[vb, vk]] = t[vb]
+
+        connect = (winner if c.connect_matched_objects else torch.zeros_like(winner)) | new_ok
+        row = torch.full((B, Kn), -1, dtype=torch.long, device=det_m.device)
+        row[:, :K] = torch.where(connect, target, -1)
+        return row, (new & ~fits).sum(1), n_evicted, truncated_nb

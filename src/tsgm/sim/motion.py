@@ -1,0 +1,137 @@
+"""Agent kinematics on a :class:`~tsgm.sim.navgrid.NavGrid`: the four discrete actions.
+
+* ``MOVE_FORWARD`` moves ``forward_step`` metres along the heading. The move is checked as a
+  whole: if the segment from the current position to the target is not free
+  (:meth:`NavGrid.segment_is_free`), the agent **stays where it is** and ``collided`` is
+  ``True``. There is no sliding along walls (habitat's default slides); a blocked step is a
+  wasted step, which keeps the dynamics simple, deterministic and easy to reason about for the
+  oracle and for reward shaping.
+* ``TURN_LEFT`` / ``TURN_RIGHT`` rotate by ``+turn_angle`` / ``-turn_angle`` in place and never
+  collide. ``STOP`` does nothing (ending the episode is the environment's job).
+* Optional actuation noise (:class:`ActuationNoise`, off by default) perturbs the forward
+  distance and the turn angle with Gaussian noise drawn from the caller's
+  :class:`numpy.random.Generator`, so a seeded generator reproduces a trajectory exactly.
+
+Headings are radians counter-clockwise from +x, always returned wrapped to ``(-pi, pi]``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from tsgm.sim.actions import DEFAULT_FORWARD_STEP, DEFAULT_TURN_ANGLE, Action, parse_action
+from tsgm.sim.navgrid import NavGrid
+
+__all__ = ["ActuationNoise", "MotionResult", "apply_action", "forward_target", "wrap_angle"]
+
+
+def wrap_angle(angle: float) -> float:
+    """Wrap an angle in radians to ``(-pi, pi]``."""
+    a = math.fmod(float(angle), 2.0 * math.pi)  # (-2pi, 2pi), exact
+    if a <= -math.pi:
+        a += 2.0 * math.pi
+    elif a > math.pi:
+        a -= 2.0 * math.pi
+    return a
+
+
+def forward_target(position: ArrayLike, heading: float, distance: float) -> NDArray[np.float64]:
+    """Point ``distance`` metres ahead of ``position`` along ``heading``.
+
+    :func:`apply_action` uses exactly this computation, so a planner that checks
+    ``navgrid.segment_is_free(position, forward_target(...))`` gets the simulator's answer.
+    """
+    pos = np.asarray(position, dtype=np.float64).reshape(2)
+    return pos + distance * np.array([math.cos(heading), math.sin(heading)])
+
+
+@dataclass(frozen=True)
+class ActuationNoise:
+    """Gaussian actuation noise.
+
+    Attributes:
+        forward_std: std (m) of additive noise on the forward distance (clipped so the agent
+            never moves backwards).
+        turn_std: std (rad) of additive noise on the turn angle.
+    """
+
+    forward_std: float = 0.0
+    turn_std: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("forward_std", "turn_std"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+
+    @property
+    def active(self) -> bool:
+        """Whether any noise is applied."""
+        return self.forward_std > 0 or self.turn_std > 0
+
+
+@dataclass(frozen=True)
+class MotionResult:
+    """Outcome of one action: the new pose and whether a forward move was blocked."""
+
+    position: NDArray[np.float64]
+    heading: float
+    collided: bool
+
+
+def apply_action(
+    navgrid: NavGrid,
+    position: ArrayLike,
+    heading: float,
+    action: object,
+    forward_step: float = DEFAULT_FORWARD_STEP,
+    turn_angle: float = DEFAULT_TURN_ANGLE,
+    rng: np.random.Generator | None = None,
+    noise: ActuationNoise | None = None,
+) -> MotionResult:
+    """Apply one discrete action to the pose ``(position, heading)``.
+
+    Args:
+        navgrid: navigable space; a forward move must keep the whole segment navigable.
+        position: world ``(x, y)``.
+        heading: radians counter-clockwise from +x (any value; the result is wrapped).
+        action: an action id (see :func:`tsgm.sim.actions.parse_action`); anything else raises
+            :class:`ValueError` naming the value.
+        forward_step: metres per ``MOVE_FORWARD``.
+        turn_angle: radians per turn.
+        rng: generator for the noise; required when ``noise`` is active.
+        noise: optional :class:`ActuationNoise`.
+
+    Returns:
+        :class:`MotionResult` with a fresh position array.
+    """
+    act = parse_action(action)
+    pos = np.array(position, dtype=np.float64).reshape(2)
+    if not (np.isfinite(pos).all() and math.isfinite(heading)):
+        raise ValueError(f"pose must be finite, got position={pos}, heading={heading}")
+    forward_std = noise.forward_std if noise is not None else 0.0
+    turn_std = noise.turn_std if noise is not None else 0.0
+    if (forward_std > 0 or turn_std > 0) and rng is None:
+        raise ValueError("actuation noise needs an explicit numpy Generator (rng) to be seeded")
+
+    if act == Action.STOP:
+        return MotionResult(pos, wrap_angle(heading), False)
+
+    if act in (Action.TURN_LEFT, Action.TURN_RIGHT):
+        delta = turn_angle if act == Action.TURN_LEFT else -turn_angle
+        if turn_std > 0 and rng is not None:
+            delta += float(rng.normal(0.0, turn_std))
+        return MotionResult(pos, wrap_angle(heading + delta), False)
+
+    # MOVE_FORWARD: the whole segment must be navigable, otherwise the agent does not move.
+    dist = forward_step
+    if forward_std > 0 and rng is not None:
+        dist = max(0.0, dist + float(rng.normal(0.0, forward_std)))
+    target = forward_target(pos, heading, dist)
+    if navgrid.segment_is_free(pos, target):
+        return MotionResult(target, wrap_angle(heading), False)
+    return MotionResult(pos, wrap_angle(heading), True)

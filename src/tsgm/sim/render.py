@@ -1,0 +1,144 @@
+"""Panoramic RGB, depth and instance segmentation through MuJoCo's low-level render path.
+
+One GL context and one ``MjrContext`` per process; all views of a step are drawn into one
+offscreen buffer (RGB pass in the top half, segmentation pass - whose depth we keep - in the
+bottom half) and read back with a single ``mjr_readPixels``. That is ~2x the stock
+``mujoco.Renderer`` on CPU (docs/rendering.md has the measurements and pitfalls).
+
+Pitfall handled here: importing triton (pulled in by torchvision) after a llvmpipe GL context
+exists segfaults, so creating a renderer first imports torch/torchvision when they are
+installed (set ``TSGM_PREIMPORT_TORCH=0`` to skip in processes that never import them).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+import tsgm.sim  # noqa: F401  (sets MUJOCO_GL / LP_NUM_THREADS before mujoco loads)
+
+if os.environ.get("TSGM_PREIMPORT_TORCH", "1") != "0":
+    for _mod in ("torch", "torchvision"):
+        if importlib.util.find_spec(_mod) is not None:
+            importlib.import_module(_mod)
+
+import mujoco  # noqa: E402
+
+from tsgm.sim.mjcf import CameraRig  # noqa: E402
+
+
+@dataclass
+class Panorama:
+    rgb: np.ndarray  # (H, W*views, 3) uint8
+    depth: np.ndarray  # (H, W*views) float32, metres along the view axis (z-depth)
+    instance: np.ndarray  # (H, W*views) int32, object instance id, 0 = no object
+
+
+def geom_instance_ids(model: mujoco.MjModel) -> np.ndarray:
+    """Per geom: the object instance id encoded in its name ``obj_<id>_<part>``, else 0."""
+    ids = np.zeros(model.ngeom, dtype=np.int32)
+    for g in range(model.ngeom):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+        if name.startswith("obj_"):
+            ids[g] = int(name.split("_")[1])
+    return ids
+
+
+class PanoramaRenderer:
+    """Renders a :class:`CameraRig` panorama for the agent mocap body of a loaded house model."""
+
+    def __init__(self, rig: CameraRig | None = None) -> None:
+        self.rig = rig or CameraRig()
+        self._gl = mujoco.GLContext(self.rig.pano_width, 2 * self.rig.height)
+        self._gl.make_current()
+        self.model: mujoco.MjModel | None = None
+        self._ctx: mujoco.MjrContext | None = None
+        self._opt = mujoco.MjvOption()
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._pert = mujoco.MjvPerturb()
+        h, w = 2 * self.rig.height, self.rig.pano_width
+        self._rgb = np.zeros((h, w, 3), dtype=np.uint8)
+        self._depth = np.zeros((h, w), dtype=np.float32)
+        self._full = mujoco.MjrRect(0, 0, w, h)
+
+    def load(self, model: mujoco.MjModel) -> None:
+        """Use ``model`` from now on (a new MjrContext, ~ms; the GL context is kept)."""
+        if model.vis.global_.offwidth < self.rig.pano_width or (
+                model.vis.global_.offheight < 2 * self.rig.height):
+            raise ValueError("model offscreen buffer is smaller than the camera rig needs; "
+                             "build the MJCF with the same CameraRig")
+        ncam = model.ncam
+        if ncam < self.rig.num_views:
+            raise ValueError(f"model has {ncam} cameras, the rig needs {self.rig.num_views}")
+        self._gl.make_current()
+        if self._ctx is not None:
+            self._ctx.free()
+        self.model = model
+        self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        self._scn = mujoco.MjvScene(model, maxgeom=model.ngeom + 16)
+        self._geom_instance = geom_instance_ids(model)
+        extent = model.stat.extent
+        self._near = model.vis.map.znear * extent
+        self._far = model.vis.map.zfar * extent
+        self._segid_to_instance: np.ndarray | None = None
+
+    def render(self, data: mujoco.MjData) -> Panorama:
+        if self.model is None:
+            raise RuntimeError("PanoramaRenderer.render() before load(model)")
+        m, scn, ctx, rig = self.model, self._scn, self._ctx, self.rig
+        flags = scn.flags
+        seg, idc = mujoco.mjtRndFlag.mjRND_SEGMENT, mujoco.mjtRndFlag.mjRND_IDCOLOR
+        for k in range(rig.num_views):
+            self._cam.fixedcamid = k
+            # Update the scene per view: the headlight follows the camera (seams otherwise).
+            mujoco.mjv_updateScene(m, data, self._opt, self._pert, self._cam,
+                                   mujoco.mjtCatBit.mjCAT_ALL, scn)
+            x = k * rig.width
+            flags[seg] = 0
+            flags[idc] = 0
+            mujoco.mjr_render(mujoco.MjrRect(x, rig.height, rig.width, rig.height), scn, ctx)
+            flags[seg] = 1
+            flags[idc] = 1
+            mujoco.mjr_render(mujoco.MjrRect(x, 0, rig.width, rig.height), scn, ctx)
+        flags[seg] = 0
+        flags[idc] = 0
+        if self._segid_to_instance is None:
+            # scene geoms come in model order and the set never changes (no culling):
+            # build the segmentation-id lookup once per model.
+            lut = np.zeros(scn.ngeom + 1, dtype=np.int32)
+            for i in range(scn.ngeom):
+                g = scn.geoms[i]
+                if g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
+                    lut[i + 1] = self._geom_instance[g.objid]
+            self._segid_to_instance = lut
+        mujoco.mjr_readPixels(self._rgb, self._depth, self._full, ctx)
+        h = rig.height
+        # GL rows are bottom-up: the top half of the buffer (RGB pass) is rows h..2h
+        rgb = self._rgb[2 * h - 1 : h - 1 : -1].copy()
+        segc = self._rgb[h - 1 :: -1].astype(np.int32)
+        segid = segc[..., 0] | (segc[..., 1] << 8) | (segc[..., 2] << 16)
+        segid = np.minimum(segid, len(self._segid_to_instance) - 1)
+        instance = self._segid_to_instance[segid]
+        zbuf = self._depth[h - 1 :: -1]
+        near, far = self._near, self._far
+        depth = (near / (1.0 - zbuf * (1.0 - near / far))).astype(np.float32)
+        return Panorama(rgb=rgb, depth=depth, instance=instance)
+
+    def close(self) -> None:
+        if self._ctx is not None:
+            self._ctx.free()
+            self._ctx = None
+        if self._gl is not None:
+            self._gl.free()
+            self._gl = None
+
+    def __del__(self) -> None:  # pragma: no cover - best effort at interpreter exit
+        try:
+            self.close()
+        except Exception:
+            pass
