@@ -51,8 +51,13 @@ def explore(cfg: DictConfig) -> dict:
     from tsgm.viz.topdown import save_panorama_strip, save_topdown
 
     out = run_dir()
-    env = gym.make("tsgm/ImageGoalNav-v0", house_seed=cfg.house_seed, difficulty=cfg.difficulty,
-                   detector=cfg.env.detector, max_steps=cfg.env.max_steps)
+    env = gym.make(
+        "tsgm/ImageGoalNav-v0",
+        house_seed=cfg.house_seed,
+        difficulty=cfg.difficulty,
+        detector=cfg.env.detector,
+        max_steps=cfg.env.max_steps,
+    )
     unwrapped = env.unwrapped
     house = unwrapped.sim.get_house(cfg.house_seed)
     results, steps, t0 = [], 0, time.perf_counter()
@@ -69,20 +74,28 @@ def explore(cfg: DictConfig) -> dict:
             path.append(info["agent_position"])
             steps += 1
             done = term or trunc
-        save_topdown(out / f"topdown_ep{i}.png", house, positions=np.array(path),
-                     start=ep.start_position, start_heading=ep.start_heading,
-                     goal=ep.goal_position,
-                     title=f"house {cfg.house_seed} {ep.difficulty}/{ep.path_type}: "
-                           f"geodesic {ep.geodesic_distance:.2f} m, SPL {info['spl']:.3f}")
+        save_topdown(
+            out / f"topdown_ep{i}.png",
+            house,
+            positions=np.array(path),
+            start=ep.start_position,
+            start_heading=ep.start_heading,
+            goal=ep.goal_position,
+            title=f"house {cfg.house_seed} {ep.difficulty}/{ep.path_type}: "
+            f"geodesic {ep.geodesic_distance:.2f} m, SPL {info['spl']:.3f}",
+        )
         results.append(info)
-        print(f"episode {i}: {ep.difficulty}/{ep.path_type} geodesic {ep.geodesic_distance:.2f} m"
-              f" -> success={info['success']} spl={info['spl']:.3f} steps={info['steps']}")
+        print(
+            f"episode {i}: {ep.difficulty}/{ep.path_type} geodesic {ep.geodesic_distance:.2f} m"
+            f" -> success={info['success']} spl={info['spl']:.3f} steps={info['steps']}"
+        )
     elapsed = time.perf_counter() - t0
     save_topdown(out / "topdown.png", house, title=f"house {cfg.house_seed}")
     metrics = {
-        "house_seed": cfg.house_seed, "rooms": [r.type for r in house.rooms],
-        "objects": len(house.detectable_objects), "navigable_area_m2":
-            round(house.navgrid.navigable_area(), 2),
+        "house_seed": cfg.house_seed,
+        "rooms": [r.type for r in house.rooms],
+        "objects": len(house.detectable_objects),
+        "navigable_area_m2": round(house.navgrid.navigable_area(), 2),
         "episodes": len(results),
         "oracle_success": float(np.mean([r["success"] for r in results])),
         "oracle_spl": float(np.mean([r["spl"] for r in results])),

@@ -20,8 +20,7 @@ def _clean(value: Any) -> Any:
     return value
 
 
-def write_metrics(run_dir: str | Path, metrics: dict[str, Any], name: str = "metrics.json"
-                  ) -> Path:
+def write_metrics(run_dir: str | Path, metrics: dict[str, Any], name: str = "metrics.json") -> Path:
     """Write a stage's final figures as JSON (atomically: temp file, then rename)."""
     path = Path(run_dir) / name
     path.parent.mkdir(parents=True, exist_ok=True)

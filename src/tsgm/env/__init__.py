@@ -10,8 +10,12 @@ def register_envs() -> None:
     import gymnasium as gym
 
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="tsgm.env.nav_env:ImageGoalNavEnv",
-                     disable_env_checker=True, order_enforce=True)
+        gym.register(
+            id=ENV_ID,
+            entry_point="tsgm.env.nav_env:ImageGoalNavEnv",
+            disable_env_checker=True,
+            order_enforce=True,
+        )
 
 
 register_envs()

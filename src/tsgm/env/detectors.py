@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tsgm.sim.catalog import DETECTABLE_CATEGORIES, CATEGORIES
+from tsgm.sim.catalog import CATEGORIES, DETECTABLE_CATEGORIES
 from tsgm.sim.house import House
 
 DETECTABLE_COCO_IDS = np.array(sorted(CATEGORIES[n].coco_id for n in DETECTABLE_CATEGORIES))
@@ -35,17 +35,26 @@ class Detections:
 
     @classmethod
     def empty(cls, k: int) -> Detections:
-        return cls(np.zeros((k, 4), np.float32), np.zeros(k, np.int64), np.zeros(k, np.float32),
-                   np.full(k, -1, np.int64), np.zeros(k, np.int8))
+        return cls(
+            np.zeros((k, 4), np.float32),
+            np.zeros(k, np.int64),
+            np.zeros(k, np.float32),
+            np.full(k, -1, np.int64),
+            np.zeros(k, np.int8),
+        )
 
     @property
     def count(self) -> int:
         return int(self.mask.sum())
 
     def as_dict(self, prefix: str = "") -> dict[str, np.ndarray]:
-        return {f"{prefix}boxes": self.boxes, f"{prefix}categories": self.categories,
-                f"{prefix}scores": self.scores, f"{prefix}instance_ids": self.instance_ids,
-                f"{prefix}mask": self.mask}
+        return {
+            f"{prefix}boxes": self.boxes,
+            f"{prefix}categories": self.categories,
+            f"{prefix}scores": self.scores,
+            f"{prefix}instance_ids": self.instance_ids,
+            f"{prefix}mask": self.mask,
+        }
 
 
 def _instance_boxes(instance: np.ndarray, ids: np.ndarray) -> np.ndarray:
@@ -89,8 +98,7 @@ class GroundTruthDetector:
         for o in house.objects:
             self._coco[o.instance_id] = o.coco_id
 
-    def __call__(self, instance: np.ndarray, rng: np.random.Generator | None = None
-                 ) -> Detections:
+    def __call__(self, instance: np.ndarray, rng: np.random.Generator | None = None) -> Detections:
         if self._house is None:
             raise RuntimeError("detector used before set_house(house)")
         counts = np.bincount(instance.ravel(), minlength=len(self._coco))[: len(self._coco)]
@@ -139,8 +147,7 @@ class NoisyDetector:
     """Wraps a ground-truth detector with :class:`DetectorNoise`; instance ids are hidden (-1),
     as a real detector does not know them. Seeded through the ``rng`` the caller passes."""
 
-    def __init__(self, base: GroundTruthDetector, noise: DetectorNoise | None = None,
-                 image_size: tuple[int, int] | None = None) -> None:
+    def __init__(self, base: GroundTruthDetector, noise: DetectorNoise | None = None) -> None:
         self.base = base
         self.noise = noise or DetectorNoise()
         self.max_detections = base.max_detections
@@ -148,8 +155,7 @@ class NoisyDetector:
     def set_house(self, house: House) -> None:
         self.base.set_house(house)
 
-    def __call__(self, instance: np.ndarray, rng: np.random.Generator | None = None
-                 ) -> Detections:
+    def __call__(self, instance: np.ndarray, rng: np.random.Generator | None = None) -> Detections:
         if rng is None:
             raise ValueError("NoisyDetector needs an explicit rng (for reproducible noise)")
         gt = self.base(instance)
@@ -170,8 +176,9 @@ class NoisyDetector:
             y0 = rng.uniform(0, h - bh)
             boxes = np.concatenate([boxes, np.stack([x0, y0, x0 + bw, y0 + bh], 1)])
             cats = np.concatenate([cats, rng.choice(DETECTABLE_COCO_IDS, n_fp)])
-            scores = np.concatenate([scores, np.clip(
-                rng.normal(nz.score_mean - 0.25, nz.score_std, n_fp), 0.05, 1.0)])
+            scores = np.concatenate(
+                [scores, np.clip(rng.normal(nz.score_mean - 0.25, nz.score_std, n_fp), 0.05, 1.0)]
+            )
         boxes[:, 0::2] = np.clip(boxes[:, 0::2], 0, w)
         boxes[:, 1::2] = np.clip(boxes[:, 1::2], 0, h)
         # drop boxes that jitter collapsed to nothing
@@ -187,8 +194,12 @@ class NoisyDetector:
         return det
 
 
-def make_detector(kind: str = "gt", max_detections: int = 32, min_pixels: int = 12,
-                  noise: DetectorNoise | dict | None = None):
+def make_detector(
+    kind: str = "gt",
+    max_detections: int = 32,
+    min_pixels: int = 12,
+    noise: DetectorNoise | dict | None = None,
+):
     """``kind``: "gt" (ground truth) or "noisy" (ground truth + DetectorNoise)."""
     base = GroundTruthDetector(max_detections=max_detections, min_pixels=min_pixels)
     if kind == "gt":

@@ -5,7 +5,8 @@ hard [5, 10] m. Path type (NRNS, which the paper's Table 2 uses): *straight* if
 geodesic / euclidean <= 1.2 and the heading difference between the start pose and the goal pose
 is <= 45 deg, else *curved*. Episodes of a set are spread over its houses in proportion to each
 house's navigable area (the paper's appendix), with at most ``starts_per_goal`` starts sharing
-a goal.
+a goal position. Headings are uniform, except that half of the goal headings are drawn within
+45 deg of the start heading so that straight episodes are not rare.
 
 File format (``schema_version`` 1)::
 
@@ -24,7 +25,7 @@ import hashlib
 import json
 import math
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -77,8 +78,9 @@ def difficulty_of(geodesic: float) -> str | None:
     return None
 
 
-def path_type_of(geodesic: float, euclidean: float, start_heading: float,
-                 goal_heading: float) -> str:
+def path_type_of(
+    geodesic: float, euclidean: float, start_heading: float, goal_heading: float
+) -> str:
     ratio = geodesic / max(euclidean, 1e-9)
     turn = abs(wrap_angle(goal_heading - start_heading))
     return "straight" if ratio <= STRAIGHT_RATIO and turn <= STRAIGHT_HEADING else "curved"
@@ -88,9 +90,16 @@ def _r(x: float) -> float:
     return float(round(float(x), 3))
 
 
-def sample_episodes(house: House, count: int, difficulty: str, rng: np.random.Generator,
-                    starts_per_goal: int = 3, id_prefix: str = "ep", first_index: int = 0,
-                    max_goals: int | None = None) -> list[Episode]:
+def sample_episodes(
+    house: House,
+    count: int,
+    difficulty: str,
+    rng: np.random.Generator,
+    starts_per_goal: int = 3,
+    id_prefix: str = "ep",
+    first_index: int = 0,
+    max_goals: int | None = None,
+) -> list[Episode]:
     """Sample ``count`` episodes of ``difficulty`` in ``house`` (its reachable free space).
 
     A goal is drawn uniformly over free space, its geodesic field computed once, and up to
@@ -111,8 +120,10 @@ def sample_episodes(house: House, count: int, difficulty: str, rng: np.random.Ge
     while len(episodes) < count:
         goals_tried += 1
         if goals_tried > max_goals:
-            raise RuntimeError(f"house {house.seed}: could not sample {count} {difficulty} "
-                               f"episodes (got {len(episodes)} from {max_goals} goals)")
+            raise RuntimeError(
+                f"house {house.seed}: could not sample {count} {difficulty} "
+                f"episodes (got {len(episodes)} from {max_goals} goals)"
+            )
         goal = np.round(grid.sample_navigable(rng, component=free), 3)
         if not grid.is_navigable(goal):
             continue
@@ -121,28 +132,45 @@ def sample_episodes(house: House, count: int, difficulty: str, rng: np.random.Ge
         cells = np.flatnonzero(band)
         if cells.size == 0:
             continue
-        picks = rng.choice(cells, size=min(starts_per_goal, cells.size, count - len(episodes)),
-                           replace=False)
-        goal_heading = _r(rng.uniform(-math.pi, math.pi))
+        picks = rng.choice(
+            cells, size=min(starts_per_goal, cells.size, count - len(episodes)), replace=False
+        )
         for cell in picks:
             r, c = divmod(int(cell), cols)
-            start = np.round(np.array([centres_x[c], centres_y[r]])
-                             + rng.uniform(-0.4, 0.4, 2) * grid.resolution, 3)
+            start = np.round(
+                np.array([centres_x[c], centres_y[r]])
+                + rng.uniform(-0.4, 0.4, 2) * grid.resolution,
+                3,
+            )
             if not grid.is_navigable(start):
                 continue
-            geo = float(field.distance(start))
-            if difficulty_of(geo) != difficulty or not math.isfinite(geo):
+            geo = _r(field.distance(start))
+            if not math.isfinite(geo) or difficulty_of(geo) != difficulty:
                 continue
             heading = _r(rng.uniform(-math.pi, math.pi))
-            euc = float(np.hypot(*(goal - start)))
-            episodes.append(Episode(
-                episode_id=f"{id_prefix}-{first_index + len(episodes):05d}",
-                house_seed=int(house.seed),
-                start_position=(float(start[0]), float(start[1])), start_heading=heading,
-                goal_position=(float(goal[0]), float(goal[1])), goal_heading=goal_heading,
-                geodesic_distance=_r(geo), euclidean_distance=_r(euc), difficulty=difficulty,
-                path_type=path_type_of(geo, euc, heading, goal_heading),
-            ))
+            # Half the goals face within 45 deg of the start heading (else uniform), so both
+            # path types are well represented (NRNS samples its straight/curved sets apart).
+            turn = (
+                rng.uniform(-STRAIGHT_HEADING, STRAIGHT_HEADING)
+                if rng.random() < 0.5
+                else rng.uniform(-math.pi, math.pi)
+            )
+            goal_heading = _r(wrap_angle(heading + turn))
+            euc = _r(np.hypot(*(goal - start)))
+            episodes.append(
+                Episode(
+                    episode_id=f"{id_prefix}-{first_index + len(episodes):05d}",
+                    house_seed=int(house.seed),
+                    start_position=(float(start[0]), float(start[1])),
+                    start_heading=heading,
+                    goal_position=(float(goal[0]), float(goal[1])),
+                    goal_heading=goal_heading,
+                    geodesic_distance=geo,
+                    euclidean_distance=euc,
+                    difficulty=difficulty,
+                    path_type=path_type_of(geo, euc, heading, goal_heading),
+                )
+            )
     return episodes
 
 
@@ -156,8 +184,9 @@ def area_quotas(areas: Sequence[float], total: int) -> list[int]:
     return quota.tolist()
 
 
-def generate_episode_set(houses: Sequence[House], per_difficulty: int, seed: int,
-                         name: str, split: str | None = None) -> EpisodeSet:
+def generate_episode_set(
+    houses: Sequence[House], per_difficulty: int, seed: int, name: str, split: str | None = None
+) -> EpisodeSet:
     """``per_difficulty`` episodes of each difficulty over ``houses``, in proportion to area."""
     quotas = area_quotas([h.navgrid.navigable_area() for h in houses], per_difficulty)
     episodes: list[Episode] = []
@@ -166,11 +195,16 @@ def generate_episode_set(houses: Sequence[House], per_difficulty: int, seed: int
             if q == 0:
                 continue
             rng = np.random.default_rng([seed, house.seed, d_index])
-            episodes += sample_episodes(house, q, difficulty, rng, id_prefix=name,
-                                        first_index=len(episodes))
-    return EpisodeSet(name=name, split=split or name, episodes=tuple(episodes),
-                      agent_radius=houses[0].agent_radius,
-                      nav_resolution=houses[0].nav_resolution)
+            episodes += sample_episodes(
+                house, q, difficulty, rng, id_prefix=name, first_index=len(episodes)
+            )
+    return EpisodeSet(
+        name=name,
+        split=split or name,
+        episodes=tuple(episodes),
+        agent_radius=houses[0].agent_radius,
+        nav_resolution=houses[0].nav_resolution,
+    )
 
 
 @dataclass(frozen=True)
@@ -189,10 +223,15 @@ class EpisodeSet:
         return self.episodes[i]
 
     def to_json(self) -> dict:
-        return {"schema_version": SCHEMA_VERSION, "generator_version": self.generator_version,
-                "name": self.name, "split": self.split, "agent_radius": self.agent_radius,
-                "nav_resolution": self.nav_resolution,
-                "episodes": [e.to_json() for e in self.episodes]}
+        return {
+            "schema_version": SCHEMA_VERSION,
+            "generator_version": self.generator_version,
+            "name": self.name,
+            "split": self.split,
+            "agent_radius": self.agent_radius,
+            "nav_resolution": self.nav_resolution,
+            "episodes": [e.to_json() for e in self.episodes],
+        }
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -221,21 +260,31 @@ class EpisodeSet:
                     if q and len(picked) < per_difficulty:
                         picked.append(q.pop(0))
             chosen += picked
-        return EpisodeSet(name=name, split=self.split, episodes=tuple(chosen),
-                          agent_radius=self.agent_radius, nav_resolution=self.nav_resolution,
-                          generator_version=self.generator_version)
+        return EpisodeSet(
+            name=name,
+            split=self.split,
+            episodes=tuple(chosen),
+            agent_radius=self.agent_radius,
+            nav_resolution=self.nav_resolution,
+            generator_version=self.generator_version,
+        )
 
     def summary(self) -> dict:
         eps = self.episodes
         return {
-            "name": self.name, "split": self.split, "episodes": len(eps),
+            "name": self.name,
+            "split": self.split,
+            "episodes": len(eps),
             "houses": len({e.house_seed for e in eps}),
             "difficulty": dict(Counter(e.difficulty for e in eps)),
             "path_type": dict(Counter(e.path_type for e in eps)),
-            "by_difficulty_and_type": {f"{d}/{t}": n for (d, t), n in sorted(
-                Counter((e.difficulty, e.path_type) for e in eps).items())},
+            "by_difficulty_and_type": {
+                f"{d}/{t}": n
+                for (d, t), n in sorted(Counter((e.difficulty, e.path_type) for e in eps).items())
+            },
             "mean_geodesic_m": round(float(np.mean([e.geodesic_distance for e in eps])), 3)
-            if eps else 0.0,
+            if eps
+            else 0.0,
         }
 
 
@@ -243,9 +292,16 @@ class EpisodeSet:
 # Loading with validation
 # ------------------------------------------------------------------------------------------
 _FIELDS: dict[str, type | tuple[type, ...]] = {
-    "episode_id": str, "house_seed": int, "start_position": list, "start_heading": (int, float),
-    "goal_position": list, "goal_heading": (int, float), "geodesic_distance": (int, float),
-    "euclidean_distance": (int, float), "difficulty": str, "path_type": str,
+    "episode_id": str,
+    "house_seed": int,
+    "start_position": list,
+    "start_heading": (int, float),
+    "goal_position": list,
+    "goal_heading": (int, float),
+    "geodesic_distance": (int, float),
+    "euclidean_distance": (int, float),
+    "difficulty": str,
+    "path_type": str,
 }
 
 
@@ -268,28 +324,34 @@ def _parse_episode(path: Path | str, i: int, raw: object) -> Episode:
         raise _fail(path, where, f"unknown field(s) {sorted(extra)}")
     for key in ("start_position", "goal_position"):
         v = raw[key]
-        if len(v) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                  and math.isfinite(x) for x in v):
+        if len(v) != 2 or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v
+        ):
             raise _fail(path, f"{where}.{key}", f"expected [x, y] finite numbers, got {v!r}")
     for key in ("start_heading", "goal_heading", "geodesic_distance", "euclidean_distance"):
         if not math.isfinite(raw[key]):
             raise _fail(path, f"{where}.{key}", f"not finite: {raw[key]!r}")
     if raw["difficulty"] not in DIFFICULTIES:
-        raise _fail(path, f"{where}.difficulty",
-                    f"{raw['difficulty']!r} is not one of {list(DIFFICULTIES)}")
+        raise _fail(
+            path, f"{where}.difficulty", f"{raw['difficulty']!r} is not one of {list(DIFFICULTIES)}"
+        )
     if raw["path_type"] not in PATH_TYPES:
         raise _fail(path, f"{where}.path_type", f"{raw['path_type']!r} is not one of {PATH_TYPES}")
     if raw["geodesic_distance"] <= 0:
-        raise _fail(path, f"{where}.geodesic_distance", f"must be > 0, got {raw['geodesic_distance']}")
+        raise _fail(
+            path, f"{where}.geodesic_distance", f"must be > 0, got {raw['geodesic_distance']}"
+        )
     return Episode(
-        episode_id=raw["episode_id"], house_seed=raw["house_seed"],
+        episode_id=raw["episode_id"],
+        house_seed=raw["house_seed"],
         start_position=(float(raw["start_position"][0]), float(raw["start_position"][1])),
         start_heading=float(raw["start_heading"]),
         goal_position=(float(raw["goal_position"][0]), float(raw["goal_position"][1])),
         goal_heading=float(raw["goal_heading"]),
         geodesic_distance=float(raw["geodesic_distance"]),
         euclidean_distance=float(raw["euclidean_distance"]),
-        difficulty=raw["difficulty"], path_type=raw["path_type"],
+        difficulty=raw["difficulty"],
+        path_type=raw["path_type"],
     )
 
 
@@ -303,8 +365,9 @@ def load_episode_set(path: str | Path) -> EpisodeSet:
     except UnicodeDecodeError as e:
         raise EpisodeFileError(f"{path}: not UTF-8 text ({e})") from None
     except json.JSONDecodeError as e:
-        raise EpisodeFileError(f"{path}: corrupt or truncated JSON at line {e.lineno} "
-                               f"column {e.colno}: {e.msg}") from None
+        raise EpisodeFileError(
+            f"{path}: corrupt or truncated JSON at line {e.lineno} column {e.colno}: {e.msg}"
+        ) from None
     if not isinstance(doc, dict):
         raise EpisodeFileError(f"{path}: top level must be an object")
     version = doc.get("schema_version")
@@ -312,11 +375,19 @@ def load_episode_set(path: str | Path) -> EpisodeSet:
         raise _fail(path, "schema_version", f"expected {SCHEMA_VERSION}, got {version!r}")
     gen = doc.get("generator_version")
     if gen != GENERATOR_VERSION:
-        raise _fail(path, "generator_version",
-                    f"made with house generator {gen!r}, this code has {GENERATOR_VERSION}: "
-                    "regenerate the set with tsgm-episodes generate")
-    for key, typ in (("name", str), ("split", str), ("episodes", list),
-                     ("agent_radius", (int, float)), ("nav_resolution", (int, float))):
+        raise _fail(
+            path,
+            "generator_version",
+            f"made with house generator {gen!r}, this code has {GENERATOR_VERSION}: "
+            "regenerate the set with tsgm-episodes generate",
+        )
+    for key, typ in (
+        ("name", str),
+        ("split", str),
+        ("episodes", list),
+        ("agent_radius", (int, float)),
+        ("nav_resolution", (int, float)),
+    ):
         if key not in doc:
             raise _fail(path, key, "missing field")
         if not isinstance(doc[key], typ) or isinstance(doc[key], bool):
@@ -327,9 +398,14 @@ def load_episode_set(path: str | Path) -> EpisodeSet:
     dup = [k for k, n in Counter(e.episode_id for e in episodes).items() if n > 1]
     if dup:
         raise _fail(path, "episodes", f"duplicate episode_id(s) {dup[:5]}")
-    return EpisodeSet(name=doc["name"], split=doc["split"], episodes=episodes,
-                      agent_radius=float(doc["agent_radius"]),
-                      nav_resolution=float(doc["nav_resolution"]), generator_version=gen)
+    return EpisodeSet(
+        name=doc["name"],
+        split=doc["split"],
+        episodes=episodes,
+        agent_radius=float(doc["agent_radius"]),
+        nav_resolution=float(doc["nav_resolution"]),
+        generator_version=gen,
+    )
 
 
 def resolve_episode_file(name_or_path: str | Path) -> Path:
@@ -340,8 +416,9 @@ def resolve_episode_file(name_or_path: str | Path) -> Path:
     candidate = EPISODES_DIR / f"{name_or_path}.json"
     if not candidate.exists():
         known = sorted(f.stem for f in EPISODES_DIR.glob("*.json"))
-        raise FileNotFoundError(f"no episode set named {name_or_path!r} in {EPISODES_DIR}; "
-                                f"known sets: {known}")
+        raise FileNotFoundError(
+            f"no episode set named {name_or_path!r} in {EPISODES_DIR}; known sets: {known}"
+        )
     return candidate
 
 
@@ -355,7 +432,7 @@ def check_episode_in_house(episode: Episode, house: House) -> None:
     for key in ("start_position", "goal_position"):
         xy = getattr(episode, key)
         if not grid.is_navigable(np.asarray(xy)):
-            raise ValueError(f"episode {episode.episode_id}: {key} {xy} is not navigable in "
-                             f"house {house.seed} (episode file from another generator?)")
-
-
+            raise ValueError(
+                f"episode {episode.episode_id}: {key} {xy} is not navigable in "
+                f"house {house.seed} (episode file from another generator?)"
+            )

@@ -91,8 +91,9 @@ class ImageGoalNavEnv(gym.Env):
         self.render_mode = render_mode
         self.rig = rig or CameraRig()
         self.sim = Simulator(self.rig, agent_radius=agent_radius)
-        self.detector = make_detector(detector, max_detections, min_detection_pixels,
-                                      detector_noise)
+        self.detector = make_detector(
+            detector, max_detections, min_detection_pixels, detector_noise
+        )
         self.include_pose = include_pose
         self.max_steps = int(max_steps)
         self.success_distance = float(success_distance)
@@ -110,8 +111,9 @@ class ImageGoalNavEnv(gym.Env):
             if isinstance(house_seed, bool) or not isinstance(house_seed, (int, np.integer)):
                 raise ValueError(f"house_seed must be an int, got {house_seed!r}")
             if difficulty not in DIFFICULTIES:
-                raise ValueError(f"unknown difficulty {difficulty!r}; choose one of "
-                                 f"{list(DIFFICULTIES)}")
+                raise ValueError(
+                    f"unknown difficulty {difficulty!r}; choose one of {list(DIFFICULTIES)}"
+                )
             self.house_seed = int(house_seed)
             self.difficulty = difficulty
         else:
@@ -123,15 +125,19 @@ class ImageGoalNavEnv(gym.Env):
                     raise ValueError("give split=, episodes= or house_seed=")
                 if episodes is None and split not in SPLITS and not str(split).endswith("_mini"):
                     known = sorted(SPLITS) + ["test_mini", "val_mini"]
-                    raise ValueError(f"unknown split {split!r}; choose one of {known}, or pass "
-                                     "episodes=<file> or house_seed=<int>")
+                    raise ValueError(
+                        f"unknown split {split!r}; choose one of {known}, or pass "
+                        "episodes=<file> or house_seed=<int>"
+                    )
                 self.episode_set = load_episode_set(resolve_episode_file(source))
             n = len(self.episode_set)
             self._indices = list(range(n)) if episode_indices is None else list(episode_indices)
             bad = [i for i in self._indices if not 0 <= i < n]
             if bad or not self._indices:
-                raise ValueError(f"episode_indices {bad or '[]'} out of range for "
-                                 f"{self.episode_set.name} ({n} episodes)")
+                raise ValueError(
+                    f"episode_indices {bad or '[]'} out of range for "
+                    f"{self.episode_set.name} ({n} episodes)"
+                )
             self._cursor = -1
 
         # --- spaces ---
@@ -161,15 +167,24 @@ class ImageGoalNavEnv(gym.Env):
             if "episode_index" in options:
                 idx = options["episode_index"]
                 if not isinstance(idx, (int, np.integer)) or not 0 <= idx < len(self.episode_set):
-                    raise ValueError(f"options['episode_index']={idx!r} out of range for "
-                                     f"{self.episode_set.name} ({len(self.episode_set)} episodes)")
+                    raise ValueError(
+                        f"options['episode_index']={idx!r} out of range for "
+                        f"{self.episode_set.name} ({len(self.episode_set)} episodes)"
+                    )
                 return self.episode_set[int(idx)]
             self._cursor = 0 if seed is not None else (self._cursor + 1) % len(self._indices)
             return self.episode_set[self._indices[self._cursor]]
         difficulty = options.get("difficulty", self.difficulty)
         house = self.sim.get_house(self.house_seed)
-        (ep,) = sample_episodes(house, 1, difficulty, self.np_random, starts_per_goal=1,
-                                id_prefix=f"house{self.house_seed}", max_goals=200)
+        (ep,) = sample_episodes(
+            house,
+            1,
+            difficulty,
+            self.np_random,
+            starts_per_goal=1,
+            id_prefix=f"house{self.house_seed}",
+            max_goals=200,
+        )
         return ep
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -185,8 +200,11 @@ class ImageGoalNavEnv(gym.Env):
         gx, gy = ep.goal_position
         goal_pano = self.sim.render_at(gx, gy, ep.goal_heading)
         goal_det = self.detector(goal_pano.instance, rng=self.np_random)
-        self._goal_obs = {"goal_rgb": goal_pano.rgb, "goal_depth": goal_pano.depth,
-                          **_det_obs(goal_det, "goal_det_")}
+        self._goal_obs = {
+            "goal_rgb": goal_pano.rgb,
+            "goal_depth": goal_pano.depth,
+            **_det_obs(goal_det, "goal_det_"),
+        }
         self.position = np.array(ep.start_position, dtype=np.float64)
         self.heading = float(ep.start_heading)
         self.steps = 0
@@ -208,12 +226,21 @@ class ImageGoalNavEnv(gym.Env):
         try:
             act = parse_action(action)
         except ValueError as e:
-            raise ValueError(f"{e} (action space: Discrete({NUM_ACTIONS}), ids "
-                             f"{[(a.value, a.name) for a in Action]})") from None
+            raise ValueError(
+                f"{e} (action space: Discrete({NUM_ACTIONS}), ids "
+                f"{[(a.value, a.name) for a in Action]})"
+            ) from None
         prev = self._distance
-        result = apply_action(self.sim.house.navgrid, self.position, self.heading, act,
-                              forward_step=self.forward_step, turn_angle=self.turn_angle,
-                              rng=self.np_random, noise=self.actuation_noise)
+        result = apply_action(
+            self.sim.house.navgrid,
+            self.position,
+            self.heading,
+            act,
+            forward_step=self.forward_step,
+            turn_angle=self.turn_angle,
+            rng=self.np_random,
+            noise=self.actuation_noise,
+        )
         self.path_length += float(np.hypot(*(result.position - self.position)))
         self.position, self.heading = result.position, result.heading
         self._collided = result.collided
@@ -235,7 +262,9 @@ class ImageGoalNavEnv(gym.Env):
     def _observe(self) -> dict[str, np.ndarray]:
         pano = self.sim.render_at(self.position[0], self.position[1], self.heading)
         det = self.detector(pano.instance, rng=self.np_random)
-        obs = {"rgb": pano.rgb, "depth": pano.depth, **_det_obs(det, "det_"), **self._goal_obs}
+        # fresh arrays every call: callers may keep (and modify) what they were given
+        goal = {k: v.copy() for k, v in self._goal_obs.items()}
+        obs = {"rgb": pano.rgb, "depth": pano.depth, **_det_obs(det, "det_"), **goal}
         if self.include_pose:
             obs["pose"] = np.array([*self.position, self.heading], dtype=np.float32)
         self._last_rgb = pano.rgb
@@ -248,20 +277,26 @@ class ImageGoalNavEnv(gym.Env):
         eff = l_opt / max(self.path_length, l_opt)
         success = self._success
         return {
-            "episode_id": ep.episode_id, "house_seed": ep.house_seed,
-            "difficulty": ep.difficulty, "path_type": ep.path_type,
+            "episode_id": ep.episode_id,
+            "house_seed": ep.house_seed,
+            "difficulty": ep.difficulty,
+            "path_type": ep.path_type,
             "geodesic_distance": l_opt,
             "distance_to_goal": self._distance,
             "success": bool(success),
             "spl": float(success) * eff if done else 0.0,
             "soft_spl": max(0.0, 1.0 - self._distance / max(self._start_distance, 1e-9)) * eff
-            if done else 0.0,
-            "collisions": self.collisions, "collided": self._collided,
-            "path_length": self.path_length, "steps": self.steps,
+            if done
+            else 0.0,
+            "collisions": self.collisions,
+            "collided": self._collided,
+            "path_length": self.path_length,
+            "steps": self.steps,
             "agent_position": (float(self.position[0]), float(self.position[1])),
             "agent_heading": float(self.heading),
-            "progress": float(np.clip(1.0 - self._distance / max(self._start_distance, 1e-9),
-                                      0.0, 1.0)),
+            "progress": float(
+                np.clip(1.0 - self._distance / max(self._start_distance, 1e-9), 0.0, 1.0)
+            ),
             "goal_sensor": bool(self._distance < self.success_distance),
         }
 
@@ -271,8 +306,12 @@ class ImageGoalNavEnv(gym.Env):
             raise RuntimeError("oracle_action() before reset()")
         if self._oracle is None:
             self._oracle = ShortestPathFollower(
-                self.sim.house.navgrid, self._field, forward_step=self.forward_step,
-                turn_angle=self.turn_angle, stop_radius=self.oracle_stop_radius)
+                self.sim.house.navgrid,
+                self._field,
+                forward_step=self.forward_step,
+                turn_angle=self.turn_angle,
+                stop_radius=self.oracle_stop_radius,
+            )
         return int(self._oracle.next_action(self.position, self.heading))
 
     def render(self):
@@ -285,9 +324,13 @@ class ImageGoalNavEnv(gym.Env):
 
 
 def _det_obs(det: Detections, prefix: str) -> dict[str, np.ndarray]:
-    return {f"{prefix}boxes": det.boxes, f"{prefix}categories": det.categories,
-            f"{prefix}scores": det.scores, f"{prefix}instance_ids": det.instance_ids,
-            f"{prefix}mask": det.mask}
+    return {
+        f"{prefix}boxes": det.boxes,
+        f"{prefix}categories": det.categories,
+        f"{prefix}scores": det.scores,
+        f"{prefix}instance_ids": det.instance_ids,
+        f"{prefix}mask": det.mask,
+    }
 
 
 # path_type_of / replace are re-exported for convenience of callers building custom episodes

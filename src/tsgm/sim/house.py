@@ -131,8 +131,9 @@ class House:
     # --- geometry for the navigation grid -------------------------------------------------
     def obstacle_boxes(self) -> np.ndarray:
         """All obstacles as oriented rectangles (K, 5): walls, then floor-standing objects."""
-        rows = [[w.center[0], w.center[1], w.half[0], w.half[1], 0.0]
-                for w in self.walls if w.obstacle]
+        rows = [
+            [w.center[0], w.center[1], w.half[0], w.half[1], 0.0] for w in self.walls if w.obstacle
+        ]
         rows += [o.footprint().tolist() for o in self.objects if o.is_obstacle]
         return np.asarray(rows, dtype=np.float64).reshape(-1, 5)
 
@@ -143,28 +144,39 @@ class House:
     @property
     def grid_shape(self) -> tuple[int, int]:
         res = self.nav_resolution
-        return (int(math.ceil((self.height + 2 * MARGIN) / res)),
-                int(math.ceil((self.width + 2 * MARGIN) / res)))
+        return (
+            int(math.ceil((self.height + 2 * MARGIN) / res)),
+            int(math.ceil((self.width + 2 * MARGIN) / res)),
+        )
 
     def occupancy(self) -> np.ndarray:
         """Raw (un-inflated) obstacle grid; everything outside the house counts as occupied."""
         from tsgm.sim.navgrid import rasterize_obstacles
 
-        occ = rasterize_obstacles(self.obstacle_boxes(), self.grid_origin, self.grid_shape,
-                                  self.nav_resolution)
+        occ = rasterize_obstacles(
+            self.obstacle_boxes(), self.grid_origin, self.grid_shape, self.nav_resolution
+        )
         rows, cols = self.grid_shape
         ys = self.grid_origin[1] + (np.arange(rows) + 0.5) * self.nav_resolution
         xs = self.grid_origin[0] + (np.arange(cols) + 0.5) * self.nav_resolution
-        outside = (ys[:, None] < 0) | (ys[:, None] > self.height) | (xs[None] < 0) | (
-            xs[None] > self.width)
+        outside = (
+            (ys[:, None] < 0)
+            | (ys[:, None] > self.height)
+            | (xs[None] < 0)
+            | (xs[None] > self.width)
+        )
         return occ | outside
 
     @cached_property
     def navgrid(self):  # -> NavGrid (import kept local: navgrid imports scipy)
         from tsgm.sim.navgrid import NavGrid
 
-        return NavGrid(self.occupancy(), origin=self.grid_origin,
-                       resolution=self.nav_resolution, agent_radius=self.agent_radius)
+        return NavGrid(
+            self.occupancy(),
+            origin=self.grid_origin,
+            resolution=self.nav_resolution,
+            agent_radius=self.agent_radius,
+        )
 
     @cached_property
     def free_space(self) -> np.ndarray:
@@ -201,8 +213,9 @@ class House:
 Rect = tuple[float, float, float, float]
 
 
-def _split_plan(rng: np.random.Generator, width: float, height: float, n_rooms: int
-                ) -> tuple[list[Rect], int | None]:
+def _split_plan(
+    rng: np.random.Generator, width: float, height: float, n_rooms: int
+) -> tuple[list[Rect], int | None]:
     """Recursive splits of the house rectangle; returns rooms and the corridor's index."""
     rects: list[Rect] = [(0.0, 0.0, width, height)]
     corridor = None
@@ -251,8 +264,12 @@ def _split_plan(rng: np.random.Generator, width: float, height: float, n_rooms: 
 def _shared_edge(a: Rect, b: Rect) -> tuple[bool, float, float, float] | None:
     """If rooms a and b share a wall, return (horizontal, fixed coord, lo, hi) of the overlap."""
     eps = 1e-6
-    for fixed_a, fixed_b, horizontal in ((a[3], b[1], True), (a[1], b[3], True),
-                                         (a[2], b[0], False), (a[0], b[2], False)):
+    for fixed_a, fixed_b, horizontal in (
+        (a[3], b[1], True),
+        (a[1], b[3], True),
+        (a[2], b[0], False),
+        (a[0], b[2], False),
+    ):
         if abs(fixed_a - fixed_b) < eps:
             lo = max(a[0], b[0]) if horizontal else max(a[1], b[1])
             hi = min(a[2], b[2]) if horizontal else min(a[3], b[3])
@@ -266,13 +283,23 @@ def _assign_types(rng: np.random.Generator, rects: list[Rect], corridor: int | N
     if corridor is not None:
         types[corridor] = "corridor"
     others = [i for i in range(len(rects)) if i != corridor]
-    by_area = sorted(others, key=lambda i: (rects[i][2] - rects[i][0]) * (rects[i][3] - rects[i][1]))
+    by_area = sorted(
+        others, key=lambda i: (rects[i][2] - rects[i][0]) * (rects[i][3] - rects[i][1])
+    )
     types[by_area[0]] = "bathroom"
     types[by_area[-1]] = "living room"
     rest = by_area[1:-1]
     rng.shuffle(rest)
-    pool = ["kitchen", "bedroom", "dining room", "office", "bedroom", "bathroom", "office",
-            "bedroom"]
+    pool = [
+        "kitchen",
+        "bedroom",
+        "dining room",
+        "office",
+        "bedroom",
+        "bathroom",
+        "office",
+        "bedroom",
+    ]
     for k, i in enumerate(rest):
         types[i] = pool[k] if k < len(pool) else "bedroom"
     return types
@@ -326,7 +353,8 @@ def _room_walls(room: Room, doors: list[Door]) -> list[WallBox]:
         gaps = sorted(
             (d.center[0] if horizontal else d.center[1], d.width)
             for d in doors
-            if room.index in d.rooms and d.horizontal == horizontal
+            if room.index in d.rooms
+            and d.horizontal == horizontal
             and abs((d.center[1] if horizontal else d.center[0]) - edge) < 1e-6
         )
         cursor = lo
@@ -335,8 +363,17 @@ def _room_walls(room: Room, doors: list[Door]) -> list[WallBox]:
             pieces.append((cursor, c - w / 2))
             # lintel above the opening: visible, not an obstacle
             pieces_l = (c - w / 2, c + w / 2)
-            boxes.append(_wall_box(horizontal, fixed, pieces_l, DOOR_HEIGHT, WALL_HEIGHT,
-                                   room.index, obstacle=False))
+            boxes.append(
+                _wall_box(
+                    horizontal,
+                    fixed,
+                    pieces_l,
+                    DOOR_HEIGHT,
+                    WALL_HEIGHT,
+                    room.index,
+                    obstacle=False,
+                )
+            )
             cursor = c + w / 2
         pieces.append((cursor, hi))
         for a, b in pieces:
@@ -345,14 +382,22 @@ def _room_walls(room: Room, doors: list[Door]) -> list[WallBox]:
     return boxes
 
 
-def _wall_box(horizontal: bool, fixed: float, span: tuple[float, float], z0: float, z1: float,
-              room: int, obstacle: bool = True) -> WallBox:
+def _wall_box(
+    horizontal: bool,
+    fixed: float,
+    span: tuple[float, float],
+    z0: float,
+    z1: float,
+    room: int,
+    obstacle: bool = True,
+) -> WallBox:
     t = WALL_HALF_THICKNESS
     mid, half = (span[0] + span[1]) / 2, (span[1] - span[0]) / 2
     cx, cy = (mid, fixed) if horizontal else (fixed, mid)
     hx, hy = (half, t / 2) if horizontal else (t / 2, half)
-    return WallBox((_r(cx), _r(cy), _r((z0 + z1) / 2)), (_r(hx), _r(hy), _r((z1 - z0) / 2)),
-                   room, obstacle)
+    return WallBox(
+        (_r(cx), _r(cy), _r((z0 + z1) / 2)), (_r(hx), _r(hy), _r((z1 - z0) / 2)), room, obstacle
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -379,8 +424,9 @@ def _obb_overlap(a: np.ndarray, b: np.ndarray) -> bool:
 class _RoomPlacer:
     """Places one room's objects, rejecting overlaps, doorway blocking and out-of-room spills."""
 
-    def __init__(self, rng: np.random.Generator, room: Room, doors: list[Door],
-                 next_id: int) -> None:
+    def __init__(
+        self, rng: np.random.Generator, room: Room, doors: list[Door], next_id: int
+    ) -> None:
         self.rng, self.room, self.next_id = rng, room, next_id
         self.objects: list[ObjectInstance] = []
         self.footprints: list[np.ndarray] = []  # corners of every floor footprint (+ clearance)
@@ -403,35 +449,59 @@ class _RoomPlacer:
             return False
         return not any(_obb_overlap(corners, k) for k in self.keepout + self.footprints)
 
-    def _make(self, name: str, pos: tuple[float, float, float], yaw: float,
-              dims: tuple[float, float, float], support: int = 0) -> ObjectInstance:
+    def _make(
+        self,
+        name: str,
+        pos: tuple[float, float, float],
+        yaw: float,
+        dims: tuple[float, float, float],
+        support: int = 0,
+    ) -> ObjectInstance:
         cat = CATEGORIES[name]
         w, d, h = dims
         color = instance_color(cat, self.rng)
         parts = tuple(
-            Part(p.shape, tuple(_r(v) for v in p.pos), tuple(_r(v, 4) for v in p.size),
-                 p.rgba, tuple(_r(v, 4) for v in p.euler))
+            Part(
+                p.shape,
+                tuple(_r(v) for v in p.pos),
+                tuple(_r(v, 4) for v in p.size),
+                p.rgba,
+                tuple(_r(v, 4) for v in p.euler),
+            )
             for p in BUILDERS[name](w, d, h, color, self.rng)
         )
         obj = ObjectInstance(
-            instance_id=self.next_id, category=name, coco_id=cat.coco_id, room=self.room.index,
-            position=(_r(pos[0]), _r(pos[1]), _r(pos[2])), yaw=_r(yaw, 4),
-            half_extent=(_r(w / 2), _r(d / 2)), height=_r(h), parts=parts, support=support,
+            instance_id=self.next_id,
+            category=name,
+            coco_id=cat.coco_id,
+            room=self.room.index,
+            position=(_r(pos[0]), _r(pos[1]), _r(pos[2])),
+            yaw=_r(yaw, 4),
+            half_extent=(_r(w / 2), _r(d / 2)),
+            height=_r(h),
+            parts=parts,
+            support=support,
         )
         self.next_id += 1
         return obj
 
     def _dims(self, name: str) -> tuple[float, float, float]:
         (w0, w1), (d0, d1), (h0, h1) = CATEGORIES[name].size
-        return (_r(self.rng.uniform(w0, w1), 2), _r(self.rng.uniform(d0, d1), 2),
-                _r(self.rng.uniform(h0, h1), 2))
+        return (
+            _r(self.rng.uniform(w0, w1), 2),
+            _r(self.rng.uniform(d0, d1), 2),
+            _r(self.rng.uniform(h0, h1), 2),
+        )
 
     def _commit(self, obj: ObjectInstance, clearance: float = 0.05) -> ObjectInstance:
         self.objects.append(obj)
         if obj.support == 0:
             hx, hy = obj.half_extent
-            self.footprints.append(_rect_corners(obj.position[0], obj.position[1],
-                                                 hx + clearance, hy + clearance, obj.yaw))
+            self.footprints.append(
+                _rect_corners(
+                    obj.position[0], obj.position[1], hx + clearance, hy + clearance, obj.yaw
+                )
+            )
         return obj
 
     def place_wall(self, name: str, high: bool = False, tries: int = 40) -> ObjectInstance | None:
@@ -440,7 +510,7 @@ class _RoomPlacer:
             w, d, h = self._dims(name)
             side = int(self.rng.integers(4))
             # yaw turns local +y (the object's back) towards the chosen wall
-            if side == 0:    # bottom wall, back faces -y
+            if side == 0:  # bottom wall, back faces -y
                 yaw, lo, hi = math.pi, x0 + w / 2, x1 - w / 2
                 pos = lambda t: (t, y0 + d / 2 + 0.01)  # noqa: B023
             elif side == 1:  # top wall
@@ -515,8 +585,9 @@ class _RoomPlacer:
                 placed += 1
         return placed
 
-    def place_on(self, name: str, supports: tuple[str, ...], tries: int = 25
-                 ) -> ObjectInstance | None:
+    def place_on(
+        self, name: str, supports: tuple[str, ...], tries: int = 25
+    ) -> ObjectInstance | None:
         candidates = [o for o in self.objects if o.category in supports and o.support == 0]
         if not candidates:
             return None
@@ -533,27 +604,41 @@ class _RoomPlacer:
             px = sup.position[0] + c * lx - s * ly
             py = sup.position[1] + s * lx + c * ly
             # items face the same way as their support (screens face out of a desk)
-            yaw = sup.yaw + (0.0 if name in ("tv", "laptop", "microwave") else
-                             self.rng.uniform(-0.4, 0.4))
+            yaw = sup.yaw + (
+                0.0 if name in ("tv", "laptop", "microwave") else self.rng.uniform(-0.4, 0.4)
+            )
             corners = _rect_corners(px, py, w / 2, d / 2, yaw)
             on_same = [o for o in self.objects if o.support == sup.instance_id]
-            if any(_obb_overlap(corners, _rect_corners(o.position[0], o.position[1],
-                                                        o.half_extent[0] + 0.02,
-                                                        o.half_extent[1] + 0.02, o.yaw))
-                   for o in on_same):
+            if any(
+                _obb_overlap(
+                    corners,
+                    _rect_corners(
+                        o.position[0],
+                        o.position[1],
+                        o.half_extent[0] + 0.02,
+                        o.half_extent[1] + 0.02,
+                        o.yaw,
+                    ),
+                )
+                for o in on_same
+            ):
                 continue
             z = sup.height * CATEGORIES[sup.category].support_height
-            return self._commit(self._make(name, (px, py, z), yaw, (w, d, h),
-                                           support=sup.instance_id))
+            return self._commit(
+                self._make(name, (px, py, z), yaw, (w, d, h), support=sup.instance_id)
+            )
         return None
 
 
-def _furnish(rng: np.random.Generator, room: Room, doors: list[Door], next_id: int
-             ) -> list[ObjectInstance]:
+def _furnish(
+    rng: np.random.Generator, room: Room, doors: list[Door], next_id: int
+) -> list[ObjectInstance]:
     placer = _RoomPlacer(rng, room, doors, next_id)
     specs = ROOM_TYPES[room.type].objects
-    draws = [(s, int(rng.integers(s.count[0], s.count[1] + 1)) if rng.random() < s.p else 0)
-             for s in specs]
+    draws = [
+        (s, int(rng.integers(s.count[0], s.count[1] + 1)) if rng.random() < s.p else 0)
+        for s in specs
+    ]
     # Large wall pieces first, then free-standing, then things that stand on them.
     rank = {"wall": 0, "corner": 1, "free": 2, "wall_high": 3, "surface": 4}
     draws.sort(key=lambda sd: rank[CATEGORIES[sd[0].category].placement])
@@ -596,8 +681,10 @@ def generate_house(seed: int, agent_radius: float = 0.18, nav_resolution: float 
     for i, (rect, rtype) in enumerate(zip(rects, types, strict=True)):
         spec = ROOM_TYPES[rtype]
         if rtype not in looks or rng.random() < 0.25:
-            looks[rtype] = (spec.floors[int(rng.integers(len(spec.floors)))],
-                            spec.walls[int(rng.integers(len(spec.walls)))])
+            looks[rtype] = (
+                spec.floors[int(rng.integers(len(spec.floors)))],
+                spec.walls[int(rng.integers(len(spec.walls)))],
+            )
         floor, wall = looks[rtype]
         rooms.append(Room(i, rtype, *(_r(v, 2) for v in rect), floor=floor, wall=wall))
     doors = _doors(rng, [(r.x0, r.y0, r.x1, r.y1) for r in rooms], corridor)
@@ -607,9 +694,18 @@ def generate_house(seed: int, agent_radius: float = 0.18, nav_resolution: float 
         objects += _furnish(rng, room, doors, next_id=len(objects) + 1)
 
     def build(objs: list[ObjectInstance]) -> House:
-        return House(seed=int(seed), generator_version=GENERATOR_VERSION, width=width,
-                     height=height, rooms=tuple(rooms), doors=tuple(doors), walls=tuple(walls),
-                     objects=tuple(objs), nav_resolution=nav_resolution, agent_radius=agent_radius)
+        return House(
+            seed=int(seed),
+            generator_version=GENERATOR_VERSION,
+            width=width,
+            height=height,
+            rooms=tuple(rooms),
+            doors=tuple(doors),
+            walls=tuple(walls),
+            objects=tuple(objs),
+            nav_resolution=nav_resolution,
+            agent_radius=agent_radius,
+        )
 
     house = build(objects)
     if not _reachable(house):

@@ -12,6 +12,7 @@ installed (set ``TSGM_PREIMPORT_TORCH=0`` to skip in processes that never import
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import os
 from dataclasses import dataclass
@@ -68,9 +69,12 @@ class PanoramaRenderer:
     def load(self, model: mujoco.MjModel) -> None:
         """Use ``model`` from now on (a new MjrContext, ~ms; the GL context is kept)."""
         if model.vis.global_.offwidth < self.rig.pano_width or (
-                model.vis.global_.offheight < 2 * self.rig.height):
-            raise ValueError("model offscreen buffer is smaller than the camera rig needs; "
-                             "build the MJCF with the same CameraRig")
+            model.vis.global_.offheight < 2 * self.rig.height
+        ):
+            raise ValueError(
+                "model offscreen buffer is smaller than the camera rig needs; "
+                "build the MJCF with the same CameraRig"
+            )
         ncam = model.ncam
         if ncam < self.rig.num_views:
             raise ValueError(f"model has {ncam} cameras, the rig needs {self.rig.num_views}")
@@ -96,8 +100,9 @@ class PanoramaRenderer:
         for k in range(rig.num_views):
             self._cam.fixedcamid = k
             # Update the scene per view: the headlight follows the camera (seams otherwise).
-            mujoco.mjv_updateScene(m, data, self._opt, self._pert, self._cam,
-                                   mujoco.mjtCatBit.mjCAT_ALL, scn)
+            mujoco.mjv_updateScene(
+                m, data, self._opt, self._pert, self._cam, mujoco.mjtCatBit.mjCAT_ALL, scn
+            )
             x = k * rig.width
             flags[seg] = 0
             flags[idc] = 0
@@ -138,7 +143,5 @@ class PanoramaRenderer:
             self._gl = None
 
     def __del__(self) -> None:  # pragma: no cover - best effort at interpreter exit
-        try:
+        with contextlib.suppress(Exception):
             self.close()
-        except Exception:
-            pass

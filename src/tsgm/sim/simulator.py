@@ -5,12 +5,11 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 
-from tsgm.sim.render import Panorama, PanoramaRenderer  # first: imports torch before GL
-
 import mujoco  # noqa: E402  (after tsgm.sim.render, see its docstring)
 
 from tsgm.sim.house import House, generate_house  # noqa: E402
 from tsgm.sim.mjcf import CameraRig, house_to_mjcf  # noqa: E402
+from tsgm.sim.render import Panorama, PanoramaRenderer  # first: imports torch before GL
 
 
 class Simulator:
@@ -20,8 +19,13 @@ class Simulator:
     a split's episodes does not regenerate them; only the current one is a MuJoCo model.
     """
 
-    def __init__(self, rig: CameraRig | None = None, agent_radius: float = 0.18,
-                 nav_resolution: float = 0.05, cache_size: int = 16) -> None:
+    def __init__(
+        self,
+        rig: CameraRig | None = None,
+        agent_radius: float = 0.18,
+        nav_resolution: float = 0.05,
+        cache_size: int = 16,
+    ) -> None:
         self.rig = rig or CameraRig()
         self.agent_radius = agent_radius
         self.nav_resolution = nav_resolution
@@ -36,8 +40,9 @@ class Simulator:
         if seed in self._houses:
             self._houses.move_to_end(seed)
             return self._houses[seed]
-        house = generate_house(seed, agent_radius=self.agent_radius,
-                               nav_resolution=self.nav_resolution)
+        house = generate_house(
+            seed, agent_radius=self.agent_radius, nav_resolution=self.nav_resolution
+        )
         self._houses[seed] = house
         if len(self._houses) > self._cache_size:
             self._houses.popitem(last=False)

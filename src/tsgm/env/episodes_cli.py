@@ -1,0 +1,85 @@
+"""``tsgm-episodes``: generate and inspect fixed episode sets.
+
+tsgm-episodes generate --split test --per-difficulty 1007 --out data/episodes/test.json
+tsgm-episodes subset data/episodes/test.json --per-difficulty 10 --name test_mini
+tsgm-episodes inspect test_mini
+tsgm-episodes generate-all      # the committed sets under data/episodes/
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from tsgm.env.episodes import (
+    EPISODES_DIR,
+    generate_episode_set,
+    load_episode_set,
+    resolve_episode_file,
+)
+from tsgm.sim.house import generate_house
+from tsgm.sim.splits import split_seeds
+
+# The committed sets: (name, split, episodes per difficulty, sampling seed); minis are subsets.
+COMMITTED_SETS = [("test", "test", 1007, 0), ("val", "val", 100, 1)]
+COMMITTED_MINIS = [("test_mini", "test", 10), ("val_mini", "val", 10)]
+
+
+def _generate(split: str, per_difficulty: int, seed: int, name: str, out: Path) -> None:
+    t0 = time.perf_counter()
+    houses = [generate_house(s) for s in split_seeds(split)]
+    eps = generate_episode_set(houses, per_difficulty, seed=seed, name=name, split=split)
+    eps.save(out)
+    print(f"{out}: {len(eps)} episodes in {time.perf_counter() - t0:.1f} s")
+    print(json.dumps(eps.summary(), indent=2))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="tsgm-episodes",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = p.add_subparsers(dest="cmd", required=True)
+    g = sub.add_parser("generate", help="sample a new episode set over a split's houses")
+    g.add_argument("--split", required=True)
+    g.add_argument("--per-difficulty", type=int, required=True)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--name", default=None)
+    g.add_argument("--out", type=Path, required=True)
+    s = sub.add_parser("subset", help="first N per difficulty, round-robin over houses")
+    s.add_argument("source")
+    s.add_argument("--per-difficulty", type=int, required=True)
+    s.add_argument("--name", required=True)
+    s.add_argument("--out", type=Path, default=None)
+    i = sub.add_parser("inspect", help="counts per difficulty / path type / house")
+    i.add_argument("source")
+    sub.add_parser("generate-all", help="regenerate the committed sets in data/episodes/")
+    args = p.parse_args(argv)
+
+    if args.cmd == "generate":
+        _generate(args.split, args.per_difficulty, args.seed, args.name or args.split, args.out)
+    elif args.cmd == "subset":
+        src = load_episode_set(resolve_episode_file(args.source))
+        sub_set = src.subset(args.per_difficulty, args.name)
+        out = args.out or EPISODES_DIR / f"{args.name}.json"
+        sub_set.save(out)
+        print(f"{out}: {len(sub_set)} episodes")
+    elif args.cmd == "inspect":
+        eps = load_episode_set(resolve_episode_file(args.source))
+        print(json.dumps(eps.summary(), indent=2))
+    elif args.cmd == "generate-all":
+        for name, split, n, seed in COMMITTED_SETS:
+            _generate(split, n, seed, name, EPISODES_DIR / f"{name}.json")
+        for name, source, n in COMMITTED_MINIS:
+            sub_set = load_episode_set(EPISODES_DIR / f"{source}.json").subset(n, name)
+            sub_set.save(EPISODES_DIR / f"{name}.json")
+            print(f"{name}: {len(sub_set)} episodes")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

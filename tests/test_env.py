@@ -1,0 +1,200 @@
+"""The gymnasium env: API, checker, episodes, metrics, collisions, errors, and the oracle on
+the fixed test set."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import tsgm.env  # noqa: F401
+from tsgm.env.episodes import EPISODES_DIR, Episode, EpisodeSet, load_episode_set
+from tsgm.sim.actions import Action
+from tsgm.sim.house import generate_house
+from tsgm.sim.oracle import rollout_oracle
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("tsgm/ImageGoalNav-v0", split="test_mini")
+    yield e
+    e.close()
+
+
+def test_check_env_passes():
+    e = gym.make("tsgm/ImageGoalNav-v0", split="test_mini", max_steps=20)
+    check_env(e.unwrapped, skip_render_check=True)
+    e.close()
+
+
+def test_observation_layout_and_no_pose_by_default(env):
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert obs["rgb"].shape == (64, 252, 3) and obs["goal_depth"].shape == (64, 252)
+    assert "pose" not in obs
+    for key in (
+        "distance_to_goal",
+        "success",
+        "spl",
+        "collisions",
+        "agent_position",
+        "agent_heading",
+        "geodesic_distance",
+    ):
+        assert key in info
+    assert info["distance_to_goal"] == pytest.approx(info["geodesic_distance"], abs=0.01)
+    assert obs["det_mask"].sum() > 0 or obs["goal_det_mask"].sum() > 0
+
+
+def test_fixed_episodes_play_in_order(env):
+    eps = load_episode_set(EPISODES_DIR / "test_mini.json")
+    env.reset(seed=0)
+    assert env.unwrapped.episode == eps[0]
+    env.reset()
+    assert env.unwrapped.episode == eps[1]
+    env.reset(options={"episode_index": 7})
+    assert env.unwrapped.episode == eps[7]
+    env.reset(seed=123)
+    assert env.unwrapped.episode == eps[0]
+
+
+def test_same_seed_same_observations():
+    a = gym.make("tsgm/ImageGoalNav-v0", house_seed=3005, difficulty="easy")
+    b = gym.make("tsgm/ImageGoalNav-v0", house_seed=3005, difficulty="easy")
+    oa, _ = a.reset(seed=11)
+    ob, _ = b.reset(seed=11)
+    for _ in range(3):
+        oa, *_ = a.step(Action.TURN_LEFT)
+        ob, *_ = b.step(Action.TURN_LEFT)
+    for k in oa:
+        np.testing.assert_array_equal(oa[k], ob[k], err_msg=k)
+    a.close()
+    b.close()
+
+
+def test_any_house_seed_with_difficulty():
+    e = gym.make("tsgm/ImageGoalNav-v0", house_seed=987654, difficulty="hard", include_pose=True)
+    obs, info = e.reset(seed=0)
+    assert 5.0 <= info["geodesic_distance"] <= 10.0
+    assert obs["pose"][:2] == pytest.approx(info["agent_position"], abs=1e-4)
+    e.close()
+
+
+def test_oracle_episode_through_the_env_succeeds_with_metrics(env):
+    for index in (0, 12, 25):
+        _, info = env.reset(options={"episode_index": index})
+        rewards, done = [], False
+        while not done:
+            _, r, term, trunc, info = env.step(env.unwrapped.oracle_action())
+            rewards.append(r)
+            done = term or trunc
+        assert term and info["success"], info
+        assert info["spl"] == pytest.approx(
+            info["geodesic_distance"] / max(info["path_length"], info["geodesic_distance"])
+        )
+        assert 0.95 <= info["spl"] <= 1.0
+        assert rewards[-1] > 9.0  # success bonus on the stop
+        # progress rewards telescope: sum = d0 - dT + slack*T + 10
+        total = info["geodesic_distance"] - info["distance_to_goal"] - 0.01 * info["steps"] + 10
+        assert sum(rewards) == pytest.approx(total, abs=0.01)
+
+
+def test_stop_far_from_goal_fails():
+    e = gym.make("tsgm/ImageGoalNav-v0", split="test_mini")
+    e.reset(options={"episode_index": 25})  # a hard episode: start is >= 5 m away
+    _, _, term, _, info = e.step(Action.STOP)
+    assert term and not info["success"] and info["spl"] == 0.0
+    with pytest.raises(RuntimeError, match="after the episode ended"):
+        e.step(Action.TURN_LEFT)
+    e.close()
+
+
+def test_truncation_after_max_steps():
+    e = gym.make("tsgm/ImageGoalNav-v0", split="test_mini", max_steps=500)
+    e.reset(seed=0)
+    for t in range(500):
+        _, _, term, trunc, info = e.step(Action.TURN_LEFT)
+        assert not term
+        assert trunc == (t == 499)
+    assert info["steps"] == 500 and not info["success"]
+    e.close()
+
+
+def _wall_approach(house):
+    """A point 0.6 m from a room's left wall face with a free run to 0.35 m from it."""
+    grid = house.navgrid
+    for room in house.rooms:
+        face = room.x0 + 0.05
+        for y in np.linspace(room.y0 + 0.5, room.y1 - 0.5, 15):
+            start, mid = np.array([face + 0.6, y]), np.array([face + 0.35, y])
+            if (
+                grid.is_navigable(start)
+                and grid.segment_is_free(start, mid)
+                and not grid.is_navigable(np.array([face + 0.1, y]))
+            ):
+                return face, (float(start[0]), float(y))
+    raise AssertionError("no free wall approach found")
+
+
+def test_collision_with_a_wall_is_reported_and_blocks():
+    house = generate_house(3000)
+    face, start = _wall_approach(house)
+    ep = Episode("wall", house.seed, start, math.pi, start, 0.0, 1.0, 1.0, "easy", "straight")
+    e = gym.make("tsgm/ImageGoalNav-v0", episodes=EpisodeSet("wall", "test", (ep,)))
+    e.reset(seed=0)
+    _, _, _, _, info = e.step(Action.MOVE_FORWARD)  # 0.6 -> 0.35 m from the wall: free
+    assert not info["collided"] and info["agent_position"][0] == pytest.approx(start[0] - 0.25)
+    _, _, _, _, blocked = e.step(Action.MOVE_FORWARD)  # 0.35 -> 0.10 m: the disk would touch
+    assert blocked["collided"] and blocked["collisions"] == 1
+    assert blocked["agent_position"] == info["agent_position"]  # blocked moves do not move
+    assert blocked["agent_position"][0] - face > 0.18  # never closer than the agent radius
+    _, _, _, _, turned = e.step(Action.TURN_LEFT)
+    assert not turned["collided"] and turned["collisions"] == 1
+    e.close()
+
+
+def test_invalid_action_and_bad_arguments_raise_clear_errors(env):
+    env.reset(seed=0)
+    for bad in (4, -1, 1.5, "forward", None):
+        with pytest.raises(ValueError, match="invalid action"):
+            env.step(bad)
+    with pytest.raises(ValueError, match="unknown split 'tests'"):
+        gym.make("tsgm/ImageGoalNav-v0", split="tests")
+    with pytest.raises(ValueError, match="unknown difficulty"):
+        gym.make("tsgm/ImageGoalNav-v0", house_seed=1, difficulty="extreme")
+    with pytest.raises(FileNotFoundError, match="no episode set named 'nope'"):
+        gym.make("tsgm/ImageGoalNav-v0", episodes="nope")
+    with pytest.raises(ValueError, match="episode_indices"):
+        gym.make("tsgm/ImageGoalNav-v0", split="test_mini", episode_indices=[30])
+
+
+def test_malformed_episode_is_rejected_at_reset():
+    house = generate_house(3000)
+    inside_wall = house.walls[0].center[:2]
+    ep = Episode(
+        "bad-ep", 3000, inside_wall, 0.0, house.door_anchors()[0], 0.0, 2.0, 2.0, "easy", "curved"
+    )
+    e = gym.make("tsgm/ImageGoalNav-v0", episodes=EpisodeSet("bad", "test", (ep,)))
+    with pytest.raises(ValueError, match="episode bad-ep: start_position .* not navigable"):
+        e.reset(seed=0)
+    e.close()
+
+
+def test_oracle_on_100_test_set_episodes():
+    """>= 99 % success and mean SPL >= 0.95 on 100 episodes spread over the test set (the env
+    moves the agent with the same motion code; rendering is not needed for this check)."""
+    eps = load_episode_set(EPISODES_DIR / "test.json")
+    chosen = [eps[i] for i in np.linspace(0, len(eps) - 1, 100).astype(int)]
+    houses: dict[int, object] = {}
+    success, spl = [], []
+    for e in chosen:
+        house = houses.setdefault(e.house_seed, generate_house(e.house_seed))
+        field = house.navgrid.geodesic_field(np.array(e.goal_position))
+        res = rollout_oracle(house.navgrid, field, e.start_position, e.start_heading, max_steps=500)
+        success.append(res.success)
+        spl.append(res.spl)
+    assert np.mean(success) >= 0.99
+    assert np.mean(spl) >= 0.95

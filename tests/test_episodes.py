@@ -1,0 +1,158 @@
+"""Episode sets: committed files (hash, counts, validity), sampling rules, JSON round trip and
+bad-file errors that name the file and field."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from tsgm.env.episodes import (
+    DIFFICULTIES,
+    EPISODES_DIR,
+    EpisodeFileError,
+    area_quotas,
+    difficulty_of,
+    file_sha256,
+    load_episode_set,
+    path_type_of,
+    sample_episodes,
+)
+from tsgm.sim.house import generate_house
+from tsgm.sim.splits import SPLITS
+
+# The committed sets never change silently: regenerate on purpose (tsgm-episodes generate-all,
+# after a GENERATOR_VERSION bump) and update these hashes in the same commit.
+COMMITTED_SHA256 = {
+    "test": "e54d4c43f24a035e33446c35a9715d416c03ee1b7168737ae66c87dfb1efca26",
+    "test_mini": "e750334cc08c8a0088460dab54b1b8eb065e4a1f8f6efe8af34489a7d10bfc8f",
+    "val": "797fbce10d0cdd495b1ae5eb0a12cf01a137b6258ad5317e8561011dec1fd33b",
+    "val_mini": "ec813459eb659ced2a36c81a18978ad36b1b9553d6271d918ed2d44202d3d541",
+}
+
+
+@pytest.fixture(scope="module")
+def test_set():
+    return load_episode_set(EPISODES_DIR / "test.json")
+
+
+@pytest.mark.parametrize("name", sorted(COMMITTED_SHA256))
+def test_committed_files_unchanged(name):
+    assert file_sha256(EPISODES_DIR / f"{name}.json") == COMMITTED_SHA256[name]
+
+
+def test_full_test_set_matches_the_paper_protocol(test_set):
+    counts = Counter(e.difficulty for e in test_set.episodes)
+    assert counts == {"easy": 1007, "medium": 1007, "hard": 1007}
+    assert {e.house_seed for e in test_set.episodes} == set(SPLITS["test"])
+    for e in test_set.episodes:
+        assert difficulty_of(e.geodesic_distance) == e.difficulty
+        assert e.path_type == path_type_of(
+            e.geodesic_distance, e.euclidean_distance, e.start_heading, e.goal_heading
+        )
+        assert e.euclidean_distance <= e.geodesic_distance + 1e-3
+    types = Counter(e.path_type for e in test_set.episodes)
+    assert types["straight"] > 500 and types["curved"] > 500
+
+
+def test_episodes_spread_over_houses_by_navigable_area(test_set):
+    houses = [generate_house(s) for s in SPLITS["test"]]
+    quotas = area_quotas([h.navgrid.navigable_area() for h in houses], 1007)
+    for difficulty in DIFFICULTIES:
+        per_house = Counter(e.house_seed for e in test_set.episodes if e.difficulty == difficulty)
+        assert [per_house[h.seed] for h in houses] == quotas
+
+
+def test_starts_and_goals_are_navigable_and_distances_true(test_set):
+    houses = {s: generate_house(s) for s in SPLITS["test"]}
+    starts = {s: [] for s in houses}
+    for e in test_set.episodes:
+        starts[e.house_seed].append(e)
+    for seed, eps in starts.items():
+        grid = houses[seed].navgrid
+        assert grid.is_navigable(np.array([e.start_position for e in eps])).all()
+        assert grid.is_navigable(np.array([e.goal_position for e in eps])).all()
+    for e in test_set.episodes[::150]:  # recompute a sample of geodesics
+        field = houses[e.house_seed].navgrid.geodesic_field(np.array(e.goal_position))
+        assert field.distance(np.array(e.start_position)) == pytest.approx(
+            e.geodesic_distance, abs=2e-3
+        )
+
+
+def test_minis_are_subsets():
+    for mini, full in (("test_mini", "test"), ("val_mini", "val")):
+        m = load_episode_set(EPISODES_DIR / f"{mini}.json")
+        f = {e.episode_id: e for e in load_episode_set(EPISODES_DIR / f"{full}.json").episodes}
+        assert len(m) == 30 and Counter(e.difficulty for e in m.episodes) == {
+            "easy": 10,
+            "medium": 10,
+            "hard": 10,
+        }
+        assert all(f[e.episode_id] == e for e in m.episodes)
+        assert len({e.house_seed for e in m.episodes}) >= 10
+
+
+def test_sampling_is_seeded_and_respects_difficulty():
+    house = generate_house(3001)
+    a = sample_episodes(house, 5, "hard", np.random.default_rng(7))
+    b = sample_episodes(house, 5, "hard", np.random.default_rng(7))
+    assert a == b
+    assert all(5.0 <= e.geodesic_distance <= 10.0 for e in a)
+    with pytest.raises(ValueError, match="unknown difficulty 'hardest'"):
+        sample_episodes(house, 1, "hardest", np.random.default_rng(0))
+
+
+def test_path_type_rule():
+    assert path_type_of(5.0, 4.5, 0.0, math.radians(40)) == "straight"
+    assert path_type_of(5.0, 4.0, 0.0, 0.0) == "curved"  # ratio 1.25 > 1.2
+    assert path_type_of(5.0, 4.9, 0.0, math.radians(50)) == "curved"
+    assert path_type_of(5.0, 4.9, math.radians(170), math.radians(-170)) == "straight"  # wrap
+
+
+def test_round_trip(tmp_path, test_set):
+    small = test_set.subset(3, "tiny")
+    path = small.save(tmp_path / "tiny.json")
+    again = load_episode_set(path)
+    assert again.episodes == small.episodes and again.name == "tiny"
+
+
+def _corrupt(tmp_path, mutate):
+    doc = json.loads((EPISODES_DIR / "test_mini.json").read_text())
+    mutate(doc)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda d: d.update(schema_version=2), "schema_version: expected 1, got 2"),
+        (lambda d: d.update(generator_version=999), "generator_version"),
+        (lambda d: d["episodes"][3].pop("goal_position"), r"episodes\[3\].goal_position: missing"),
+        (lambda d: d["episodes"][0].update(start_position=[1.0]), r"episodes\[0\].start_position"),
+        (lambda d: d["episodes"][1].update(difficulty="insane"), r"episodes\[1\].difficulty"),
+        (lambda d: d["episodes"][2].update(house_seed="3000"), r"episodes\[2\].house_seed"),
+        (lambda d: d["episodes"][2].update(extra=1), r"episodes\[2\]: unknown field"),
+        (lambda d: d.update(episodes=[]), "episodes: empty"),
+        (lambda d: d["episodes"].append(d["episodes"][0]), "duplicate episode_id"),
+    ],
+)
+def test_bad_files_name_file_and_field(tmp_path, mutate, message):
+    path = _corrupt(tmp_path, mutate)
+    with pytest.raises(EpisodeFileError, match=message) as err:
+        load_episode_set(path)
+    assert str(path) in str(err.value)
+
+
+def test_truncated_and_missing_files(tmp_path):
+    text = (EPISODES_DIR / "test_mini.json").read_text()
+    path = tmp_path / "truncated.json"
+    path.write_text(text[: len(text) // 2])
+    with pytest.raises(EpisodeFileError, match="corrupt or truncated JSON at line"):
+        load_episode_set(path)
+    with pytest.raises(FileNotFoundError, match="nope.json"):
+        load_episode_set(tmp_path / "nope.json")

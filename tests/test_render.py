@@ -1,0 +1,127 @@
+"""Panoramic rendering: depth against known geometry and MuJoCo ray casts, segmentation,
+determinism, camera rig geometry."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from tsgm.sim.catalog import Part
+from tsgm.sim.house import House, ObjectInstance, Room, _room_walls
+from tsgm.sim.mjcf import CameraRig, house_to_mjcf
+from tsgm.sim.render import PanoramaRenderer
+
+
+def one_room_house(with_box: bool = False) -> House:
+    """A 4 m x 3 m empty office (inner wall faces at x = 0.05 / 3.95, y = 0.05 / 2.95)."""
+    room = Room(0, "office", 0.0, 0.0, 4.0, 3.0, floor="wood_light", wall="paint_white")
+    objects = ()
+    if with_box:
+        box = ObjectInstance(
+            instance_id=1,
+            category="refrigerator",
+            coco_id=82,
+            room=0,
+            position=(1.0, 2.4, 0.0),
+            yaw=0.0,
+            half_extent=(0.35, 0.3),
+            height=1.8,
+            parts=(Part("box", (0.0, 0.0, 0.9), (0.35, 0.3, 0.9), (0.9, 0.9, 0.9, 1.0)),),
+        )
+        objects = (box,)
+    return House(
+        seed=-1,
+        generator_version=0,
+        width=4.0,
+        height=3.0,
+        rooms=(room,),
+        doors=(),
+        walls=tuple(_room_walls(room, [])),
+        objects=objects,
+    )
+
+
+def render(house: House, rig: CameraRig, x: float, y: float, heading: float):
+    model = mujoco.MjModel.from_xml_string(house_to_mjcf(house, rig))
+    data = mujoco.MjData(model)
+    data.mocap_pos[0] = (x, y, 0.0)
+    data.mocap_quat[0] = (math.cos(heading / 2), 0, 0, math.sin(heading / 2))
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_camlight(model, data)
+    r = PanoramaRenderer(rig)
+    r.load(model)
+    pano = r.render(data)
+    r.close()
+    return model, data, pano
+
+
+def test_rig_geometry_matches_the_paper():
+    rig = CameraRig()
+    assert (rig.num_views, rig.height, rig.width, rig.hfov_deg) == (12, 64, 21, 30.0)
+    assert rig.pano_width == 252
+    # portrait 64x21 views at 30 deg horizontal are ~78.5 deg vertical
+    assert rig.fovy_deg == pytest.approx(78.5, abs=0.2)
+    yaws = [math.degrees(rig.view_yaw(k)) for k in range(12)]
+    assert yaws[5] == pytest.approx(15.0) and yaws[6] == pytest.approx(-15.0)
+
+
+def test_depth_equals_known_distance_to_a_wall():
+    rig = CameraRig()
+    _, _, pano = render(one_room_house(), rig, 1.0, 1.5, heading=0.0)
+    assert pano.rgb.shape == (64, 252, 3) and pano.rgb.dtype == np.uint8
+    assert pano.depth.shape == (64, 252) and pano.depth.dtype == np.float32
+    # view 5 looks 15 deg left of +x; its centre column sees the wall x = 3.95 at z-depth
+    # D / cos(15 deg) for every row (z-depth of a vertical plane along a vertical image line)
+    col = 5 * rig.width + rig.width // 2
+    expected = (3.95 - 1.0) / math.cos(math.radians(15))
+    wall_rows = slice(20, 44)  # clear of floor and ceiling
+    np.testing.assert_allclose(pano.depth[wall_rows, col], expected, atol=0.01)
+    # behind the agent (view 0 at +165 deg, i.e. 15 deg from -x): wall x = 0.05
+    col0 = rig.width // 2
+    np.testing.assert_allclose(
+        pano.depth[wall_rows, col0], (1.0 - 0.05) / math.cos(math.radians(15)), atol=0.01
+    )
+
+
+def test_depth_and_segmentation_agree_with_mujoco_ray_casts():
+    rig = CameraRig(height=63, width=21)  # odd sizes: a pixel centre on the optical axis
+    model, data, pano = render(one_room_house(with_box=True), rig, 1.0, 1.0, heading=math.pi / 2)
+    for k in range(rig.num_views):
+        cam = k
+        origin = data.cam_xpos[cam].copy()
+        axis = -data.cam_xmat[cam].reshape(3, 3)[:, 2]
+        geomid = np.zeros(1, np.int32)
+        dist = mujoco.mj_ray(model, data, origin, axis, None, 1, -1, geomid)
+        row, col = rig.height // 2, k * rig.width + rig.width // 2
+        assert pano.depth[row, col] == pytest.approx(dist, abs=0.01)
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(geomid[0])) or ""
+        expected_instance = int(name.split("_")[1]) if name.startswith("obj_") else 0
+        assert pano.instance[row, col] == expected_instance
+
+
+def test_segmentation_marks_the_object_and_nothing_else():
+    rig = CameraRig()
+    # facing +y from (1, 1): the refrigerator at (1, 2.4) is straight ahead
+    _, _, pano = render(one_room_house(with_box=True), rig, 1.0, 1.0, heading=math.pi / 2)
+    ids = set(np.unique(pano.instance).tolist())
+    assert ids == {0, 1}
+    cols = np.flatnonzero((pano.instance == 1).any(axis=0))
+    centre = rig.pano_width / 2
+    assert cols.min() < centre < cols.max()  # centred in the panorama
+    # the front face is 1.4 m - 0.3 m = 1.1 m ahead along y
+    fridge_depth = pano.depth[pano.instance == 1]
+    assert fridge_depth.min() > 1.05 and fridge_depth.min() < 1.2
+
+
+def test_same_pose_same_pixels(simulator, test_house):
+    simulator.load_house(test_house.seed)
+    x, y = test_house.rooms[0].center
+    a = simulator.render_at(x, y, 0.3)
+    simulator.render_at(x + 0.5, y, 1.0)
+    b = simulator.render_at(x, y, 0.3)
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    np.testing.assert_array_equal(a.depth, b.depth)
+    np.testing.assert_array_equal(a.instance, b.instance)
