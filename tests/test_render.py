@@ -125,3 +125,28 @@ def test_same_pose_same_pixels(simulator, test_house):
     np.testing.assert_array_equal(a.rgb, b.rgb)
     np.testing.assert_array_equal(a.depth, b.depth)
     np.testing.assert_array_equal(a.instance, b.instance)
+
+
+def test_frustum_culling_is_pixel_identical(test_house):
+    """Per-view culling only skips geoms outside a view: same pixels as drawing everything."""
+    model = mujoco.MjModel.from_xml_string(house_to_mjcf(test_house))
+    data = mujoco.MjData(model)
+    culled, full = PanoramaRenderer(cull=True), PanoramaRenderer(cull=False)
+    culled.load(model)
+    full.load(model)
+    rng = np.random.default_rng(3)
+    points = test_house.navgrid.sample_navigable(rng, component=test_house.free_space, size=8)
+    for x, y in points:
+        heading = rng.uniform(-np.pi, np.pi)
+        data.mocap_pos[0] = (x, y, 0.0)
+        data.mocap_quat[0] = (math.cos(heading / 2), 0, 0, math.sin(heading / 2))
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_camlight(model, data)
+        a = culled.render(data)
+        model.geom_group[:] = 0  # undo the culled renderer's grouping
+        b = full.render(data)
+        np.testing.assert_array_equal(a.rgb, b.rgb)
+        np.testing.assert_array_equal(a.instance, b.instance)
+        np.testing.assert_array_equal(a.depth, b.depth)
+    culled.close()
+    full.close()

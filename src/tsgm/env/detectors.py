@@ -58,25 +58,33 @@ class Detections:
 
 
 def _instance_boxes(instance: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    """Bounding boxes (n, 4) of each id in ``ids`` in the panorama, seam-aware."""
+    """Bounding boxes (n, 4) of each id in ``ids`` in the panorama, seam-aware.
+
+    One sort of the object pixels by id, then min/max per id with ``reduceat``."""
     h, w = instance.shape
-    boxes = np.zeros((len(ids), 4), np.float32)
-    for i, iid in enumerate(ids):
-        rows, cols = np.nonzero(instance == iid)
-        y0, y1 = rows.min(), rows.max() + 1
-        x0, x1 = cols.min(), cols.max() + 1
-        if x0 == 0 and x1 == w:
-            # Touches both ends: split at the widest empty column gap, keep the bigger part.
-            used = np.zeros(w, bool)
-            used[cols] = True
-            if not used.all():
-                free = np.flatnonzero(~used)
-                left, right = cols[cols < free[0]], cols[cols > free[-1]]
-                part = left if len(left) >= len(right) else right
-                sel = np.isin(cols, part)
-                x0, x1 = part.min(), part.max() + 1
-                y0, y1 = rows[sel].min(), rows[sel].max() + 1
-        boxes[i] = (x0, y0, x1, y1)
+    flat = instance.ravel()
+    pix = np.flatnonzero(np.isin(flat, ids))
+    order = np.argsort(flat[pix], kind="stable")
+    pix = pix[order]
+    sorted_ids = flat[pix]
+    starts = np.flatnonzero(np.r_[True, sorted_ids[1:] != sorted_ids[:-1]])
+    rows, cols = np.divmod(pix, w)
+    found = sorted_ids[starts]
+    box = np.stack([np.minimum.reduceat(cols, starts), np.minimum.reduceat(rows, starts),
+                    np.maximum.reduceat(cols, starts) + 1, np.maximum.reduceat(rows, starts) + 1],
+                   axis=1).astype(np.float32)
+    boxes = box[np.searchsorted(found, ids)]
+    for i in np.flatnonzero((boxes[:, 0] == 0) & (boxes[:, 2] == w)):
+        # Touches both ends: split at the widest empty column gap, keep the bigger part.
+        r, c = np.nonzero(instance == ids[i])
+        used = np.zeros(w, bool)
+        used[c] = True
+        if used.all():
+            continue
+        free = np.flatnonzero(~used)
+        left, right = c < free[0], c > free[-1]
+        part = left if left.sum() >= right.sum() else right
+        boxes[i] = (c[part].min(), r[part].min(), c[part].max() + 1, r[part].max() + 1)
     return boxes
 
 
