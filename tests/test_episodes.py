@@ -27,10 +27,10 @@ from tsgm.sim.splits import SPLITS
 # The committed sets never change silently: regenerate on purpose (tsgm-episodes generate-all,
 # after a GENERATOR_VERSION bump) and update these hashes in the same commit.
 COMMITTED_SHA256 = {
-    "test": "e54d4c43f24a035e33446c35a9715d416c03ee1b7168737ae66c87dfb1efca26",
-    "test_mini": "e750334cc08c8a0088460dab54b1b8eb065e4a1f8f6efe8af34489a7d10bfc8f",
-    "val": "797fbce10d0cdd495b1ae5eb0a12cf01a137b6258ad5317e8561011dec1fd33b",
-    "val_mini": "ec813459eb659ced2a36c81a18978ad36b1b9553d6271d918ed2d44202d3d541",
+    "test": "4c48720ba9be28d93f675c610a2fa1eac228b2a17e67c8736068982711410d50",
+    "test_mini": "9cfb83fc173df5702e43b0bbf5fe0b474131780a781da1055e8cf5de46d31b97",
+    "val": "2d692f7faf6697b84d82c7aceab29c93c94beadfeef5280449e9808714b0c04f",
+    "val_mini": "38bd5910a8ee11bb2977f93179e94718c67ba5bf3f8256df63b02fa32dfd5eec",
 }
 
 
@@ -132,6 +132,7 @@ def _corrupt(tmp_path, mutate):
     [
         (lambda d: d.update(schema_version=2), "schema_version: expected 1, got 2"),
         (lambda d: d.update(generator_version=999), "generator_version"),
+    (lambda d: d.pop("geodesic_version"), "geodesic_version: distances computed with"),
         (lambda d: d["episodes"][3].pop("goal_position"), r"episodes\[3\].goal_position: missing"),
         (lambda d: d["episodes"][0].update(start_position=[1.0]), r"episodes\[0\].start_position"),
         (lambda d: d["episodes"][1].update(difficulty="insane"), r"episodes\[1\].difficulty"),

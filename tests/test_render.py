@@ -150,3 +150,16 @@ def test_frustum_culling_is_pixel_identical(test_house):
         np.testing.assert_array_equal(a.depth, b.depth)
     culled.close()
     full.close()
+
+
+def test_wrong_gl_backend_gives_a_clear_error(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import os; os.environ.pop('MUJOCO_GL', None); os.environ.pop('DISPLAY', None)\n"
+            "import mujoco\nfrom tsgm.sim.render import PanoramaRenderer\nPanoramaRenderer()")
+    env = {k: v for k, v in __import__("os").environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=120)
+    assert res.returncode != 0
+    assert "Import tsgm before mujoco, or export MUJOCO_GL=egl" in res.stderr

@@ -10,7 +10,8 @@ a goal position. Headings are uniform, except that half of the goal headings are
 
 File format (``schema_version`` 1)::
 
-    {"schema_version": 1, "generator_version": <house generator>, "name": "test",
+    {"schema_version": 1, "generator_version": <house generator>,
+     "geodesic_version": <tsgm.sim.navgrid.GEODESIC_VERSION>, "name": "test",
      "split": "test", "agent_radius": 0.18, "nav_resolution": 0.05,
      "episodes": [{"episode_id": "test-00000", "house_seed": 3000,
                    "start_position": [x, y], "start_heading": rad,
@@ -34,6 +35,7 @@ import numpy as np
 from tsgm.sim import GENERATOR_VERSION
 from tsgm.sim.house import House
 from tsgm.sim.motion import wrap_angle
+from tsgm.sim.navgrid import GEODESIC_VERSION
 
 SCHEMA_VERSION = 1
 DIFFICULTIES: dict[str, tuple[float, float]] = {
@@ -215,6 +217,7 @@ class EpisodeSet:
     agent_radius: float = 0.18
     nav_resolution: float = 0.05
     generator_version: int = GENERATOR_VERSION
+    geodesic_version: int = GEODESIC_VERSION
 
     def __len__(self) -> int:
         return len(self.episodes)
@@ -226,6 +229,7 @@ class EpisodeSet:
         return {
             "schema_version": SCHEMA_VERSION,
             "generator_version": self.generator_version,
+            "geodesic_version": self.geodesic_version,
             "name": self.name,
             "split": self.split,
             "agent_radius": self.agent_radius,
@@ -267,6 +271,7 @@ class EpisodeSet:
             agent_radius=self.agent_radius,
             nav_resolution=self.nav_resolution,
             generator_version=self.generator_version,
+            geodesic_version=self.geodesic_version,
         )
 
     def summary(self) -> dict:
@@ -381,6 +386,14 @@ def load_episode_set(path: str | Path) -> EpisodeSet:
             f"made with house generator {gen!r}, this code has {GENERATOR_VERSION}: "
             "regenerate the set with tsgm-episodes generate",
         )
+    geo = doc.get("geodesic_version")
+    if geo != GEODESIC_VERSION:
+        raise _fail(
+            path,
+            "geodesic_version",
+            f"distances computed with geodesic version {geo!r}, this code has "
+            f"{GEODESIC_VERSION}: regenerate the set with tsgm-episodes generate",
+        )
     for key, typ in (
         ("name", str),
         ("split", str),
@@ -405,6 +418,7 @@ def load_episode_set(path: str | Path) -> EpisodeSet:
         agent_radius=float(doc["agent_radius"]),
         nav_resolution=float(doc["nav_resolution"]),
         generator_version=gen,
+        geodesic_version=geo,
     )
 
 

@@ -14,7 +14,7 @@ Navigable space
 
 Geodesic distance: method and measured accuracy
     Distances are exact shortest paths in a *multi-stencil* graph over the navigable cells,
-    solved with :func:`scipy.sparse.csgraph.dijkstra` (compiled, Fibonacci heap). Each cell links to the
+    solved with :func:`scipy.sparse.csgraph.dijkstra` (compiled code). Each cell links to the
     cells at offsets ``(dr, dc)`` with ``gcd(|dr|, |dc|) = 1`` and ``max(|dr|, |dc|) <=
     stencil_radius``; an edge exists only if every cell its centre-to-centre segment touches
     (closed cells, so a segment through a corner needs all cells at that corner) is navigable,
@@ -23,43 +23,49 @@ Geodesic distance: method and measured accuracy
     error is the angular quantisation of the stencil: ``1 / cos(gap / 2) - 1`` for the largest
     angular gap between stencil directions.
 
-    ==============  ==========  ============  ============  ===========  ===========
-    stencil_radius  neighbours  theory worst  measured max  graph build  per field
-    ==============  ==========  ============  ============  ===========  ===========
-    1               8           8.2 %         8.7 %         10 ms        13 ms
-    2               16          2.7 %         2.8 %         16 ms        20 ms
-    3 (default)     32          1.3 %         1.3 %         42 ms        40 ms
-    4               48          0.76 %        0.75 %        98 ms        53 ms
-    ==============  ==========  ============  ============  ===========  ===========
+    ==============  ==========  ============  ==============  ===========  =========
+    stencil_radius  neighbours  theory worst  measured, > 2m  graph build  per field
+    ==============  ==========  ============  ==============  ===========  =========
+    1               8           8.2 %         7.2 %           ~15 ms       ~17 ms
+    2               16          2.7 %         2.4 %           ~25 ms       ~26 ms
+    3 (default)     32          1.3 %         1.14 %          30-75 ms     ~43 ms
+    4               48          0.76 %        0.66 %          45-105 ms    ~56 ms
+    ==============  ==========  ============  ==============  ===========  =========
 
-    "measured max" is the largest ``geodesic / Euclidean`` over all cells more than 0.5 m from
-    an off-centre goal in an empty 300x280 grid (radius 3: mean 1.0043, and never below 1);
-    timings are on this project's 2-core CPU box. The graph is built once per grid and cached
-    on the :class:`NavGrid`; each field is one Dijkstra (~35 ms) plus bookkeeping. Plain
-    8-connected Dijkstra (radius 1) overestimates by up to 8 %, too much for SPL; fast marching
-    was not chosen because a first-order scheme has its own direction-dependent error and
-    needs a per-cell Python heap loop, while this graph runs entirely inside scipy's C code.
+    "measured" is the largest ``geodesic / Euclidean`` over all cells more than 2 m from an
+    off-centre goal in an *empty* 300x280 grid (84k navigable cells, the worst case for time),
+    with the default ``exact_radius`` of 1 m; cells within 1 m are exact, the ratio is never
+    below 1, and its mean beyond 2 m is 1.003 at radius 3. Timings are on this project's 2-core
+    CPU box; a 300x280 grid with 300 random boxes (47k navigable cells) takes ~22 ms per field,
+    and real generated houses (11k-27k cells) ~11 ms. The graph is built once per grid and
+    cached on the :class:`NavGrid`; each field is one Dijkstra plus a few ms of bookkeeping.
+    Plain 8-connected Dijkstra (radius 1) overestimates by up to 8 %, too much for SPL; fast
+    marching was not chosen because a first-order scheme has its own direction-dependent error
+    and needs a per-cell Python heap loop, while this graph search runs entirely inside scipy's
+    compiled code.
 
     The goal is a continuous point. It is joined to a virtual source node by edges to every
-    navigable cell within ``stencil_radius`` cells whose centre it sees (free segment), weighted
-    by the exact distance, so cells near the goal are exact rather than off by a sub-cell offset.
+    navigable cell within ``exact_radius`` (default 1 m, at least the stencil's reach) whose
+    centre it sees (free segment), weighted by the exact distance: near the goal, where STOP and
+    success are decided, distances are exact instead of carrying stencil error.
     A goal outside navigable space is snapped to the centre of the nearest navigable cell (as
     habitat snaps goals to the navmesh) and distances are measured to the snapped point
     (:attr:`GeodesicField.goal_point`). Unreachable cells are ``inf``.
 
-    Continuous queries (:meth:`GeodesicField.distance`) take the minimum over the 3x3 cells
-    around the point of ``D[cell] + |point - centre(cell)|`` -- one more relaxation step of the
-    same graph, so it is continuous, stays >= the Euclidean distance and equals the cell value
-    at cell centres (except next to a blocked corner, where the diagonal shortcut it allows is
-    at most (2 - sqrt 2) * res shorter) -- plus the direct distance to the goal when the goal is within
-    ``stencil_radius`` cells and visible.
+    Continuous queries (:meth:`GeodesicField.distance`) take the minimum of: bilinear
+    interpolation of the four surrounding cell centres (where all four are reachable); one more
+    relaxation step of the same graph, ``min`` over the 3x3 cells around the point of
+    ``D[cell] + |point - centre(cell)|`` (also defined next to walls); and the direct distance
+    to the goal when it is within ``exact_radius`` and visible. Each is >= the Euclidean
+    distance, and at cell centres the result is the cell value (except next to a blocked
+    corner, where the relaxation's diagonal shortcut is at most (2 - sqrt 2) * res shorter).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -70,6 +76,7 @@ from scipy.sparse.csgraph import dijkstra
 __all__ = [
     "DEFAULT_AGENT_RADIUS",
     "DEFAULT_RESOLUTION",
+    "GEODESIC_VERSION",
     "GOAL_PARENT",
     "NO_PARENT",
     "GeodesicField",
@@ -81,10 +88,30 @@ __all__ = [
 DEFAULT_RESOLUTION = 0.05
 DEFAULT_AGENT_RADIUS = 0.18
 
+GEODESIC_VERSION = 2
+"""Version of the geodesic distance computation. Bump it whenever distances change (stored
+episode sets record geodesic lengths). 2: exact distances within ``exact_radius`` of the goal,
+bilinear continuous queries, exact segment traversal."""
+
 NO_PARENT = -1
 """Parent value of cells that are not navigable or cannot reach the goal."""
 GOAL_PARENT = -2
 """Parent value of cells whose next point on the shortest path is the goal point itself."""
+
+
+def _take(
+    a: NDArray, r: NDArray[np.int64], c: NDArray[np.int64], fill: object
+) -> tuple[NDArray, NDArray[np.bool_]]:
+    """``a[r, c]`` where in bounds, ``fill`` elsewhere; also returns the in-bounds mask."""
+    rows, cols = a.shape
+    inb = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+    vals = a.ravel()[np.where(inb, r * cols + c, 0)]
+    return np.where(inb, vals, fill), inb
+
+
+# The 3x3 neighbourhood used by continuous distance queries.
+_NB_DR = np.repeat(np.arange(-1, 2), 3)
+_NB_DC = np.tile(np.arange(-1, 2), 3)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -113,7 +140,7 @@ def rasterize_obstacles(
         boundary of) at least one box.
 
     Each box only touches the cells of its own axis-aligned bounding window, so the cost is
-    proportional to the boxes' area, not ``K x rows x cols`` (~300 boxes on 300x300: ~3 ms).
+    proportional to the boxes' area, not ``K x rows x cols`` (~300 boxes on 300x300: ~5 ms).
     """
     rows, cols = _check_shape(shape)
     res = _check_resolution(resolution)
@@ -304,7 +331,8 @@ class NavGrid:
         """``(..., 2)`` world points -> ``(..., 2)`` integer ``(row, col)`` (may be out of grid)."""
         p = np.asarray(xy, dtype=np.float64)
         rel = (p - self.origin) / self.resolution
-        return np.floor(rel[..., ::-1]).astype(np.int64)
+        with np.errstate(invalid="ignore"):  # NaN -> arbitrary index; callers mask non-finite
+            return np.floor(rel[..., ::-1]).astype(np.int64)
 
     def cell_to_world(self, rc: ArrayLike) -> NDArray[np.float64]:
         """``(..., 2)`` ``(row, col)`` -> ``(..., 2)`` world ``(x, y)`` of the cell centres."""
@@ -328,18 +356,16 @@ class NavGrid:
 
     def _navigable_at(self, p: NDArray[np.float64]) -> NDArray[np.bool_]:
         rc = self.world_to_cell(p)
-        ok = self.in_bounds(rc) & np.isfinite(p).all(axis=-1)
-        rows, cols = self.shape
-        r = np.clip(rc[..., 0], 0, rows - 1)
-        c = np.clip(rc[..., 1], 0, cols - 1)
-        return ok & self.navigable[r, c]
+        nav, _ = _take(self.navigable, rc[..., 0], rc[..., 1], False)
+        return nav & np.isfinite(p).all(axis=-1)
 
     def segment_is_free(self, p0: ArrayLike, p1: ArrayLike) -> bool:
         """Whether the straight segment ``p0 -> p1`` stays in navigable space.
 
-        Exact grid traversal: every cell the segment overlaps with positive length, and the
-        cells containing both endpoints, must be navigable (a segment that only touches a cell
-        at a single corner point does not count as entering it). This is deliberately not
+        Exact grid traversal: every cell the segment overlaps with positive length, the cells
+        containing both endpoints, and all four cells around any cell corner the segment passes
+        through (as in the geodesic graph: no diagonal squeeze between two blocked cells) must
+        be navigable. This is deliberately not
         point sampling: sampling can miss a corner clip, and its answer would depend on the
         sample count (so a batched check could disagree with a single one, and the oracle with
         the simulator). The answer depends only on the two endpoints.
@@ -377,7 +403,9 @@ class NavGrid:
             j = np.arange(m)
             safe = np.where(d[:, axis] == 0, 1.0, d[:, axis])
             t = (first[:, None] + j[None, :] - u0[:, axis, None]) / safe[:, None]
-            ts.append(np.where(j[None, :] < count[:, None], np.clip(t, 0.0, 1.0), 1.0))
+            ts.append(
+                np.where(j[None, :] < count[:, None], np.minimum(np.maximum(t, 0.0), 1.0), 1.0)
+            )
         t = np.sort(np.concatenate(ts, axis=1), axis=1)
         # One probe inside each piece between consecutive crossings (empty pieces -> start
         # point, already probed), plus both endpoints.
@@ -386,12 +414,24 @@ class NavGrid:
         pts = u0[:, None, :] + d[:, None, :] * probes[:, :, None]
         pts[:, 0] = u0  # endpoints exactly as is_navigable sees them
         pts[:, -1] = u1
+
+        def navigable_cells(cx: NDArray[np.int64], cy: NDArray[np.int64]) -> NDArray[np.bool_]:
+            return _take(self.navigable, cy, cx, False)[0]
+
         cells = np.floor(pts).astype(np.int64)
-        rows, cols = self.shape
-        c, r = cells[..., 0], cells[..., 1]
-        inb = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
-        nav = self.navigable[np.clip(r, 0, rows - 1), np.clip(c, 0, cols - 1)] & inb
-        return (nav.all(axis=1) & finite).reshape(out_shape)
+        free = navigable_cells(cells[..., 0], cells[..., 1]).all(axis=1) & finite
+        # A segment through a cell corner (to within 1e-9 cell) touches all four cells there, as
+        # in the geodesic graph: no squeezing diagonally between two blocked cells.
+        crossings = u0[:, None, :] + d[:, None, :] * t[:, :, None]
+        nearest = np.round(crossings)
+        at_corner = (np.abs(crossings - nearest) < 1e-9).all(axis=-1)
+        if at_corner.any():
+            seg = np.nonzero(at_corner)[0]
+            corner = nearest[at_corner].astype(np.int64)
+            for ox, oy in ((-1, -1), (-1, 0), (0, -1), (0, 0)):
+                ok = navigable_cells(corner[:, 0] + ox, corner[:, 1] + oy)
+                free[seg[~ok]] = False
+        return free.reshape(out_shape)
 
     def navigable_area(self) -> float:
         """Navigable area in square metres (navigable cells x cell area)."""
@@ -434,11 +474,8 @@ class NavGrid:
         labels, _ = self.components(connectivity)
         p = np.asarray(xy, dtype=np.float64)
         rc = self.world_to_cell(p)
-        ok = self._navigable_at(p)
-        rows, cols = self.shape
-        r = np.clip(rc[..., 0], 0, rows - 1)
-        c = np.clip(rc[..., 1], 0, cols - 1)
-        out = np.where(ok, labels[r, c], 0).astype(np.int32)
+        lab, _ = _take(labels, rc[..., 0], rc[..., 1], 0)
+        out = np.where(self._navigable_at(p), lab, 0).astype(np.int32)
         return int(out) if p.ndim == 1 else out
 
     def sample_navigable(
@@ -467,8 +504,11 @@ class NavGrid:
                 raise ValueError(f"component mask shape {component.shape} != grid {self.shape}")
             mask = component & self.navigable
         else:
-            labels, _ = self.components(connectivity)
-            mask = labels == int(component)
+            labels, count = self.components(connectivity)
+            label = int(component)
+            if not 1 <= label <= count:
+                raise ValueError(f"component label must be in 1..{count}, got {component!r}")
+            mask = labels == label
         flat = np.flatnonzero(mask)
         if flat.size == 0:
             raise ValueError("no navigable cell to sample from")
@@ -541,26 +581,35 @@ class NavGrid:
         r, c = self._nearest_nav[:, rc[0], rc[1]]
         return self.cell_to_world((r, c))
 
-    def geodesic_field(self, goal_xy: ArrayLike) -> GeodesicField:
-        """Geodesic distance (m) from every cell to ``goal_xy``; see the module docstring."""
+    def geodesic_field(self, goal_xy: ArrayLike, exact_radius: float = 1.0) -> GeodesicField:
+        """Geodesic distance (m) from every cell to ``goal_xy``; see the module docstring.
+
+        Cells within ``exact_radius`` metres of the goal that see it get the exact straight
+        distance (as seeds of the search), so the region where stopping and success are decided
+        carries no stencil error.
+        """
         goal = np.asarray(goal_xy, dtype=np.float64).reshape(2)
         if not np.isfinite(goal).all():
             raise ValueError(f"goal must be finite, got {goal}")
+        if not (exact_radius >= 0 and math.isfinite(exact_radius)):
+            raise ValueError(f"exact_radius must be finite and >= 0, got {exact_radius}")
         g = self.graph
         goal_point = self.snap(goal)
         rows, cols = self.shape
         n = g.node_cells.size
 
-        # Seeds: navigable cells within stencil_radius cells that see the goal point.
+        # Seeds: navigable cells near the goal (at least the stencil's reach) that see it.
+        reach = max(float(exact_radius), self.stencil_radius * self.resolution)
         gr, gc = self.world_to_cell(goal_point)
-        k = self.stencil_radius
+        k = int(math.ceil(reach / self.resolution))
         rr, cc = np.mgrid[gr - k : gr + k + 1, gc - k : gc + k + 1]
         rc = np.stack([rr.ravel(), cc.ravel()], axis=-1)
         rc = rc[self.in_bounds(rc)]
         rc = rc[self.navigable[rc[:, 0], rc[:, 1]]]
         centres = self.cell_to_world(rc)
-        rc = rc[self.segments_are_free(goal_point, centres)]
-        centres = self.cell_to_world(rc)
+        keep = np.linalg.norm(centres - goal_point, axis=1) <= reach
+        keep[keep] = self.segments_are_free(goal_point, centres[keep])
+        rc, centres = rc[keep], centres[keep]
         seed_nodes = g.cell_nodes[rc[:, 0] * cols + rc[:, 1]]
         seed_w = np.linalg.norm(centres - goal_point, axis=1)
         # The snapped point's own cell is always a seed (its centre sees itself).
@@ -584,6 +633,7 @@ class NavGrid:
             navgrid=self,
             goal=goal,
             goal_point=goal_point,
+            exact_radius=reach,
             distances=distances.reshape(rows, cols),
             parents=parents.reshape(rows, cols),
         )
@@ -609,6 +659,8 @@ class GeodesicField:
         navgrid: the grid the field was computed on.
         goal: the requested goal ``(x, y)``.
         goal_point: the goal distances are measured to (``goal`` snapped to navigable space).
+        exact_radius: within this distance of ``goal_point`` visible points get the exact
+            straight-line distance.
         distances: ``(rows, cols)`` metres from each cell centre, ``inf`` if not navigable or
             unreachable.
         parents: ``(rows, cols)`` flat index of the next cell on the shortest path,
@@ -619,52 +671,63 @@ class GeodesicField:
     navgrid: NavGrid
     goal: NDArray[np.float64]
     goal_point: NDArray[np.float64]
+    exact_radius: float
     distances: NDArray[np.float64]
     parents: NDArray[np.int64]
-    _reach: float = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.distances.setflags(write=False)
         self.parents.setflags(write=False)
-        self._reach = self.navgrid.stencil_radius * self.navgrid.resolution
 
     def _best_cells(
         self, q: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
         """For ``(n, 2)`` points: 3x3-neighbourhood distance and the argmin cell (r, c)."""
         grid = self.navgrid
-        rows, cols = grid.shape
         rc = grid.world_to_cell(q)
-        best = np.full(q.shape[0], np.inf)
-        best_r = np.full(q.shape[0], -1, dtype=np.int64)
-        best_c = np.full(q.shape[0], -1, dtype=np.int64)
-        for dr in (-1, 0, 1):
-            for dc in (-1, 0, 1):
-                r = rc[:, 0] + dr
-                c = rc[:, 1] + dc
-                inb = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
-                d = np.full(q.shape[0], np.inf)
-                d[inb] = self.distances[r[inb], c[inb]]
-                centre = grid.origin + (np.stack([c, r], axis=-1) + 0.5) * grid.resolution
-                cand = d + np.linalg.norm(q - centre, axis=-1)
-                better = cand < best
-                best = np.where(better, cand, best)
-                best_r = np.where(better, r, best_r)
-                best_c = np.where(better, c, best_c)
-        return best, best_r, best_c
+        r = rc[:, 0, None] + _NB_DR[None, :]  # (n, 9)
+        c = rc[:, 1, None] + _NB_DC[None, :]
+        d, _ = _take(self.distances, r, c, np.inf)
+        cx = grid.origin[0] + (c + 0.5) * grid.resolution
+        cy = grid.origin[1] + (r + 0.5) * grid.resolution
+        cand = d + np.hypot(q[:, 0, None] - cx, q[:, 1, None] - cy)
+        j = np.argmin(cand, axis=1)
+        idx = np.arange(q.shape[0])
+        return cand[idx, j], r[idx, j], c[idx, j]
+
+    def _bilinear(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Bilinear interpolation of the cell-centre values; ``inf`` unless all 4 are finite."""
+        grid = self.navgrid
+        u = (q - grid.origin) / grid.resolution - 0.5  # continuous (x, y) in cell-centre units
+        with np.errstate(invalid="ignore"):
+            base = np.floor(u).astype(np.int64)
+        fx, fy = (u - base).T
+        r = base[:, 1, None] + np.array([0, 0, 1, 1])[None, :]
+        c = base[:, 0, None] + np.array([0, 1, 0, 1])[None, :]
+        d, _ = _take(self.distances, r, c, np.inf)
+        w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+        finite = np.isfinite(d).all(axis=1) & np.isfinite(q).all(axis=1)
+        out = (np.where(np.isfinite(d), d, 0.0) * w).sum(axis=1)
+        return np.where(finite, out, np.inf)
 
     def distance(self, xy: ArrayLike) -> float | NDArray[np.float64]:
         """Geodesic distance (m) from continuous point(s) ``(2,)`` / ``(..., 2)`` to the goal.
 
-        ``min`` over the 3x3 cells around the point of ``D[cell] + |xy - centre|``, and the
-        straight distance to the goal when it is within ``stencil_radius`` cells and visible.
-        ``inf`` when no neighbouring cell reaches the goal (e.g. outside the grid).
+        The minimum of three estimates: bilinear interpolation of the four surrounding cell
+        centres (where all four are finite: accurate to well under a millimetre in open space),
+        one more graph relaxation, ``min`` over the 3x3 cells around the point of
+        ``D[cell] + |xy - centre|`` (a real path: defined next to walls, at most ~half a cell
+        diagonal too long), and the straight distance to the goal when it is within
+        :attr:`exact_radius` and visible. All three are >= the Euclidean distance (the
+        Euclidean distance is convex, so interpolating values that bound it from above still
+        does). ``inf`` when no neighbouring cell reaches the goal (e.g. outside the grid).
         """
         p = np.asarray(xy, dtype=np.float64)
         q = p.reshape(-1, 2)
         best, _, _ = self._best_cells(q)
+        best = np.minimum(best, self._bilinear(q))
         direct = np.linalg.norm(q - self.goal_point, axis=-1)
-        near = direct <= self._reach + self.navgrid.resolution
+        near = direct <= self.exact_radius
         if near.any():
             idx = np.flatnonzero(near)
             seen = self.navgrid.segments_are_free(q[idx], self.goal_point)
@@ -677,9 +740,10 @@ class GeodesicField:
     def path(self, xy: ArrayLike, max_length: float | None = None) -> NDArray[np.float64]:
         """Shortest-path polyline from ``xy``: ``(K, 2)`` points ``[xy, cell centres..., goal]``.
 
-        Follows :attr:`parents` from the cell that realises :meth:`distance`. With
-        ``max_length`` the polyline stops at the first point whose cumulative length reaches it.
-        Returns just ``[xy]`` if the goal is unreachable.
+        Follows :attr:`parents` from the best of the 3x3 cells around ``xy`` (the relaxation
+        term of :meth:`distance`), so its length is at most about half a cell diagonal more than
+        :meth:`distance`. With ``max_length`` the polyline stops at the first point whose
+        cumulative length reaches it. Returns just ``[xy]`` if the goal is unreachable.
         """
         q = np.asarray(xy, dtype=np.float64).reshape(1, 2)
         grid = self.navgrid
@@ -690,22 +754,31 @@ class GeodesicField:
         best, br, bc = self._best_cells(q)
         if not math.isfinite(best[0]):
             return np.array(pts)
-        if direct <= self._reach + grid.resolution and direct <= best[0]:
-            if grid.segment_is_free(q[0], self.goal_point):
-                pts.append(self.goal_point.copy())
-                return np.array(pts)
+        if (
+            direct <= self.exact_radius
+            and direct <= best[0]
+            and grid.segment_is_free(q[0], self.goal_point)
+        ):
+            pts.append(self.goal_point.copy())
+            return np.array(pts)
         flat = int(br[0]) * cols + int(bc[0])
         length = 0.0
         parents = self.parents.ravel()
+        ox, oy = float(grid.origin[0]), float(grid.origin[1])
+        res = grid.resolution
+        gx, gy = float(self.goal_point[0]), float(self.goal_point[1])
+        x, y = float(q[0, 0]), float(q[0, 1])
         for _ in range(parents.size + 1):
             if flat == GOAL_PARENT:
-                nxt = self.goal_point.copy()
+                nx, ny = gx, gy
             elif flat == NO_PARENT:  # cannot happen for finite distances; defensive
                 break
             else:
-                nxt = grid.cell_to_world((flat // cols, flat % cols))
-            length += float(np.linalg.norm(nxt - pts[-1]))
-            pts.append(nxt)
+                nx = ox + (flat % cols + 0.5) * res
+                ny = oy + (flat // cols + 0.5) * res
+            length += math.hypot(nx - x, ny - y)
+            x, y = nx, ny
+            pts.append(np.array([nx, ny]))
             if flat == GOAL_PARENT or length >= limit:
                 break
             flat = int(parents[flat])

@@ -64,6 +64,12 @@ class PanoramaRenderer:
     def __init__(self, rig: CameraRig | None = None, cull: bool = True) -> None:
         self.rig = rig or CameraRig()
         self.cull = cull
+        backend = mujoco.GLContext.__module__.rsplit(".", 1)[-1]
+        if backend == "glfw" and not os.environ.get("DISPLAY"):
+            raise RuntimeError(
+                "MuJoCo picked the glfw GL backend, which needs a display: mujoco was imported "
+                "before MUJOCO_GL was set. Import tsgm before mujoco, or export MUJOCO_GL=egl."
+            )
         self._gl = mujoco.GLContext(self.rig.pano_width, 2 * self.rig.height)
         self.model: mujoco.MjModel | None = None
         self._ctx: mujoco.MjrContext | None = None
