@@ -1,18 +1,20 @@
-"""Thin Hydra entry points, one per stage (``tsgm-<stage>``). Configs live in ``conf/``."""
+"""Thin entry points, one per stage (``tsgm-<stage>``), each a Hydra app over ``conf/<stage>.yaml``.
+
+Stage implementations live in their own modules (imported lazily, so ``tsgm-explore`` does not
+pay for torch-heavy imports it does not need); see tsgm.config for the conventions.
+"""
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import hydra
 from hydra.core.config_store import ConfigStore
-from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
+from tsgm.config import CONF_DIR, run_dir
 
 
 @dataclass
@@ -34,10 +36,6 @@ class ExploreConfig:
 
 
 ConfigStore.instance().store(name="explore_schema", node=ExploreConfig)
-
-
-def run_dir() -> Path:
-    return Path(HydraConfig.get().runtime.output_dir)
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="explore")
@@ -107,3 +105,24 @@ def explore(cfg: DictConfig) -> dict:
     env.close()
     print(f"wrote {out}/metrics.json, topdown*.png, panorama_*.png")
     return metrics
+
+
+def pretrain_object() -> None:
+    """tsgm-pretrain-object: object encoder with Supervised Contrastive learning."""
+    from tsgm.train.pretrain_object import main
+
+    main()
+
+
+def pretrain_image() -> None:
+    """tsgm-pretrain-image: unsupervised image-similarity encoder (PCL-style)."""
+    from tsgm.train.pretrain_image import main
+
+    main()
+
+
+def collect() -> None:
+    """tsgm-collect: oracle trajectories in the training houses, as shards + manifest."""
+    from tsgm.data.collect import main
+
+    main()
