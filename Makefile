@@ -2,6 +2,7 @@
 # Both work on a fresh Debian/Ubuntu machine as root from a clean clone: they create .venv,
 # install the EGL + Mesa libraries MuJoCo's CPU rendering needs, and the package.
 SHELL := /bin/bash
+.SHELLFLAGS := -eo pipefail -c
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -10,6 +11,8 @@ APT_PACKAGES := libegl1 libopengl0 libgl1-mesa-dri
 # torch/torchvision pinned to the builds that lie on this project's machines (see README)
 TORCH_PINS := torch==2.14.1 torchvision==0.29.1
 export MUJOCO_GL ?= egl
+# pip on these machines warns once per missing local index entry: keep the log readable
+PIP_FILTER := { grep -v '^WARNING: Location' || true; }
 
 .PHONY: demo test test-all lint system-deps install episodes bench clean
 
@@ -24,9 +27,9 @@ system-deps:
 $(STAMP): pyproject.toml
 	@$(MAKE) --no-print-directory system-deps
 	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q $(TORCH_PINS)
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q --upgrade pip 2>&1 | $(PIP_FILTER)
+	$(PY) -m pip install -q $(TORCH_PINS) 2>&1 | $(PIP_FILTER)
+	$(PY) -m pip install -q -e '.[dev]' 2>&1 | $(PIP_FILTER)
 	@touch $(STAMP)
 
 install: $(STAMP)
