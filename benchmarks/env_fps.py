@@ -18,27 +18,42 @@ import time
 import numpy as np
 
 
-def _env_worker(args: tuple[str, int, int]) -> tuple[int, float, list]:
-    split, steps, offset = args
+def _env_worker(args: tuple[str, int, int, list | None]) -> tuple[int, float, list, list]:
+    """Run oracle episodes from ``offset`` (actions chosen live), or replay recorded ones."""
+    split, steps, offset, replay = args
     import gymnasium as gym
 
     import tsgm.env  # noqa: F401
 
     env = gym.make("tsgm/ImageGoalNav-v0", split=split)
     u = env.unwrapped
-    env.reset(options={"episode_index": offset})
-    poses, done, n = [], False, 0
+    poses: list = []
+    episodes: list = []
+    n = 0
     t0 = time.perf_counter()
-    while n < steps:
-        if done:
-            env.reset()
-        _, _, term, trunc, info = env.step(u.oracle_action())
-        poses.append((info["house_seed"], *info["agent_position"], info["agent_heading"]))
-        done = term or trunc
-        n += 1
+    queue = list(replay) if replay is not None else None
+    index = offset
+    while n < steps and (queue is None or queue):
+        if queue is not None:
+            index, actions = queue.pop(0)
+        env.reset(options={"episode_index": index % len(u.episode_set)})
+        ep = u.episode
+        # the goal panorama is rendered once per episode: part of the raw render's work too
+        poses.append((ep.house_seed, *ep.goal_position, ep.goal_heading, False))
+        taken, done = [], False
+        while not done and n < steps and (queue is None or len(taken) < len(actions)):
+            a = actions[len(taken)] if queue is not None else u.oracle_action()
+            _, _, term, trunc, info = env.step(a)
+            taken.append(a)
+            poses.append((info["house_seed"], *info["agent_position"], info["agent_heading"],
+                          True))
+            done = term or trunc
+            n += 1
+        episodes.append((index, taken))
+        index += 1
     dt = time.perf_counter() - t0
     env.close()
-    return n, dt, poses
+    return n, dt, poses, episodes
 
 
 def _raw_worker(args: tuple[list, bool]) -> tuple[int, float]:
@@ -51,10 +66,11 @@ def _raw_worker(args: tuple[list, bool]) -> tuple[int, float]:
     sim.load_house(poses[0][0])
     sim.render()
     t0 = time.perf_counter()
-    for seed, x, y, heading in poses:
+    for seed, x, y, heading, _ in poses:
         sim.load_house(seed)  # no-op unless the house changes (as in the env)
         sim.render_at(x, y, heading)
-    return len(poses), time.perf_counter() - t0
+    # rate per env step: goal renders are overhead of the steps' episodes
+    return sum(is_step for *_, is_step in poses), time.perf_counter() - t0
 
 
 def _stock_render(sim, poses) -> tuple[int, float]:
@@ -64,7 +80,7 @@ def _stock_render(sim, poses) -> tuple[int, float]:
     renderer = None
     t0 = time.perf_counter()
     current = None
-    for seed, x, y, heading in poses:
+    for seed, x, y, heading, _ in poses:
         if seed != current:
             sim.load_house(seed)
             if renderer is not None:
@@ -82,7 +98,7 @@ def _stock_render(sim, poses) -> tuple[int, float]:
             renderer.render()
             renderer.disable_segmentation_rendering()
     renderer.close()
-    return len(poses), time.perf_counter() - t0
+    return sum(is_step for *_, is_step in poses), time.perf_counter() - t0
 
 
 def _parallel(fn, jobs: list) -> float:
@@ -101,7 +117,10 @@ def main() -> None:
     ctx = mp.get_context("spawn")
     # every measurement in a fresh spawned process: same start-up state for all rows
     with ctx.Pool(1) as pool:
-        n, dt, poses = pool.apply(_env_worker, ((args.split, args.steps, 0),))
+        n, dt, poses, episodes = pool.apply(_env_worker, ((args.split, args.steps, 0, None),))
+    oracle1 = n / dt
+    with ctx.Pool(1) as pool:
+        n, dt, *_ = pool.apply(_env_worker, ((args.split, args.steps, 0, episodes),))
     env1 = n / dt
     with ctx.Pool(1) as pool:
         n, dt = pool.apply(_raw_worker, ((poses, False),))
@@ -110,14 +129,19 @@ def main() -> None:
     with ctx.Pool(1) as pool:
         n, dt = pool.apply(_raw_worker, ((stock_poses, True),))
     stock1 = n / dt
-    env2 = _parallel(_env_worker, [(args.split, args.steps, 0), (args.split, args.steps, 1500)])
+    half_eps = len(episodes) // 2
+    env2 = _parallel(_env_worker, [(args.split, args.steps, 0, episodes[:half_eps]),
+                                   (args.split, args.steps, 0, episodes[half_eps:])])
+    oracle2 = _parallel(_env_worker, [(args.split, args.steps // 2, 0, None),
+                                      (args.split, args.steps // 2, 1500, None)])
     half = len(poses) // 2
     raw2 = _parallel(_raw_worker, [(poses[:half], False), (poses[half:], False)])
 
     rows = [
-        ("raw panorama render (tsgm PanoramaRenderer)", raw1, raw2),
+        ("raw panorama render (tsgm PanoramaRenderer), same poses + goals", raw1, raw2),
         ("stock mujoco.Renderer, same 12 views", stock1, math.nan),
-        ("env step (RGB-D + detections + oracle action)", env1, env2),
+        ("env step (RGB-D + detections), oracle actions replayed", env1, env2),
+        ("env step + live oracle action (data collection)", oracle1, oracle2),
     ]
     print(f"\n{args.steps} steps of oracle episodes from the {args.split} set, 12 x 64x21 views\n")
     print("| what | 1 process (steps/s) | 2 processes (steps/s) | 2-process scaling |")
@@ -131,6 +155,7 @@ def main() -> None:
     print(f"low-level path vs stock Renderer: {raw1 / stock1:.2f}x")
     print(f"env steps/s per process: {env1:.0f} (target >= 150); "
           f"two processes: {env2:.0f} = {env2 / env1:.2f}x")
+    print(f"oracle's own cost: {1 / oracle1 - 1 / env1:+.2e} s per step")
 
 
 if __name__ == "__main__":

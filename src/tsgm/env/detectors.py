@@ -63,7 +63,9 @@ def _instance_boxes(instance: np.ndarray, ids: np.ndarray) -> np.ndarray:
     One sort of the object pixels by id, then min/max per id with ``reduceat``."""
     h, w = instance.shape
     flat = instance.ravel()
-    pix = np.flatnonzero(np.isin(flat, ids))
+    keep = np.zeros(int(flat.max()) + 1, bool)
+    keep[ids] = True
+    pix = np.flatnonzero(keep[flat])
     order = np.argsort(flat[pix], kind="stable")
     pix = pix[order]
     sorted_ids = flat[pix]

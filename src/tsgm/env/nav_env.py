@@ -24,6 +24,7 @@ slack, plus ``success_reward`` (10) on a successful stop. Success = STOP within
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -158,6 +159,7 @@ class ImageGoalNavEnv(gym.Env):
         self.action_space = spaces.Discrete(NUM_ACTIONS)
 
         self.episode: Episode | None = None
+        self._field_cache: OrderedDict = OrderedDict()
         self._goal_obs: dict[str, np.ndarray] | None = None
 
     # ------------------------------------------------------------------------------------
@@ -194,7 +196,7 @@ class ImageGoalNavEnv(gym.Env):
         check_episode_in_house(ep, house)
         self.detector.set_house(house)
         self.episode = ep
-        self._field = house.navgrid.geodesic_field(np.asarray(ep.goal_position))
+        self._field = self._goal_field(house, ep.goal_position)
         self._oracle: ShortestPathFollower | None = None
         # goal observation, rendered once at the goal pose
         gx, gy = ep.goal_position
@@ -299,6 +301,19 @@ class ImageGoalNavEnv(gym.Env):
             ),
             "goal_sensor": bool(self._distance < self.success_distance),
         }
+
+    def _goal_field(self, house, goal: tuple[float, float]):
+        """Geodesic field to ``goal``; the last few are kept (episodes share goals)."""
+        key = (id(house.navgrid), tuple(goal))  # the field keeps its grid alive: ids stay unique
+        cache = self._field_cache
+        if key in cache:
+            cache.move_to_end(key)
+            return cache[key]
+        field = house.navgrid.geodesic_field(np.asarray(goal))
+        cache[key] = field
+        if len(cache) > 8:
+            cache.popitem(last=False)
+        return field
 
     def oracle_action(self) -> int:
         """The shortest-path follower's next action from the current pose."""

@@ -1,0 +1,174 @@
+"""Time one GraphBuilder.update step versus graph size, against the bare similarity matmul.
+
+Run by hand:  .venv/bin/python benchmarks/graph_update.py  [--quick] [--threads T]
+
+For each N (image nodes; M = 5 N object nodes) and B (envs) the graph is pre-filled to 95% of
+capacity with synthetic nodes (chain + loop closures, 12 objects per node, shared with the
+neighbouring nodes), then ``update`` runs on a stream where half the envs revisit a stored place
+(noisy copy of a node's feature and objects, so localisation and the CO test fire) and half see
+a new place (a new node with 12 detections). The pre-filled graph is restored (untimed) whenever
+an env's graph would fill up, so every timed step does the full work. Reported: median wall time per
+update step, the median of the bare similarity search ``(B, 1, Di) @ (B, Di, N)`` on the same
+tensors (the limit of any implementation), and their ratio. Medians, because the machine is
+noisy; compare ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+try:
+    from tsgm.memory import GraphBuilder, GraphEvent
+except ModuleNotFoundError:  # running from a checkout without `pip install -e .`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+    from tsgm.memory import GraphBuilder, GraphEvent
+
+IMAGE_DIM = 512
+OBJECT_DIM = 128
+K = 32  # detection slots per step
+K_VALID = 12  # valid detections per step
+N_CATEGORIES = 80
+
+
+def prefill(gb: GraphBuilder, fill: float, g: torch.Generator) -> None:
+    """Write a synthetic graph covering ``fill`` of N and M straight into the state."""
+    s = gb.state
+    B, N, Di = s.image_features.shape
+    M, Do = s.object_features.shape[1:]
+    Kn = s.node_objects.shape[2]
+    n = max(2, int(fill * N))
+    m = min(int(fill * M), n * K_VALID)
+    s.image_features[:, :n] = F.normalize(torch.randn(B, n, Di, generator=g), dim=-1)
+    s.image_mask[:, :n] = True
+    s.image_created[:, :n] = torch.arange(n)
+    s.image_last_visit[:, :n] = torch.arange(n)
+    idx = torch.arange(n - 1)
+    s.A_im[:, idx, idx + 1] = True  # the path the agent walked
+    loops = torch.randint(0, n, (n // 4, 2), generator=g)  # some loop closures
+    s.A_im[:, loops[:, 0], loops[:, 1]] = True
+    s.A_im |= s.A_im.transpose(1, 2).clone()
+    s.A_im[:, torch.arange(N), torch.arange(N)] = False
+    # node i sees K_VALID consecutive objects (neighbouring nodes share some)
+    obj = (torch.arange(n)[:, None] * (m // n) + torch.arange(K_VALID)) % m
+    s.node_objects[:, :n, :K_VALID] = obj
+    s.node_objects[:, :n, K_VALID:Kn] = -1
+    s.object_features[:, :m] = F.normalize(torch.randn(B, m, Do, generator=g), dim=-1)
+    s.object_categories[:, :m] = torch.randint(0, N_CATEGORIES, (B, m), generator=g)
+    s.object_scores[:, :m] = torch.rand(B, m, generator=g)
+    s.object_mask[:, :m] = True
+    s.object_last_seen[:, :m] = torch.randint(0, n, (B, m), generator=g)
+    s.current_node[:] = torch.randint(0, n, (B,), generator=g)
+    s.step[:] = n
+
+
+def observation(gb: GraphBuilder, g: torch.Generator) -> tuple[torch.Tensor, ...]:
+    """Half the envs revisit a stored node (noisy), half see something new."""
+    s = gb.state
+    B = s.image_features.shape[0]
+    bix = torch.arange(B)
+    n = s.image_mask.sum(1)
+    node = (torch.rand(B, generator=g) * n).long()
+    revisit = torch.rand(B, generator=g) < 0.5
+    img = torch.randn(B, IMAGE_DIM, generator=g)
+    img = torch.where(revisit[:, None], s.image_features[bix, node] + 0.02 * img, img)
+    feats = torch.randn(B, K, OBJECT_DIM, generator=g)
+    cats = torch.randint(0, N_CATEGORIES, (B, K), generator=g)
+    ids = s.node_objects[bix, node, :K_VALID].clamp(min=0)
+    seen = s.object_features[bix[:, None], ids] + 0.01 * feats[:, :K_VALID]
+    feats[:, :K_VALID] = torch.where(revisit[:, None, None], seen, feats[:, :K_VALID])
+    cats[:, :K_VALID] = torch.where(revisit[:, None], s.object_categories[bix[:, None], ids],
+                                    cats[:, :K_VALID])
+    scores = torch.rand(B, K, generator=g)
+    mask = torch.zeros(B, K, dtype=torch.bool)
+    mask[:, :K_VALID] = True
+    return img, feats, cats, scores, mask
+
+
+def median_ms(fn, reps: int) -> float:
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def run(n_images: int, num_envs: int, reps: int, seed: int = 0) -> dict[str, float]:
+    g = torch.Generator().manual_seed(seed)
+    gb = GraphBuilder(num_envs, n_images, 5 * n_images, 0.75, 0.8,
+                      image_dim=IMAGE_DIM, object_dim=OBJECT_DIM)
+    prefill(gb, fill=0.95, g=g)
+    snapshot = gb.state.clone()
+    N, M = n_images, 5 * n_images
+    obs = [observation(gb, g) for _ in range(reps + 3)]
+    events: list[torch.Tensor] = []
+    times: list[float] = []
+    for i, o in enumerate(obs):
+        s = gb.state
+        # stay near capacity without filling up (a full graph skips the object work)
+        if (s.num_image_nodes >= N).any() or (s.num_object_nodes > M - K_VALID).any():
+            gb.state = snapshot.clone()
+        t0 = time.perf_counter()
+        ev = gb.update(*o)
+        if i >= 3:  # the first steps are warm-up
+            times.append(time.perf_counter() - t0)
+            events.append(ev)
+    t_update = 1e3 * statistics.median(times)
+    feats = gb.state.image_features
+    f = F.normalize(obs[0][0], dim=-1)
+    t_bare = median_ms(lambda: torch.bmm(f[:, None, :], feats.transpose(1, 2)), reps)
+    ev = torch.stack(events)
+    return {
+        "update_ms": t_update,
+        "bare_ms": t_bare,
+        "localized": float((ev == GraphEvent.LOCALIZED).float().mean()),
+        "new": float((ev == GraphEvent.NEW_NODE).float().mean()),
+    }
+
+
+def time_a_ob(n_images: int, num_envs: int, reps: int) -> float:
+    g = torch.Generator().manual_seed(0)
+    gb = GraphBuilder(num_envs, n_images, 5 * n_images, 0.75, 0.8,
+                      image_dim=IMAGE_DIM, object_dim=OBJECT_DIM)
+    prefill(gb, fill=0.95, g=g)
+    return median_ms(lambda: gb.state.A_ob, reps)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=torch.get_num_threads())
+    ap.add_argument("--quick", action="store_true", help="N <= 1000 only, fewer repetitions")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    sizes = [10, 100, 1000] if args.quick else [10, 100, 1000, 10000]
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, Di={IMAGE_DIM}, "
+          f"Do={OBJECT_DIM}, K={K} detection slots ({K_VALID} valid), medians")
+    print()
+    print("|      N |      M |  B | update ms | bare matmul ms | ratio | localised | new |")
+    print("|-------:|-------:|---:|----------:|---------------:|------:|----------:|----:|")
+    for n in sizes:
+        for b in (1, 16):
+            reps = 200 if n <= 100 else (60 if n <= 1000 else 15)
+            if args.quick:
+                reps = max(10, reps // 4)
+            r = run(n, b, reps)
+            ratio = r["update_ms"] / r["bare_ms"]
+            print(f"| {n:6d} | {5 * n:6d} | {b:2d} | {r['update_ms']:9.3f} | "
+                  f"{r['bare_ms']:14.3f} | {ratio:5.1f} | {r['localized']:9.2f} | "
+                  f"{r['new']:3.2f} |", flush=True)
+    print()
+    print("A_ob = A_c^T (A_im + I) A_c on demand (not part of update):")
+    for n in (10, 100):
+        for b in (1, 16):
+            print(f"  N={n:4d} M={5 * n:4d} B={b:2d}: {time_a_ob(n, b, 20):8.3f} ms")
+
+
+if __name__ == "__main__":
+    main()
