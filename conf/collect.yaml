@@ -1,0 +1,46 @@
+# tsgm-collect: oracle (shortest-path follower) episodes in the training houses, stored as
+# HDF5 shards + manifest.json for behaviour cloning (docs/data.md). Defaults = the paper's
+# scale (Appendix A): 200 episodes x 72 training houses = 14,400 episodes, difficulties in
+# equal thirds (debug=gpu: the same with 16 workers). Smaller: debug=smoke (2 tiny episodes),
+# debug=cpu (24 houses x 25 episodes, the 2-core CPU set).
+# Multirun over shard ranges: tsgm-collect -m num_jobs=4 job_index=0,1,2,3
+defaults:
+  - collect_schema
+  - _self_
+  - debug: none
+  - preset/collect@_global_: ${debug}
+
+name: paper
+out_dir: data/trajectories/${name}   # relative to the working directory; git-ignored
+split: train
+houses: null              # explicit list of house seeds; null: the split's houses
+num_houses: null          # the first N houses of the split; null: all (72 for train)
+episodes_per_house: 200
+episodes_per_shard: 50    # one shard (HDF5 file) per (house, chunk of episodes)
+difficulty_mix: [easy, medium, hard]   # cycled over episode index, rotated by house
+seed: 0
+workers: 2                # spawned processes, each with its own env; <= 1: in-process
+num_jobs: 1
+job_index: 0
+verify: sha256            # how a rerun checks completed shards: size | sha256
+progress: true
+env:
+  detector: gt            # gt boxes carry instance ids (object-encoder labels)
+  max_steps: 500
+  max_detections: 32
+  min_detection_pixels: 12
+  oracle_stop_radius: 0.5
+storage:
+  compression: gzip       # gzip | lzf | null (docs/data.md has the measurements)
+  compression_level: 1
+  chunk_steps: 8          # frames per chunk of rgb/depth
+  depth_dtype: float16    # float16 (<= 0.05 % relative error) | float32
+
+hydra:
+  run:
+    dir: outputs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra:job.num}
+  job:
+    name: collect

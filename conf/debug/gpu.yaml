@@ -1,0 +1,1 @@
+# the paper-scale GPU preset: selects conf/preset/<stage>/gpu.yaml

@@ -1,0 +1,2 @@
+# @package _global_
+# no preset: conf/collect.yaml as it is (the paper's scale)

@@ -1,0 +1,551 @@
+"""``tsgm-collect``: oracle (shortest-path follower) episodes in the training houses, as shards.
+
+The paper's behaviour-cloning data (Appendix A): 200 episodes per house in the 72 training
+houses, 14,400 episodes. Every episode is a pure function of ``(seed, house, episode index)``:
+
+- difficulty: ``difficulty_mix[(index + house) % len(difficulty_mix)]`` - with the default mix
+  ``[easy, medium, hard]`` each house gets thirds (67/67/66 for 200, the odd one rotating
+  with the house), and 72 houses give exactly 4,800 episodes of each difficulty;
+- the env is reset with ``seed = episode_seed(seed, house, index)`` (a SeedSequence of the
+  triple), which samples the start/goal pose; if a house cannot produce an episode of the
+  difficulty from that seed (rare, small houses), attempts 1, 2, ... derive further seeds.
+  The seed actually used is stored, so ``env.reset(seed=reset_seed, options={"difficulty": d})``
+  in a fresh env replays the episode exactly.
+
+Each step stores the observation the oracle acted from and the action (obs_t, a_t), the final
+STOP step included, with geodesic distance, progress p*, goal sensor s* and the pose at obs_t.
+Layout and guarantees: :mod:`tsgm.data.shards` and ``docs/data.md``.
+
+Parallelism: shards are independent tasks run by ``workers`` spawned processes (spawn: forking
+after a GL context hangs, and each worker builds its own env), and/or by Hydra multirun over
+``job_index`` with ``num_jobs`` (job j does every num_jobs-th shard of the plan); all jobs share
+one directory and one manifest (updated under a file lock). A rerun skips shards the manifest
+lists whose file verifies (``verify``: size or sha256) and recollects the rest.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue as queue_mod
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+
+from tsgm.config import CONF_DIR, run_dir
+from tsgm.data.shards import (
+    STEP_FIELDS,
+    VERIFY_MODES,
+    Manifest,
+    ManifestError,
+    ShardError,
+    ShardInfo,
+    ShardWriter,
+    StorageConfig,
+    check_file,
+    locked_manifest,
+    shard_name,
+    tmp_path,
+    utc_now,
+    write_manifest,
+)
+
+DET_KEYS = ("det_boxes", "det_categories", "det_scores", "det_instance_ids", "det_mask")
+MAX_SAMPLING_ATTEMPTS = 8
+
+
+# ----------------------------------------------------------------------------------------------
+# typed config (conf/collect.yaml)
+
+
+@dataclass
+class CollectEnvConfig:
+    """Env options that change the recorded data."""
+
+    detector: str = "gt"  # gt detections carry instance ids (object-encoder labels)
+    max_steps: int = 500
+    max_detections: int = 32
+    min_detection_pixels: int = 12
+    oracle_stop_radius: float = 0.5
+
+
+@dataclass
+class CollectStorageConfig:
+    """HDF5 storage options (see tsgm.data.shards.StorageConfig and docs/data.md)."""
+
+    compression: str | None = "gzip"
+    compression_level: int | None = 1
+    chunk_steps: int = 8
+    depth_dtype: str = "float16"
+
+
+@dataclass
+class CollectConfig:
+    """Typed schema: a misspelt key or a wrong type fails before anything runs."""
+
+    name: str = "paper"
+    out_dir: str = "data/trajectories/${name}"
+    split: str = "train"
+    houses: list[int] | None = None  # explicit house seeds; default: the split's houses
+    num_houses: int | None = None  # the first N houses of the split (None: all 72)
+    episodes_per_house: int = 200
+    episodes_per_shard: int = 50
+    difficulty_mix: list[str] = field(default_factory=lambda: ["easy", "medium", "hard"])
+    seed: int = 0
+    workers: int = 2  # processes; <= 1 collects in this process
+    num_jobs: int = 1  # Hydra multirun over job_index: job j takes shards j, j+n, ...
+    job_index: int = 0
+    verify: str = "sha256"  # how a rerun checks completed shards: size | sha256
+    progress: bool = True
+    env: CollectEnvConfig = field(default_factory=CollectEnvConfig)
+    storage: CollectStorageConfig = field(default_factory=CollectStorageConfig)
+    debug: Any = None
+
+
+ConfigStore.instance().store(name="collect_schema", node=CollectConfig)
+
+
+# ----------------------------------------------------------------------------------------------
+# the plan: houses x chunks of episodes, all derived from the config
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """One shard to collect: episodes ``episode_start .. episode_start + episodes - 1``."""
+
+    name: str
+    house_seed: int
+    episode_start: int
+    episodes: int
+
+
+def resolve_houses(cfg: Any) -> list[int]:
+    """The house seeds the config asks for (explicit ``houses`` or the split's first N)."""
+    from tsgm.sim.splits import split_seeds
+
+    if cfg.houses is not None:
+        houses = [int(h) for h in cfg.houses]
+    else:
+        houses = split_seeds(cfg.split)
+        if cfg.num_houses is not None:
+            if not 1 <= cfg.num_houses <= len(houses):
+                raise ValueError(
+                    f"num_houses={cfg.num_houses} out of range 1..{len(houses)} for split "
+                    f"{cfg.split!r}"
+                )
+            houses = houses[: cfg.num_houses]
+    if not houses or len(set(houses)) != len(houses):
+        raise ValueError(f"houses must be a non-empty list of distinct seeds, got {houses}")
+    return houses
+
+
+def data_config(cfg: Any) -> dict[str, Any]:
+    """The part of the config that defines the data (recorded in, and checked against, the
+    manifest); worker counts, job slicing, verification and the progress bar are not in it."""
+    from tsgm.env.episodes import DIFFICULTIES
+
+    mix = [str(d) for d in cfg.difficulty_mix]
+    bad = [d for d in mix if d not in DIFFICULTIES]
+    if not mix or bad:
+        raise ValueError(f"difficulty_mix {mix}: choose among {list(DIFFICULTIES)}")
+    if cfg.seed < 0:
+        raise ValueError(f"seed must be >= 0, got {cfg.seed}")
+    if cfg.episodes_per_house < 1 or cfg.episodes_per_shard < 1:
+        raise ValueError("episodes_per_house and episodes_per_shard must be >= 1")
+    storage = StorageConfig(**_plain(cfg.storage))  # validates
+    return {
+        "split": str(cfg.split),
+        "houses": resolve_houses(cfg),
+        "episodes_per_house": int(cfg.episodes_per_house),
+        "episodes_per_shard": int(cfg.episodes_per_shard),
+        "difficulty_mix": mix,
+        "seed": int(cfg.seed),
+        "env": _plain(cfg.env),
+        "storage": asdict(storage),
+    }
+
+
+def make_plan(data_cfg: dict[str, Any]) -> list[ShardTask]:
+    """Every shard of the collection, house by house, in episode order."""
+    per_house, per_shard = data_cfg["episodes_per_house"], data_cfg["episodes_per_shard"]
+    return [
+        ShardTask(shard_name(h, s), h, s, min(per_shard, per_house - s))
+        for h in data_cfg["houses"]
+        for s in range(0, per_house, per_shard)
+    ]
+
+
+def episode_seed(seed: int, house_seed: int, index: int, attempt: int = 0) -> int:
+    """The env reset seed of episode ``index`` of ``house_seed`` (64 bits from a SeedSequence
+    of the triple; ``attempt`` > 0 gives the fallbacks used when sampling fails)."""
+    entropy = [seed, house_seed, index] + ([attempt] if attempt else [])
+    lo, hi = np.random.SeedSequence(entropy).generate_state(2, np.uint32)
+    return int(lo) | (int(hi) << 32)
+
+
+def episode_difficulty(mix: list[str], house_seed: int, index: int) -> str:
+    """Difficulty of episode ``index`` in a house: the mix cycled, rotated by the house."""
+    return mix[(index + house_seed) % len(mix)]
+
+
+def _plain(node: Any) -> dict[str, Any]:
+    if isinstance(node, DictConfig):
+        return OmegaConf.to_container(node, resolve=True)  # type: ignore[return-value]
+    return dict(node)
+
+
+# ----------------------------------------------------------------------------------------------
+# collecting
+
+
+def make_env(env_cfg: dict[str, Any], house_seed: int, difficulty: str = "easy"):
+    """The collection env for one house (``gym.make`` with the recorded env options)."""
+    import gymnasium as gym
+
+    import tsgm.env  # noqa: F401  (registers the env)
+    from tsgm.env import ENV_ID
+
+    return gym.make(ENV_ID, house_seed=house_seed, difficulty=difficulty, **env_cfg)
+
+
+def collect_episode(
+    env, seed: int, house_seed: int, index: int, difficulty: str
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Run the oracle for episode ``index`` of the env's house; returns (steps, episode meta).
+
+    ``steps`` holds (obs_t, a_t) pairs - the observation the action was taken from - for
+    every step up to and including the final STOP (or the last step before truncation)."""
+    u = env.unwrapped
+    last: Exception | None = None
+    for attempt in range(MAX_SAMPLING_ATTEMPTS):
+        reset_seed = episode_seed(seed, house_seed, index, attempt)
+        try:
+            obs, info = env.reset(seed=reset_seed, options={"difficulty": difficulty})
+            break
+        except RuntimeError as e:  # sample_episodes gave up for this seed: derive another
+            if "could not sample" not in str(e):
+                raise
+            last = e
+    else:
+        raise RuntimeError(
+            f"house {house_seed}: no {difficulty} episode from {MAX_SAMPLING_ATTEMPTS} seeds "
+            f"for episode {index} ({last})"
+        )
+    rows: dict[str, list[Any]] = {k: [] for k in STEP_FIELDS if k not in ("episode", "t")}
+    done = False
+    while not done:
+        action = u.oracle_action()
+        rows["rgb"].append(obs["rgb"])
+        rows["depth"].append(obs["depth"])
+        for k in DET_KEYS:
+            rows[k].append(obs[k])
+        rows["action"].append(action)
+        rows["distance_to_goal"].append(info["distance_to_goal"])
+        rows["progress"].append(info["progress"])
+        rows["goal_sensor"].append(info["goal_sensor"])
+        rows["collided"].append(info["collided"])
+        rows["position"].append(info["agent_position"])
+        rows["heading"].append(info["agent_heading"])
+        obs, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+    ep = u.episode
+    steps = {k: np.stack([np.asarray(v) for v in vals]) for k, vals in rows.items()}
+    meta = {
+        # stored ids are ours: the env numbers every sampled episode 0
+        "episode_id": f"h{house_seed}-e{index:04d}",
+        "episode_index": index,
+        "reset_seed": reset_seed,
+        "house_seed": ep.house_seed,
+        "start_position": ep.start_position,
+        "start_heading": ep.start_heading,
+        "goal_position": ep.goal_position,
+        "goal_heading": ep.goal_heading,
+        "geodesic_distance": ep.geodesic_distance,
+        "euclidean_distance": ep.euclidean_distance,
+        "difficulty": ep.difficulty,
+        "path_type": ep.path_type,
+        "success": info["success"],
+        "truncated": bool(truncated),
+        "spl": info["spl"],
+        "path_length": info["path_length"],
+        **{k: obs[k] for k in ("goal_rgb", "goal_depth") + tuple(f"goal_{d}" for d in DET_KEYS)},
+    }
+    return steps, meta
+
+
+def collect_shard(
+    task: ShardTask,
+    data_cfg: dict[str, Any],
+    out_dir: str | Path,
+    on_episode: Callable[[int, bool, str], None] | None = None,
+) -> ShardInfo:
+    """Collect one shard's episodes and write it (``<name>.tmp``, then atomic rename)."""
+    from tsgm import sim
+    from tsgm.sim.navgrid import GEODESIC_VERSION
+
+    out_dir = Path(out_dir)
+    mix = data_cfg["difficulty_mix"]
+    env = make_env(data_cfg["env"], task.house_seed, mix[0])
+    try:
+        u = env.unwrapped
+        dims = {"H": u.rig.height, "W": u.rig.pano_width, "K": u.detector.max_detections}
+        attrs = {
+            "generator_version": sim.GENERATOR_VERSION,
+            "geodesic_version": GEODESIC_VERSION,
+            "config": data_cfg,
+        }
+        with ShardWriter(
+            out_dir / task.name,
+            house_seed=task.house_seed,
+            episode_start=task.episode_start,
+            dims=dims,
+            storage=StorageConfig(**data_cfg["storage"]),
+            attrs=attrs,
+        ) as writer:
+            for index in range(task.episode_start, task.episode_start + task.episodes):
+                difficulty = episode_difficulty(mix, task.house_seed, index)
+                try:
+                    steps, meta = collect_episode(
+                        env, data_cfg["seed"], task.house_seed, index, difficulty
+                    )
+                except Exception as e:
+                    raise RuntimeError(f"{task.name}: episode {index} ({difficulty}): {e}") from e
+                writer.add_episode(steps, meta)
+                if on_episode is not None:
+                    on_episode(len(steps["action"]), bool(meta["success"]), difficulty)
+            return writer.finish()
+    finally:
+        env.close()
+
+
+# --- worker processes (spawned) ---
+_PROGRESS: Any = None
+
+
+def _init_worker(progress_queue: Any) -> None:
+    global _PROGRESS
+    _PROGRESS = progress_queue
+
+
+def _worker_collect(
+    task: ShardTask, data_cfg: dict[str, Any], out_dir: str
+) -> tuple[ShardInfo, float]:
+    def report(steps: int, success: bool, difficulty: str) -> None:
+        _PROGRESS.put((steps, success, difficulty))
+
+    t0 = time.perf_counter()
+    info = collect_shard(task, data_cfg, out_dir, report)
+    return info, time.perf_counter() - t0
+
+
+# ----------------------------------------------------------------------------------------------
+# the stage
+
+
+def _check_compatible(manifest: Manifest, data_cfg: dict, versions: dict, out: Path) -> None:
+    diffs = [
+        k
+        for k in sorted(set(data_cfg) | set(manifest.config))
+        if data_cfg.get(k) != manifest.config.get(k)
+    ]
+    diffs += [f"versions.{k}" for k in versions if manifest.versions.get(k) != versions[k]]
+    if diffs:
+        raise ManifestError(
+            f"{out} holds a collection made with a different config or code version "
+            f"(differs in: {', '.join(diffs)}); choose another name/out_dir or delete it"
+        )
+
+
+def run_collection(cfg: Any, metrics_dir: str | Path | None = None) -> dict[str, Any]:
+    """Collect (or finish collecting) the shards of ``cfg`` that belong to this job.
+
+    Returns the metrics (also written as ``metrics.json`` into ``metrics_dir`` if given)."""
+    from tqdm import tqdm
+
+    from tsgm import sim
+    from tsgm.sim.navgrid import GEODESIC_VERSION
+    from tsgm.utils import write_metrics
+
+    if cfg.verify not in VERIFY_MODES[1:]:
+        raise ValueError(f"verify must be 'size' or 'sha256', got {cfg.verify!r}")
+    if not 0 <= cfg.job_index < cfg.num_jobs:
+        raise ValueError(f"job_index {cfg.job_index} out of range for num_jobs={cfg.num_jobs}")
+    data_cfg = data_config(cfg)
+    plan = make_plan(data_cfg)
+    mine = plan[cfg.job_index :: cfg.num_jobs]
+    out = Path(cfg.out_dir).expanduser().resolve()
+    versions = {"generator_version": sim.GENERATOR_VERSION, "geodesic_version": GEODESIC_VERSION}
+
+    with locked_manifest(out) as manifest:
+        if manifest is None:
+            manifest = Manifest(
+                name=str(cfg.name),
+                config=data_cfg,
+                plan=[t.name for t in plan],
+                versions=versions,
+                created=utc_now(),
+            )
+            write_manifest(out, manifest)
+        _check_compatible(manifest, data_cfg, versions, out)
+    done = dict(manifest.shards)
+
+    # leftovers of a killed run (ours only: other multirun jobs may be writing theirs)
+    stale = [t.name for t in mine if tmp_path(out / t.name).exists()]
+    for name in stale:
+        tmp_path(out / name).unlink(missing_ok=True)
+    todo: list[ShardTask] = []
+    skipped, redo = [], {}
+    for task in mine:
+        info = done.get(task.name)
+        if info is None:
+            todo.append(task)
+            continue
+        try:
+            check_file(out / task.name, info, cfg.verify)
+            skipped.append(info)
+        except ShardError as e:
+            redo[task.name] = e.reason
+            todo.append(task)
+    if redo:
+        with locked_manifest(out) as m:
+            for name in redo:
+                m.shards.pop(name, None)
+            write_manifest(out, m)
+        for name, reason in redo.items():
+            print(f"recollecting {name}: {reason}")
+    print(
+        f"collect {cfg.name}: {len(mine)} shards for this job ({len(plan)} planned), "
+        f"{len(skipped)} complete, {len(todo)} to collect -> {out}"
+    )
+
+    written: list[ShardInfo] = []
+    difficulties: Counter[str] = Counter()
+    n_eps = sum(t.episodes for t in todo)
+    bar = tqdm(total=n_eps, unit="ep", disable=not cfg.progress or not todo, dynamic_ncols=True)
+    counters = {"steps": 0, "episodes": 0, "successes": 0}
+    t0 = time.perf_counter()
+
+    def on_episode(steps: int, success: bool, difficulty: str) -> None:
+        counters["steps"] += steps
+        counters["episodes"] += 1
+        counters["successes"] += int(success)
+        difficulties[difficulty] += 1
+        bar.update(1)
+        bar.set_postfix(steps_s=f"{counters['steps'] / (time.perf_counter() - t0):.0f}")
+
+    busy = [0.0]  # seconds workers spent collecting (no process start-up)
+
+    def on_shard(info: ShardInfo, seconds: float) -> None:
+        written.append(info)
+        busy[0] += seconds
+        with locked_manifest(out) as m:
+            assert m is not None
+            m.shards[info.name] = info
+            write_manifest(out, m)
+
+    workers = max(1, min(int(cfg.workers), len(todo)))
+    try:
+        if workers == 1:
+            for task in todo:
+                t_shard = time.perf_counter()
+                info = collect_shard(task, data_cfg, out, on_episode)
+                on_shard(info, time.perf_counter() - t_shard)
+        else:
+            _run_pool(todo, data_cfg, out, workers, on_episode, on_shard)
+    finally:
+        bar.close()
+    elapsed = time.perf_counter() - t0
+
+    with locked_manifest(out) as m:
+        totals = m.to_json()["totals"] if m is not None else {}
+        complete = bool(m and m.complete)
+    steps = sum(s.steps for s in written)
+    nbytes = sum(s.bytes for s in written)
+    metrics = {
+        "name": str(cfg.name),
+        "out_dir": str(out),
+        "job_index": int(cfg.job_index),
+        "num_jobs": int(cfg.num_jobs),
+        "workers": workers if todo else 0,
+        "shards_planned": len(plan),
+        "shards_this_job": len(mine),
+        "shards_written": len(written),
+        "shards_skipped": len(skipped),
+        "shards_recollected": sorted(redo),
+        "temporary_files_removed": len(stale),
+        "episodes": sum(s.episodes for s in written),
+        "steps": steps,
+        "successes": sum(s.successes for s in written),
+        "oracle_success": sum(s.successes for s in written) / max(1, counters["episodes"]),
+        "episodes_by_difficulty": dict(difficulties),
+        "mean_episode_steps": steps / max(1, sum(s.episodes for s in written)),
+        "bytes_written": nbytes,
+        "mb_per_1000_steps": nbytes / max(1, steps) * 1000 / 1e6,
+        "elapsed_s": elapsed,
+        "steps_per_second": steps / elapsed if steps else 0.0,
+        "episodes_per_minute": 60 * sum(s.episodes for s in written) / elapsed if steps else 0.0,
+        # per worker, without process start-up: the rate one more worker would add
+        "steps_per_second_per_worker": steps / busy[0] if steps else 0.0,
+        "collection_complete": complete,
+        "manifest_totals": totals,
+        "config": _plain(cfg) if isinstance(cfg, DictConfig) else dict(cfg),
+    }
+    if written:
+        print(
+            f"collected {metrics['episodes']} episodes / {steps} steps in {elapsed:.1f} s with "
+            f"{workers} worker(s): {metrics['steps_per_second']:.1f} steps/s, "
+            f"{metrics['episodes_per_minute']:.1f} episodes/min "
+            f"({metrics['steps_per_second_per_worker']:.1f} steps/s per busy worker), "
+            f"{metrics['mb_per_1000_steps']:.2f} MB per 1000 steps, "
+            f"oracle success {metrics['oracle_success']:.3f}"
+        )
+    print(
+        f"{out}: {totals.get('shards', 0)}/{totals.get('planned_shards', 0)} shards, "
+        f"{totals.get('episodes', 0)} episodes, {totals.get('steps', 0)} steps"
+        + ("" if complete else " (incomplete: rerun to finish)")
+    )
+    if metrics_dir is not None:
+        write_metrics(metrics_dir, metrics)
+    return metrics
+
+
+def _run_pool(
+    todo: list[ShardTask],
+    data_cfg: dict[str, Any],
+    out: Path,
+    workers: int,
+    on_episode: Callable[[int, bool, str], None],
+    on_shard: Callable[[ShardInfo, float], None],
+) -> None:
+    """Run shard tasks on ``workers`` spawned processes, relaying per-episode progress."""
+    ctx = mp.get_context("spawn")  # forking after a GL context hangs (docs/rendering.md)
+    progress = ctx.Queue()
+
+    def drain(timeout: float) -> None:
+        try:
+            while True:
+                on_episode(*progress.get(timeout=timeout))
+        except queue_mod.Empty:
+            pass
+
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(progress,)) as pool:
+        pending = [pool.apply_async(_worker_collect, (t, data_cfg, str(out))) for t in todo]
+        while pending:
+            drain(0.2)
+            for r in [r for r in pending if r.ready()]:
+                pending.remove(r)
+                on_shard(*r.get())  # re-raises a worker's exception here
+        drain(0.5)  # the last episodes' progress messages
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="collect")
+def main(cfg: DictConfig) -> dict[str, Any]:
+    """tsgm-collect: oracle trajectories in the training houses, as shards + manifest."""
+    return run_collection(cfg, run_dir())

@@ -1,0 +1,476 @@
+"""Behaviour-cloning data: fixed-length windows of oracle episodes for truncated BPTT.
+
+An episode of L steps is cut into ``ceil(L / T)`` consecutive, non-overlapping windows of
+``T = seq_len`` steps; the last one is padded. Item contract (``docs/data.md`` is the reference
+the BC trainer relies on; K = max detections, H x W the panorama):
+
+========================  ===============  =======  =============================================
+key                       shape            dtype    meaning
+========================  ===============  =======  =============================================
+rgb                       (T, H, W, 3)     uint8    panorama at step t (the observation acted on)
+depth                     (T, H, W)        float32  metres (stored float16: <= 0.05 % error)
+det_boxes                 (T, K, 4)        float32  x0, y0, x1, y1 panorama pixels
+det_categories            (T, K)           int64    COCO id, 0 = none
+det_scores                (T, K)           float32
+det_instance_ids          (T, K)           int64    -1 = none
+det_mask                  (T, K)           bool     a real detection
+action                    (T,)             int64    oracle action a*_t; -100 in padding
+prev_action               (T,)             int64    a*_{t-1}; -1 at the episode's first step
+                                                    and in padding (shift by 1 for an embedding)
+progress                  (T,)             float32  p*_t
+goal_sensor               (T,)             float32  s*_t in {0, 1}
+distance_to_goal          (T,)             float32  geodesic metres
+collided                  (T,)             bool
+position / heading        (T, 2) / (T,)    float32  pose (evaluation, visualisation only)
+step                      (T,)             int64    t within the episode; -1 in padding
+mask                      (T,)             bool     True for real steps, False for padding
+episode_start             (T,)             bool     True at the episode's step 0 (reset the RNN)
+continues                 ()               bool     this window continues the previous window of
+                                                    the same episode (carry the RNN state)
+goal_rgb, goal_depth,     (H, W, 3), ...   as above the goal panorama and its detections
+goal_det_*                                          (one per item, not per step)
+length                    ()               int64    real steps in the window
+window_index, num_windows ()               int64    position of the window in its episode
+episode_key               ()               int64    the episode's index in this dataset
+house_seed, episode_index ()               int64    where the episode comes from
+difficulty, path_type     ()               int64    codes into DIFFICULTY_LABELS / PATH_TYPES
+geodesic_distance         ()               float32
+========================  ===============  =======  =============================================
+
+Carrying the RNN state across windows needs batches in which lane i of batch b+1 holds the next
+window of lane i's episode in batch b: :class:`EpisodeLaneBatchSampler` builds exactly those
+(and pads idle lanes with :data:`PAD_INDEX`, an all-masked item). With a plain shuffled loader
+the windows are independent and the model starts every window from a zero state.
+"""
+
+from __future__ import annotations
+
+import collections
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from tsgm.data.shards import (
+    DIFFICULTY_LABELS,
+    GOAL_FIELDS,
+    PATH_TYPES,
+    STEP_FIELDS,
+    ShardReader,
+    open_shards,
+)
+
+PAD_INDEX = -1
+"""Dataset index of a padding item (every step masked, ``continues`` False)."""
+IGNORE_ACTION = -100
+"""``action`` in padded steps: torch's cross-entropy ``ignore_index`` default."""
+STEP_KEYS = tuple(k for k in STEP_FIELDS if k not in ("episode", "t"))
+GOAL_KEYS = tuple(GOAL_FIELDS)
+# the dtype of each field in an item (conversion happens in numpy, straight into the padded
+# buffer: cheaper than torch's .to() for float16 -> float32)
+_ITEM_DTYPES: dict[str, type] = {
+    "rgb": np.uint8,
+    "depth": np.float32,
+    "det_boxes": np.float32,
+    "det_categories": np.int64,
+    "det_scores": np.float32,
+    "det_instance_ids": np.int64,
+    "det_mask": np.bool_,
+    "action": np.int64,
+    "distance_to_goal": np.float32,
+    "progress": np.float32,
+    "goal_sensor": np.float32,
+    "collided": np.bool_,
+    "position": np.float32,
+    "heading": np.float32,
+}
+_PAD_VALUE = {"action": IGNORE_ACTION, "det_instance_ids": -1}
+
+
+class TrajectoryDataset(Dataset):
+    """Windows of ``seq_len`` steps over the shards of a collection directory.
+
+    ``keys`` / ``goal_keys`` restrict what is read (e.g. leave out ``rgb`` when features are
+    cached); ``verify`` ("none" | "size" | "sha256") and ``on_error`` ("raise" | "skip") are
+    passed to :func:`tsgm.data.shards.open_shards`. ``successful_only`` drops the (rare)
+    episodes where the oracle did not succeed. ``episode_filter`` is called once per episode
+    with its metadata (``house_seed``, ``episode_index``, ``difficulty``, ``path_type``,
+    ``success``, ``length``) and keeps the episode if it returns True."""
+
+    def __init__(
+        self,
+        root: str | Path,
+        seq_len: int = 32,
+        *,
+        keys: Sequence[str] | None = None,
+        goal_keys: Sequence[str] | None = None,
+        verify: str = "sha256",
+        on_error: str = "raise",
+        successful_only: bool = True,
+        episode_filter: Callable[[dict[str, Any]], bool] | None = None,
+    ) -> None:
+        if seq_len < 1:
+            raise ValueError(f"seq_len must be >= 1, got {seq_len}")
+        self.root = Path(root)
+        self.seq_len = int(seq_len)
+        self.keys = tuple(STEP_KEYS if keys is None else keys)
+        self.goal_keys = tuple(GOAL_KEYS if goal_keys is None else goal_keys)
+        for k in self.keys:
+            if k not in STEP_KEYS:
+                raise ValueError(f"unknown step key {k!r}; choose among {list(STEP_KEYS)}")
+        for k in self.goal_keys:
+            if k not in GOAL_KEYS:
+                raise ValueError(f"unknown goal key {k!r}; choose among {list(GOAL_KEYS)}")
+        self.manifest, self.readers, self.bad_shards = open_shards(root, verify, on_error)
+        if not self.readers:
+            raise ValueError(f"{self.root}: no usable shards")
+        dims = {tuple(sorted(r.dims.items())) for r in self.readers}
+        if len(dims) != 1:
+            raise ValueError(f"{self.root}: shards disagree on panorama/detection sizes {dims}")
+        self.dims = dict(self.readers[0].dims)
+
+        # episode table (kept episodes only) and the window index
+        ep_shard, ep_row, ep_len = [], [], []
+        dropped = 0
+        for s, r in enumerate(self.readers):
+            e = r.episodes
+            for row in range(r.num_episodes):
+                meta = {
+                    "house_seed": int(e["house_seed"][row]),
+                    "episode_index": int(e["episode_index"][row]),
+                    "difficulty": DIFFICULTY_LABELS[int(e["difficulty"][row])],
+                    "path_type": PATH_TYPES[int(e["path_type"][row])],
+                    "success": bool(e["success"][row]),
+                    "length": int(e["length"][row]),
+                }
+                if successful_only and not meta["success"]:
+                    dropped += 1
+                    continue
+                if episode_filter is not None and not episode_filter(meta):
+                    continue
+                ep_shard.append(s)
+                ep_row.append(row)
+                ep_len.append(meta["length"])
+        if dropped:
+            warnings.warn(
+                f"{self.root}: left out {dropped} unsuccessful oracle episodes", stacklevel=2
+            )
+        self.episode_shard = np.asarray(ep_shard, np.int64)
+        self.episode_row = np.asarray(ep_row, np.int64)
+        self.episode_length = np.asarray(ep_len, np.int64)
+        n_win = -(-self.episode_length // self.seq_len)  # ceil
+        self.window_episode = np.repeat(np.arange(len(ep_len)), n_win)
+        first = np.cumsum(n_win) - n_win
+        self.episode_first_window = first
+        self.window_index = np.arange(len(self.window_episode)) - np.repeat(first, n_win)
+        self.episode_num_windows = n_win
+
+    # --- sizes ---
+    def __len__(self) -> int:
+        return len(self.window_episode)
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_length)
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.episode_length.sum())
+
+    def episode_windows(self, episode: int) -> range:
+        """Dataset indices of an episode's windows, in order."""
+        first = int(self.episode_first_window[episode])
+        return range(first, first + int(self.episode_num_windows[episode]))
+
+    # --- items ---
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        if index == PAD_INDEX:
+            return self.pad_item()
+        if not 0 <= index < len(self):
+            raise IndexError(f"window {index} out of range ({len(self)} windows)")
+        ep = int(self.window_episode[index])
+        w = int(self.window_index[index])
+        reader: ShardReader = self.readers[int(self.episode_shard[ep])]
+        row = int(self.episode_row[ep])
+        length = int(self.episode_length[ep])
+        start = w * self.seq_len
+        n = min(self.seq_len, length - start)
+        t_len = self.seq_len
+        # one extra leading row gives prev_action without a second read
+        lead = 1 if start > 0 else 0
+        keys = list(self.keys) if "action" in self.keys else [*self.keys, "action"]
+        data = reader.read_steps(row, start - lead, start + n, keys)
+        actions = data["action"].astype(np.int64)
+        prev = np.full(t_len, -1, np.int64)
+        prev[1:n] = actions[lead : lead + n - 1]
+        if lead:
+            prev[0] = actions[0]
+        out: dict[str, torch.Tensor] = {}
+        for k in self.keys:
+            arr = data[k][lead:]
+            buf = np.full((t_len, *arr.shape[1:]), _PAD_VALUE.get(k, 0), _ITEM_DTYPES[k])
+            buf[:n] = arr
+            out[k] = torch.from_numpy(buf)
+        out["prev_action"] = torch.from_numpy(prev)
+        mask = np.arange(t_len) < n
+        out["mask"] = torch.from_numpy(mask)
+        out["step"] = torch.from_numpy(np.where(mask, start + np.arange(t_len), -1))
+        out["episode_start"] = torch.zeros(t_len, dtype=torch.bool)
+        out["episode_start"][0] = start == 0
+        out["continues"] = torch.tensor(start > 0)
+        goal = reader.read_goal(row, list(self.goal_keys))
+        for k, v in goal.items():
+            out[k] = torch.from_numpy(np.asarray(v, dtype=_ITEM_DTYPES[k[len("goal_") :]]))
+        e = reader.episodes
+        out["length"] = torch.tensor(n)
+        out["window_index"] = torch.tensor(w)
+        out["num_windows"] = torch.tensor(int(self.episode_num_windows[ep]))
+        out["episode_key"] = torch.tensor(ep)
+        out["house_seed"] = torch.tensor(int(e["house_seed"][row]))
+        out["episode_index"] = torch.tensor(int(e["episode_index"][row]))
+        out["difficulty"] = torch.tensor(int(e["difficulty"][row]))
+        out["path_type"] = torch.tensor(int(e["path_type"][row]))
+        out["geodesic_distance"] = torch.tensor(float(e["geodesic_distance"][row]))
+        return out
+
+    def pad_item(self) -> dict[str, torch.Tensor]:
+        """An all-padding item (idle lane): zeros, ``mask`` all False, ``continues`` False."""
+        h, w, k = self.dims["H"], self.dims["W"], self.dims["K"]
+        t = self.seq_len
+        shapes = {
+            "rgb": (t, h, w, 3),
+            "depth": (t, h, w),
+            "det_boxes": (t, k, 4),
+            "det_categories": (t, k),
+            "det_scores": (t, k),
+            "det_instance_ids": (t, k),
+            "det_mask": (t, k),
+            "position": (t, 2),
+        }
+
+        def full(shape: tuple[int, ...], key: str) -> torch.Tensor:
+            # numpy, not torch.full: zeros come from calloc, ~100x cheaper for the frames
+            arr = np.zeros(shape, _ITEM_DTYPES[key])
+            if _PAD_VALUE.get(key, 0):
+                arr[...] = _PAD_VALUE[key]
+            return torch.from_numpy(arr)
+
+        out: dict[str, torch.Tensor] = {}
+        for key in self.keys:
+            out[key] = full(shapes.get(key, (t,)), key)
+        out["prev_action"] = torch.full((t,), -1, dtype=torch.int64)
+        out["mask"] = torch.zeros(t, dtype=torch.bool)
+        out["step"] = torch.full((t,), -1, dtype=torch.int64)
+        out["episode_start"] = torch.zeros(t, dtype=torch.bool)
+        out["continues"] = torch.tensor(False)
+        for key in self.goal_keys:
+            base = key[len("goal_") :]
+            out[key] = full(shapes.get(base, (t,))[1:], base)
+        for key in (
+            "length",
+            "window_index",
+            "num_windows",
+            "house_seed",
+            "episode_index",
+            "difficulty",
+            "path_type",
+        ):
+            out[key] = torch.tensor(0)
+        out["episode_key"] = torch.tensor(-1)
+        out["geodesic_distance"] = torch.tensor(0.0)
+        return out
+
+
+class EpisodeLaneBatchSampler(Sampler[list[int]]):
+    """Batches for truncated BPTT with the recurrent state carried across windows.
+
+    Each of the ``batch_size`` lanes plays episodes one after another, one window per batch:
+    lane i of batch b+1 is the next window of lane i's episode in batch b (``continues`` True),
+    or the first window of its next episode (``continues`` False: reset that lane's state).
+    Lanes with nothing left get :data:`PAD_INDEX`. Episode order is shuffled per epoch from
+    ``(seed, epoch)`` (call :meth:`set_epoch`; Lightning does). For DDP, rank r of
+    ``world_size`` plays episodes r, r + world_size, ... of the epoch's order, and every rank
+    gets the same number of batches (the short ones padded), so collectives stay in step."""
+
+    def __init__(
+        self,
+        dataset: TrajectoryDataset,
+        batch_size: int,
+        *,
+        shuffle: bool = True,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} out of range for world_size {world_size}")
+        self.dataset = dataset
+        self.batch_size = int(batch_size)
+        self.shuffle = shuffle
+        self.seed = int(seed)
+        self.rank = int(rank)
+        self.world_size = int(world_size)
+        self.epoch = 0
+        self._cache: tuple[int, list[list[int]]] | None = None
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def _lanes(self, episodes: np.ndarray) -> list[list[int]]:
+        todo = collections.deque(int(e) for e in episodes)
+        lanes: list[collections.deque[int]] = [collections.deque() for _ in range(self.batch_size)]
+        batches: list[list[int]] = []
+        while True:
+            for lane in lanes:
+                if not lane and todo:
+                    lane.extend(self.dataset.episode_windows(todo.popleft()))
+            if not any(lanes):
+                return batches
+            batches.append([lane.popleft() if lane else PAD_INDEX for lane in lanes])
+
+    def batches(self) -> list[list[int]]:
+        """This rank's batches for the current epoch."""
+        if self._cache is not None and self._cache[0] == self.epoch:
+            return self._cache[1]
+        order = np.arange(self.dataset.num_episodes)
+        if self.shuffle:
+            order = np.random.default_rng([self.seed, self.epoch]).permutation(order)
+        per_rank = [self._lanes(order[r :: self.world_size]) for r in range(self.world_size)]
+        mine = per_rank[self.rank]
+        n = max(len(b) for b in per_rank)
+        mine = mine + [[PAD_INDEX] * self.batch_size for _ in range(n - len(mine))]
+        self._cache = (self.epoch, mine)
+        return mine
+
+    def __iter__(self) -> Iterator[list[int]]:
+        yield from self.batches()
+
+    def __len__(self) -> int:
+        return len(self.batches())
+
+
+def collate_windows(items: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Stack items into a batch (B, ...) per key, like ``default_collate`` but through numpy:
+    torch's CPU ``stack`` copies these uint8/float32 frames ~20x slower here (measured)."""
+    return {k: torch.from_numpy(np.stack([it[k].numpy() for it in items])) for k in items[0]}
+
+
+def _val_hash(house_seed: int, episode_index: int) -> float:
+    """A stable number in [0, 1) per episode, for a deterministic train/val split."""
+    (v,) = np.random.SeedSequence([house_seed, episode_index, 0x7A1]).generate_state(1)
+    return float(v) / 2**32
+
+
+try:  # a LightningDataModule when lightning is installed (it is a dependency)
+    import lightning as L
+
+    _DataModuleBase: type = L.LightningDataModule
+except ImportError:  # pragma: no cover
+    _DataModuleBase = object
+
+
+class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
+    """Train/val loaders over one collection directory.
+
+    ``val_fraction`` of the episodes (a stable hash of house and episode index) go to
+    validation. ``carry_state=True`` uses :class:`EpisodeLaneBatchSampler` (stateful truncated
+    BPTT; with DDP pass ``use_distributed_sampler=False`` to the Trainer - the sampler shards
+    by rank itself); ``False`` shuffles windows independently."""
+
+    def __init__(
+        self,
+        root: str | Path,
+        seq_len: int = 32,
+        batch_size: int = 8,
+        num_workers: int = 0,
+        carry_state: bool = True,
+        val_fraction: float = 0.0,
+        seed: int = 0,
+        verify: str = "sha256",
+        keys: Sequence[str] | None = None,
+        successful_only: bool = True,
+        pin_memory: bool = False,
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+        self.root = Path(root)
+        self.seq_len = seq_len
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.carry_state = carry_state
+        self.val_fraction = val_fraction
+        self.seed = seed
+        self.verify = verify
+        self.keys = keys
+        self.successful_only = successful_only
+        self.pin_memory = pin_memory
+        self.train_set: TrajectoryDataset | None = None
+        self.val_set: TrajectoryDataset | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is not None:
+            return
+        frac = self.val_fraction
+        kw = dict(seq_len=self.seq_len, keys=self.keys, successful_only=self.successful_only)
+        self.train_set = TrajectoryDataset(
+            self.root,
+            verify=self.verify,
+            episode_filter=lambda m: _val_hash(m["house_seed"], m["episode_index"]) >= frac,
+            **kw,
+        )
+        if frac > 0:
+            self.val_set = TrajectoryDataset(
+                self.root,
+                verify="none",  # verified a moment ago
+                episode_filter=lambda m: _val_hash(m["house_seed"], m["episode_index"]) < frac,
+                **kw,
+            )
+
+    def _rank(self) -> tuple[int, int]:
+        trainer = getattr(self, "trainer", None)
+        if trainer is None:
+            return 0, 1
+        return int(trainer.global_rank), int(trainer.world_size)
+
+    def _loader(self, ds: TrajectoryDataset, train: bool) -> DataLoader:
+        common = dict(
+            num_workers=self.num_workers,
+            pin_memory=self.pin_memory,
+            persistent_workers=self.num_workers > 0,
+        )
+        if self.carry_state:
+            rank, world = self._rank()
+            sampler = EpisodeLaneBatchSampler(
+                ds, self.batch_size, shuffle=train, seed=self.seed, rank=rank, world_size=world
+            )
+            return DataLoader(ds, batch_sampler=sampler, collate_fn=collate_windows, **common)
+        return DataLoader(
+            ds, batch_size=self.batch_size, shuffle=train, collate_fn=collate_windows, **common
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        self.setup()
+        return self._loader(self.train_set, train=True)
+
+    def val_dataloader(self) -> DataLoader | list:
+        self.setup()
+        return self._loader(self.val_set, train=False) if self.val_set is not None else []
+
+
+__all__ = [
+    "GOAL_KEYS",
+    "IGNORE_ACTION",
+    "PAD_INDEX",
+    "STEP_KEYS",
+    "EpisodeLaneBatchSampler",
+    "TrajectoryDataModule",
+    "TrajectoryDataset",
+    "collate_windows",
+]

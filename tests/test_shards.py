@@ -1,0 +1,343 @@
+"""Shard format, manifest and the BC Dataset on small synthetic shards (no rendering): round
+trips, atomic writes, validation errors that name the file, windows, masks and the lane
+sampler's continuation contract."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from tsgm.data.dataset import (
+    IGNORE_ACTION,
+    PAD_INDEX,
+    EpisodeLaneBatchSampler,
+    TrajectoryDataModule,
+    TrajectoryDataset,
+)
+from tsgm.data.shards import (
+    Manifest,
+    ShardError,
+    ShardReader,
+    ShardWriter,
+    StorageConfig,
+    check_file,
+    locked_manifest,
+    open_shards,
+    read_manifest,
+    sha256_file,
+    shard_name,
+    tmp_path,
+    write_manifest,
+)
+
+DIMS = {"H": 8, "W": 12, "K": 3}
+
+
+def fake_episode(rng: np.random.Generator, length: int, index: int, house: int = 7):
+    """Synthetic, self-consistent step and episode records of the shard schema."""
+    h, w, k = DIMS["H"], DIMS["W"], DIMS["K"]
+    d = np.linspace(3.0, 0.4, length)
+    steps = {
+        "rgb": rng.integers(0, 256, (length, h, w, 3), dtype=np.uint8),
+        "depth": rng.uniform(0.1, 39.0, (length, h, w)).astype(np.float32),
+        "det_boxes": rng.uniform(0, 10, (length, k, 4)).astype(np.float32),
+        "det_categories": rng.integers(0, 90, (length, k)),
+        "det_scores": np.ones((length, k), np.float32),
+        "det_instance_ids": rng.integers(-1, 500, (length, k)),
+        "det_mask": rng.integers(0, 2, (length, k)).astype(np.int8),
+        "action": np.r_[rng.integers(1, 4, length - 1), 0],
+        "distance_to_goal": d,
+        "progress": np.clip(1 - d / d[0], 0, 1),
+        "goal_sensor": d < 1.0,
+        "collided": np.zeros(length, bool),
+        "position": rng.uniform(0, 5, (length, 2)),
+        "heading": rng.uniform(-3, 3, length),
+    }
+    meta = {
+        "goal_rgb": rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+        "goal_depth": rng.uniform(0.1, 39.0, (h, w)).astype(np.float32),
+        "goal_det_boxes": np.zeros((k, 4), np.float32),
+        "goal_det_categories": np.zeros(k, np.int64),
+        "goal_det_scores": np.zeros(k, np.float32),
+        "goal_det_instance_ids": np.full(k, -1),
+        "goal_det_mask": np.zeros(k, np.int8),
+        "episode_id": f"h{house}-e{index:04d}",
+        "episode_index": index,
+        "reset_seed": 2**63 + index,  # needs the full uint64 range
+        "house_seed": house,
+        "start_position": (1.0, 2.0),
+        "start_heading": 0.5,
+        "goal_position": (3.0, 4.0),
+        "goal_heading": -0.5,
+        "geodesic_distance": 3.0,
+        "euclidean_distance": 2.8,
+        "difficulty": "medium",
+        "path_type": "curved",
+        "success": True,
+        "truncated": False,
+        "spl": 1.0,
+        "path_length": 3.1,
+    }
+    return steps, meta
+
+
+def write_collection(root, lengths_per_shard, house=7, storage=None):
+    """A collection directory with one shard per entry of ``lengths_per_shard``."""
+    rng = np.random.default_rng(0)
+    storage = storage or StorageConfig()
+    root.mkdir(parents=True, exist_ok=True)
+    names = [shard_name(house, 10 * i) for i in range(len(lengths_per_shard))]
+    manifest = Manifest(name="synthetic", config={"k": 1}, plan=names)
+    records = {}
+    for i, lengths in enumerate(lengths_per_shard):
+        with ShardWriter(
+            root / names[i], house_seed=house, episode_start=10 * i, dims=DIMS, storage=storage
+        ) as wr:
+            for j, n in enumerate(lengths):
+                steps, meta = fake_episode(rng, n, 10 * i + j, house)
+                records[(names[i], j)] = (steps, meta)
+                wr.add_episode(steps, meta)
+            manifest.shards[names[i]] = wr.finish()
+    write_manifest(root, manifest)
+    return names, records
+
+
+@pytest.fixture
+def collection(tmp_path):
+    names, records = write_collection(tmp_path / "c", [[5, 8], [13], [3, 4, 9]])
+    return tmp_path / "c", names, records
+
+
+def test_round_trip_values_and_manifest(collection):
+    root, names, records = collection
+    m = read_manifest(root)
+    assert m.complete and m.plan == names
+    assert m.to_json()["totals"]["episodes"] == 6 and m.to_json()["totals"]["steps"] == 42
+    for name in names:
+        assert m.shards[name].sha256 == sha256_file(root / name)
+        assert m.shards[name].bytes == (root / name).stat().st_size
+        assert not tmp_path(root / name).exists()
+    r = ShardReader(root / names[0], m.shards[names[0]])
+    steps, meta = records[(names[0], 1)]
+    got = r.read_steps(1, 0, 8, ["rgb", "depth", "action", "det_categories", "goal_sensor"])
+    np.testing.assert_array_equal(got["rgb"], steps["rgb"])
+    np.testing.assert_array_equal(got["action"], steps["action"])
+    np.testing.assert_array_equal(got["det_categories"], steps["det_categories"])
+    np.testing.assert_array_equal(got["goal_sensor"], steps["goal_sensor"])
+    # float16 depth: relative error <= 2^-11 (docs/data.md)
+    rel = np.abs(got["depth"].astype(np.float32) - steps["depth"]) / steps["depth"]
+    assert rel.max() <= 2**-11
+    assert r.episodes["reset_seed"][1] == 2**63 + 1
+    assert r.episodes["episode_id"][1] == "h7-e0001"
+    assert list(r.episodes["offset"]) == [0, 5] and list(r.episodes["length"]) == [5, 8]
+    np.testing.assert_array_equal(r.read_goal(1, ["goal_rgb"])["goal_rgb"], meta["goal_rgb"])
+
+
+def test_identical_data_gives_byte_identical_shards(tmp_path):
+    write_collection(tmp_path / "a", [[4, 6]])
+    write_collection(tmp_path / "b", [[4, 6]])
+    name = shard_name(7, 0)
+    assert sha256_file(tmp_path / "a" / name) == sha256_file(tmp_path / "b" / name)
+
+
+def test_failed_write_leaves_no_shard_and_no_temporary(tmp_path):
+    path = tmp_path / shard_name(1, 0)
+    rng = np.random.default_rng(1)
+    storage = StorageConfig()
+    with (
+        pytest.raises(RuntimeError, match="killed"),
+        ShardWriter(path, house_seed=1, episode_start=0, dims=DIMS, storage=storage),
+    ):
+        assert tmp_path.joinpath(path.name + ".tmp").exists() and not path.exists()
+        raise RuntimeError("killed")
+    assert not path.exists() and not tmp_path.joinpath(path.name + ".tmp").exists()
+    # a stale temporary file (a kill -9 leaves one) is replaced by the next writer
+    tmp_path.joinpath(path.name + ".tmp").write_bytes(b"half a shard")
+    with ShardWriter(path, house_seed=1, episode_start=0, dims=DIMS, storage=StorageConfig()) as w:
+        w.add_episode(*fake_episode(rng, 3, 0, 1))
+        info = w.finish()
+    assert info.steps == 3 and path.exists() and not tmp_path.joinpath(path.name + ".tmp").exists()
+
+
+def test_lzf_and_float32_depth_round_trip(tmp_path):
+    storage = StorageConfig(compression="lzf", compression_level=None, depth_dtype="float32")
+    names, records = write_collection(tmp_path / "c", [[6]], storage=storage)
+    ds = TrajectoryDataset(tmp_path / "c", seq_len=6)
+    np.testing.assert_array_equal(ds[0]["depth"].numpy(), records[(names[0], 0)][0]["depth"])
+    with pytest.raises(ValueError, match="compression"):
+        StorageConfig(compression="zstd")
+
+
+def test_corrupt_shards_name_the_file_and_the_others_still_load(collection):
+    root, names, _ = collection
+    bad = root / names[1]
+    data = bytearray(bad.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    with pytest.raises(ShardError, match=names[1]) as e:
+        open_shards(root, verify="sha256")
+    assert "sha256" in str(e.value) and e.value.path == bad
+    with pytest.warns(UserWarning, match=names[1]):
+        _, readers, bad_map = open_shards(root, verify="sha256", on_error="skip")
+    assert [r.path.name for r in readers] == [names[0], names[2]]
+    assert list(bad_map) == [str(bad)]
+    with pytest.warns(UserWarning):
+        ds = TrajectoryDataset(root, seq_len=4, on_error="skip")
+    assert ds.num_episodes == 5
+
+    # truncated: the size check says so; without it the HDF5 itself is unreadable
+    bad.write_bytes(bytes(data[: len(data) // 3]))
+    with pytest.raises(ShardError, match=rf"{names[1]}.*truncated"):
+        check_file(bad, read_manifest(root).shards[names[1]], "size")
+    with pytest.raises(ShardError, match=rf"{names[1]}.*unreadable HDF5"):
+        ShardReader(bad)
+
+
+def test_structure_errors_missing_dataset_wrong_shape(collection):
+    root, names, _ = collection
+    path = root / names[0]
+    with h5py.File(path, "a") as f:
+        del f["steps/progress"]
+    with pytest.raises(ShardError, match=r"dataset /steps/progress missing"):
+        ShardReader(path)
+    with h5py.File(path, "a") as f:
+        f["steps"].create_dataset("progress", data=np.zeros((13, 2), np.float32))
+    with pytest.raises(ShardError, match=rf"{names[0]}.*/steps/progress has shape \(13, 2\)"):
+        ShardReader(path)
+    with pytest.raises(ShardError, match=names[0]):
+        open_shards(root, verify="none")
+
+
+def test_flipped_chunk_byte_fails_at_read_time_via_fletcher32(collection):
+    root, names, _ = collection
+    path = root / names[1]
+    with h5py.File(path, "r") as f:
+        offset = f["steps/rgb"].id.get_chunk_info(0).byte_offset
+    with open(path, "r+b") as fh:
+        fh.seek(offset + 10)
+        b = fh.read(1)
+        fh.seek(offset + 10)
+        fh.write(bytes([b[0] ^ 0x55]))
+    ds = TrajectoryDataset(root, seq_len=4, verify="none")  # structure is still fine
+    first = ds.episode_windows(2)[0]  # shard 1 holds episode 2
+    with pytest.raises(ShardError, match=rf"{names[1]}.*/steps/rgb"):
+        ds[first]
+
+
+def test_windows_masks_and_continuation_flags(collection):
+    root, _, records = collection
+    ds = TrajectoryDataset(root, seq_len=4)
+    lengths = [5, 8, 13, 3, 4, 9]
+    assert ds.num_episodes == 6 and ds.num_steps == sum(lengths)
+    assert len(ds) == sum(-(-n // 4) for n in lengths)
+    flat = [r for r in records.values()]
+    for ep, n in enumerate(lengths):
+        steps = flat[ep][0]
+        actions = []
+        for w, idx in enumerate(ds.episode_windows(ep)):
+            item = ds[idx]
+            valid = min(4, n - 4 * w)
+            assert item["rgb"].shape == (4, 8, 12, 3) and item["rgb"].dtype == torch.uint8
+            assert item["depth"].dtype == torch.float32 and item["det_mask"].dtype == torch.bool
+            assert item["goal_rgb"].shape == (8, 12, 3)
+            assert item["mask"].tolist() == [i < valid for i in range(4)]
+            assert int(item["length"]) == valid and int(item["window_index"]) == w
+            assert bool(item["continues"]) == (w > 0)
+            assert item["episode_start"].tolist() == [w == 0, False, False, False]
+            assert item["step"][:valid].tolist() == list(range(4 * w, 4 * w + valid))
+            assert (item["action"][valid:] == IGNORE_ACTION).all()
+            assert (item["step"][valid:] == -1).all()
+            np.testing.assert_array_equal(item["rgb"][:valid], steps["rgb"][4 * w : 4 * w + valid])
+            actions += item["action"][:valid].tolist()
+            # prev_action: the previous step's action, across the window boundary too
+            expect_prev = [-1, *steps["action"][:-1]][4 * w : 4 * w + valid]
+            assert item["prev_action"][:valid].tolist() == list(expect_prev)
+        assert actions == steps["action"].tolist() and actions[-1] == 0
+    pad = ds[PAD_INDEX]
+    real = ds[0]
+    assert set(pad) == set(real)
+    for k in real:
+        assert pad[k].shape == real[k].shape and pad[k].dtype == real[k].dtype, k
+    assert not pad["mask"].any() and not pad["continues"] and int(pad["episode_key"]) == -1
+
+
+def test_lane_sampler_carries_episodes_lane_by_lane(collection):
+    root, _, _ = collection
+    ds = TrajectoryDataset(root, seq_len=4)
+    sampler = EpisodeLaneBatchSampler(ds, batch_size=2, shuffle=True, seed=3)
+    batches = list(sampler)
+    seen = [i for b in batches for i in b if i != PAD_INDEX]
+    assert sorted(seen) == list(range(len(ds)))  # every window exactly once
+    loader = DataLoader(ds, batch_sampler=sampler)
+    prev = None
+    for batch in loader:
+        assert batch["rgb"].shape[:2] == (2, 4)
+        for lane in range(2):
+            if batch["continues"][lane]:  # same episode, next window as the previous batch
+                assert prev is not None
+                assert batch["episode_key"][lane] == prev["episode_key"][lane]
+                assert batch["window_index"][lane] == prev["window_index"][lane] + 1
+            elif int(batch["episode_key"][lane]) >= 0:
+                assert int(batch["window_index"][lane]) == 0
+        prev = batch
+    sampler.set_epoch(1)
+    assert list(sampler) != batches  # reshuffled per epoch, deterministically
+    sampler.set_epoch(0)
+    assert list(sampler) == batches
+    # DDP: ranks play disjoint episodes and get the same number of batches
+    ranks = [EpisodeLaneBatchSampler(ds, 2, seed=3, rank=r, world_size=2) for r in range(2)]
+    assert len(ranks[0]) == len(ranks[1])
+    eps = [{int(ds.window_episode[i]) for b in s for i in b if i != PAD_INDEX} for s in ranks]
+    assert eps[0].isdisjoint(eps[1]) and eps[0] | eps[1] == set(range(6))
+
+
+def test_datamodule_split_and_worker_processes(tmp_path):
+    write_collection(tmp_path / "c", [[5, 8, 6, 7], [9, 3, 4, 5]])
+    dm = TrajectoryDataModule(
+        tmp_path / "c", seq_len=4, batch_size=3, val_fraction=0.4, num_workers=2
+    )
+    dm.setup("fit")
+    train = {int(k) for k in dm.train_set.episode_row + 10 * dm.train_set.episode_shard}
+    val = {int(k) for k in dm.val_set.episode_row + 10 * dm.val_set.episode_shard}
+    assert train and val and train.isdisjoint(val) and len(train | val) == 8
+    n = 0
+    for batch in dm.train_dataloader():  # two worker processes, each opens its own handles
+        n += int(batch["mask"].sum())
+    assert n == dm.train_set.num_steps
+    plain = TrajectoryDataModule(tmp_path / "c", seq_len=4, batch_size=3, carry_state=False)
+    plain.setup()
+    batch = next(iter(plain.train_dataloader()))
+    assert batch["action"].shape == (3, 4)
+
+
+def test_keys_subset_and_unknown_key(collection):
+    root, _, _ = collection
+    ds = TrajectoryDataset(root, seq_len=4, keys=["action", "progress"], goal_keys=[])
+    item = ds[1]
+    assert "rgb" not in item and "goal_rgb" not in item and item["progress"].shape == (4,)
+    assert item["prev_action"][0] == ds[0]["action"][3]
+    with pytest.raises(ValueError, match="rbg"):
+        TrajectoryDataset(root, keys=["rbg"])
+
+
+def test_manifest_lock_merges_and_rejects_foreign_files(tmp_path, collection):
+    root, names, _ = collection
+    with locked_manifest(root) as m:
+        m.shards.pop(names[2])
+        write_manifest(root, m)
+    with pytest.warns(UserWarning, match="1 of 3 planned shards"):
+        _, readers, _ = open_shards(root)
+    assert len(readers) == 2
+    other = tmp_path / "other"
+    shutil.copytree(root, other)
+    (other / "manifest.json").write_text(json.dumps({"format": "something-else"}))
+    with pytest.raises(ValueError, match="not a tsgm-trajectories manifest"):
+        read_manifest(other)
+    with pytest.raises(ValueError, match="no manifest"):
+        read_manifest(tmp_path / "nowhere")
