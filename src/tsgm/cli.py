@@ -38,6 +38,33 @@ class ExploreConfig:
 ConfigStore.instance().store(name="explore_schema", node=ExploreConfig)
 
 
+@dataclass
+class MemoryConfig:
+    max_image_nodes: int = 100
+    max_object_nodes: int = 500
+    image_threshold: float = 0.75
+    object_threshold: float = 0.8
+    co_threshold: float = 0.1
+
+
+@dataclass
+class DrawGraphConfig:
+    episodes: str = "test_mini"
+    episode_index: int = 25
+    encoder: str = "descriptor"
+    image_checkpoint: str | None = None
+    object_checkpoint: str | None = None
+    fit_poses: int = 120
+    gif: bool = True
+    gif_every: int = 2
+    seed: int = 0
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    debug: Any = None
+
+
+ConfigStore.instance().store(name="draw_graph_schema", node=DrawGraphConfig)
+
+
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="explore")
 def explore(cfg: DictConfig) -> dict:
     """Explore one house with the oracle: map, panoramas, metrics."""
@@ -121,8 +148,86 @@ def pretrain_image() -> None:
     main()
 
 
+def train() -> None:
+    """tsgm-train: behaviour cloning of the TSGM agent (or a baseline) on collected data."""
+    from tsgm.train.bc import main
+
+    main()
+
+
 def collect() -> None:
     """tsgm-collect: oracle trajectories in the training houses, as shards + manifest."""
     from tsgm.data.collect import main
 
     main()
+
+
+def _graph_encoders(cfg: DictConfig):
+    """(image_encoder, object_encoder) callables for the graph builder, by config."""
+    import numpy as np
+    import torch
+
+    if cfg.encoder == "descriptor":
+        from tsgm.models.descriptors import ObjectDescriptor, PanoramaDescriptor
+        from tsgm.sim.simulator import Simulator
+        from tsgm.sim.splits import split_seeds
+
+        # the mean spectrum comes from training houses, never from the evaluated ones
+        sim, rng, rgbs, depths = Simulator(), np.random.default_rng(cfg.seed), [], []
+        seeds = split_seeds("train")[:4]
+        for seed in seeds:
+            house = sim.load_house(seed)
+            for x, y in house.navgrid.sample_navigable(rng, house.free_space,
+                                                       size=max(1, cfg.fit_poses // len(seeds))):
+                pano = sim.render_at(x, y, rng.uniform(-np.pi, np.pi))
+                rgbs.append(pano.rgb)
+                depths.append(pano.depth)
+        sim.close()
+        image = PanoramaDescriptor().fit(torch.as_tensor(np.stack(rgbs)),
+                                         torch.as_tensor(np.stack(depths)))
+        return image, ObjectDescriptor()
+    if cfg.encoder == "checkpoint":
+        from tsgm.models.encoders import graph_encoders_from_checkpoints
+
+        return graph_encoders_from_checkpoints(cfg.image_checkpoint, cfg.object_checkpoint)
+    raise ValueError(f"encoder={cfg.encoder!r}: choose 'descriptor' or 'checkpoint'")
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="draw_graph")
+def draw_graph(cfg: DictConfig) -> dict:
+    """Build the graph memory along an oracle episode; draw it (PNG + GIF); metrics.json."""
+    import gymnasium as gym
+    import torch
+
+    import tsgm.env  # noqa: F401
+    from tsgm.memory import GraphBuilder
+    from tsgm.utils import write_metrics
+    from tsgm.viz.graph_episode import build_graph_along_oracle, draw_graph_episode, save_graph_gif
+
+    out = run_dir()
+    image_encoder, object_encoder = _graph_encoders(cfg)
+    env = gym.make("tsgm/ImageGoalNav-v0", episodes=cfg.episodes, detector="gt")
+    m = cfg.memory
+    builder = GraphBuilder(1, m.max_image_nodes, m.max_object_nodes, m.image_threshold,
+                           m.object_threshold, co_threshold=m.co_threshold)
+    with torch.no_grad():
+        episode = build_graph_along_oracle(env.unwrapped, image_encoder, object_encoder, builder,
+                                           episode_index=cfg.episode_index)
+    house = env.unwrapped.sim.house
+    draw_graph_episode(out / "graph.png", house, episode)
+    if cfg.gif:
+        save_graph_gif(out / "graph.gif", house, episode, every=cfg.gif_every)
+    last = episode.frames[-1]
+    metrics = {
+        "episode_index": cfg.episode_index, "house_seed": episode.house_seed,
+        "steps": len(episode.frames) - 1, "image_nodes": len(last.image_positions),
+        "object_nodes": len(last.object_positions), "image_edges": len(last.image_edges),
+        "localization_accuracy": episode.localization_accuracy,
+        "oracle_success": bool(episode.info["success"]),
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    write_metrics(out, metrics)
+    env.close()
+    print(f"{metrics['image_nodes']} image nodes, {metrics['object_nodes']} object nodes, "
+          f"localisation {metrics['localization_accuracy']:.1%}; wrote {out}/graph.png")
+    return metrics
