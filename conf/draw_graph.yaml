@@ -1,0 +1,32 @@
+# tsgm-draw-graph: build the topological semantic graph along an oracle episode and draw it
+# (image nodes: blue circles, object nodes: pink triangles, path coloured by time) + a GIF.
+defaults:
+  - draw_graph_schema
+  - _self_
+  - debug: none
+  - preset/draw_graph@_global_: ${debug}
+
+episodes: test_mini        # a committed set name or a path to an episode file
+episode_index: 25          # test_mini 20-29 are hard episodes
+encoder: descriptor        # descriptor (training-free) | checkpoint
+image_checkpoint: null     # with encoder=checkpoint: tsgm-pretrain-image's encoder.pt
+object_checkpoint: null    # with encoder=checkpoint: tsgm-pretrain-object's encoder.pt
+fit_poses: 120             # descriptor: training-house poses its mean spectrum is fitted on
+gif: true
+gif_every: 2
+seed: 0
+memory:
+  max_image_nodes: 100
+  max_object_nodes: 500
+  image_threshold: 0.75
+  object_threshold: 0.8
+  co_threshold: 0.1
+
+hydra:
+  run:
+    dir: outputs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra:job.num}
+  job:
+    name: draw_graph
