@@ -1,16 +1,17 @@
 """Time one GraphBuilder.update step versus graph size, against the bare similarity matmul.
 
-Run by hand:  .venv/bin/python benchmarks/graph_update.py  [--quick] [--threads T]
+Run by hand:  .venv/bin/python benchmarks/graph_update.py  [--quick] [--threads T] [--new-rate R]
 
 For each N (image nodes; M = 5 N object nodes) and B (envs) the graph is pre-filled to 95% of
 capacity with synthetic nodes (chain + loop closures, 12 objects per node, shared with the
-neighbouring nodes), then ``update`` runs on a stream where half the envs revisit a stored place
-(noisy copy of a node's feature and objects, so localisation and the CO test fire) and half see
-a new place (a new node with 12 detections). The pre-filled graph is restored (untimed) whenever
-an env's graph would fill up, so every timed step does the full work. Reported: median wall time per
-update step, the median of the bare similarity search ``(B, 1, Di) @ (B, Di, N)`` on the same
-tensors (the limit of any implementation), and their ratio. Medians, because the machine is
-noisy; compare ratios within one run.
+neighbouring nodes). Then ``update`` runs on a stream where a fraction ``--new-rate`` (0.5) of
+the envs sees a new place (a new node with 12 detections, matched against O_l) and the others
+revisit a stored place (a noisy copy of a node's feature and objects, so the CO test runs and
+they localise). The pre-filled graph is restored (untimed) whenever an env's graph would fill
+up, so every timed step does the full work. Reported: the median wall time per update step, the
+median of the bare similarity search ``(B, 1, Di) @ (B, Di, N)`` on the same tensors (the limit
+of any implementation), and their ratio. Medians, because the machine is noisy; compare ratios
+within one run.
 """
 
 from __future__ import annotations
@@ -68,14 +69,15 @@ def prefill(gb: GraphBuilder, fill: float, g: torch.Generator) -> None:
     s.step[:] = n
 
 
-def observation(gb: GraphBuilder, g: torch.Generator) -> tuple[torch.Tensor, ...]:
-    """Half the envs revisit a stored node (noisy), half see something new."""
+def observation(gb: GraphBuilder, g: torch.Generator, new_rate: float) -> tuple[torch.Tensor, ...]:
+    """A ``new_rate`` fraction of the envs sees something new, the others revisit a stored node
+    (noisy copy of its feature and objects)."""
     s = gb.state
     B = s.image_features.shape[0]
     bix = torch.arange(B)
     n = s.image_mask.sum(1)
     node = (torch.rand(B, generator=g) * n).long()
-    revisit = torch.rand(B, generator=g) < 0.5
+    revisit = torch.rand(B, generator=g) >= new_rate
     img = torch.randn(B, IMAGE_DIM, generator=g)
     img = torch.where(revisit[:, None], s.image_features[bix, node] + 0.02 * img, img)
     feats = torch.randn(B, K, OBJECT_DIM, generator=g)
@@ -100,14 +102,16 @@ def median_ms(fn, reps: int) -> float:
     return 1e3 * statistics.median(times)
 
 
-def run(n_images: int, num_envs: int, reps: int, seed: int = 0) -> dict[str, float]:
+def run(
+    n_images: int, num_envs: int, reps: int, new_rate: float, seed: int = 0
+) -> dict[str, float]:
     g = torch.Generator().manual_seed(seed)
     gb = GraphBuilder(num_envs, n_images, 5 * n_images, 0.75, 0.8,
                       image_dim=IMAGE_DIM, object_dim=OBJECT_DIM)
     prefill(gb, fill=0.95, g=g)
     snapshot = gb.state.clone()
     N, M = n_images, 5 * n_images
-    obs = [observation(gb, g) for _ in range(reps + 3)]
+    obs = [observation(gb, g, new_rate) for _ in range(reps + 3)]
     events: list[torch.Tensor] = []
     times: list[float] = []
     for i, o in enumerate(obs):
@@ -133,23 +137,28 @@ def run(n_images: int, num_envs: int, reps: int, seed: int = 0) -> dict[str, flo
     }
 
 
-def time_a_ob(n_images: int, num_envs: int, reps: int) -> float:
+def time_a_ob(n_images: int, num_envs: int, reps: int, dtype: torch.dtype) -> float:
     g = torch.Generator().manual_seed(0)
     gb = GraphBuilder(num_envs, n_images, 5 * n_images, 0.75, 0.8,
                       image_dim=IMAGE_DIM, object_dim=OBJECT_DIM)
     prefill(gb, fill=0.95, g=g)
-    return median_ms(lambda: gb.state.A_ob, reps)
+    return median_ms(lambda: gb.state.object_affinity(dtype), reps)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--threads", type=int, default=torch.get_num_threads())
+    # One intra-op thread by default: a step is ~200 small ops that do not parallelise, and the
+    # 2 shared cores of the benchmark machine make 2-thread runs erratic. Try --threads 2.
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="N <= 1000 only, fewer repetitions")
+    ap.add_argument("--new-rate", type=float, default=0.5,
+                    help="fraction of envs seeing a new place each step (default 0.5)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     sizes = [10, 100, 1000] if args.quick else [10, 100, 1000, 10000]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, Di={IMAGE_DIM}, "
-          f"Do={OBJECT_DIM}, K={K} detection slots ({K_VALID} valid), medians")
+          f"Do={OBJECT_DIM}, K={K} detection slots ({K_VALID} valid), new-place rate "
+          f"{args.new_rate}, medians")
     print()
     print("|      N |      M |  B | update ms | bare matmul ms | ratio | localised | new |")
     print("|-------:|-------:|---:|----------:|---------------:|------:|----------:|----:|")
@@ -158,16 +167,20 @@ def main() -> None:
             reps = 200 if n <= 100 else (60 if n <= 1000 else 15)
             if args.quick:
                 reps = max(10, reps // 4)
-            r = run(n, b, reps)
+            r = run(n, b, reps, args.new_rate)
             ratio = r["update_ms"] / r["bare_ms"]
             print(f"| {n:6d} | {5 * n:6d} | {b:2d} | {r['update_ms']:9.3f} | "
                   f"{r['bare_ms']:14.3f} | {ratio:5.1f} | {r['localized']:9.2f} | "
                   f"{r['new']:3.2f} |", flush=True)
     print()
-    print("A_ob = A_c^T (A_im + I) A_c on demand (not part of update):")
+    print("A_ob = A_c^T (A_im + I) A_c on demand (not part of update), ms:")
+    print()
+    print("|    N |    M |  B | float32 | bfloat16 |")
+    print("|-----:|-----:|---:|--------:|---------:|")
     for n in (10, 100):
         for b in (1, 16):
-            print(f"  N={n:4d} M={5 * n:4d} B={b:2d}: {time_a_ob(n, b, 20):8.3f} ms")
+            f32, bf16 = (time_a_ob(n, b, 20, dt) for dt in (torch.float32, torch.bfloat16))
+            print(f"| {n:4d} | {5 * n:4d} | {b:2d} | {f32:7.3f} | {bf16:8.3f} |")
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ from __future__ import annotations
 import enum
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -87,15 +87,18 @@ class GraphState:
     """
 
     image_features: Tensor  #: (B, N, Di) float, L2-normalised, zero where empty
-    image_mask: Tensor  #: (B, N) bool, valid image nodes (always a prefix-free set, see docs)
+    image_mask: Tensor  #: (B, N) bool, valid image nodes: always the first num_image_nodes slots
     image_created: Tensor  #: (B, N) long, step at which the node was created, -1 empty
-    image_last_visit: Tensor  #: (B, N) long, last step the node was the agent's node, -1 empty
+    #: (B, N) long, last step the node was created, localised to or current; -1 empty
+    image_last_visit: Tensor
     A_im: Tensor  #: (B, N, N) bool, symmetric image affinity, zero diagonal
-    node_objects: Tensor  #: (B, N, Kn) long, object ids connected to each node (A_c rows), -1 pad
+    #: (B, N, Kn) long, ids of the objects connected to each node (the ones of A_c's row),
+    #: left-packed, -1 padded
+    node_objects: Tensor
     object_features: Tensor  #: (B, M, Do) float, L2-normalised
-    object_categories: Tensor  #: (B, M) long, -1 empty
+    object_categories: Tensor  #: (B, M) long, -1 where empty (validity is object_mask)
     object_scores: Tensor  #: (B, M) float, detection score of the stored feature
-    object_mask: Tensor  #: (B, M) bool, valid object nodes
+    object_mask: Tensor  #: (B, M) bool, valid object nodes: the first num_object_nodes slots
     object_last_seen: Tensor  #: (B, M) long, last step the object was detected, -1 empty
     current_node: Tensor  #: (B,) long, last localised image node, -1 for an empty graph
     step: Tensor  #: (B,) long, number of updates applied since the last reset
@@ -171,7 +174,10 @@ class GraphState:
     def cat(states: Sequence[GraphState], dim: int = 0) -> GraphState:
         """Concatenate states along the env dimension (e.g. merge two vector envs' graphs)."""
         return GraphState(
-            **{f.name: torch.cat([getattr(s, f.name) for s in states], dim) for f in fields(GraphState)}
+            **{
+                f.name: torch.cat([getattr(s, f.name) for s in states], dim)
+                for f in fields(GraphState)
+            }
         )
 
     @staticmethod
@@ -211,15 +217,23 @@ class GraphState:
 
     @property
     def A_ob(self) -> Tensor:
-        """(B, M, M) bool object affinity ``A_c^T (A_im + I) A_c > 0`` (appendix B).
+        """(B, M, M) bool object affinity ``A_c^T (A_im + I) A_c > 0`` (appendix B), in float32;
+        see ``object_affinity``. Never computed by ``update``: compute it once per step."""
+        return self.object_affinity()
 
-        Costs O(N^2 M + N M^2) per env (a few ms at N=100, M=500, B=16 on 2 CPU cores); it is
-        never computed by ``update``.
+    def object_affinity(self, dtype: torch.dtype = torch.float32) -> Tensor:
+        """``A_c^T (A_im + I) A_c > 0`` with the two matmuls in ``dtype``.
+
+        Every term is >= 0 and the products accumulate in float32, so the binarised result is
+        exact in any float dtype: ``torch.bfloat16`` is ~4x faster on CPUs with AMX / AVX512-BF16
+        (and on GPUs), slower on CPUs without. Costs O(N^2 M + N M^2) per env (~15 ms at N=100,
+        M=500, B=16 in float32 on one core of the benchmark machine).
         """
-        ac = self.A_c.to(torch.float32)
-        N = ac.shape[-2]
-        a_im = self.A_im.to(torch.float32) + torch.eye(N, device=ac.device)
-        return (ac.transpose(-1, -2) @ (a_im @ ac)) > 0
+        # bool -> uint8 view -> float is much cheaper than a direct bool -> float conversion
+        ac = self.A_c.view(torch.uint8).to(dtype)
+        a_im = self.A_im | torch.eye(self.A_im.shape[-1], dtype=torch.bool, device=ac.device)
+        paths = ac.transpose(-1, -2) @ (a_im.view(torch.uint8).to(dtype) @ ac)
+        return paths.bool()  # counts of paths are >= 0: nonzero means connected
 
     def stat(self, which: Stat) -> Tensor:
         """One counter column of ``stats``."""
@@ -257,6 +271,44 @@ class GraphConfig:
             raise ValueError(f"neighbor_hops must be 0 or 1, got {self.neighbor_hops}")
         if self.num_candidates < 1 or self.max_neighbor_nodes < 0:
             raise ValueError("num_candidates must be >= 1 and max_neighbor_nodes >= 0")
+
+
+# Category sentinels: an invalid detection / a missing object then equals no real category, so
+# one equality test also checks validity.
+_NO_DETECTION = torch.iinfo(torch.long).min
+_NO_OBJECT = _NO_DETECTION + 1
+
+# Order of the mutually exclusive event masks stacked in update (for the event codes).
+_EVENT_ORDER = (GraphEvent.STAY, GraphEvent.LOCALIZED, GraphEvent.NEW_NODE, GraphEvent.DROPPED)
+
+
+def _rows(table: Tensor, ids: Tensor, envs: Tensor) -> Tensor:
+    """``table[envs[e], ids[e, p]]`` for a (B, R, ...) ``table``, (E, P) ``ids`` and (E,)
+    ``envs``: one flat row gather (much cheaper on CPU than advanced indexing)."""
+    flat = (ids + envs[:, None] * table.shape[1]).reshape(-1)
+    rows = table.reshape(-1, *table.shape[2:]).index_select(0, flat)
+    return rows.view(*ids.shape, *table.shape[2:])
+
+
+def _pack(ids: Tensor) -> Tensor:
+    """Move the valid ids (>= 0) of each row (last dim) to the front, keeping their order."""
+    return ids.gather(-1, (ids < 0).to(torch.uint8).argsort(dim=-1, stable=True))
+
+
+def _trim(ids: Tensor) -> tuple[Tensor, Tensor]:
+    """Left-packed id lists (..., W) cut to the longest list (at least 1), and their lengths."""
+    counts = (ids >= 0).sum(-1)
+    return ids[..., : max(1, int(counts.max()))], counts
+
+
+class _Detections(NamedTuple):
+    """This step's detections, sorted by score (highest first), padding columns removed."""
+
+    f: Tensor  # (B, K, Do) L2-normalised features
+    c: Tensor  # (B, K) categories; _NO_DETECTION where invalid, so equal to no category
+    s: Tensor  # (B, K) scores
+    m: Tensor  # (B, K) valid
+    n_dropped: Tensor  # (B,) valid detections beyond max_objects_per_node
 
 
 class GraphBuilder(nn.Module):
@@ -321,7 +373,13 @@ class GraphBuilder(nn.Module):
     ``num_candidates`` bounds the CO test to the most similar nodes: exact unless more than that
     many nodes pass the similarity threshold and none of them passes CO (counted in
     ``Stat.TRUNCATED_CANDIDATES``). ``max_neighbor_nodes`` bounds ``O_l`` likewise
-    (``Stat.TRUNCATED_NEIGHBORS``).
+    (``Stat.TRUNCATED_NEIGHBORS``). Detections beyond ``max_objects_per_node`` (lowest scores)
+    are ignored (``Stat.DROPPED_DETECTIONS``).
+
+    Devices: the state lives on ``device`` (or, when the dims are inferred, on the device of the
+    first inputs); ``.to(device)`` moves it; inputs are moved to it. ``update`` reads back a few
+    scalars (sizes of this step's candidate, neighbour and detection sets) to trim its work to
+    what the batch needs -- a handful of host syncs per step on a GPU.
     """
 
     def __init__(
@@ -394,16 +452,24 @@ class GraphBuilder(nn.Module):
         self._make_consts(device)
 
     def _make_consts(self, device: torch.device) -> None:
-        K = self.config.max_objects_per_node
+        B, K = self.num_envs, self.config.max_objects_per_node
         self._consts = {
-            "bix": torch.arange(self.num_envs, device=device),
+            "bix": torch.arange(B, device=device),
+            "true": torch.ones(B, dtype=torch.bool, device=device),
+            "false": torch.zeros(B, dtype=torch.bool, device=device),
+            "zero": torch.zeros(B, dtype=torch.long, device=device),
+            "codes": torch.tensor([int(e) for e in _EVENT_ORDER], device=device),
+            "slots": torch.arange(self.config.max_object_nodes, device=device),
             # [k, k'] is True when k' < k: "an earlier (higher-scoring) detection"
             "earlier": torch.ones(K, K, dtype=torch.bool, device=device).tril(-1),
         }
 
     @property
     def state(self) -> GraphState:
-        """The live state (updated in place by ``update``; ``clone()`` it for a snapshot)."""
+        """The live state, updated in place by ``update`` (``clone()`` it for a snapshot).
+
+        Assigning a state (same B, N, M, Kn) makes the builder continue from it; its tensors are
+        then updated in place."""
         if self._state is None:
             raise RuntimeError(
                 "graph not allocated yet: pass image_dim and object_dim or call update() first"
@@ -427,6 +493,7 @@ class GraphBuilder(nn.Module):
                                  f"this builder needs {shape}")
         self.image_dim = value.image_features.shape[-1]
         self.object_dim = value.object_features.shape[-1]
+        self.dtype = value.image_features.dtype
         self._state = value
         self._make_consts(value.device)
 
@@ -443,6 +510,7 @@ class GraphBuilder(nn.Module):
             self._state = self._state.apply(fn)
             self._make_consts(self._state.device)
             self._device = self._state.device
+            self.dtype = self._state.image_features.dtype
         return self
 
     @torch.no_grad()
@@ -481,7 +549,7 @@ class GraphBuilder(nn.Module):
         Args:
             image_features: (B, Di) current image embeddings (any scale; normalised here).
             object_features: (B, K, Do) detection embeddings (K may be 0).
-            object_categories: (B, K) long detector categories.
+            object_categories: (B, K) long detector categories (compared for equality only).
             object_scores: (B, K) detection scores.
             object_mask: (B, K) bool, valid detections.
             active: optional (B,) bool; envs where it is False are left untouched.
@@ -491,7 +559,8 @@ class GraphBuilder(nn.Module):
         """
         B = self.num_envs
         if image_features.ndim != 2 or image_features.shape[0] != B:
-            raise ValueError(f"image_features must be (B={B}, Di), got {tuple(image_features.shape)}")
+            raise ValueError(f"image_features must be (B={B}, Di), got "
+                             f"{tuple(image_features.shape)}")
         if object_features.ndim != 3 or object_features.shape[0] != B:
             raise ValueError(f"object_features must be (B={B}, K, Do), got "
                              f"{tuple(object_features.shape)}")
@@ -512,41 +581,47 @@ class GraphBuilder(nn.Module):
 
         c = self.config
         dev = s.device
-        N, M = c.max_image_nodes, c.max_object_nodes
+        N = c.max_image_nodes
         bix = self._consts["bix"]
-        t = s.step
-        last = s.current_node  # l, before this step
+        t, last = s.step, s.current_node  # last = l, the last localised node before this step
         last0 = last.clamp(min=0)
-        act = (torch.ones(B, dtype=torch.bool, device=dev) if active is None
-               else active.to(dev, torch.bool))
-
+        act = self._consts["true"] if active is None else active.to(dev, torch.bool)
         f = F.normalize(image_features.to(dev, self.dtype), dim=-1)
-        det_f, det_c, det_s, det_m, n_dropped_det = self._prepare_detections(
-            object_features, object_categories, object_scores, object_mask
-        )
+        det = self._prepare_detections(object_features, object_categories, object_scores,
+                                       object_mask)
 
-        # ---- 1. localisation: sim >= tau_i and CO > co_threshold, most similar first
+        # ---- 1. localisation: sim >= tau_i and CO > co_threshold, the most similar such node
         n_img = s.image_mask.sum(1)
         empty = n_img == 0
         sims = torch.bmm(f[:, None, :], s.image_features.transpose(1, 2)).squeeze(1)  # (B, N)
-        sims = sims.masked_fill(~s.image_mask, float("-inf"))
-        C = min(c.num_candidates, N)
-        cand_sim, cand = sims.topk(C, dim=1)  # sorted, most similar first
-        co = self._common_objects(s, cand, det_f, det_c, det_m)
-        loc_ok = (cand_sim >= c.image_threshold) & (co > c.co_threshold)
-        has_loc = act & loc_ok.any(1)
-        loc_node = cand.gather(1, loc_ok.to(torch.uint8).argmax(1, keepdim=True)).squeeze(1)
-        n_similar = (sims >= c.image_threshold).sum(1)
-        truncated_cand = act & ~has_loc & (n_similar > C)
+        if c.image_threshold <= 0:  # else the zero features of empty slots never pass anyway
+            sims = sims.masked_fill(~s.image_mask, float("-inf"))
+        # Only nodes at sim >= tau_i can pass: CO is tested on the top num_candidates of them
+        # (one more is looked at to detect truncation), trimmed to what this batch needs (exact;
+        # usually 0 or 1 node, and 0 skips the CO work).
+        top_sim, top = sims.topk(min(c.num_candidates + 1, N), dim=1)  # most similar first
+        similar = top_sim[:, : c.num_candidates] >= c.image_threshold
+        C = int(similar.sum(1).max())
+        has_loc, loc_node = self._consts["false"], last0
+        if C > 0:
+            cand_sim, cand = top_sim[:, :C], top[:, :C]
+            co = self._common_objects(s, cand, det)
+            loc_ok = (cand_sim >= c.image_threshold) & (co > c.co_threshold)
+            has_loc = act & loc_ok.any(1)
+            first = loc_ok.to(torch.uint8).argmax(1, keepdim=True)  # first True = most similar
+            loc_node = torch.where(has_loc, cand.gather(1, first).squeeze(1), last0)
+        rest = act & ~has_loc
+        truncated_cand = rest & (top_sim[:, -1] >= c.image_threshold)
+        if c.num_candidates >= N:
+            truncated_cand = self._consts["false"]
 
-        # ---- 2. new node when the view is not similar to the last localised node
-        sim_last = sims.gather(1, last0[:, None]).squeeze(1)
-        is_new = act & ~has_loc & (empty | (sim_last <= c.image_threshold))
-        stay = act & ~has_loc & ~is_new
-
+        # ---- 2. a new node when the view is not similar to l (or the graph is empty)
+        new_place = empty | (sims.gather(1, last0[:, None]).squeeze(1) <= c.image_threshold)
+        is_new = rest & new_place
+        stay = rest & ~new_place
         full = n_img >= N
         slot = n_img.clamp(max=N - 1)
-        evicted = torch.zeros_like(act)
+        evicted = self._consts["false"]
         if c.capacity_policy == "replace_lru" and bool((is_new & full).any()):
             big = torch.iinfo(torch.long).max
             key = s.image_last_visit.masked_fill(~s.image_mask, big)
@@ -554,34 +629,43 @@ class GraphBuilder(nn.Module):
             vkey, victim = key.min(1)
             evicted = is_new & full & (vkey < big)
             slot = torch.where(full, victim, slot)
-            eb = evicted.nonzero().squeeze(1)
-            s.A_im[eb, slot[eb], :] = False
-            s.A_im[eb, :, slot[eb]] = False
+            vb = evicted.nonzero().squeeze(1)
+            s.A_im[vb, slot[vb], :] = False  # the evicted node's edges go with it
+            s.A_im[vb, :, slot[vb]] = False
         added = is_new & (~full | evicted)
         dropped = is_new & ~added
 
-        # ---- objects of the new node (A_c row), matched against the neighbourhood of l
-        row, n_dropped_obj, n_evicted_obj, truncated_nb = self._process_objects(
-            s, added, empty, last0, t, det_f, det_c, det_s, det_m
-        )
+        ab = added.nonzero().squeeze(1)  # envs that add a node: the object work is theirs only
+        n_dropped_obj = n_evicted_obj = self._consts["zero"]
+        truncated_nb = self._consts["false"]
+        if ab.numel():
+            det_ab = det if ab.numel() == B else _Detections(*(x.index_select(0, ab) for x in det))
+            row, dropped_ab, evicted_ab, truncated_ab = self._process_objects(
+                s, ab, last0[ab], t[ab], det_ab
+            )
+            n_dropped_obj = n_dropped_obj.index_copy(0, ab, dropped_ab)
+            n_evicted_obj = n_evicted_obj.index_copy(0, ab, evicted_ab)
+            truncated_nb = truncated_nb.index_copy(0, ab, truncated_ab)
 
         # ---- image-node writes
         write = has_loc | added
-        target = torch.where(has_loc, loc_node, slot)
-        wb = write.nonzero().squeeze(1)
-        s.image_features[wb, target[wb]] = f[wb]
-        s.image_last_visit[wb, target[wb]] = t[wb]
-        ab = added.nonzero().squeeze(1)
-        s.image_mask[ab, slot[ab]] = True
-        s.image_created[ab, slot[ab]] = t[ab]
-        s.node_objects[ab, slot[ab]] = row[ab]
+        target = torch.where(added, slot, loc_node)  # l for STAY / DROPPED / inactive envs
+        old = s.image_features[bix, target]
+        s.image_features[bix, target] = torch.where(write[:, None], f, old)
+        # the node the agent is at after this step is stamped as visited
+        s.image_last_visit[bix, target] = torch.where(act, t, s.image_last_visit[bix, target])
+        if ab.numel():
+            a_slot = slot[ab]
+            s.image_mask[ab, a_slot] = True
+            s.image_created[ab, a_slot] = t[ab]
+            s.node_objects[ab, a_slot] = row
         eb = (write & ~empty & (target != last)).nonzero().squeeze(1)
-        s.A_im[eb, target[eb], last[eb]] = True
-        s.A_im[eb, last[eb], target[eb]] = True
-        sb = stay.nonzero().squeeze(1)
-        s.image_last_visit[sb, last[sb]] = t[sb]
-        moved = added | has_loc if c.relocalize_updates_current else added
-        s.current_node.copy_(torch.where(moved, target, last))
+        e_new, e_last = target[eb], last[eb]
+        s.A_im[eb, e_new, e_last] = True
+        s.A_im[eb, e_last, e_new] = True
+        s.current_node.copy_(
+            torch.where(write if c.relocalize_updates_current else added, target, last)
+        )
 
         s.stats += torch.stack(
             [
@@ -589,171 +673,181 @@ class GraphBuilder(nn.Module):
                 n_dropped_obj,
                 evicted.long(),
                 n_evicted_obj,
-                n_dropped_det * act,
+                det.n_dropped * act,
                 truncated_cand.long(),
                 truncated_nb.long(),
             ],
             dim=1,
         )
         s.step += act.long()
-
-        events = torch.full((B,), int(GraphEvent.INACTIVE), dtype=torch.long, device=dev)
-        events[stay] = int(GraphEvent.STAY)
-        events[has_loc] = int(GraphEvent.LOCALIZED)
-        events[added] = int(GraphEvent.NEW_NODE)
-        events[dropped] = int(GraphEvent.DROPPED)
-        return events
+        # the masks are mutually exclusive; INACTIVE (0) where none is set
+        masks = torch.stack([stay, has_loc, added, dropped], dim=1)
+        return (masks * self._consts["codes"]).sum(1)
 
     # -- helpers -------------------------------------------------------------------------------
 
     def _prepare_detections(
         self, feats: Tensor, cats: Tensor, scores: Tensor, mask: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    ) -> _Detections:
         """Sort detections by score (highest first) and keep at most max_objects_per_node."""
         dev = self.device
         Kn = self.config.max_objects_per_node
         B, K, Do = feats.shape
+        if K == 0:  # one always-invalid detection keeps every shape non-empty
+            feats = torch.zeros(B, 1, Do)
+            cats = torch.zeros(B, 1, dtype=torch.long)
+            scores = torch.zeros(B, 1)
+            mask = torch.zeros(B, 1, dtype=torch.bool)
         mask = mask.to(dev, torch.bool)
-        scores = scores.to(dev, self.dtype)
-        if K == 0:  # keep one always-invalid detection so every shape stays non-empty
-            feats = torch.zeros(B, 1, Do, device=dev, dtype=self.dtype)
-            cats = torch.zeros(B, 1, dtype=torch.long, device=dev)
-            scores = torch.zeros(B, 1, device=dev, dtype=self.dtype)
-            mask = torch.zeros(B, 1, dtype=torch.bool, device=dev)
-            K = 1
-        order = scores.masked_fill(~mask, float("-inf")).argsort(dim=1, descending=True, stable=True)
-        n_dropped = (mask.sum(1) - Kn).clamp(min=0)
-        order = order[:, :Kn]
-        det_f = F.normalize(feats.to(dev, self.dtype).gather(1, order[..., None].expand(-1, -1, Do)),
-                            dim=-1)
-        det_c = cats.to(dev, torch.long).gather(1, order)
-        det_s = scores.gather(1, order)
+        key = scores.to(dev, self.dtype).masked_fill(~mask, float("-inf"))
+        det_s, order = key.sort(dim=1, descending=True, stable=True)
+        n_valid = mask.sum(1)
+        width = max(1, min(Kn, int(n_valid.max())))  # valid ones come first: cut the padding
+        det_s, order = det_s[:, :width], order[:, :width]
         det_m = mask.gather(1, order)
-        return det_f, det_c, det_s, det_m, n_dropped
+        det_c = torch.where(det_m, cats.to(dev, torch.long).gather(1, order), _NO_DETECTION)
+        det_f = F.normalize(_rows(feats.to(dev, self.dtype), order, self._consts["bix"]), dim=-1)
+        return _Detections(det_f, det_c, det_s, det_m, (n_valid - Kn).clamp(min=0))
 
     def _object_matches(
-        self, s: GraphState, ids: Tensor, det_f: Tensor, det_c: Tensor, det_m: Tensor
+        self, s: GraphState, envs: Tensor, ids: Tensor, det: _Detections
     ) -> tuple[Tensor, Tensor]:
-        """Cosines (B, P, K) between objects ``ids`` (B, P) (-1 = none) and the detections, and
-        whether they match (cosine >= object_threshold, same category, both valid)."""
-        bix = self._consts["bix"][:, None]
+        """Cosines (E, K, P) between the detections of the envs ``envs`` and their objects
+        ``ids`` (E, P) (-1 = none), and whether they match: cosine >= object_threshold and the
+        same category (a valid detection and a valid object; see ``_Detections.c``)."""
         ids0 = ids.clamp(min=0)
-        cos = torch.bmm(s.object_features[bix, ids0], det_f.transpose(1, 2))
-        same = s.object_categories[bix, ids0][:, :, None] == det_c[:, None, :]
-        valid = (ids >= 0)[:, :, None] & det_m[:, None, :]
-        return cos, (cos >= self.config.object_threshold) & same & valid
+        cos = torch.bmm(det.f, _rows(s.object_features, ids0, envs).transpose(1, 2))
+        cats = torch.where(ids >= 0, _rows(s.object_categories, ids0, envs), _NO_OBJECT)
+        return cos, (cos >= self.config.object_threshold) & (det.c[:, :, None] == cats[:, None, :])
 
-    def _common_objects(
-        self, s: GraphState, cand: Tensor, det_f: Tensor, det_c: Tensor, det_m: Tensor
-    ) -> Tensor:
+    def _common_objects(self, s: GraphState, cand: Tensor, det: _Detections) -> Tensor:
         """(B, C) CO(x_m, x_t) for the candidate image nodes ``cand`` (see class docstring)."""
         c = self.config
         B, C = cand.shape
-        Kn = c.max_objects_per_node
-        bix = self._consts["bix"][:, None]
-        ids = s.node_objects[bix, cand]  # (B, C, Kn)
-        n_m = (ids >= 0).sum(2)  # |O(x_m)|
+        ids, n_m = _trim(_rows(s.node_objects, cand, self._consts["bix"]))  # (B, C, W), |O(x_m)|
+        W = ids.shape[2]
         if c.co_mode == "detections":
-            _, match = self._object_matches(s, ids.view(B, C * Kn), det_f, det_c, det_m)
-            match = match.view(B, C, Kn, -1)
-            inter = match.any(3).sum(2)
-            unmatched = (det_m[:, None, :] & ~match.any(2)).sum(2)
+            _, match = self._object_matches(s, self._consts["bix"], ids.reshape(B, C * W), det)
+            match = match.view(B, -1, C, W)  # (B, K, C, W)
+            inter = match.any(1).sum(2)  # objects of m seen again
+            unmatched = (det.m[:, :, None] & ~match.any(3)).sum(1)  # detections new to m
             union = n_m + unmatched
         else:
-            cos = torch.bmm(det_f, s.object_features.transpose(1, 2))  # (B, K, M)
-            same = det_c[:, :, None] == s.object_categories[:, None, :]
-            ok = (cos >= c.object_threshold) & same & det_m[:, :, None] & s.object_mask[:, None, :]
-            seen = ok.any(1)  # (B, M): O(x_t) as memory objects
-            inter = (seen.gather(1, ids.view(B, -1).clamp(min=0)).view(B, C, Kn) & (ids >= 0)).sum(2)
+            cos = torch.bmm(det.f, s.object_features.transpose(1, 2))  # (B, K, M)
+            same = det.c[:, :, None] == s.object_categories[:, None, :]
+            seen = ((cos >= c.object_threshold) & same & s.object_mask[:, None, :]).any(1)  # O(x_t)
+            inter = (seen.gather(1, ids.reshape(B, -1).clamp(min=0)).view(B, C, W) & (ids >= 0))
+            inter = inter.sum(2)
             union = n_m + seen.sum(1, keepdim=True) - inter
         empty_value = 1.0 if c.empty_co_passes else 0.0
         return torch.where(union > 0, inter / union.clamp(min=1), empty_value)
 
-    def _process_objects(
-        self,
-        s: GraphState,
-        added: Tensor,
-        empty: Tensor,
-        last0: Tensor,
-        t: Tensor,
-        det_f: Tensor,
-        det_c: Tensor,
-        det_s: Tensor,
-        det_m: Tensor,
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Match / add the detections of the envs that add a node; write the object tensors.
+    def _neighbouring_objects(
+        self, s: GraphState, envs: Tensor, last0: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """O_l of the envs ``envs`` (E,) whose last nodes are ``last0`` (E,): object ids (E, P)
+        (-1 pad, duplicates possible) connected to ``l`` and, with ``neighbor_hops=1``, to up to
+        ``max_neighbor_nodes`` image neighbours of ``l`` (most recently visited first); and
+        whether that bound cut some off (E,). An empty graph's node 0 has no objects."""
+        c = self.config
+        E = envs.shape[0]
+        pool_nodes = last0[:, None]
+        truncated = torch.zeros(E, dtype=torch.bool, device=envs.device)
+        if c.neighbor_hops == 1 and c.max_neighbor_nodes > 0:
+            nb = _rows(s.A_im, pool_nodes, envs).squeeze(1)  # (E, N) image neighbours of l
+            degree = nb.sum(1)
+            truncated = degree > c.max_neighbor_nodes
+            H = min(c.max_neighbor_nodes, int(degree.max()))  # trimmed to what the batch needs
+            if H > 0:
+                visits = s.image_last_visit.index_select(0, envs)
+                nb_visit, nb_idx = torch.where(nb, visits, -1).topk(H, dim=1)
+                # topk fills up with non-neighbours: those repeat l (duplicates are harmless)
+                nb_idx = torch.where(nb_visit >= 0, nb_idx, pool_nodes)
+                pool_nodes = torch.cat([pool_nodes, nb_idx], 1)
+        pool = _trim(_rows(s.node_objects, pool_nodes, envs))[0].reshape(E, -1)
+        return pool, truncated
 
-        Returns the new node's ``node_objects`` row (B, Kn), the numbers of dropped and evicted
-        object nodes (B,) and whether ``O_l`` was truncated (B,).
+    @torch.no_grad()
+    def neighbouring_objects(self) -> list[list[int]]:
+        """O_l of every env: the sorted ids of the objects a new node made now would be
+        matched against (empty for an empty graph). For inspection and visualisation."""
+        s = self.state
+        pool, _ = self._neighbouring_objects(s, self._consts["bix"], s.current_node.clamp(min=0))
+        return [sorted({i for i in ids if i >= 0}) for ids in pool.tolist()]
+
+    def _process_objects(
+        self, s: GraphState, envs: Tensor, last0: Tensor, t: Tensor, det: _Detections
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Match / add the detections of the envs ``envs`` (E,) that add a node (their last
+        nodes ``last0``, steps ``t``, detections ``det``: all (E, ...)); write the object tensors.
+
+        Only those envs are computed on. Returns their new nodes' ``node_objects`` rows (E, Kn),
+        the numbers of dropped and evicted object nodes (E,) and whether ``O_l`` was truncated.
         """
         c = self.config
-        B, K = det_m.shape
-        M, Kn = c.max_object_nodes, c.max_objects_per_node
-        bix = self._consts["bix"]
-        has_last = ~empty
-
-        # O_l: objects of l and (neighbor_hops=1) of up to H image neighbours of l
-        pool_nodes, pool_ok = last0[:, None], has_last[:, None]
-        truncated_nb = torch.zeros_like(added)
-        H = min(c.max_neighbor_nodes, c.max_image_nodes)
-        if c.neighbor_hops == 1 and H > 0:
-            nb = s.A_im[bix, last0]  # (B, N)
-            recency = s.image_last_visit.masked_fill(~nb, -1)
-            nb_visit, nb_idx = recency.topk(H, dim=1)
-            pool_nodes = torch.cat([pool_nodes, nb_idx], 1)
-            pool_ok = torch.cat([pool_ok, (nb_visit >= 0) & has_last[:, None]], 1)
-            truncated_nb = added & (nb.sum(1) > H)
-        pool = torch.where(pool_ok[:, :, None], s.node_objects[bix[:, None], pool_nodes], -1)
-        pool = pool.view(B, -1)  # (B, P) object ids, duplicates harmless
+        E, K = det.m.shape
+        M = c.max_object_nodes
+        pool, truncated_nb = self._neighbouring_objects(s, envs, last0)
 
         # each detection's most similar matching object of O_l
-        cos, match = self._object_matches(s, pool, det_f, det_c, det_m)  # (B, P, K)
-        best = cos.masked_fill(~match, float("-inf")).argmax(1)  # (B, K)
-        matched = match.any(1) & added[:, None]
+        cos, match = self._object_matches(s, envs, pool, det)  # (E, K, P)
+        best_cos, best = torch.where(match, cos, -2.0).max(2)  # -2: below any cosine
+        matched = best_cos > -2.0
         obj_id = torch.where(matched, pool.gather(1, best), -1)
-
         # several detections on one object: the first (highest score) is its only candidate
-        same = (obj_id[:, :, None] == obj_id[:, None, :]) & matched[:, None, :]
-        winner = matched & ~(same & self._consts["earlier"][:K, :K]).any(2)
-        replace = winner & (det_s > s.object_scores[bix[:, None], obj_id.clamp(min=0)])
+        dup = ((obj_id[:, :, None] == obj_id[:, None, :]) & self._consts["earlier"][:K, :K]).any(2)
+        winner = matched & ~dup
+        replace = winner & (det.s > _rows(s.object_scores, obj_id.clamp(min=0), envs))
 
-        # new object slots, highest score first
-        new = det_m & ~matched & added[:, None]
-        oslot = s.object_mask.sum(1, keepdim=True) + new.long().cumsum(1) - 1
+        # new objects take the next free slots, highest score first
+        new = det.m & ~matched
+        oslot = s.object_mask.index_select(0, envs).sum(1, keepdim=True) + new.cumsum(1) - 1
         fits = oslot < M
-        n_evicted = torch.zeros(B, dtype=torch.long, device=det_m.device)
-        overflow = new & ~fits
-        if c.capacity_policy == "replace_lru" and bool(overflow.any()):
-            big = torch.iinfo(torch.long).max
-            key = s.object_last_seen.masked_fill(~s.object_mask, big)
-            mb, mk = matched.nonzero(as_tuple=True)
-            key[mb, obj_id[mb, mk]] = big  # never evict an object seen this step
-            kk = min(K, M)
-            vkey, victims = key.topk(kk, dim=1, largest=False)
-            r = (oslot - M).clamp(0, kk - 1)
-            evict = overflow & (vkey.gather(1, r) < big)
-            oslot = torch.where(evict, victims.gather(1, r), oslot)
-            fits = fits | evict
-            # remove evicted objects from every image node's list
-            gone = torch.zeros(B, M + 1, dtype=torch.bool, device=det_m.device)
-            eb, ek = evict.nonzero(as_tuple=True)
-            gone[eb, oslot[eb, ek]] = True
-            no = s.node_objects
-            no.masked_fill_(gone.gather(1, torch.where(no >= 0, no, M).view(B, -1)).view_as(no), -1)
-            n_evicted = evict.sum(1)
+        n_evicted = torch.zeros(E, dtype=torch.long, device=envs.device)
+        if c.capacity_policy == "replace_lru" and bool((new & ~fits).any()):
+            oslot, fits, n_evicted = self._evict_objects(s, envs, new & ~fits, oslot, fits,
+                                                         matched, obj_id)
         new_ok = new & fits
         target = torch.where(matched, obj_id, oslot)
 
         wb, wk = (replace | new_ok).nonzero(as_tuple=True)
-        wt = target[wb, wk]
-        s.object_features[wb, wt] = det_f[wb, wk]
-        s.object_scores[wb, wt] = det_s[wb, wk]
-        s.object_categories[wb, wt] = det_c[wb, wk]
-        s.object_mask[wb, wt] = True
-        vb, vk = (matched | new_ok).nonzero(as_tuple=True)
-        s.object_last_seen[vb, target[vb, vk]] = t[vb]
+        we, wt = envs[wb], target[wb, wk]
+        s.object_features[we, wt] = det.f[wb, wk]
+        s.object_scores[we, wt] = det.s[wb, wk]
+        s.object_categories[we, wt] = det.c[wb, wk]
+        s.object_mask[we, wt] = True
+        vb, vk = (matched | new_ok).nonzero(as_tuple=True)  # duplicates write the same step
+        s.object_last_seen[envs[vb], target[vb, vk]] = t[vb]
 
-        connect = (winner if c.connect_matched_objects else torch.zeros_like(winner)) | new_ok
-        row = torch.full((B, Kn), -1, dtype=torch.long, device=det_m.device)
-        row[:, :K] = torch.where(connect, target, -1)
+        connect = (winner | new_ok) if c.connect_matched_objects else new_ok
+        row = torch.full((E, c.max_objects_per_node), -1, dtype=torch.long, device=envs.device)
+        row[:, :K] = _pack(torch.where(connect, target, -1))
         return row, (new & ~fits).sum(1), n_evicted, truncated_nb
+
+    def _evict_objects(
+        self, s: GraphState, envs: Tensor, overflow: Tensor, oslot: Tensor, fits: Tensor,
+        matched: Tensor, obj_id: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """replace_lru: give overflowing new objects the slots of the objects seen longest ago
+        (never one matched this step) and remove those from every image node's list."""
+        E, K = overflow.shape
+        M = self.config.max_object_nodes
+        big = torch.iinfo(torch.long).max
+        # unique keys (last seen, then slot) so that ties break the same way in any batch
+        key = s.object_last_seen.index_select(0, envs) * M + self._consts["slots"]
+        key.masked_fill_(~s.object_mask.index_select(0, envs), big)
+        mb, mk = matched.nonzero(as_tuple=True)
+        key[mb, obj_id[mb, mk]] = big
+        kk = min(K, M)
+        vkey, victims = key.topk(kk, dim=1, largest=False)
+        r = (oslot - M).clamp(0, kk - 1)  # rank among this step's overflowing objects
+        evict = overflow & (vkey.gather(1, r) < big)
+        oslot = torch.where(evict, victims.gather(1, r), oslot)
+        B = self.num_envs
+        gone = torch.zeros(B, M + 1, dtype=torch.bool, device=oslot.device)
+        eb, ek = evict.nonzero(as_tuple=True)
+        gone[envs[eb], oslot[eb, ek]] = True
+        no = s.node_objects
+        hit = gone.gather(1, torch.where(no >= 0, no, M).view(B, -1)).view_as(no)
+        no.copy_(_pack(no.masked_fill(hit, -1)))
+        return oslot, fits | evict, evict.sum(1)

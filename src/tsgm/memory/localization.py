@@ -1,0 +1,137 @@
+"""Localisation accuracy (appendix "Object helps localization").
+
+A step is localised correctly when the image node chosen as the current one (by the graph
+builder, or the node with the highest attention score as in the paper) is the valid image node
+closest to the agent's true position. Node positions are recorded for evaluation only -- the
+policy never sees them. The paper reports 38.5% without object nodes and 68.2% with.
+
+Distances are Euclidean between the given coordinates by default (the appendix says "closest to
+the agent location"); pass ``node_distances`` (e.g. geodesic distances) to use another metric.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from tsgm.memory.graph import GraphEvent
+
+__all__ = ["NodePositionRecorder", "localization_accuracy", "localization_correct"]
+
+
+def localization_correct(
+    node_positions: Any,
+    chosen_nodes: Any,
+    agent_positions: Any,
+    node_masks: Any,
+    *,
+    node_distances: Any = None,
+    atol: float = 1e-6,
+) -> tuple[Tensor, Tensor]:
+    """Per-step correctness of a localisation choice.
+
+    Args:
+        node_positions: (..., N, P) position of each image node (ignored if node_distances).
+        chosen_nodes: (...) long index of the chosen node; -1 (or an invalid node) is wrong.
+        agent_positions: (..., P) true agent position.
+        node_masks: (..., N) bool, which nodes exist at that step.
+        node_distances: optional (..., N) agent-to-node distances replacing the Euclidean ones.
+        atol: a chosen node within ``atol`` of the closest distance counts as closest (ties).
+
+    Leading dims broadcast (e.g. node positions (B, N, P) against a (T, B) rollout).
+    Tensors or numpy arrays are accepted.
+
+    Returns:
+        ``(correct, evaluable)`` bool tensors of the broadcast leading shape; ``evaluable`` is
+        False on steps with no node (they are not counted by ``localization_accuracy``).
+    """
+    chosen = torch.as_tensor(chosen_nodes, dtype=torch.long)
+    mask = torch.as_tensor(node_masks, dtype=torch.bool)
+    if node_distances is None:
+        pos = torch.as_tensor(node_positions, dtype=torch.float64)
+        agent = torch.as_tensor(agent_positions, dtype=torch.float64)
+        dist = torch.linalg.vector_norm(pos - agent[..., None, :], dim=-1)
+    else:
+        dist = torch.as_tensor(node_distances, dtype=torch.float64)
+    chosen, mask = chosen.to(dist.device), mask.to(dist.device)
+    N = dist.shape[-1]
+    lead = torch.broadcast_shapes(dist.shape[:-1], mask.shape[:-1], chosen.shape)
+    dist = dist.expand(*lead, N)
+    mask = mask.expand(*lead, N)
+    chosen = chosen.expand(lead)
+
+    closest = dist.masked_fill(~mask, float("inf")).min(-1).values
+    c0 = chosen.clamp(0, N - 1)[..., None]
+    chosen_ok = (chosen >= 0) & (chosen < N) & mask.gather(-1, c0).squeeze(-1)
+    correct = chosen_ok & (dist.gather(-1, c0).squeeze(-1) <= closest + atol)
+    return correct, mask.any(-1)
+
+
+def localization_accuracy(
+    node_positions: Any,
+    chosen_nodes: Any,
+    agent_positions: Any,
+    node_masks: Any,
+    step_mask: Any = None,
+    *,
+    node_distances: Any = None,
+    atol: float = 1e-6,
+) -> float:
+    """Fraction of evaluable steps whose chosen node is the one closest to the agent.
+
+    Same arguments as :func:`localization_correct`, plus ``step_mask`` (...) bool to ignore
+    padded steps of a rollout. Returns NaN when no step is evaluable.
+    """
+    correct, evaluable = localization_correct(
+        node_positions, chosen_nodes, agent_positions, node_masks,
+        node_distances=node_distances, atol=atol,
+    )
+    if step_mask is not None:
+        evaluable = evaluable & torch.as_tensor(step_mask, dtype=torch.bool).to(evaluable.device)
+    n = int(evaluable.sum())
+    return float("nan") if n == 0 else float((correct & evaluable).sum()) / n
+
+
+class NodePositionRecorder:
+    """Records where each image node was created, alongside a :class:`GraphBuilder`.
+
+    Call :meth:`record` after every ``GraphBuilder.update`` with its events. A node keeps the
+    agent position of the step that created it; re-localising to it later does not move it
+    (its feature is refreshed, its place is the same). A slot reused by ``replace_lru`` gets the
+    new node's position. Call :meth:`reset` with the same mask as ``GraphBuilder.reset``.
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        max_image_nodes: int,
+        position_dim: int = 3,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float64,
+    ) -> None:
+        self.positions = torch.zeros(num_envs, max_image_nodes, position_dim, dtype=dtype,
+                                     device=device)
+        self.mask = torch.zeros(num_envs, max_image_nodes, dtype=torch.bool, device=device)
+
+    def reset(self, env_mask: Tensor | None = None) -> None:
+        idx: Tensor | slice = slice(None)
+        if env_mask is not None:
+            idx = torch.as_tensor(env_mask, dtype=torch.bool, device=self.mask.device)
+        self.positions[idx] = 0.0
+        self.mask[idx] = False
+
+    def record(self, events: Tensor, current_node: Tensor, agent_positions: Any) -> None:
+        """Store the agent position for the envs whose update created a node (current_node)."""
+        dev = self.mask.device
+        b = (events.to(dev) == int(GraphEvent.NEW_NODE)).nonzero().squeeze(1)
+        node = current_node.to(dev)[b]
+        pos = torch.as_tensor(agent_positions, dtype=self.positions.dtype).to(dev)
+        self.positions[b, node] = pos[b]
+        self.mask[b, node] = True
+
+    def correct(self, chosen_nodes: Tensor, agent_positions: Any) -> tuple[Tensor, Tensor]:
+        """This step's ``(correct, evaluable)`` (B,) for the chosen nodes."""
+        return localization_correct(self.positions, chosen_nodes.to(self.mask.device),
+                                    agent_positions, self.mask)
