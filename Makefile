@@ -14,7 +14,7 @@ export MUJOCO_GL ?= egl
 # pip on these machines warns once per missing local index entry: keep the log readable
 PIP_FILTER := { grep -v '^WARNING: Location' || true; }
 
-.PHONY: demo test test-all lint system-deps install episodes bench clean
+.PHONY: demo test test-all lint system-deps install episodes bench graph clean
 
 system-deps:
 	@if ! dpkg -s $(APT_PACKAGES) >/dev/null 2>&1; then \
@@ -48,6 +48,10 @@ lint: install
 
 episodes: install
 	$(VENV)/bin/tsgm-episodes generate-all
+
+# the graph memory along an oracle episode: make graph ARGS="episodes=test_mini episode_index=3"
+graph: install
+	$(VENV)/bin/tsgm-draw-graph $(ARGS)
 
 bench: install
 	$(PY) benchmarks/env_fps.py

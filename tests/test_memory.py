@@ -124,7 +124,7 @@ def test_new_node_iff_not_similar_to_last_node(cos, expected):
 
 
 def test_empty_co_passes_option_localises_without_objects():
-    gb = builder(empty_co_passes=True)
+    gb = builder(empty_co_passes=True, relocalize_feature_update="always")
     step(gb, e(0))
     v = mix(e(0), e(1), 0.9)
     assert step(gb, v) == LOC
@@ -165,12 +165,47 @@ def test_localisation_literal_reading_keeps_last_node():
 
 
 def test_localisation_to_the_current_node_adds_no_self_loop():
-    gb = builder()
+    gb = builder(relocalize_feature_update="always")
     step(gb, e(0), [(obj(0), 1, 0.5)])
     v = mix(e(0), e(1), 0.8)
     assert step(gb, v, [(obj(0), 1, 0.5)]) == LOC
     assert edges(gb) == set()
     assert torch.allclose(gb.state.image_features[0, 0], v)
+
+
+def _drifting_walk(gb: GraphBuilder, steps: int = 12) -> list[GraphEvent]:
+    """A view that turns slowly away from e0 (cos 0.95 per step) with the same object in view
+    all along: the panoramic case where CO stays above 10 %."""
+    events, v = [], e(0)
+    for k in range(steps):
+        angle = 0.3 * k  # 0.3 rad per step: consecutive cos ~ 0.955
+        v = math.cos(angle) * e(0) + math.sin(angle) * e(1)
+        events.append(step(gb, v, [(obj(0), 1, 0.5)]))
+    return events
+
+
+def test_relocalize_feature_update_modes():
+    # literal Algorithm 1: the node follows the view, no second node is ever made
+    always = builder(relocalize_feature_update="always")
+    _drifting_walk(always)
+    assert always.state.num_image_nodes.tolist() == [1]
+    # default: staying at l leaves l as it was, so the view drifts out of it into a new node
+    other = builder()
+    events = _drifting_walk(other)
+    assert GraphEvent.NEW_NODE in events[1:] and other.state.num_image_nodes[0] >= 3
+    assert torch.allclose(other.state.image_features[0, 0], e(0))  # creation feature kept
+    # localising to a node other than l does replace its feature (loop closure)
+    gb = builder()
+    _loop_with_objects(gb)
+    v = mix(e(0), e(5), 0.9)
+    seen = [(mix(obj(0), obj(9), 0.95), 1, 0.99), (mix(obj(1), obj(9), 0.95), 2, 0.99)]
+    assert step(gb, v, seen) == LOC and torch.allclose(gb.state.image_features[0, 0], v)
+    never = builder(relocalize_feature_update="never")
+    _loop_with_objects(never)
+    assert step(never, v, seen) == LOC
+    assert torch.allclose(never.state.image_features[0, 0], e(0))
+    with pytest.raises(ValueError, match="relocalize_feature_update"):
+        builder(relocalize_feature_update="sometimes")
 
 
 def test_localises_to_most_similar_node_that_passes_co():

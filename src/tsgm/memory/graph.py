@@ -34,6 +34,7 @@ from torch import Tensor, nn
 __all__ = ["GraphBuilder", "GraphConfig", "GraphEvent", "GraphState", "Stat"]
 
 CapacityPolicy = Literal["drop", "replace_lru"]
+FeatureUpdate = Literal["always", "other", "never"]
 CoMode = Literal["detections", "memory"]
 
 
@@ -258,8 +259,12 @@ class GraphConfig:
     connect_matched_objects: bool = True
     relocalize_updates_current: bool = True
     capacity_policy: CapacityPolicy = "drop"
+    relocalize_feature_update: FeatureUpdate = "other"
 
     def __post_init__(self) -> None:
+        if self.relocalize_feature_update not in ("always", "other", "never"):
+            raise ValueError("relocalize_feature_update must be 'always', 'other' or 'never', "
+                             f"got {self.relocalize_feature_update!r}")
         if self.max_image_nodes < 1 or self.max_object_nodes < 1 or self.max_objects_per_node < 1:
             raise ValueError("max_image_nodes, max_object_nodes, max_objects_per_node must be >= 1")
         if self.co_mode not in ("detections", "memory"):
@@ -322,8 +327,9 @@ class GraphBuilder(nn.Module):
 
     1. **Localise.** Among the ``num_candidates`` image nodes most similar to the current image
        feature, take the most similar one with cosine >= ``image_threshold`` *and*
-       ``CO(x_m, x_t) > co_threshold``. Its feature is replaced by the current feature, it is
-       connected to ``l`` (no self loop when it *is* ``l``) and -- with
+       ``CO(x_m, x_t) > co_threshold``. Its feature is replaced by the current feature
+       (``relocalize_feature_update``, below), it is connected to ``l`` (no self loop when it
+       *is* ``l``) and -- with
        ``relocalize_updates_current`` (default) -- it becomes the current node. Algorithm 1 does
        not reassign ``I_l`` in this branch; ``relocalize_updates_current=False`` is that literal
        reading. Objects are not touched (Algorithm 1 processes detections only for new nodes).
@@ -365,6 +371,15 @@ class GraphBuilder(nn.Module):
     **Capacity.** ``capacity_policy="drop"`` (default): when N is full a new node is not added
     (event ``DROPPED``, the agent stays localised at ``l``, detections are ignored); when M is
     full new objects are not added (not connected either). Both are counted in ``state.stats``.
+    ``relocalize_feature_update``: Algorithm 1 replaces the localised node's feature by the
+    current one ("always", the literal reading). With panoramic views the same objects stay in
+    view across a whole room, so CO stays above 10 % and the agent keeps re-localising to the
+    node it is at; replacing that node's feature every step makes it follow the agent, and no
+    new node is ever added while the view changes smoothly (measured: one node over a 5 m
+    episode). The default "other" replaces the feature only when the agent localises to a node
+    other than ``l`` (VGM's behaviour: staying at ``l`` leaves it as it was); "never" keeps
+    every node's creation feature.
+
     ``"replace_lru"``: the image node with the oldest ``image_last_visit`` (never ``l``) is
     replaced -- its edges are removed; its objects stay in memory -- and new objects replace the
     object nodes seen longest ago (never one matched this step), removing them from every node's
@@ -402,6 +417,7 @@ class GraphBuilder(nn.Module):
         connect_matched_objects: bool = True,
         relocalize_updates_current: bool = True,
         capacity_policy: CapacityPolicy = "drop",
+        relocalize_feature_update: FeatureUpdate = "other",
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
     ) -> None:
@@ -423,6 +439,7 @@ class GraphBuilder(nn.Module):
             max_neighbor_nodes=max_neighbor_nodes,
             connect_matched_objects=connect_matched_objects,
             relocalize_updates_current=relocalize_updates_current,
+            relocalize_feature_update=relocalize_feature_update,
             capacity_policy=capacity_policy,
         )
         self.image_dim = image_dim
@@ -650,8 +667,14 @@ class GraphBuilder(nn.Module):
         # ---- image-node writes
         write = has_loc | added
         target = torch.where(added, slot, loc_node)  # l for STAY / DROPPED / inactive envs
+        if c.relocalize_feature_update == "always":
+            write_feature = write
+        elif c.relocalize_feature_update == "other":
+            write_feature = added | (has_loc & (loc_node != last))
+        else:
+            write_feature = added
         old = s.image_features[bix, target]
-        s.image_features[bix, target] = torch.where(write[:, None], f, old)
+        s.image_features[bix, target] = torch.where(write_feature[:, None], f, old)
         # the node the agent is at after this step is stamped as visited
         s.image_last_visit[bix, target] = torch.where(act, t, s.image_last_visit[bix, target])
         if ab.numel():
