@@ -198,3 +198,18 @@ def test_oracle_on_100_test_set_episodes():
         spl.append(res.spl)
     assert np.mean(success) >= 0.99
     assert np.mean(spl) >= 0.95
+
+
+def test_camera_rig_and_actuation_noise_are_configurable():
+    e = gym.make("tsgm/ImageGoalNav-v0", split="test_mini",
+                 rig={"height": 32, "width": 12, "camera_height": 0.9},
+                 actuation_noise={"forward_std": 0.05, "turn_std": 0.02})
+    obs, _ = e.reset(seed=3)
+    assert obs["rgb"].shape == (32, 144, 3) and obs["depth"].shape == (32, 144)
+    _, _, _, _, a = e.step(Action.MOVE_FORWARD)
+    e.reset(seed=3)
+    _, _, _, _, b = e.step(Action.MOVE_FORWARD)
+    assert a["agent_position"] == b["agent_position"]  # seeded noise
+    moved = math.dist(a["agent_position"], e.unwrapped.episode.start_position)
+    assert moved == 0.0 or abs(moved - 0.25) > 1e-6  # noisy: not exactly 0.25 m
+    e.close()
