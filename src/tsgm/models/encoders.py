@@ -1,0 +1,596 @@
+"""The two frozen encoders the graph builder needs, their ResNet18 trunks and checkpoint files.
+
+* :class:`ObjectEncoder` (object nodes, Appendix B "Object node"): a ResNet18 trunk up to conv4
+  (``layer3``), ``torchvision.ops.roi_align`` on each detection box, an MLP to ``embed_dim``
+  (32) and L2 normalisation -> the visual feature ``F^o`` compared against ``tau_o``. The COCO
+  category is encoded by a two-layer network and concatenated for the node state
+  (:meth:`ObjectEncoder.node_state`). Trained by ``tsgm-pretrain-object`` (SupCon).
+* :class:`ImageEncoder` (image nodes): a full ResNet18 (to ``layer4``), global average pooling, a
+  two-layer head to ``embed_dim`` (512) and L2 normalisation -> the feature ``F^i`` compared
+  against ``tau_i``. Trained by ``tsgm-pretrain-image`` (PCL-style, no labels).
+
+Inputs are ``(B, C, H, W)`` float tensors: RGB in [0, 1], plus (image encoder with
+``use_depth``) a depth channel in metres divided by ``max_depth`` and clipped to [0, 1];
+:func:`prepare_panorama` (or the encoders' ``prepare``) builds them from the env's uint8
+``(H, W, 3)`` / float ``(H, W)`` observations. Mean/std normalisation happens inside.
+
+Why the object trunk runs at output stride 8: a panorama is only 64 px high and the smallest
+detections are ~3 x 4 px. A stock ResNet18 conv4 is stride 16, a 4 x 16 map, so most boxes would
+cover less than one feature cell and their ROI features would be mostly the neighbours'. Like
+DeepLab, ``output_stride=8`` keeps conv4's layers and weights shape but replaces its stride by a
+dilation of 2 (receptive field unchanged), giving an 8 x 32 map at ~1.6x the cost of stride 16
+(trunk forward + backward on 2 CPU threads: 46 vs 74 panoramas/s; dropping the stem max-pool
+instead measured ~3.4x). ``output_stride=16`` is the literal paper architecture.
+
+Why GroupNorm by default: the frozen encoders later run on single panoramas inside the graph
+builder and BC/PPO loops, from houses they were not trained on; GroupNorm behaves identically in
+training and inference (no running statistics to drift, no dependence on batch size or on how a
+batch mixes houses). ``norm="batch"`` is available.
+
+Checkpoints are plain dicts (``torch.load(path, weights_only=True)`` loads them): ``format``,
+``format_version``, ``kind`` ("object" | "image"), ``config`` (the constructor arguments,
+primitives only), ``state_dict`` and ``meta`` (metrics and thresholds measured by the stage).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torchvision.ops import roi_align
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "CheckpointError",
+    "ImageEncoder",
+    "ObjectEncoder",
+    "ResNet18Trunk",
+    "graph_encoders_from_checkpoints",
+    "load_image_encoder",
+    "load_object_encoder",
+    "make_norm",
+    "prepare_panorama",
+    "read_checkpoint",
+    "save_encoder",
+]
+
+CHECKPOINT_FORMAT = "tsgm-encoder"
+CHECKPOINT_VERSION = 1
+NUM_COCO_CATEGORIES = 91  # COCO ids 1..90 plus 0 = background / padding
+
+# ImageNet statistics for RGB; depth (already in [0, 1]) is centred at 0.5.
+_RGB_MEAN = (0.485, 0.456, 0.406)
+_RGB_STD = (0.229, 0.224, 0.225)
+
+
+def make_norm(kind: str, channels: int) -> nn.Module:
+    """A normalisation layer: ``"group"`` (GroupNorm, 32 groups or fewer when ``channels`` is
+    not divisible by 32) or ``"batch"`` (BatchNorm2d)."""
+    if kind == "group":
+        return nn.GroupNorm(math.gcd(32, channels), channels)
+    if kind == "batch":
+        return nn.BatchNorm2d(channels)
+    raise ValueError(f"norm must be 'group' or 'batch', got {kind!r}")
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block (two 3x3 convs) with optional dilation (torchvision's has none)."""
+
+    def __init__(
+        self,
+        in_ch: int,
+        out_ch: int,
+        stride: int,
+        dilation: int,
+        first_dilation: int,
+        norm: str,
+    ) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(
+            in_ch, out_ch, 3, stride, padding=first_dilation, dilation=first_dilation, bias=False
+        )
+        self.bn1 = make_norm(norm, out_ch)
+        self.conv2 = nn.Conv2d(out_ch, out_ch, 3, 1, padding=dilation, dilation=dilation,
+                               bias=False)
+        self.bn2 = make_norm(norm, out_ch)
+        # Zero-init the last norm's scale: each block starts as the identity (Goyal et al. 2017),
+        # which makes from-scratch training noticeably more stable.
+        nn.init.zeros_(self.bn2.weight)
+        self.downsample: nn.Module = nn.Identity()
+        if stride != 1 or in_ch != out_ch:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), make_norm(norm, out_ch)
+            )
+
+    def forward(self, x: Tensor) -> Tensor:
+        out = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        out = self.bn2(self.conv2(out))
+        return F.relu(out + self.downsample(x), inplace=True)
+
+
+class ResNet18Trunk(nn.Module):
+    """ResNet18 body (He et al. 2016) from scratch: stem + ``layer1`` .. ``layer<depth>``.
+
+    Args:
+        in_channels: input channels (3 RGB, 4 RGB-D).
+        width: channels of ``layer1`` (64 is ResNet18; the stages have width x 1, 2, 4, 8).
+        norm: ``"group"`` or ``"batch"``.
+        depth: last stage kept: 3 = conv4_x (``layer3``, 4*width channels), 4 = conv5_x.
+        output_stride: total stride of the output; stages whose stride would exceed it are
+            dilated instead (DeepLab). ``None``: the natural stride (16 for depth 3, 32 for 4).
+
+    ``forward(x (B, C, H, W)) -> (B, out_channels, ceil(H / stride), ceil(W / stride))``.
+    """
+
+    def __init__(
+        self,
+        in_channels: int = 3,
+        width: int = 64,
+        norm: str = "group",
+        depth: int = 4,
+        output_stride: int | None = None,
+    ) -> None:
+        super().__init__()
+        if depth not in (3, 4):
+            raise ValueError(f"depth must be 3 (conv4) or 4 (conv5), got {depth}")
+        natural = 4 * 2 ** (depth - 1)
+        output_stride = natural if output_stride is None else int(output_stride)
+        if output_stride not in (4, 8, 16, 32) or output_stride > natural:
+            raise ValueError(
+                f"output_stride must be a power of two in [4, {natural}] for depth {depth}, "
+                f"got {output_stride}"
+            )
+        if width < 1:
+            raise ValueError(f"width must be >= 1, got {width}")
+        self.conv1 = nn.Conv2d(in_channels, width, 7, 2, 3, bias=False)
+        self.bn1 = make_norm(norm, width)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        stride, dilation = 4, 1
+        layers = []
+        in_ch = width
+        for i in range(depth):
+            out_ch = width * 2**i
+            s = 1 if i == 0 else 2
+            first_dilation = dilation
+            if stride * s > output_stride:  # dilate instead of striding
+                dilation *= s
+                s = 1
+            stride *= s
+            layers.append(
+                nn.Sequential(
+                    BasicBlock(in_ch, out_ch, s, dilation, first_dilation, norm),
+                    BasicBlock(out_ch, out_ch, 1, dilation, dilation, norm),
+                )
+            )
+            in_ch = out_ch
+        self.layers = nn.ModuleList(layers)
+        self.out_channels = in_ch
+        self.stride = stride
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = self.maxpool(F.relu(self.bn1(self.conv1(x)), inplace=True))
+        for layer in self.layers:
+            x = layer(x)
+        return x
+
+
+def _normalise_input(x: Tensor, channels: int) -> Tensor:
+    if x.dim() != 4 or x.shape[1] != channels:
+        raise ValueError(f"expected input (B, {channels}, H, W), got {tuple(x.shape)}")
+    mean = torch.tensor(_RGB_MEAN + (0.5,) * (channels - 3), device=x.device, dtype=x.dtype)
+    std = torch.tensor(_RGB_STD + (0.25,) * (channels - 3), device=x.device, dtype=x.dtype)
+    return (x - mean[:, None, None]) / std[:, None, None]
+
+
+def prepare_panorama(
+    rgb: np.ndarray | Tensor,
+    depth: np.ndarray | Tensor | None = None,
+    max_depth: float = 10.0,
+    device: torch.device | str | None = None,
+) -> Tensor:
+    """Env observations -> encoder input.
+
+    ``rgb``: uint8 ``(H, W, 3)`` or ``(B, H, W, 3)``; ``depth`` (optional): metres ``(H, W)`` or
+    ``(B, H, W)``. Returns float32 ``(B, 3 or 4, H, W)``: RGB / 255 and depth / ``max_depth``
+    clipped to [0, 1].
+    """
+    rgb_t = torch.as_tensor(rgb, device=device)
+    if rgb_t.dim() == 3:
+        rgb_t = rgb_t[None]
+    if rgb_t.dim() != 4 or rgb_t.shape[-1] != 3:
+        raise ValueError(f"rgb must be (H, W, 3) or (B, H, W, 3), got {tuple(rgb_t.shape)}")
+    x = rgb_t.permute(0, 3, 1, 2).float()
+    if rgb_t.dtype == torch.uint8:
+        x = x / 255.0
+    if depth is None:
+        return x.contiguous()
+    d = torch.as_tensor(depth, device=x.device).float()
+    if d.dim() == 2:
+        d = d[None]
+    if d.shape != (x.shape[0], x.shape[2], x.shape[3]):
+        raise ValueError(f"depth shape {tuple(d.shape)} does not match rgb {tuple(rgb_t.shape)}")
+    d = (d / max_depth).clamp_(0.0, 1.0)
+    return torch.cat([x, d[:, None]], 1).contiguous()
+
+
+class _Encoder(nn.Module):
+    """Shared plumbing: the constructor arguments as ``config`` (for checkpoints)."""
+
+    kind: str = ""
+    config: dict[str, Any]
+
+    def _remember(self, **config: Any) -> None:
+        self.config = dict(config)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+
+class ObjectEncoder(_Encoder):
+    """Object features by ROI-align on a ResNet18 conv4 map, and object node states.
+
+    Args:
+        embed_dim: size D of the visual feature (L2-normalised).
+        width: ResNet18 width (64 = the standard network).
+        norm: ``"group"`` or ``"batch"``.
+        output_stride: stride of the conv4 map, 8 (dilated, default) or 16 (stock).
+        roi_size: ROI-align output is ``roi_size x roi_size`` cells per box.
+        hidden_dim: hidden width of the MLP from the flattened ROI to D.
+        num_categories: category vocabulary, COCO ids 0..90 (0 = background / padding).
+        category_hidden, category_dim: the two-layer category network's widths.
+
+    Shapes: ``forward(images (B, 3, H, W), boxes (B, K, 4) [x0, y0, x1, y1] px, mask (B, K))
+    -> (B, K, embed_dim)``, zero rows where ``mask`` is false; ``embed_rois(images, rois (R, 5)
+    [batch_index, x0, y0, x1, y1]) -> (R, embed_dim)``; ``embed_categories(c (...)) ->
+    (..., category_dim)``; ``node_state(images, boxes, categories, mask) -> (B, K, node_dim)``
+    with ``node_dim = embed_dim + category_dim``.
+    """
+
+    kind = "object"
+
+    def __init__(
+        self,
+        embed_dim: int = 32,
+        width: int = 64,
+        norm: str = "group",
+        output_stride: int = 8,
+        roi_size: int = 3,
+        hidden_dim: int = 512,
+        num_categories: int = NUM_COCO_CATEGORIES,
+        category_hidden: int = 32,
+        category_dim: int = 32,
+    ) -> None:
+        super().__init__()
+        self._remember(
+            embed_dim=embed_dim, width=width, norm=norm, output_stride=output_stride,
+            roi_size=roi_size, hidden_dim=hidden_dim, num_categories=num_categories,
+            category_hidden=category_hidden, category_dim=category_dim,
+        )
+        if output_stride not in (8, 16):
+            raise ValueError(f"output_stride must be 8 or 16, got {output_stride}")
+        self.embed_dim = embed_dim
+        self.roi_size = roi_size
+        self.num_categories = num_categories
+        self.category_dim = category_dim
+        self.trunk = ResNet18Trunk(3, width, norm, depth=3, output_stride=output_stride)
+        c = self.trunk.out_channels
+        self.head = nn.Sequential(
+            nn.Linear(c * roi_size * roi_size, hidden_dim),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden_dim, embed_dim),
+        )
+        # Two layers over one-hot COCO ids: an embedding table is the first linear layer.
+        self.category_encoder = nn.Sequential(
+            nn.Embedding(num_categories, category_hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(category_hidden, category_dim),
+        )
+
+    @property
+    def node_dim(self) -> int:
+        return self.embed_dim + self.category_dim
+
+    def prepare(self, rgb: np.ndarray | Tensor) -> Tensor:
+        """uint8 ``(H, W, 3)`` / ``(B, H, W, 3)`` panoramas -> input on this encoder's device."""
+        return prepare_panorama(rgb, device=self.device)
+
+    def feature_map(self, images: Tensor) -> Tensor:
+        """The conv4 map ``(B, 4 * width, H / s, W / s)`` of ``images`` (B, 3, H, W) in [0, 1]."""
+        return self.trunk(_normalise_input(images, 3))
+
+    def pool_rois(self, fmap: Tensor, rois: Tensor) -> Tensor:
+        """Embeddings ``(R, embed_dim)`` of ``rois`` (R, 5) on a precomputed conv4 map."""
+        pooled = roi_align(
+            fmap,
+            rois.to(fmap.dtype),
+            output_size=self.roi_size,
+            spatial_scale=1.0 / self.trunk.stride,
+            sampling_ratio=2,
+            aligned=True,  # box edges are continuous pixel coordinates ([x0, x1) exclusive)
+        )
+        return F.normalize(self.head(pooled.flatten(1)), dim=-1)
+
+    def embed_rois(self, images: Tensor, rois: Tensor) -> Tensor:
+        """Embeddings ``(R, embed_dim)`` for ``rois`` (R, 5) = [batch index, x0, y0, x1, y1]."""
+        return self.pool_rois(self.feature_map(images), rois)
+
+    def forward(self, images: Tensor, boxes: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Visual features ``(B, K, embed_dim)`` of padded detections; zeros where masked."""
+        B, K = boxes.shape[:2]
+        valid = (
+            torch.ones(B, K, dtype=torch.bool, device=boxes.device)
+            if mask is None
+            else mask.to(torch.bool)
+        )
+        out = boxes.new_zeros(B, K, self.embed_dim, dtype=images.dtype)
+        b, k = valid.nonzero(as_tuple=True)
+        if b.numel() == 0:
+            return out
+        rois = torch.cat([b[:, None].to(boxes.dtype), boxes[b, k]], 1)
+        out[b, k] = self.embed_rois(images, rois).to(out.dtype)
+        return out
+
+    def embed_categories(self, categories: Tensor) -> Tensor:
+        """Category embeddings ``(..., category_dim)`` of COCO ids ``(...)`` in [0, 90]."""
+        categories = categories.long()
+        if categories.numel() and (
+            int(categories.min()) < 0 or int(categories.max()) >= self.num_categories
+        ):
+            raise ValueError(
+                f"category ids must be in [0, {self.num_categories - 1}], got "
+                f"[{int(categories.min())}, {int(categories.max())}]"
+            )
+        return self.category_encoder(categories)
+
+    def node_state(
+        self,
+        images: Tensor,
+        boxes: Tensor,
+        categories: Tensor,
+        mask: Tensor | None = None,
+    ) -> Tensor:
+        """Object node states ``[F^o || category embedding]`` ``(B, K, node_dim)``; zero rows
+        where ``mask`` is false. (The detection score, the third part of the paper's node, is
+        kept by the graph builder alongside.)"""
+        feat = self.forward(images, boxes, mask)
+        cat = self.embed_categories(categories)
+        if mask is not None:
+            cat = cat * mask.to(cat.dtype)[..., None]
+        return torch.cat([feat, cat.to(feat.dtype)], -1)
+
+
+class ImageEncoder(_Encoder):
+    """Panorama similarity features: ResNet18, global average pool, two-layer head, L2 norm.
+
+    Args:
+        embed_dim: output size (512).
+        width: ResNet18 width (64 = the standard network; pooled features are 8 * width).
+        norm: ``"group"`` or ``"batch"``.
+        hidden_dim: hidden width of the two-layer head.
+        use_depth: take RGB-D (4 channels) instead of RGB.
+        max_depth: metres mapped to 1.0 in the depth channel (see :func:`prepare_panorama`).
+
+    Shapes: ``forward(x (B, 3 or 4, H, W)) -> (B, embed_dim)`` L2-normalised;
+    ``features(x) -> (B, 8 * width)`` (pooled trunk output, before the head).
+    """
+
+    kind = "image"
+
+    def __init__(
+        self,
+        embed_dim: int = 512,
+        width: int = 64,
+        norm: str = "group",
+        hidden_dim: int = 512,
+        use_depth: bool = False,
+        max_depth: float = 10.0,
+    ) -> None:
+        super().__init__()
+        self._remember(
+            embed_dim=embed_dim, width=width, norm=norm, hidden_dim=hidden_dim,
+            use_depth=use_depth, max_depth=max_depth,
+        )
+        self.embed_dim = embed_dim
+        self.use_depth = use_depth
+        self.max_depth = max_depth
+        self.in_channels = 4 if use_depth else 3
+        self.trunk = ResNet18Trunk(self.in_channels, width, norm, depth=4)
+        c = self.trunk.out_channels
+        self.head = nn.Sequential(
+            nn.Linear(c, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, embed_dim)
+        )
+
+    def prepare(self, rgb: np.ndarray | Tensor, depth: np.ndarray | Tensor | None = None) -> Tensor:
+        """Observations -> input on this encoder's device (depth required iff ``use_depth``)."""
+        if self.use_depth and depth is None:
+            raise ValueError("this ImageEncoder was built with use_depth=True: pass depth")
+        return prepare_panorama(
+            rgb, depth if self.use_depth else None, self.max_depth, device=self.device
+        )
+
+    def features(self, x: Tensor) -> Tensor:
+        return self.trunk(_normalise_input(x, self.in_channels)).mean((2, 3))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.normalize(self.head(self.features(x)), dim=-1)
+
+
+# ---------------------------------------------------------------------------- checkpoints
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used; the message names the file and the problem."""
+
+
+_KINDS: dict[str, type[_Encoder]] = {"object": ObjectEncoder, "image": ImageEncoder}
+
+
+def _primitive(value: Any, where: str) -> Any:
+    """``value`` as JSON-like primitives (what ``torch.load(weights_only=True)`` accepts)."""
+    if isinstance(value, Mapping):
+        return {str(k): _primitive(v, f"{where}.{k}") for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_primitive(v, f"{where}[]") for v in value]
+    if isinstance(value, (np.generic, Tensor)) and np.ndim(value) == 0:
+        value = value.item()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise TypeError(f"{where}: {type(value).__name__} is not a primitive (str/int/float/...)")
+
+
+def save_encoder(
+    encoder: _Encoder, path: str | Path, meta: Mapping[str, Any] | None = None
+) -> Path:
+    """Write ``encoder`` as a plain-dict checkpoint (weights-only loadable); returns the path."""
+    if encoder.kind not in _KINDS:
+        raise TypeError(f"not a tsgm encoder: {type(encoder).__name__}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ckpt = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_VERSION,
+        "kind": encoder.kind,
+        "config": _primitive(encoder.config, "config"),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in encoder.state_dict().items()},
+        "meta": _primitive(dict(meta or {}), "meta"),
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(ckpt, tmp)
+    tmp.replace(path)
+    return path
+
+
+def read_checkpoint(path: str | Path, kind: str | None = None) -> dict[str, Any]:
+    """Load and validate a checkpoint dict (``kind`` checked when given); errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"encoder checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # pickle / zip errors of many types
+        raise CheckpointError(
+            f"{path}: not a readable weights-only torch checkpoint ({type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else ''})"
+        ) from err
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise CheckpointError(
+            f"{path}: not a tsgm encoder checkpoint (format {found!r}, expected "
+            f"{CHECKPOINT_FORMAT!r}; save it with tsgm.models.encoders.save_encoder)"
+        )
+    if ckpt.get("format_version") != CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format_version {ckpt.get('format_version')!r}, this code reads "
+            f"{CHECKPOINT_VERSION}"
+        )
+    for key, typ in (("kind", str), ("config", dict), ("state_dict", dict), ("meta", dict)):
+        if not isinstance(ckpt.get(key), typ):
+            raise CheckpointError(f"{path}: field {key!r} missing or not a {typ.__name__}")
+    if ckpt["kind"] not in _KINDS:
+        raise CheckpointError(f"{path}: unknown encoder kind {ckpt['kind']!r}")
+    if kind is not None and ckpt["kind"] != kind:
+        raise CheckpointError(
+            f"{path}: holds an {ckpt['kind']!r} encoder, expected an {kind!r} encoder"
+        )
+    return ckpt
+
+
+def _build(path: Path, ckpt: dict[str, Any]) -> _Encoder:
+    cls = _KINDS[ckpt["kind"]]
+    try:
+        encoder = cls(**ckpt["config"])
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: config {ckpt['config']} does not build a "
+                              f"{cls.__name__}: {err}") from err
+    own = encoder.state_dict()
+    saved = ckpt["state_dict"]
+    missing = sorted(set(own) - set(saved))
+    unexpected = sorted(set(saved) - set(own))
+    shapes = [
+        f"{k}: checkpoint {tuple(saved[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in own
+        if k in saved and tuple(saved[k].shape) != tuple(own[k].shape)
+    ]
+    problems = []
+    if missing:
+        problems.append(f"missing keys {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+    if unexpected:
+        problems.append(
+            f"unexpected keys {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}"
+        )
+    if shapes:
+        problems.append(f"shape mismatch {shapes[:3]}{' ...' if len(shapes) > 3 else ''}")
+    if problems:
+        raise CheckpointError(
+            f"{path}: state_dict does not match a {cls.__name__}{ckpt['config']}: "
+            + "; ".join(problems)
+        )
+    encoder.load_state_dict(saved)
+    encoder.checkpoint_meta = ckpt["meta"]  # type: ignore[attr-defined]
+    return encoder
+
+
+def _load(path: str | Path, kind: str, map_location: Any, freeze: bool) -> _Encoder:
+    path = Path(path)
+    encoder = _build(path, read_checkpoint(path, kind)).to(map_location)
+    if freeze:
+        encoder.eval().requires_grad_(False)
+    return encoder
+
+
+def load_object_encoder(
+    path: str | Path, map_location: torch.device | str = "cpu", freeze: bool = True
+) -> ObjectEncoder:
+    """Build an :class:`ObjectEncoder` from a checkpoint's config and load its weights.
+
+    ``freeze`` (default): eval mode, no gradients. The stage's measured metrics (``tau_o``,
+    NMI, purity ...) are in ``encoder.checkpoint_meta``. A missing file raises
+    FileNotFoundError; a wrong kind, a shape mismatch or missing keys raise
+    :class:`CheckpointError`, each naming the file.
+    """
+    return _load(path, "object", map_location, freeze)  # type: ignore[return-value]
+
+
+def load_image_encoder(
+    path: str | Path, map_location: torch.device | str = "cpu", freeze: bool = True
+) -> ImageEncoder:
+    """Build an :class:`ImageEncoder` from a checkpoint (see :func:`load_object_encoder`)."""
+    return _load(path, "image", map_location, freeze)  # type: ignore[return-value]
+
+
+def graph_encoders_from_checkpoints(
+    image_checkpoint: str | Path,
+    object_checkpoint: str | Path,
+    map_location: torch.device | str = "cpu",
+) -> tuple[Any, Any]:
+    """Frozen encoders as the graph builder's two callables, straight from observations:
+
+    ``image_fn(rgb uint8 (B, H, W, 3), depth float (B, H, W) m) -> (B, Di)`` and
+    ``object_fn(rgb, boxes (B, K, 4) px, mask (B, K)) -> (B, K, Do)``, L2-normalised (zero
+    where masked), computed without gradients in float32 on the encoders' device.
+    """
+    image = load_image_encoder(image_checkpoint, map_location)
+    obj = load_object_encoder(object_checkpoint, map_location)
+
+    @torch.no_grad()
+    def image_fn(rgb: Tensor, depth: Tensor | None = None) -> Tensor:
+        return image(image.prepare(rgb, depth))
+
+    @torch.no_grad()
+    def object_fn(rgb: Tensor, boxes: Tensor, mask: Tensor | None = None) -> Tensor:
+        dev = obj.device
+        m = None if mask is None else torch.as_tensor(mask, device=dev).bool()
+        return obj(obj.prepare(rgb), torch.as_tensor(boxes, device=dev).float(), m)
+
+    return image_fn, object_fn
