@@ -1,0 +1,80 @@
+# tsgm-train: behaviour cloning of the TSGM agent (or a baseline) on tsgm-collect trajectories
+# (paper Section 3.6: L_bc = L_act + lambda L_aux), the graph memory built step by step with the
+# frozen encoders inside each training step (docs/training.md, docs/model.md).
+# Defaults = TSGM with the small CPU encoder on the paper's data (data/trajectories/paper);
+# debug=smoke (tiny, collects its own 2 episodes), debug=fdr (fast_dev_run on the smoke data),
+# debug=cpu (2-core scale on data/trajectories/small), debug=gpu (paper scale, ResNet18).
+# Baselines: experiment=vgm | rgbd_rl. Table 3 ablation:
+#   tsgm-train -m model/mixer=none,visual,object,cross seed=0,1,2
+defaults:
+  - train_schema
+  - model/encoder: small
+  - model/mixer: cross
+  - model/attention: decoder
+  - model/policy: gru
+  - trainer: cpu
+  - logger: csv
+  - _self_
+  - experiment: tsgm
+  - debug: none
+  - preset/train@_global_: ${debug}
+
+seed: 0
+num_threads: null           # torch intra-op threads; null = torch's default (1 on a busy box)
+data_dir: data/trajectories/paper   # a tsgm-collect output; null: collect the tiny smoke data
+ckpt_path: null             # resume: a checkpoint, or a directory (its newest .ckpt)
+debug_nan_at_step: null     # test hook: NaN loss at this global step
+final_fraction: 0.1         # metrics.json train figures over the last 10 % of steps
+data:
+  seq_len: 32               # T, steps per window (truncated BPTT)
+  batch_size: 8             # B lanes
+  num_workers: 0             # DataLoader worker processes
+  encode_in_workers: false  # run the frozen graph encoders in the workers' collate (CPU)
+  val_fraction: 0.05        # episodes held out (stable hash) for validation
+  verify: size              # shard check on opening: none | size | sha256
+  successful_only: true
+model:
+  _target_: tsgm.models.agent.TSGMAgent
+  dim: 128                  # d: node states, queries, embeddings
+  category_dim: 32          # object category embedding (two-layer network, Appendix B)
+  memory:
+    type: graph             # graph | none (rgbd_rl)
+    objects: true           # object nodes (TSGM); false: image graph only (VGM)
+    image_checkpoint: null  # frozen image encoder (tsgm-pretrain-image); null: PanoramaDescriptor
+    object_checkpoint: null # frozen object encoder (tsgm-pretrain-object); null: box statistics
+    fit_frames: 256         # training-shard panoramas the descriptor is fitted on
+    max_image_nodes: 100
+    max_object_nodes: 500
+    image_threshold: 0.75   # tau_i (Appendix A)
+    object_threshold: 0.8   # tau_o
+    co_threshold: 0.1       # CO > 10 % (Appendix B)
+loss:
+  aux_weight: 1.0           # lambda
+optim:
+  lr: 5.0e-4
+  weight_decay: 1.0e-4
+  warmup_steps: 100
+  min_lr_ratio: 0.1
+checkpoint:
+  every_n_steps: 500
+  save_top_k: 1             # periodic checkpoints kept (-1: all); last.ckpt at the end
+  dirname: checkpoints
+trainer:
+  max_steps: 20000
+  max_time: null
+  gradient_clip_val: 1.0
+  val_check_interval: 1000  # training steps between validations
+  check_val_every_n_epoch: null
+  log_every_n_steps: 10
+
+hydra:
+  run:
+    dir: outputs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra:job.num}
+  job:
+    name: train
+    config:
+      override_dirname:     # a multirun's logger group: its overrides without these keys
+        exclude_keys: [seed, data_dir, ckpt_path, num_threads, debug, logger, trainer]

@@ -1,0 +1,761 @@
+"""The composed image-goal navigation agent: TSGM and its baselines from the same parts.
+
+Parts (paper Sections 3.2-3.5): frozen graph encoders -> :class:`tsgm.memory.GraphBuilder`
+(Algorithm 1) -> node projections -> :class:`~tsgm.models.mixer.CrossGraphMixer` ->
+:class:`~tsgm.models.attention.MemoryAttention` (goal and current observation as queries) ->
+:class:`~tsgm.models.policy.RecurrentPolicy`. The current and goal panoramas are also encoded
+by the learned :class:`~tsgm.models.panorama.PanoramaEncoder`.
+
+Variants by config (``memory``):
+
+* TSGM: ``type="graph"``, ``objects=True``, mixer ``update="cross"``;
+* VGM: ``type="graph"``, ``objects=False``: image nodes only, no detections reach the graph
+  builder (so, as in VGM, localisation is by image similarity alone: ``empty_co_passes`` is
+  forced on) and no object memory exists;
+* RGBD + RL: ``type="none"``: no graph memory; the policy sees the panorama embeddings only.
+  (SMT, a memory of every past observation, fits as another ``type`` over the same attention.)
+
+**One code path.** :meth:`TSGMAgent.act` (one env step, PPO rollouts and evaluation) and
+:meth:`TSGMAgent.forward_sequence` (BC windows of T steps) both run :meth:`build_memory` (no
+gradient: frozen encoders, then one ``GraphBuilder.update`` per step) and
+:meth:`forward_memory` (the learned part); ``act`` is ``forward_sequence`` with T = 1.
+
+Embeddings (d = ``dim``): the observation embedding is
+``x = LayerNorm(W [pano(x) || LayerNorm(W_i F^i(x))])`` for graph variants (the learned
+panorama embedding and the frozen image feature projected like an image node, so the queries
+live in the memory's space), ``x = LayerNorm(W pano(x))`` without a graph. The goal feature
+``g = x_g`` is both the mixer's conditioning and a query. Image nodes: ``LayerNorm(W_i F^i)``;
+object nodes ``z = <F^o, c, r>`` (Appendix B): ``LayerNorm(W_o [F^o || cat(c) || r])`` with a
+two-layer category network. Policy input: ``[Ci_g, Ci_t, Co_g, Co_t, x_t, x_g]`` (the object
+pair only with objects) and the previous action; aux heads on ``[x_t, x_g]``.
+
+**Frozen graph encoders** (:class:`GraphEncoders`): from checkpoints of ``tsgm-pretrain-image``
+/ ``tsgm-pretrain-object`` when configured; otherwise the training-free descriptors of
+:mod:`tsgm.models.descriptors` (the panorama one must be :meth:`GraphEncoders.fit` on panoramas
+of training houses before use; the BC stage does it on frames of its training shards; the fitted
+mean is a buffer, saved in every checkpoint). The object descriptor is computed here by
+:class:`BoxStatsDescriptor`, a vectorised (integral-image) equivalent of
+``ObjectDescriptor`` (same numbers to float precision; tested) that also runs on a GPU.
+
+**Work saved without changing results.** (1) Frozen encoders run once over all valid frames of
+a window, not per step, and skip padding. (2) The mixer's output depends only on the graph and
+the goal, so it is computed only for the (lane, step)s whose graph changed (``NEW_NODE``,
+``LOCALIZED``, the window's first step, an episode start) and shared by the following steps:
+``STAY`` steps - most of them, turning in place - reuse it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields, replace
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from tsgm.memory import GraphBuilder, GraphEvent, GraphState
+from tsgm.models.attention import MemoryAttention
+from tsgm.models.descriptors import PanoramaDescriptor
+from tsgm.models.mixer import CrossGraphMixer
+from tsgm.models.panorama import PanoramaEncoder
+from tsgm.models.policy import RecurrentPolicy, RNNState, mask_state
+from tsgm.sim.catalog import NUM_COCO_CLASSES
+
+__all__ = [
+    "MEMORY_TYPES",
+    "AgentOutput",
+    "AgentState",
+    "FEATURE_KEYS",
+    "BoxStatsDescriptor",
+    "GraphEncoders",
+    "MemoryBatch",
+    "MemoryView",
+    "TSGMAgent",
+    "batch_observations",
+]
+
+MEMORY_TYPES = ("graph", "none")
+# GraphBuilder options a memory config may set (everything else in it is the agent's)
+BUILDER_KEYS = (
+    "max_image_nodes", "max_object_nodes", "image_threshold", "object_threshold",
+    "max_objects_per_node", "co_threshold", "co_mode", "empty_co_passes", "num_candidates",
+    "neighbor_hops", "max_neighbor_nodes", "connect_matched_objects",
+    "relocalize_updates_current", "capacity_policy",
+)
+STEP_OBS_KEYS = ("rgb", "depth", "det_boxes", "det_categories", "det_scores", "det_mask")
+#: frozen features a batch may carry precomputed (GraphEncoders.encode_batch, e.g. in workers)
+FEATURE_KEYS = ("graph_image_features", "graph_object_features", "graph_goal_features")
+GOAL_OBS_KEYS = ("goal_rgb", "goal_depth")
+_UNCHANGED = (int(GraphEvent.INACTIVE), int(GraphEvent.STAY), int(GraphEvent.DROPPED))
+
+
+# ----------------------------------------------------------------------------- frozen encoders
+
+
+class BoxStatsDescriptor(nn.Module):
+    """:class:`tsgm.models.descriptors.ObjectDescriptor`, vectorised: per box the mean and
+    standard deviation of its RGB pixels, ``0.2 log(h / w)`` and ``h / H - 0.5``; L2-normalised,
+    zero where masked. Same box rounding and crop rule as the reference loop.
+
+    Box sums come from integral images of the uint8 values and their squares in int32 (exact:
+    255^2 x 64 x 252 < 2^31), so the variance has no cancellation error; frames are processed
+    ``chunk`` at a time (small buffers: large fresh allocations cost page faults on a CPU)."""
+
+    dim = 8
+
+    def __init__(self, chunk: int = 8) -> None:
+        super().__init__()
+        self.chunk = chunk
+
+    def _box_sums(self, rgb: Tensor, r0: Tensor, r1: Tensor, c0: Tensor, c1: Tensor) -> Tensor:
+        """(F, 2, K, 3) int64 sums of x and x^2 over the boxes [r0, r1) x [c0, c1)."""
+        Fr, H, W, _ = rgb.shape
+        x = rgb.to(torch.int32)
+        sat = torch.stack([x, x * x], 1).cumsum(2, dtype=torch.int32).cumsum(3, dtype=torch.int32)
+        sat = F.pad(sat, (0, 0, 1, 0, 1, 0)).flatten(2, 3)  # (F, 2, (H + 1)(W + 1), 3)
+        K = r0.shape[1]
+
+        def corner(r: Tensor, c: Tensor) -> Tensor:
+            idx = (r * (W + 1) + c)[:, None, :, None].expand(Fr, 2, K, 3)
+            return sat.gather(2, idx).long()
+
+        return corner(r1, c1) - corner(r0, c1) - corner(r1, c0) + corner(r0, c0)
+
+    def forward(self, rgb: Tensor, boxes: Tensor, mask: Tensor) -> Tensor:
+        """rgb (B, H, W, 3) uint8, boxes (B, K, 4) px, mask (B, K) -> (B, K, 8)."""
+        B, H, W, _ = rgb.shape
+        x0, y0, x1, y1 = boxes.round().long().unbind(-1)
+        r0, c0 = y0.clamp(0, H), x0.clamp(0, W)
+        r1 = torch.maximum(y1, y0 + 1).clamp(0, H)
+        c1 = torch.maximum(x1, x0 + 1).clamp(0, W)
+        sums = torch.zeros(B, 2, boxes.shape[1], 3, dtype=torch.long, device=rgb.device)
+        frames = mask.any(1).nonzero().squeeze(1)  # frames without detections stay zero
+        for f in frames.split(self.chunk):
+            sums[f] = self._box_sums(rgb[f], r0[f], r1[f], c0[f], c1[f])
+        count = ((r1 - r0) * (c1 - c0)).clamp(min=1).to(torch.float64)[..., None]
+        mean = sums[:, 0] / count / 255.0
+        var = (sums[:, 1] / count / 255.0**2 - mean * mean).clamp(min=0)
+        bw = (x1 - x0).clamp(min=1).to(torch.float32)
+        bh = (y1 - y0).clamp(min=1).to(torch.float32)
+        shape = torch.stack([0.2 * torch.log(bh / bw), bh / H - 0.5], -1)
+        out = torch.cat([(mean - 0.5).float(), var.sqrt().float(), shape], -1)
+        return F.normalize(out, dim=-1) * mask[..., None].to(out.dtype)
+
+
+class GraphEncoders(nn.Module):
+    """The two frozen encoders of the graph builder, behind one calling convention:
+    ``encode_images(rgb uint8 (F, H, W, 3), depth (F, H, W)) -> (F, Di)`` and
+    ``encode_objects(rgb, boxes (F, K, 4), mask (F, K)) -> (F, K, Do)``, L2-normalised.
+
+    Build with :meth:`from_paths` (checkpoints, or the descriptors for a ``None`` path) or
+    :meth:`from_arch` (the same architecture, untrained: for loading a saved agent, whose
+    state_dict holds the weights). Always in eval mode, never trained, run without autocast in
+    float32 (their similarities are compared against fixed thresholds)."""
+
+    def __init__(self, image: nn.Module, obj: nn.Module | None, arch: dict[str, Any]) -> None:
+        super().__init__()
+        self.image = image
+        self.obj = obj
+        self.arch = arch
+        self.image_dim = int(image.dim if isinstance(image, PanoramaDescriptor)
+                             else image.embed_dim)
+        self.object_dim = 0 if obj is None else int(getattr(obj, "embed_dim", 0) or obj.dim)
+        self.needs_fit = isinstance(image, PanoramaDescriptor)
+        self.register_buffer("fitted", torch.tensor(not self.needs_fit))
+        self.requires_grad_(False)
+        self.eval()
+
+    @classmethod
+    def from_paths(cls, image_checkpoint: str | None, object_checkpoint: str | None,
+                   objects: bool = True) -> GraphEncoders:
+        """Checkpoint encoders where a path is given, descriptors otherwise."""
+        from tsgm.models.encoders import load_image_encoder, load_object_encoder
+
+        if image_checkpoint:
+            image: nn.Module = load_image_encoder(image_checkpoint)
+            arch_i = {"kind": "checkpoint", "config": dict(image.config),
+                      "path": str(image_checkpoint)}
+        else:
+            image, arch_i = PanoramaDescriptor(), {"kind": "descriptor"}
+        obj: nn.Module | None = None
+        arch_o: dict[str, Any] | None = None
+        if objects:
+            if object_checkpoint:
+                obj = load_object_encoder(object_checkpoint)
+                arch_o = {"kind": "checkpoint", "config": dict(obj.config),
+                          "path": str(object_checkpoint)}
+            else:
+                obj, arch_o = BoxStatsDescriptor(), {"kind": "descriptor"}
+        return cls(image, obj, {"image": arch_i, "object": arch_o})
+
+    @classmethod
+    def from_arch(cls, arch: Mapping[str, Any]) -> GraphEncoders:
+        """Untrained encoders of a recorded architecture (``GraphEncoders.arch``)."""
+        from tsgm.models.encoders import ImageEncoder, ObjectEncoder
+
+        a_i, a_o = arch["image"], arch.get("object")
+        image = (ImageEncoder(**a_i["config"]) if a_i["kind"] == "checkpoint"
+                 else PanoramaDescriptor())
+        obj = None
+        if a_o is not None:
+            obj = (ObjectEncoder(**a_o["config"]) if a_o["kind"] == "checkpoint"
+                   else BoxStatsDescriptor())
+        return cls(image, obj, {"image": dict(a_i), "object": None if a_o is None else dict(a_o)})
+
+    def train(self, mode: bool = True) -> GraphEncoders:
+        return super().train(False)  # frozen: GroupNorm/BatchNorm stay in inference mode
+
+    @torch.no_grad()
+    def fit(self, rgb: Tensor, depth: Tensor) -> GraphEncoders:
+        """Fit the panorama descriptor's mean spectrum (a no-op for checkpoint encoders)."""
+        if self.needs_fit:
+            dev = self.fitted.device
+            self.image.fit(rgb.to(dev), depth.to(dev))
+            self.fitted.fill_(True)
+        return self
+
+    def _check_fitted(self) -> None:
+        if not bool(self.fitted):
+            raise RuntimeError(
+                "the panorama descriptor is not fitted: call GraphEncoders.fit(rgb, depth) on "
+                "panoramas of training houses first (the BC stage does this)"
+            )
+
+    @torch.no_grad()
+    def encode_images(self, rgb: Tensor, depth: Tensor) -> Tensor:
+        self._check_fitted()
+        with torch.autocast(rgb.device.type, enabled=False):
+            if isinstance(self.image, PanoramaDescriptor):
+                return self.image(rgb, depth.float())
+            return self.image(self.image.prepare(rgb, depth.float()))
+
+    @torch.no_grad()
+    def encode_objects(self, rgb: Tensor, boxes: Tensor, mask: Tensor) -> Tensor:
+        if self.obj is None:
+            raise RuntimeError("this agent has no object encoder (objects=False)")
+        with torch.autocast(rgb.device.type, enabled=False):
+            if isinstance(self.obj, BoxStatsDescriptor):
+                return self.obj(rgb, boxes.float(), mask.bool())
+            return self.obj(self.obj.prepare(rgb), boxes.float(), mask.bool())
+
+    @torch.no_grad()
+    def encode_batch(self, batch: Mapping[str, Tensor], goal: bool = True, chunk: int = 32
+                     ) -> dict[str, Tensor]:
+        """Frozen features of a (B, T, ...) batch, on this module's device:
+        ``graph_image_features`` (B, T, Di) and ``graph_object_features`` (B, T, K, Do) of the
+        valid frames (``mask``; zeros elsewhere), ``graph_goal_features`` (B, Di) of the goals.
+        Frames go ``chunk`` at a time (on a CPU, large fresh buffers cost page faults: 256
+        panoramas at once are ~3x slower than chunks of 32, measured)."""
+        dev = self.fitted.device
+        mask = batch["mask"].bool()
+        B, T = mask.shape
+        K = batch["det_mask"].shape[-1]
+        img = torch.zeros(B * T, self.image_dim, device=dev)
+        obj = torch.zeros(B * T, K, max(self.object_dim, 1), device=dev)
+        idx = mask.flatten().nonzero().squeeze(1).to(dev)
+        rgb, depth = batch["rgb"].flatten(0, 1), batch["depth"].flatten(0, 1)
+        boxes, dmask = batch["det_boxes"].flatten(0, 1), batch["det_mask"].flatten(0, 1)
+        for c in idx.split(chunk):
+            ci = c.to(rgb.device)
+            r = rgb[ci].to(dev)
+            img[c] = self.encode_images(r, depth[ci].to(dev)).float()
+            if self.obj is not None:
+                obj[c] = self.encode_objects(r, boxes[ci].to(dev), dmask[ci].to(dev)).float()
+        out = {"graph_image_features": img.view(B, T, -1),
+               "graph_object_features": obj.view(B, T, K, -1)}
+        if goal:
+            out["graph_goal_features"] = self.encode_images(
+                batch["goal_rgb"].to(dev), batch["goal_depth"].to(dev)).float()
+        return out
+
+
+# ----------------------------------------------------------------------------- memory snapshots
+
+
+def _pad_dim(t: Tensor, dim: int, size: int, value: float | int | bool) -> Tensor:
+    missing = size - t.shape[dim]
+    if missing <= 0:
+        return t
+    shape = list(t.shape)
+    shape[dim] = missing
+    return torch.cat([t, t.new_full(shape, value)], dim)
+
+
+@dataclass
+class MemoryView:
+    """Copies of the graph memories of G (lane, step) pairs, trimmed to the used node slots
+    (valid nodes are always a prefix in ``GraphState``) and padded to a common size: what the
+    learned part reads. Object fields are None for an agent without objects."""
+
+    image_features: Tensor  #: (G, n, Di)
+    image_mask: Tensor  #: (G, n) bool
+    A_im: Tensor  #: (G, n, n) bool, no self loops
+    node_objects: Tensor | None = None  #: (G, n, Kn) long object ids < m, -1 padded
+    object_features: Tensor | None = None  #: (G, m, Do)
+    object_categories: Tensor | None = None  #: (G, m) long, -1 empty
+    object_scores: Tensor | None = None  #: (G, m)
+    object_mask: Tensor | None = None  #: (G, m) bool
+
+    @classmethod
+    def from_state(cls, s: GraphState, lanes: Tensor, objects: bool) -> MemoryView:
+        """Snapshot of ``s`` for the env indices ``lanes`` (a copy: later updates don't leak)."""
+        n = max(1, int(s.image_mask[lanes].sum(1).max())) if lanes.numel() else 1
+        view = cls(
+            image_features=s.image_features[lanes, :n],
+            image_mask=s.image_mask[lanes, :n],
+            A_im=s.A_im[lanes, :n, :n],
+        )
+        if objects:
+            m = max(1, int(s.object_mask[lanes].sum(1).max())) if lanes.numel() else 1
+            view = replace(
+                view,
+                node_objects=s.node_objects[lanes, :n],
+                object_features=s.object_features[lanes, :m],
+                object_categories=s.object_categories[lanes, :m],
+                object_scores=s.object_scores[lanes, :m],
+                object_mask=s.object_mask[lanes, :m],
+            )
+        return view
+
+    @staticmethod
+    def cat(views: Sequence[MemoryView]) -> MemoryView:
+        """Concatenate along G, padding to the largest n and m."""
+        n = max(v.image_mask.shape[1] for v in views)
+        out: dict[str, Tensor | None] = {
+            "image_features": torch.cat([_pad_dim(v.image_features, 1, n, 0.0) for v in views]),
+            "image_mask": torch.cat([_pad_dim(v.image_mask, 1, n, False) for v in views]),
+            "A_im": torch.cat([_pad_dim(_pad_dim(v.A_im, 1, n, False), 2, n, False)
+                               for v in views]),
+        }
+        if views[0].object_mask is not None:
+            m = max(v.object_mask.shape[1] for v in views)
+            out["node_objects"] = torch.cat([_pad_dim(v.node_objects, 1, n, -1) for v in views])
+            for key, fill in (("object_features", 0.0), ("object_categories", -1),
+                              ("object_scores", 0.0), ("object_mask", False)):
+                out[key] = torch.cat([_pad_dim(getattr(v, key), 1, m, fill) for v in views])
+        return MemoryView(**out)
+
+    def index(self, idx: Tensor) -> MemoryView:
+        """The views at ``idx`` (G' indices)."""
+        return MemoryView(**{f.name: None if getattr(self, f.name) is None
+                             else getattr(self, f.name)[idx] for f in fields(self)})
+
+    @property
+    def num_graphs(self) -> int:
+        return self.image_mask.shape[0]
+
+    @property
+    def A_c(self) -> Tensor:
+        """(G, n, m) bool image-object affinity from ``node_objects``."""
+        no, m = self.node_objects, self.object_mask.shape[1]
+        dense = torch.zeros(*no.shape[:-1], m + 1, dtype=torch.bool, device=no.device)
+        dense.scatter_(-1, torch.where(no >= 0, no, m), True)
+        return dense[..., :m]
+
+    def affinities(self) -> tuple[Tensor, Tensor]:
+        """``(A_c, A_ob)`` with ``A_ob = A_c^T (A_im + I) A_c > 0`` (Appendix B)."""
+        a_c = self.A_c
+        eye = torch.eye(self.A_im.shape[-1], dtype=torch.bool, device=a_c.device)
+        ac = a_c.to(torch.float32)
+        paths = ac.transpose(1, 2) @ ((self.A_im | eye).to(torch.float32) @ ac)
+        return a_c, paths > 0
+
+
+@dataclass
+class MemoryBatch:
+    """What :meth:`TSGMAgent.build_memory` hands to :meth:`TSGMAgent.forward_memory` for B lanes
+    x T steps: the distinct graphs (``view``, G of them), which lane each belongs to and, per
+    (lane, step), which graph is current (``source``); the frozen features of the frames and the
+    goal; the builder's events."""
+
+    B: int
+    T: int
+    starts: Tensor  #: (B, T) bool: recurrent state and graph were reset before this step
+    view: MemoryView | None = None  #: G distinct graphs
+    lane: Tensor | None = None  #: (G,) lane of each graph
+    source: Tensor | None = None  #: (B, T) long index into the G graphs
+    image_features: Tensor | None = None  #: (B, T, Di) frozen features of the frames
+    goal_features: Tensor | None = None  #: (B, Di) frozen feature of the goal (None: cached)
+    events: Tensor | None = None  #: (B, T) GraphEvent codes
+    num_image_nodes: Tensor | None = None  #: (B, T)
+    num_object_nodes: Tensor | None = None  #: (B, T)
+
+
+# ----------------------------------------------------------------------------- state and outputs
+
+
+@dataclass
+class AgentState:
+    """Per-lane state carried between steps / windows (B lanes).
+
+    ``rnn``: GRU ``(layers, B, H)`` or LSTM ``(h, c)``; ``graph``: the lanes' graph memories
+    (:class:`tsgm.memory.GraphState`, updated **in place** by every step: ``clone()`` for a
+    snapshot), None without a graph; ``prev_action`` (B,) long, ``-1`` after a reset (used by
+    :meth:`TSGMAgent.act`; BC batches carry their own); ``goal``: ``act``'s cache of the goal
+    embedding (B, d), cleared by resets."""
+
+    rnn: RNNState
+    graph: GraphState | None
+    prev_action: Tensor
+    goal: Tensor | None = None
+
+    def detach(self) -> AgentState:
+        rnn = (tuple(h.detach() for h in self.rnn) if isinstance(self.rnn, tuple)
+               else self.rnn.detach())
+        goal = None if self.goal is None else self.goal.detach()
+        return replace(self, rnn=rnn, goal=goal)
+
+    def clone(self) -> AgentState:
+        rnn = (tuple(h.clone() for h in self.rnn) if isinstance(self.rnn, tuple)
+               else self.rnn.clone())
+        return AgentState(rnn, None if self.graph is None else self.graph.clone(),
+                          self.prev_action.clone(),
+                          None if self.goal is None else self.goal.clone())
+
+    def state_dict(self, device: torch.device | str | None = "cpu") -> dict[str, Any]:
+        """Plain tensors (for a training checkpoint), moved to ``device`` (None: kept where
+        they are); the goal cache is not kept."""
+        rnn = list(self.rnn) if isinstance(self.rnn, tuple) else [self.rnn]
+        graph = None if self.graph is None else {
+            f.name: getattr(self.graph, f.name).to(device) for f in fields(GraphState)}
+        return {"rnn": [h.detach().to(device) for h in rnn], "graph": graph,
+                "prev_action": self.prev_action.to(device)}
+
+    @classmethod
+    def from_state_dict(cls, d: Mapping[str, Any], device: torch.device | str) -> AgentState:
+        rnn = [h.to(device) for h in d["rnn"]]
+        graph = None if d["graph"] is None else GraphState(
+            **{k: v.to(device) for k, v in d["graph"].items()})
+        return cls(tuple(rnn) if len(rnn) == 2 else rnn[0], graph, d["prev_action"].to(device))
+
+
+class AgentOutput(NamedTuple):
+    """Per (lane, step) outputs, shapes ``(B, T, ...)``."""
+
+    logits: Tensor  #: (B, T, 4) action logits
+    progress: Tensor  #: (B, T) progress monitor p^
+    goal_sensor: Tensor  #: (B, T) goal sensor s^
+    features: Tensor  #: (B, T, hidden) recurrent output (PPO's value head reads it)
+    image_attention: Tensor | None  #: (B, T, n) current-observation attention over image nodes
+    events: Tensor | None  #: (B, T) GraphEvent codes
+    num_image_nodes: Tensor | None  #: (B, T)
+    num_object_nodes: Tensor | None  #: (B, T)
+
+
+def batch_observations(obs: Mapping[str, Any], device: torch.device | str | None = None
+                       ) -> dict[str, Tensor]:
+    """Env observations -> tensors with a leading env dim: one env's dict (``rgb`` (H, W, 3))
+    gets one, a vector env's (``rgb`` (B, H, W, 3)) keeps its own. Only the keys the agent
+    reads are converted (``det_mask`` to bool, categories to long)."""
+    single = np.ndim(obs["rgb"]) == 3
+    out: dict[str, Tensor] = {}
+    for key in (*STEP_OBS_KEYS, *GOAL_OBS_KEYS):
+        t = torch.as_tensor(np.asarray(obs[key]) if not torch.is_tensor(obs[key]) else obs[key])
+        if single:
+            t = t[None]
+        if key == "det_mask":
+            t = t.bool()
+        elif key == "det_categories":
+            t = t.long()
+        elif t.is_floating_point():
+            t = t.float()
+        out[key] = t.to(device) if device is not None else t
+    return out
+
+
+# ----------------------------------------------------------------------------- the agent
+
+
+class TSGMAgent(nn.Module):
+    """TSGM (or a baseline) for image-goal navigation; see the module docstring.
+
+    Args (the ``model`` config's groups, as plain mappings):
+        dim: d, size of node states, queries and embeddings.
+        encoder: :class:`~tsgm.models.panorama.PanoramaEncoder` arguments.
+        memory: ``type`` ("graph" | "none"), ``objects`` (bool), ``image_checkpoint`` /
+            ``object_checkpoint`` (frozen encoders; None: descriptors), any
+            :class:`tsgm.memory.GraphBuilder` option (thresholds tau_i = 0.75, tau_o = 0.8,
+            capacities ...); other keys are ignored here (the stage's).
+        mixer: :class:`~tsgm.models.mixer.CrossGraphMixer` arguments (``update``, ``L``,
+            ``rank``, ``hidden_dim``).
+        attention: :class:`~tsgm.models.attention.MemoryAttention` arguments.
+        policy: :class:`~tsgm.models.policy.RecurrentPolicy` arguments (``rnn``,
+            ``hidden_dim``, ``num_layers``, ``action_embed_dim``).
+        category_dim: size of the object category embedding (two-layer network, Appendix B).
+        graph_encoders: ready frozen encoders (default: built from ``memory``'s paths).
+        graph_encoder_arch: build the frozen encoders untrained from this recorded
+            architecture instead (a saved agent: its state_dict holds their weights).
+    """
+
+    def __init__(
+        self,
+        dim: int = 128,
+        encoder: Mapping[str, Any] | None = None,
+        memory: Mapping[str, Any] | None = None,
+        mixer: Mapping[str, Any] | None = None,
+        attention: Mapping[str, Any] | None = None,
+        policy: Mapping[str, Any] | None = None,
+        category_dim: int = 32,
+        graph_encoders: GraphEncoders | None = None,
+        graph_encoder_arch: Mapping[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        memory = dict(memory or {})
+        self.memory_type = memory.get("type", "graph")
+        if self.memory_type not in MEMORY_TYPES:
+            raise ValueError(f"memory.type must be one of {MEMORY_TYPES}, got "
+                             f"{self.memory_type!r}")
+        self.dim = dim
+        self.has_graph = self.memory_type == "graph"
+        self.use_objects = self.has_graph and bool(memory.get("objects", True))
+        self.encoder = PanoramaEncoder(**dict(encoder or {}))
+        e_dim = self.encoder.out_dim
+        n_context = 0
+        self.graph_encoders: GraphEncoders | None = None
+        if self.has_graph:
+            if graph_encoders is None:
+                graph_encoders = (
+                    GraphEncoders.from_arch(graph_encoder_arch) if graph_encoder_arch else
+                    GraphEncoders.from_paths(memory.get("image_checkpoint"),
+                                             memory.get("object_checkpoint"), self.use_objects))
+            if self.use_objects and graph_encoders.obj is None:
+                raise ValueError("memory.objects=True needs graph encoders with an object encoder")
+            self.graph_encoders = graph_encoders
+            self.image_node = nn.Sequential(nn.Linear(graph_encoders.image_dim, dim),
+                                            nn.LayerNorm(dim))
+            self.obs_proj = nn.Sequential(nn.Linear(e_dim + dim, dim), nn.LayerNorm(dim))
+            if self.use_objects:
+                self.category = nn.Sequential(
+                    nn.Embedding(NUM_COCO_CLASSES, category_dim), nn.ReLU(inplace=True),
+                    nn.Linear(category_dim, category_dim))
+                self.object_node = nn.Sequential(
+                    nn.Linear(graph_encoders.object_dim + category_dim + 1, dim),
+                    nn.LayerNorm(dim))
+            self.mixer = CrossGraphMixer(dim, dim, objects=self.use_objects, **dict(mixer or {}))
+            self.image_attention = MemoryAttention(dim, **dict(attention or {}))
+            n_context = 2
+            if self.use_objects:
+                self.object_attention = MemoryAttention(dim, **dict(attention or {}))
+                n_context = 4
+            self.builder_kwargs = {k: memory[k] for k in BUILDER_KEYS if k in memory}
+            if not self.use_objects:  # no objects: CO is undefined, localise on images alone
+                self.builder_kwargs.update(empty_co_passes=True, max_object_nodes=1)
+        else:
+            self.obs_proj = nn.Sequential(nn.Linear(e_dim, dim), nn.LayerNorm(dim))
+        self.policy = RecurrentPolicy((n_context + 2) * dim, 2 * dim, **dict(policy or {}))
+        self.encode_chunk = 32  # frames per frozen-encoder call (GraphEncoders.encode_batch)
+        self._builders: dict[tuple[int, str], GraphBuilder] = {}
+
+    # -- state ---------------------------------------------------------------------------------
+
+    @property
+    def device(self) -> torch.device:
+        return self.policy.actor.weight.device
+
+    @property
+    def graph_encoder_arch(self) -> dict[str, Any] | None:
+        return None if self.graph_encoders is None else self.graph_encoders.arch
+
+    def _builder(self, batch_size: int) -> GraphBuilder:
+        key = (batch_size, str(self.device))
+        if key not in self._builders:
+            ge = self.graph_encoders
+            self._builders[key] = GraphBuilder(
+                batch_size, image_dim=ge.image_dim, object_dim=max(ge.object_dim, 1),
+                device=self.device, **self.builder_kwargs)
+        return self._builders[key]
+
+    def initial_state(self, batch_size: int) -> AgentState:
+        """Fresh state for ``batch_size`` lanes (empty graphs, zero RNN, no previous action)."""
+        dev = self.device
+        graph = None
+        if self.has_graph:
+            b = self._builder(batch_size)
+            graph = GraphState.empty(batch_size, b.config.max_image_nodes,
+                                     b.config.max_object_nodes, b.config.max_objects_per_node,
+                                     b.image_dim, b.object_dim, device=dev)
+        return AgentState(self.policy.initial_state(batch_size, dev), graph,
+                          torch.full((batch_size,), -1, dtype=torch.long, device=dev))
+
+    def reset_state(self, state: AgentState, mask: Tensor) -> AgentState:
+        """Start new episodes in the lanes where ``mask`` (B,) is True (in place for the graph,
+        a new RNN state); the goal cache is dropped (recomputed at the next ``act``)."""
+        mask = torch.as_tensor(mask, dtype=torch.bool, device=self.device)
+        if state.graph is not None and bool(mask.any()):
+            b = self._builder(mask.shape[0])
+            b.state = state.graph
+            b.reset(mask)
+        prev = torch.where(mask, torch.full_like(state.prev_action, -1), state.prev_action)
+        return AgentState(mask_state(state.rnn, ~mask), state.graph, prev, None)
+
+    # -- frozen part ---------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def build_memory(self, batch: Mapping[str, Tensor], state: AgentState,
+                     goal: bool = True) -> MemoryBatch:
+        """The frozen half of a step: encode the frames, update the lanes' graphs step by step
+        (``state.graph``, in place), snapshot each distinct graph. ``batch`` holds (B, T, ...)
+        step keys (``rgb``, ``depth``, ``det_*``), ``mask`` (B, T), ``episode_start`` (B, T),
+        ``continues`` (B,) and ``goal_rgb``/``goal_depth`` (B, ...). Lanes start afresh (graph
+        and RNN) at step 0 where ``continues`` is False and at any ``episode_start``.
+        ``goal=False`` skips the goal's frozen feature (``act`` has it cached)."""
+        mask = batch["mask"].bool()
+        B, T = mask.shape
+        starts = batch["episode_start"].bool().clone()
+        starts[:, 0] |= ~batch["continues"].bool().view(B)
+        out = MemoryBatch(B=B, T=T, starts=starts)
+        if not self.has_graph:
+            return out
+        dev = self.device
+        if FEATURE_KEYS[0] in batch:  # computed by the data loader's workers (same function)
+            feats = {k: batch[k].to(dev) for k in FEATURE_KEYS if k in batch}
+        else:
+            feats = self.graph_encoders.encode_batch(batch, goal, self.encode_chunk)
+        img, obj = feats["graph_image_features"], feats["graph_object_features"]
+        if goal:
+            out.goal_features = feats["graph_goal_features"]
+        builder = self._builder(B)
+        builder.state = state.graph
+        cats = batch["det_categories"].long()
+        scores = batch["det_scores"].float()
+        det_mask = batch["det_mask"].bool()
+        if not self.use_objects:  # the builder sees no detections: one always-masked slot
+            cats, scores = cats[..., :1], scores[..., :1]
+            det_mask, obj = torch.zeros_like(det_mask[..., :1]), obj[:, :, :1]
+        views, lanes = [], []
+        source = torch.empty(B, T, dtype=torch.long, device=dev)
+        events = torch.empty(B, T, dtype=torch.long, device=dev)
+        n_img = torch.empty(B, T, dtype=torch.long, device=dev)
+        n_obj = torch.zeros(B, T, dtype=torch.long, device=dev)
+        unchanged = torch.tensor(_UNCHANGED, device=dev)
+        count = 0
+        for t in range(T):
+            if bool(starts[:, t].any()):
+                builder.reset(starts[:, t])
+            ev = builder.update(img[:, t], obj[:, t], cats[:, t], scores[:, t], det_mask[:, t],
+                                active=mask[:, t])
+            s = builder.state
+            changed = starts[:, t] | ~torch.isin(ev, unchanged)
+            if t == 0:
+                changed[:] = True  # the window's first graph is always snapshot
+            idx = changed.nonzero().squeeze(1)
+            if idx.numel():
+                views.append(MemoryView.from_state(s, idx, self.use_objects))
+                lanes.append(idx)
+                source[:, t] = source[:, t - 1] if t else 0
+                source[idx, t] = count + torch.arange(idx.numel(), device=dev)
+                count += idx.numel()
+            else:
+                source[:, t] = source[:, t - 1]
+            events[:, t] = ev
+            n_img[:, t] = s.num_image_nodes
+            if self.use_objects:
+                n_obj[:, t] = s.num_object_nodes
+        out.view = MemoryView.cat(views)
+        out.lane = torch.cat(lanes)
+        out.source = source
+        out.image_features = img
+        out.events, out.num_image_nodes, out.num_object_nodes = events, n_img, n_obj
+        return out
+
+    # -- learned part --------------------------------------------------------------------------
+
+    def _embed_frames(self, rgb: Tensor, depth: Tensor, valid: Tensor) -> Tensor:
+        """Panorama embeddings of the valid frames (F, ...) -> (F, E), zeros elsewhere."""
+        idx = valid.nonzero().squeeze(1)
+        out = torch.zeros(rgb.shape[0], self.encoder.out_dim, device=self.device)
+        if idx.numel() == 0:
+            return out
+        emb = self.encoder(rgb[idx], depth[idx])
+        return out.to(emb.dtype).index_copy(0, idx, emb)
+
+    def _observation(self, pano: Tensor, frozen: Tensor | None) -> Tensor:
+        if not self.has_graph:
+            return self.obs_proj(pano)
+        return self.obs_proj(torch.cat([pano, self.image_node(frozen).to(pano.dtype)], -1))
+
+    def forward_memory(self, batch: Mapping[str, Tensor], mem: MemoryBatch, state: AgentState,
+                       use_goal_cache: bool = False) -> tuple[AgentOutput, AgentState]:
+        """The learned half: embeddings, mixer, attention, policy over ``mem``'s B x T steps;
+        returns the outputs and the new state (RNN advanced, graph as left by build_memory)."""
+        B, T = mem.B, mem.T
+        valid = batch["mask"].bool().flatten()
+        pano = self._embed_frames(batch["rgb"].flatten(0, 1), batch["depth"].flatten(0, 1), valid)
+        goal = state.goal if use_goal_cache else None
+        if goal is None:
+            goal_pano = self.encoder(batch["goal_rgb"], batch["goal_depth"])
+            goal = self._observation(goal_pano, mem.goal_features)
+        frozen = None if mem.image_features is None else mem.image_features.flatten(0, 1)
+        x_t = self._observation(pano, frozen)  # (B T, d), b-major
+        g = goal.repeat_interleave(T, 0)  # (B T, d)
+        parts: list[Tensor] = []
+        attention = None
+        if self.has_graph:
+            v = mem.view
+            hi = self.image_node(v.image_features)
+            ho = a_c = a_ob = None
+            if self.use_objects:
+                feats = v.object_features
+                cats = self.category(v.object_categories.clamp(min=0)).to(feats.dtype)
+                ho = self.object_node(torch.cat([feats, cats, v.object_scores[..., None]], -1))
+                a_c, a_ob = v.affinities()
+            mi, mo = self.mixer(hi, ho, v.A_im, a_ob, a_c, goal[mem.lane], v.image_mask,
+                                v.object_mask)
+            src = mem.source.flatten()  # the graph each (lane, step) sees
+            queries = torch.stack([g, x_t], 1)  # (B T, 2, d): goal and current observation
+            ci, w_i = self.image_attention(queries, mi[src], v.image_mask[src])
+            parts += [ci[:, 0], ci[:, 1]]
+            attention = w_i[:, 1].view(B, T, -1)
+            if self.use_objects:
+                co, _ = self.object_attention(queries, mo[src], v.object_mask[src])
+                parts += [co[:, 0], co[:, 1]]
+        feats = torch.cat([*parts, x_t, g], -1).view(B, T, -1)
+        aux = torch.cat([x_t, g], -1).view(B, T, -1)
+        out, rnn = self.policy(feats, batch["prev_action"], aux, state.rnn, mem.starts)
+        new_state = AgentState(rnn, state.graph, state.prev_action,
+                               goal.detach() if use_goal_cache else None)
+        return (
+            AgentOutput(out.logits, out.progress, out.goal_sensor, out.features, attention,
+                        mem.events, mem.num_image_nodes, mem.num_object_nodes),
+            new_state,
+        )
+
+    def forward_sequence(self, batch: Mapping[str, Tensor], state: AgentState | None = None
+                         ) -> tuple[AgentOutput, AgentState]:
+        """A BC window: ``batch`` as in ``tsgm.data.dataset`` (B, T, ...), ``state`` the lanes'
+        state after the previous window (None: fresh). Returns per-step outputs and the state to
+        carry to the next window (detach its RNN part for truncated BPTT)."""
+        B = batch["mask"].shape[0]
+        state = self.initial_state(B) if state is None else state
+        mem = self.build_memory(batch, state)
+        return self.forward_memory(batch, mem, state)
+
+    forward = forward_sequence
+
+    @torch.no_grad()
+    def act(self, obs: Mapping[str, Any], state: AgentState | None = None,
+            deterministic: bool = False, generator: torch.Generator | None = None
+            ) -> tuple[Tensor, AgentState, AgentOutput]:
+        """One env step for B envs: ``obs`` as the env returns it (one env, or a vector env's
+        batch), ``state`` from the previous call (None: new episodes; after an env reset call
+        :meth:`reset_state`). Returns ``(actions (B,), state, outputs (B, 1, ...))``; actions
+        are sampled (``deterministic``: argmax)."""
+        o = batch_observations(obs, self.device)
+        B = o["rgb"].shape[0]
+        state = self.initial_state(B) if state is None else state
+        batch: dict[str, Tensor] = {k: o[k][:, None] for k in STEP_OBS_KEYS}
+        batch.update({k: o[k] for k in GOAL_OBS_KEYS})
+        ones = torch.ones(B, 1, dtype=torch.bool, device=self.device)
+        batch.update(prev_action=state.prev_action[:, None], mask=ones,
+                     episode_start=~ones, continues=ones[:, 0])
+        mem = self.build_memory(batch, state, goal=state.goal is None)
+        out, state = self.forward_memory(batch, mem, state, use_goal_cache=True)
+        logits = out.logits[:, 0].float()
+        if deterministic:
+            action = logits.argmax(-1)
+        else:
+            action = torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(1)
+        state.prev_action = action
+        return action, state, out

@@ -1,0 +1,140 @@
+"""Action policy network (paper Section 3.5) and the auxiliary heads (Section 3.6).
+
+``h_a^t = G(h_c^t, h_g^t, h_a^{t-1}, a_{t-1})`` with G a GRU or an LSTM (``rnn``): the input at
+step t is the agent's feature vector (memory-conditioned current and goal features and the
+observation embeddings, assembled by :class:`tsgm.models.agent.TSGMAgent`) concatenated with an
+embedding of the previous action. ``a_t ~ Categorical(W h_a^t + b)`` over the 4 actions
+(0 stop, 1 forward, 2 left, 3 right).
+
+The previous action is ``-1`` at an episode's first step (the data contract of
+``tsgm.data.dataset``): the embedding table has 5 rows, indexed by ``prev_action + 1``.
+
+Auxiliary heads, "from the current observation and the target" as the paper says: the
+progress monitor ``p^`` and the goal sensor ``s^`` are two-layer MLPs with a sigmoid on
+``aux_features`` (the agent passes the current and goal embeddings); trained with L2 losses in
+BC. The recurrent output ``features`` is returned too: PPO puts its value head (critic) on it.
+(No critic lives here: a parameter that the BC loss never touches would be an untrained part
+of every BC checkpoint and breaks DDP's gradient reduction.)
+
+Recurrent state: GRU ``h (num_layers, B, hidden)``; LSTM a tuple ``(h, c)`` of that shape.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from tsgm.sim.actions import NUM_ACTIONS
+
+__all__ = ["RNN_TYPES", "PolicyOutput", "RecurrentPolicy", "RNNState", "mask_state"]
+
+RNN_TYPES = ("gru", "lstm")
+RNNState = Tensor | tuple[Tensor, Tensor]
+
+
+class PolicyOutput(NamedTuple):
+    """Per-step outputs, shapes ``(B, T, ...)``."""
+
+    logits: Tensor  #: (B, T, num_actions)
+    progress: Tensor  #: (B, T) p^ in [0, 1]
+    goal_sensor: Tensor  #: (B, T) s^ in [0, 1]
+    features: Tensor  #: (B, T, hidden) recurrent output (input of PPO's value head)
+
+
+def mask_state(state: RNNState, keep: Tensor) -> RNNState:
+    """Zero the lanes of a recurrent state where ``keep`` (B,) is False."""
+    k = keep.to(torch.bool)[None, :, None]
+    if isinstance(state, tuple):
+        return tuple(s * k for s in state)  # type: ignore[return-value]
+    return state * k
+
+
+class RecurrentPolicy(nn.Module):
+    """GRU/LSTM policy with the action head and the two aux heads.
+
+    Args:
+        input_dim: size of the per-step feature vector.
+        aux_dim: size of the aux heads' input.
+        hidden_dim: recurrent state size.
+        rnn: ``"gru"`` or ``"lstm"``.
+        num_layers: stacked recurrent layers.
+        action_embed_dim: size of the previous-action embedding.
+        num_actions: action count (4).
+
+    ``forward(features (B, T, F), prev_action (B, T) long, aux_features (B, T, A), state,
+    starts (B, T) bool or None) -> (PolicyOutput, state)``: ``state`` is zeroed for a lane at
+    every step where ``starts`` is True (episode boundaries inside a sequence, e.g. PPO
+    rollouts); at ``starts[:, 0]`` it is the caller's initial state that is zeroed.
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        aux_dim: int,
+        hidden_dim: int = 256,
+        rnn: str = "gru",
+        num_layers: int = 1,
+        action_embed_dim: int = 32,
+        num_actions: int = NUM_ACTIONS,
+    ) -> None:
+        super().__init__()
+        if rnn not in RNN_TYPES:
+            raise ValueError(f"rnn must be one of {RNN_TYPES}, got {rnn!r}")
+        self.rnn_type, self.hidden_dim, self.num_layers = rnn, hidden_dim, num_layers
+        self.action_embed = nn.Embedding(num_actions + 1, action_embed_dim)  # index = a + 1
+        self.input = nn.Sequential(
+            nn.Linear(input_dim + action_embed_dim, hidden_dim), nn.ReLU(inplace=True)
+        )
+        cls = nn.GRU if rnn == "gru" else nn.LSTM
+        self.rnn = cls(hidden_dim, hidden_dim, num_layers, batch_first=True)
+        self.actor = nn.Linear(hidden_dim, num_actions)
+        self.progress = nn.Sequential(
+            nn.Linear(aux_dim, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, 1)
+        )
+        self.goal_sensor = nn.Sequential(
+            nn.Linear(aux_dim, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, 1)
+        )
+        nn.init.orthogonal_(self.actor.weight, gain=0.01)  # near-uniform initial policy
+        nn.init.zeros_(self.actor.bias)
+
+    def initial_state(self, batch_size: int, device: torch.device | str | None = None
+                      ) -> RNNState:
+        """A zero recurrent state for ``batch_size`` lanes."""
+        h = torch.zeros(self.num_layers, batch_size, self.hidden_dim, device=device)
+        return (h, h.clone()) if self.rnn_type == "lstm" else h
+
+    def forward(
+        self,
+        features: Tensor,
+        prev_action: Tensor,
+        aux_features: Tensor,
+        state: RNNState,
+        starts: Tensor | None = None,
+    ) -> tuple[PolicyOutput, RNNState]:
+        B, T = features.shape[:2]
+        a = self.action_embed((prev_action.long() + 1).clamp(0, self.action_embed.num_embeddings
+                                                             - 1))
+        x = self.input(torch.cat([features, a.to(features.dtype)], -1))
+        if starts is not None:
+            state = mask_state(state, ~starts[:, 0])
+        if starts is None or not bool(starts[:, 1:].any()):
+            out, state = self.rnn(x, state)
+        else:  # episode boundaries inside the sequence: step by step, resetting lanes
+            outs = []
+            for t in range(T):
+                if t > 0:
+                    state = mask_state(state, ~starts[:, t])
+                o, state = self.rnn(x[:, t : t + 1], state)
+                outs.append(o)
+            out = torch.cat(outs, 1)
+        return (
+            PolicyOutput(
+                logits=self.actor(out),
+                progress=torch.sigmoid(self.progress(aux_features)).squeeze(-1),
+                goal_sensor=torch.sigmoid(self.goal_sensor(aux_features)).squeeze(-1),
+                features=out,
+            ),
+            state,
+        )

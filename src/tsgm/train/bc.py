@@ -1,0 +1,743 @@
+"""``tsgm-train``: behaviour cloning of the TSGM agent (or a baseline) on oracle trajectories.
+
+Paper Section 3.6 / Appendix A: the agent imitates the oracle with
+``L_bc = L_act + lambda * L_aux``; ``L_act`` is the NLL of the oracle action (``ignore_index``
+-100 on padding), ``L_aux`` the L2 losses of the progress monitor and the goal sensor (masked
+means over real steps). Data: windows of T steps from ``tsgm-collect`` shards
+(:mod:`tsgm.data.dataset`), served in *lanes* (:class:`EpisodeLaneBatchSampler`): each batch
+slot plays whole episodes, so the recurrent state **and the graph memory** are carried from one
+window to the next (``continues``) and the gradient is truncated at window boundaries
+(stateful truncated BPTT). The graph is built step by step inside ``training_step`` with the
+frozen encoders (no gradient) by the agent's own :meth:`~tsgm.models.agent.TSGMAgent.
+build_memory` - the code path PPO and evaluation use.
+
+Checkpoints (``<run dir>/checkpoints``): ``step<N>.ckpt`` every ``checkpoint.every_n_steps``
+and ``last.ckpt`` at the end. Each holds, besides weights, optimizer and loop state, the lanes'
+recurrent and graph states and the position in the epoch's batch order, so ``ckpt_path=...``
+continues a killed run *exactly* where the checkpoint was taken: same next batch, same carried
+state, same global step (tested: a resumed run reproduces the uninterrupted run's losses).
+
+A non-finite loss (or gradient norm) raises :class:`NonFiniteLossError` before any weight is
+touched: the run stops with a message naming the step and the loss terms, ``metrics.json``
+records ``status: non_finite_loss`` and the last good checkpoint, and no later checkpoint is
+written. ``debug_nan_at_step=k`` injects a NaN loss at global step k (a test hook).
+
+``metrics.json``: train figures over the last ``final_fraction`` of steps (loss, action
+accuracy, per-action accuracy, progress MAE, goal-sensor accuracy, graph sizes), the loss at
+the start, validation figures when ``data.val_fraction > 0`` (a full validation pass after
+training; ``trainer.val_check_interval`` adds periodic ones), throughput, checkpoint path.
+
+With no ``data_dir`` (``debug=smoke``) the stage first collects the tiny collection of
+``conf/preset/collect/smoke.yaml`` (2 easy episodes) into ``<run dir>/data``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import hydra
+import lightning.pytorch as L
+import numpy as np
+import torch
+import torch.nn.functional as F
+from hydra.core.hydra_config import HydraConfig
+from lightning_utilities.core.apply_func import apply_to_collection
+from omegaconf import DictConfig, OmegaConf, open_dict
+from torch import Tensor
+from torch.utils.data import DataLoader
+
+from tsgm.config import CONF_DIR, run_dir
+from tsgm.data.dataset import (
+    IGNORE_ACTION,
+    EpisodeLaneBatchSampler,
+    TrajectoryDataModule,
+    TrajectoryDataset,
+    collate_windows,
+)
+from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
+from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS
+from tsgm.train.schema import TrainConfig, model_kwargs
+
+__all__ = [
+    "BCDataModule",
+    "BCModule",
+    "NonFiniteLossError",
+    "bc_losses",
+    "build_agent",
+    "load_agent",
+    "main",
+    "run",
+]
+
+CKPT_KEY = "tsgm_bc"
+ACTION_KEYS = tuple(n.lower() for n in ACTION_NAMES)  # stop, move_forward, turn_left, turn_right
+
+
+class NonFiniteLossError(RuntimeError):
+    """Training produced a NaN/inf loss or gradient; the run stops before any update with it."""
+
+
+# ------------------------------------------------------------------------------- the agent
+
+
+def build_agent(model: DictConfig | dict[str, Any],
+                graph_encoder_arch: dict[str, Any] | None = None) -> TSGMAgent:
+    """The agent of a ``model`` config node (``_target_`` + constructor arguments), through
+    ``hydra.utils.instantiate``. ``graph_encoder_arch``: rebuild recorded frozen encoders instead
+    of loading them from the configured paths (a saved agent)."""
+    kw = model_kwargs(model)
+    kw.setdefault("_target_", "tsgm.models.agent.TSGMAgent")
+    if graph_encoder_arch is not None:
+        kw["graph_encoder_arch"] = graph_encoder_arch
+    return hydra.utils.instantiate(kw, _convert_="all")
+
+
+def load_agent(path: str | Path, map_location: str | torch.device = "cpu") -> TSGMAgent:
+    """The agent of a ``tsgm-train`` checkpoint, in eval mode (no data, no Lightning needed;
+    the frozen encoders' weights and the fitted descriptor are inside the checkpoint)."""
+    ckpt = torch.load(Path(path), map_location=map_location, weights_only=True)
+    hp = ckpt["hyper_parameters"]
+    agent = build_agent(hp["model"], hp.get("graph_encoder_arch"))
+    state = {k[len("agent."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("agent.")}
+    agent.load_state_dict(state)
+    return agent.to(map_location).eval()
+
+
+# ------------------------------------------------------------------------------- losses, metrics
+
+
+def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float) -> dict[str, Tensor]:
+    """``loss = NLL(a*) + aux_weight * (MSE(p^, p*) + MSE(s^, s*))``, masked to real steps."""
+    mask = batch["mask"].to(out.progress.dtype)
+    n = mask.sum().clamp(min=1.0)
+    action = F.cross_entropy(out.logits.flatten(0, 1).float(), batch["action"].flatten(),
+                             ignore_index=IGNORE_ACTION)
+    if not bool((batch["action"] != IGNORE_ACTION).any()):
+        action = out.logits.sum() * 0.0  # an all-padding batch: zero, still a graph node
+    progress = (((out.progress.float() - batch["progress"]) ** 2) * mask).sum() / n
+    goal = (((out.goal_sensor.float() - batch["goal_sensor"]) ** 2) * mask).sum() / n
+    return {"loss": action + aux_weight * (progress + goal), "loss_action": action,
+            "loss_progress": progress, "loss_goal_sensor": goal}
+
+
+@torch.no_grad()
+def step_counts(out: AgentOutput, batch: dict[str, Tensor]) -> dict[str, Any]:
+    """Counts and sums for the accuracy / error figures of one batch (python numbers)."""
+    mask = batch["mask"].bool()
+    act = batch["action"]
+    pred = out.logits.argmax(-1)
+    per_total = [int(((act == a) & mask).sum()) for a in range(NUM_ACTIONS)]
+    per_correct = [int(((act == a) & mask & (pred == a)).sum()) for a in range(NUM_ACTIONS)]
+    counts: dict[str, Any] = {
+        "n": int(mask.sum()),
+        "correct": int(((pred == act) & mask).sum()),
+        "per_action_total": per_total,
+        "per_action_correct": per_correct,
+        "progress_abs_err": float(((out.progress.float() - batch["progress"]).abs()[mask]).sum()),
+        "goal_correct": int((((out.goal_sensor > 0.5).float() == batch["goal_sensor"])
+                             & mask).sum()),
+    }
+    if out.num_image_nodes is not None:
+        last = (mask.long().sum(1) - 1).clamp(min=0)[:, None]  # last real step of each lane
+        lanes = mask.any(1)
+        if bool(lanes.any()):
+            counts["image_nodes"] = float(out.num_image_nodes.gather(1, last)[lanes].float()
+                                          .mean())
+            counts["object_nodes"] = float(out.num_object_nodes.gather(1, last)[lanes].float()
+                                           .mean())
+    return counts
+
+
+def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Accuracy / error figures over a list of :func:`step_counts` records (with losses)."""
+    if not records:
+        return {}
+    n = sum(r["n"] for r in records)
+    tot = np.sum([r["per_action_total"] for r in records], 0)
+    cor = np.sum([r["per_action_correct"] for r in records], 0)
+    out: dict[str, Any] = {
+        "steps": len(records),
+        "samples": n,
+        "action_accuracy": sum(r["correct"] for r in records) / max(n, 1),
+        "per_action_accuracy": {ACTION_KEYS[a]: (float(cor[a] / tot[a]) if tot[a] else None)
+                                for a in range(NUM_ACTIONS)},
+        "action_frequency": {ACTION_KEYS[a]: float(tot[a] / max(n, 1))
+                             for a in range(NUM_ACTIONS)},
+        "progress_mae": sum(r["progress_abs_err"] for r in records) / max(n, 1),
+        "goal_sensor_accuracy": sum(r["goal_correct"] for r in records) / max(n, 1),
+    }
+    for key in ("loss", "loss_action", "loss_progress", "loss_goal_sensor"):
+        if key in records[0]:
+            w = [r["n"] for r in records]
+            out[key] = float(np.average([r[key] for r in records], weights=w)) if n else None
+    for key in ("image_nodes", "object_nodes"):
+        vals = [r[key] for r in records if key in r]
+        if vals:
+            out[f"mean_{key}"] = float(np.mean(vals))
+    return out
+
+
+# ------------------------------------------------------------------------------- resumable data
+
+
+@dataclass
+class LaneProgress:
+    """Batches of the current epoch consumed by ``training_step`` (shared by module and loader:
+    the loader's state at a checkpoint is what the module has trained on, not what workers
+    prefetched)."""
+
+    epoch: int = 0
+    consumed: int = 0
+
+
+class ResumableLaneSampler(EpisodeLaneBatchSampler):
+    """:class:`EpisodeLaneBatchSampler` that can start an epoch after its first ``k`` batches
+    (a resumed run). ``len`` stays the whole epoch: Lightning counts the batches it has done."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._skip: tuple[int, int] | None = None
+
+    def resume(self, epoch: int, consumed: int) -> None:
+        self.set_epoch(epoch)
+        self._skip = (int(epoch), int(consumed))
+
+    def __iter__(self):
+        batches = self.batches()
+        start = self._skip[1] if self._skip is not None and self._skip[0] == self.epoch else 0
+        self._skip = None
+        yield from batches[start:]
+
+
+class ResumableDataLoader(DataLoader):
+    """A DataLoader with Lightning's ``state_dict``/``load_state_dict`` (a stateful loader):
+    its state is the shared :class:`LaneProgress`; loading it makes the sampler skip the
+    consumed batches of that epoch."""
+
+    def __init__(self, *args: Any, progress: LaneProgress, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.progress = progress
+
+    def state_dict(self) -> dict[str, int]:
+        return {"epoch": self.progress.epoch, "consumed": self.progress.consumed}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        self.progress.epoch, self.progress.consumed = int(state["epoch"]), int(state["consumed"])
+        self.batch_sampler.resume(self.progress.epoch, self.progress.consumed)
+
+
+class EncodingCollate:
+    """``collate_windows`` plus the frozen graph features of the batch
+    (:meth:`GraphEncoders.encode_batch`, the function ``build_memory`` would call): run in the
+    DataLoader's workers, the frozen encoders overlap with training on another core."""
+
+    def __init__(self, encoders: GraphEncoders) -> None:
+        self.encoders = encoders
+
+    def __call__(self, items: list[dict[str, Tensor]]) -> dict[str, Tensor]:
+        batch = collate_windows(items)
+        batch.update(self.encoders.encode_batch(batch))
+        return batch
+
+
+class BCDataModule(TrajectoryDataModule):
+    """:class:`TrajectoryDataModule` whose loaders are lane loaders with an optional encoding
+    collate, the training one resumable mid-epoch."""
+
+    def __init__(self, root: str | Path, progress: LaneProgress,
+                 collate: Any = collate_windows, **kwargs: Any) -> None:
+        super().__init__(root, carry_state=True, **kwargs)
+        self.progress = progress
+        self.collate = collate
+
+    def _rank_world(self) -> tuple[int, int]:
+        trainer = getattr(self, "trainer", None)
+        return (0, 1) if trainer is None else (trainer.global_rank, trainer.world_size)
+
+    def train_dataloader(self) -> DataLoader:
+        self.setup()
+        rank, world = self._rank_world()
+        sampler = ResumableLaneSampler(self.train_set, self.batch_size, shuffle=True,
+                                       seed=self.seed, rank=rank, world_size=world)
+        return ResumableDataLoader(
+            self.train_set, batch_sampler=sampler, collate_fn=self.collate,
+            num_workers=self.num_workers, pin_memory=self.pin_memory,
+            persistent_workers=self.num_workers > 0, progress=self.progress)
+
+    def val_dataloader(self) -> DataLoader | list:
+        self.setup()
+        if self.val_set is None:
+            return []
+        rank, world = self._rank_world()
+        sampler = EpisodeLaneBatchSampler(self.val_set, self.batch_size, shuffle=False,
+                                          seed=self.seed, rank=rank, world_size=world)
+        return DataLoader(self.val_set, batch_sampler=sampler, collate_fn=self.collate,
+                          num_workers=self.num_workers, pin_memory=self.pin_memory,
+                          persistent_workers=self.num_workers > 0)
+
+
+# ------------------------------------------------------------------------------- the module
+
+
+class BCModule(L.LightningModule):
+    """Behaviour cloning with lane-carried state; see the module docstring.
+
+    Args: ``model`` (the model config as plain values), ``loss`` / ``optim`` (dicts of the
+    schema's fields), ``graph_encoder_arch`` (recorded so a checkpoint rebuilds the frozen
+    encoders without their files), ``debug_nan_at_step``; ``agent``: a ready agent (default:
+    built from ``model``)."""
+
+    def __init__(
+        self,
+        model: dict[str, Any],
+        loss: dict[str, Any],
+        optim: dict[str, Any],
+        graph_encoder_arch: dict[str, Any] | None = None,
+        debug_nan_at_step: int | None = None,
+        final_fraction: float = 0.1,
+        agent: TSGMAgent | None = None,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters(ignore=["agent"])
+        self.final_fraction = float(final_fraction)
+        self.agent = agent if agent is not None else build_agent(model, graph_encoder_arch)
+        self.aux_weight = float(loss["aux_weight"])
+        self.optim_cfg = dict(optim)
+        self.debug_nan_at_step = debug_nan_at_step
+        self.progress = LaneProgress()
+        # per-step records for metrics.json: the first and the last `_keep` steps only (a long
+        # run would otherwise carry its whole history in every checkpoint); totals over all
+        self.history: list[dict[str, Any]] = []
+        self.totals = {"steps": 0, "samples": 0, "seconds": 0.0, "memory_seconds": 0.0}
+        self._keep = 1000
+        self._lanes: AgentState | None = None
+        self._pending_lanes: dict[str, Any] | None = None
+        self._val_lanes: AgentState | None = None
+        self._val_records: list[dict[str, Any]] = []
+        self.val_summary: dict[str, Any] = {}
+        self._t_start: float | None = None
+
+    # -- training ------------------------------------------------------------------------------
+
+    def on_train_epoch_start(self) -> None:
+        if self.progress.epoch != self.current_epoch:  # a new epoch (not a resumed one)
+            self.progress.epoch, self.progress.consumed = self.current_epoch, 0
+        # Lightning 2.6 calls set_epoch only on loader.sampler and batch_sampler.sampler, never
+        # on a batch sampler itself: without this the lane order would repeat every epoch.
+        # (Epochs after the first create their loader iterator after this hook.)
+        sampler = getattr(self.trainer.train_dataloader, "batch_sampler", None)
+        if hasattr(sampler, "set_epoch"):
+            sampler.set_epoch(self.current_epoch)
+
+    def on_train_start(self) -> None:
+        steps = int(self.trainer.max_steps)
+        if steps > 0:
+            self._keep = min(5000, max(100, math.ceil(self.final_fraction * steps)))
+
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        self._t_start = time.perf_counter()
+
+    def _lane_state(self, batch_size: int) -> AgentState:
+        if self._pending_lanes is not None:  # resumed: the lanes as the checkpoint left them
+            self._lanes = AgentState.from_state_dict(self._pending_lanes, self.device)
+            self._pending_lanes = None
+        if self._lanes is None or self._lanes.prev_action.shape[0] != batch_size:
+            self._lanes = self.agent.initial_state(batch_size)
+        return self._lanes
+
+    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        self.progress.consumed += 1
+        state = self._lane_state(batch["mask"].shape[0])
+        t0 = time.perf_counter()
+        mem = self.agent.build_memory(batch, state)  # frozen encoders + graph, no gradient
+        t1 = time.perf_counter()
+        out, state = self.agent.forward_memory(batch, mem, state)
+        self._lanes = state.detach()  # truncated BPTT: the state crosses, the gradient doesn't
+        losses = bc_losses(out, batch, self.aux_weight)
+        if self.debug_nan_at_step is not None and self.global_step == self.debug_nan_at_step:
+            losses["loss"] = losses["loss"] * float("nan")
+        finite = torch.isfinite(losses["loss"].detach()).float()
+        if self.trainer.world_size > 1:  # every rank stops together (none waits in a collective)
+            finite = self.trainer.strategy.reduce(finite, reduce_op="min")
+        if not bool(finite):
+            terms = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in losses.items())
+            raise NonFiniteLossError(
+                f"non-finite loss at global step {self.global_step} ({terms} on rank "
+                f"{self.global_rank}); stopping before "
+                f"the update. The last good checkpoint is the newest in the checkpoint "
+                f"directory (resume from it with ckpt_path=...)"
+            )
+        counts = step_counts(out, batch)
+        n = max(counts["n"], 1)
+        record = {**counts, **{k: float(v.detach()) for k, v in losses.items()},
+                  "step": int(self.global_step), "epoch": int(self.current_epoch),
+                  "episodes": batch["episode_key"].tolist(), "memory_seconds": t1 - t0,
+                  "model_seconds": time.perf_counter() - t1}
+        self.history.append(record)
+        if len(self.history) > 2 * self._keep:
+            del self.history[self._keep]  # keep the first and the last `_keep` records
+        self.totals["steps"] += 1
+        self.totals["samples"] += counts["n"]
+        self.log("train/loss", losses["loss"], prog_bar=True, batch_size=n)
+        for k in ("loss_action", "loss_progress", "loss_goal_sensor"):
+            self.log(f"train/{k}", losses[k], batch_size=n)
+        self.log("train/action_accuracy", counts["correct"] / n, prog_bar=True, batch_size=n)
+        for a in range(NUM_ACTIONS):
+            if counts["per_action_total"][a]:
+                self.log(f"train/accuracy_{ACTION_KEYS[a]}",
+                         counts["per_action_correct"][a] / counts["per_action_total"][a],
+                         batch_size=counts["per_action_total"][a])
+        self.log("train/progress_mae", counts["progress_abs_err"] / n, batch_size=n)
+        self.log("train/goal_sensor_accuracy", counts["goal_correct"] / n, batch_size=n)
+        if "image_nodes" in counts:
+            self.log("graph/image_nodes", counts["image_nodes"])
+            self.log("graph/object_nodes", counts["object_nodes"])
+        self.log("perf/memory_seconds", t1 - t0)
+        return losses["loss"]
+
+    def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
+        grads = [p.grad for p in self.parameters() if p.grad is not None]
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+        if not bool(torch.isfinite(norm)):
+            raise NonFiniteLossError(
+                f"non-finite gradient norm at global step {self.global_step}; stopping before "
+                f"the update (the last good checkpoint is the newest in the checkpoint directory)"
+            )
+        self.log("train/grad_norm", norm)
+
+    def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
+        if self._t_start is not None and self.history:
+            seconds = time.perf_counter() - self._t_start
+            self.history[-1]["seconds"] = seconds
+            self.totals["seconds"] += seconds
+            self.totals["memory_seconds"] += self.history[-1]["memory_seconds"]
+            self.log("perf/samples_per_second", self.history[-1]["n"] / max(seconds, 1e-9))
+
+    # -- validation ----------------------------------------------------------------------------
+
+    def on_validation_epoch_start(self) -> None:
+        self._val_lanes, self._val_records = None, []
+
+    def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
+        out, state = self.agent.forward_sequence(batch, self._val_lanes)
+        self._val_lanes = state.detach()
+        losses = bc_losses(out, batch, self.aux_weight)
+        counts = step_counts(out, batch)
+        self._val_records.append({**counts, **{k: float(v) for k, v in losses.items()}})
+        self.log("val/loss", losses["loss"], batch_size=max(counts["n"], 1), prog_bar=True)
+
+    def on_validation_epoch_end(self) -> None:
+        self.val_summary = summarize(self._val_records)
+        if self.val_summary:
+            self.log("val/action_accuracy", float(self.val_summary["action_accuracy"]))
+            self.log("val/progress_mae", float(self.val_summary["progress_mae"]))
+            self.log("val/goal_sensor_accuracy", float(self.val_summary["goal_sensor_accuracy"]))
+            for name, acc in self.val_summary["per_action_accuracy"].items():
+                if acc is not None:
+                    self.log(f"val/accuracy_{name}", acc)
+
+    # -- checkpoints ---------------------------------------------------------------------------
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # Runs on every rank (Lightning dumps everywhere, rank 0 writes): under DDP the lanes
+        # of all ranks are gathered (a leading rank dim), each rank plays its own episodes.
+        world = self.trainer.world_size
+        lanes = None if self._lanes is None else self._lanes.state_dict(device=None)
+        if lanes is not None and world > 1:
+            lanes = self.all_gather(lanes)
+        if lanes is not None:
+            lanes = apply_to_collection(lanes, Tensor, lambda t: t.cpu())
+        checkpoint[CKPT_KEY] = {"format_version": 1, "world_size": world, "lanes": lanes,
+                                "history": self.history, "totals": self.totals}
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        saved = checkpoint.get(CKPT_KEY)
+        if saved is None:
+            return
+        self.history = list(saved["history"])
+        self.totals = dict(saved.get("totals", self.totals))
+        lanes, saved_world = saved["lanes"], int(saved.get("world_size", 1))
+        world = self.trainer.world_size if self._trainer is not None else 1
+        if lanes is not None and saved_world > 1:
+            if saved_world != world:
+                warnings.warn(f"checkpoint taken with {saved_world} processes, resuming with "
+                              f"{world}: the lanes start afresh and the batch order differs",
+                              stacklevel=2)
+                lanes = None
+            else:
+                rank = self.trainer.global_rank
+                lanes = apply_to_collection(lanes, Tensor, lambda t: t[rank])
+        self._pending_lanes = lanes
+
+    # -- optimiser -----------------------------------------------------------------------------
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        cfg = self.optim_cfg
+        params = [p for p in self.parameters() if p.requires_grad]  # not the frozen encoders
+        opt = torch.optim.AdamW(params, lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+        max_steps = int(self.trainer.max_steps)
+        total = max_steps if max_steps > 0 else int(self.trainer.estimated_stepping_batches)
+        total = max(1, total)
+        warm = max(0, min(int(cfg["warmup_steps"]), total - 1))
+        floor = float(cfg["min_lr_ratio"])
+
+        def factor(step: int) -> float:
+            if step < warm:
+                return (step + 1) / warm
+            t = min(1.0, (step - warm) / max(1, total - warm))
+            return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * t))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+# ------------------------------------------------------------------------------- the stage
+
+
+def make_tiny_data(out: Path) -> Path:
+    """Collect the smoke collection (``conf/preset/collect/smoke.yaml``: 2 easy episodes of a
+    training house) into ``out`` with the collect stage's own function; reuse it if complete."""
+    from tsgm.data.collect import CollectConfig, run_collection
+
+    preset = OmegaConf.load(Path(CONF_DIR) / "preset" / "collect" / "smoke.yaml")
+    cfg = OmegaConf.merge(OmegaConf.structured(CollectConfig), preset,
+                          {"out_dir": str(out), "progress": False, "verify": "size"})
+    run_collection(cfg)
+    return out
+
+
+def fit_graph_encoders(agent: TSGMAgent, root: Path, frames: int, seed: int) -> int:
+    """Fit the panorama descriptor on ``frames`` panoramas drawn (seeded) from the training
+    shards; returns the number used (0 when the encoders need no fit)."""
+    ge = agent.graph_encoders
+    if ge is None or not ge.needs_fit or bool(ge.fitted):
+        return 0
+    ds = TrajectoryDataset(root, seq_len=1, keys=("rgb", "depth"), goal_keys=(), verify="none")
+    idx = np.random.default_rng(seed).permutation(len(ds))[:frames]
+    items = [ds[int(i)] for i in np.sort(idx)]  # sorted: shard-sequential reads
+    ge.fit(torch.cat([it["rgb"] for it in items]), torch.cat([it["depth"] for it in items]))
+    return len(items)
+
+
+def resolve_ckpt_path(path: str | None) -> str | None:
+    """A checkpoint file, or the newest ``*.ckpt`` of a directory (e.g. a killed run's
+    ``checkpoints/``); errors name the path."""
+    if not path:
+        return None
+    p = Path(path).expanduser()
+    if p.is_dir():
+        ckpts = sorted(p.glob("*.ckpt"), key=lambda c: c.stat().st_mtime)
+        if not ckpts:
+            raise FileNotFoundError(f"ckpt_path={path}: no *.ckpt files in this directory")
+        return str(ckpts[-1])
+    if not p.is_file():
+        raise FileNotFoundError(f"ckpt_path={path} does not exist")
+    return str(p)
+
+
+def run_identity(cfg: DictConfig) -> dict[str, Any]:
+    """Group and name of this run for loggers: in a multirun, the group is the override
+    dirname (``hydra.job.config.override_dirname.exclude_keys`` leaves the seed out), so the
+    seeds of one configuration share a group."""
+    try:
+        hc = HydraConfig.get()
+    except ValueError:  # not under a Hydra app (tests calling run())
+        return {"group": None, "name": None, "multirun": False}
+    overrides = hc.job.override_dirname or "default"
+    return {"group": f"{hc.job.name}/{overrides}", "name": f"{overrides},seed={cfg.seed}",
+            "multirun": str(hc.mode) == "RunMode.MULTIRUN", "choices": dict(hc.runtime.choices)}
+
+
+def build_trainer(cfg: DictConfig, out: Path, has_val: bool, identity: dict[str, Any]
+                  ) -> tuple[L.Trainer, Any]:
+    """Trainer of ``cfg.trainer`` with the ``cfg.logger`` logger, periodic checkpoints, and the
+    lane sampler in charge of DDP sharding (``use_distributed_sampler=False``)."""
+    logger = None
+    if cfg.get("logger"):
+        extra: dict[str, Any] = {}
+        if identity["group"] and "group" in cfg.logger and cfg.logger.group is None:
+            extra["group"] = identity["group"]
+            extra["name"] = identity["name"]
+        logger = hydra.utils.instantiate(cfg.logger, **extra)
+        params = _plain_config(cfg)
+        params["run"] = {k: v for k, v in identity.items() if k != "choices"}
+        logger.log_hyperparams(_flatten(params))
+    callbacks: list[L.Callback] = [L.callbacks.ModelCheckpoint(
+        dirpath=str(out / cfg.checkpoint.dirname), filename="step{step:06d}",
+        every_n_train_steps=cfg.checkpoint.every_n_steps, save_top_k=cfg.checkpoint.save_top_k,
+        auto_insert_metric_name=False, enable_version_counter=False, save_last=False,
+    )]
+    if logger is not None:
+        callbacks.append(L.callbacks.LearningRateMonitor(logging_interval="step"))
+    kwargs: dict[str, Any] = {"use_distributed_sampler": False}
+    if not has_val:
+        kwargs["limit_val_batches"] = 0
+    trainer = hydra.utils.instantiate(cfg.trainer, logger=logger or False, callbacks=callbacks,
+                                      **kwargs)
+    return trainer, logger
+
+
+def _plain_config(cfg: DictConfig) -> dict[str, Any]:
+    """The config as plain values, without Hydra's own node (present when composed in tests)."""
+    if "hydra" in cfg:
+        cfg = cfg.copy()
+        with open_dict(cfg):
+            del cfg["hydra"]
+    return OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix.rstrip("/"): d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flatten(v, f"{prefix}{k}/") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def _quiet() -> None:
+    warnings.filterwarnings("ignore", ".*does not have many workers.*")
+    warnings.filterwarnings("ignore", ".*module\\(s\\) in eval mode.*")  # the frozen encoders
+    warnings.filterwarnings("ignore", ".*LeafSpec.*")
+    warnings.filterwarnings("ignore", ".*across ranks is zero.*")  # no validation set
+    warnings.filterwarnings("ignore", ".*dirpath has changed.*")  # a resume writes a new run dir
+    warnings.filterwarnings("ignore", ".*all_gather is deprecated.*")  # Lightning's DDP gather
+
+
+def _newest_checkpoint(directory: Path) -> str | None:
+    ckpts = sorted(directory.glob("*.ckpt"), key=lambda c: c.stat().st_mtime)
+    return str(ckpts[-1]) if ckpts else None
+
+
+def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
+    """The stage: data, agent, training, checkpoints, ``metrics.json`` (returned)."""
+    from tsgm.utils import write_metrics
+
+    _quiet()
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    out = Path(out)
+    identity = run_identity(cfg)
+
+    if cfg.data_dir is None:
+        root = make_tiny_data(out / "data")
+    else:
+        root = Path(cfg.data_dir).expanduser()
+        if not (root / "manifest.json").is_file():
+            raise FileNotFoundError(
+                f"data_dir={cfg.data_dir}: no trajectory collection there (no manifest.json); "
+                f"make one with tsgm-collect (e.g. `tsgm-collect debug=cpu` writes "
+                f"data/trajectories/small), or pass data_dir=null for the tiny smoke data"
+            )
+    ckpt_path = resolve_ckpt_path(cfg.ckpt_path)
+    t0 = time.perf_counter()
+    agent = build_agent(cfg.model)
+    fitted = 0
+    if ckpt_path:  # the frozen encoders (a fitted descriptor included) come from the checkpoint
+        saved = torch.load(ckpt_path, map_location="cpu", weights_only=True)["state_dict"]
+        if agent.graph_encoders is not None:
+            prefix = "agent.graph_encoders."
+            agent.graph_encoders.load_state_dict(
+                {k[len(prefix):]: v for k, v in saved.items() if k.startswith(prefix)})
+    else:
+        fitted = fit_graph_encoders(agent, root, cfg.model.memory.fit_frames, cfg.seed)
+    collate: Any = collate_windows
+    if cfg.data.encode_in_workers and agent.graph_encoders is not None:
+        collate = EncodingCollate(copy.deepcopy(agent.graph_encoders).cpu())
+    progress = LaneProgress()
+    d = cfg.data
+    data = BCDataModule(root, progress, collate=collate, seq_len=d.seq_len,
+                        batch_size=d.batch_size, num_workers=d.num_workers,
+                        val_fraction=d.val_fraction, seed=cfg.seed, verify=d.verify,
+                        successful_only=d.successful_only)
+    data.setup()
+    module = BCModule(model=model_kwargs(cfg.model),
+                      loss=OmegaConf.to_container(cfg.loss, resolve=True),
+                      optim=OmegaConf.to_container(cfg.optim, resolve=True),
+                      graph_encoder_arch=agent.graph_encoder_arch,
+                      debug_nan_at_step=cfg.debug_nan_at_step,
+                      final_fraction=cfg.final_fraction, agent=agent)
+    module.progress = progress
+    setup_s = time.perf_counter() - t0
+    trainer, logger = build_trainer(cfg, out, data.val_set is not None, identity)
+    ckpt_dir = out / cfg.checkpoint.dirname
+    base: dict[str, Any] = {
+        "experiment": identity.get("choices", {}).get("experiment"),
+        "run": {k: v for k, v in identity.items() if k != "choices"},
+        "data_dir": str(root), "train_episodes": data.train_set.num_episodes,
+        "train_steps": data.train_set.num_steps,
+        "val_episodes": 0 if data.val_set is None else data.val_set.num_episodes,
+        "resumed_from": ckpt_path, "descriptor_fit_frames": fitted,
+        "trainable_parameters": sum(p.numel() for p in agent.parameters() if p.requires_grad),
+        "config": _plain_config(cfg),
+    }
+    print(f"tsgm-train: {base['train_episodes']} training episodes ({base['train_steps']} steps), "
+          f"{base['val_episodes']} validation episodes, {base['trainable_parameters']:,} "
+          f"trainable parameters; checkpoints -> {ckpt_dir}")
+    t0 = time.perf_counter()
+    try:
+        trainer.fit(module, datamodule=data, ckpt_path=ckpt_path)
+    except NonFiniteLossError as err:
+        last = _newest_checkpoint(ckpt_dir)
+        if trainer.is_global_zero:
+            write_metrics(out, {**base, "status": "non_finite_loss", "message": str(err),
+                                "steps": int(trainer.global_step), "last_good_checkpoint": last})
+        print(f"tsgm-train stopped: {err}\nlast good checkpoint: {last}")
+        raise
+    train_s = time.perf_counter() - t0
+    final_ckpt = None
+    if not trainer.fast_dev_run:
+        final_ckpt = str(ckpt_dir / "last.ckpt")
+        trainer.save_checkpoint(final_ckpt, weights_only=False)
+        if data.val_set is not None:  # the final figures come from a full pass of the final model
+            trainer.validate(module, datamodule=data, verbose=False)
+    hist, totals = module.history, module.totals
+    k = max(1, min(module._keep, round(totals["steps"] * cfg.final_fraction))) if hist else 0
+    seconds = totals["seconds"]
+    metrics = {
+        **base,
+        "status": "completed",
+        "steps": int(trainer.global_step),
+        "epochs": int(trainer.current_epoch),
+        "train": summarize(hist[-k:]) if hist else {},
+        "train_first": summarize(hist[:k]) if hist else {},
+        "val": module.val_summary,
+        "samples_per_second": totals["samples"] / seconds if seconds else None,
+        "memory_seconds_fraction": totals["memory_seconds"] / seconds if seconds else None,
+        "setup_seconds": setup_s,
+        "train_seconds": train_s,
+        "checkpoint": final_ckpt,
+    }
+    if trainer.is_global_zero:  # one metrics.json (DDP: rank 0's lanes and figures)
+        write_metrics(out, metrics)
+    if logger is not None:
+        flat = {f"final/{k}": float(v) for k, v in _flatten(metrics["train"]).items()
+                if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        logger.log_metrics(flat, step=int(trainer.global_step))
+        logger.save()
+        if type(logger).__name__ == "WandbLogger":
+            logger.experiment.finish()
+    tr = metrics["train"]
+    if tr and trainer.is_global_zero:
+        print(f"step {metrics['steps']}: loss {tr['loss']:.4f} (first "
+              f"{metrics['train_first']['loss']:.4f}), action accuracy "
+              f"{tr['action_accuracy']:.3f}, {metrics['samples_per_second'] or 0:.1f} samples/s; "
+              f"wrote {out}/metrics.json")
+    return metrics
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="train")
+def main(cfg: DictConfig) -> dict[str, Any]:
+    """tsgm-train: behaviour cloning of the TSGM agent (or a baseline) on collected data."""
+    return run(cfg, run_dir())
+
+
+# the schema must be registered before Hydra composes conf/train.yaml
+_ = TrainConfig

@@ -1,0 +1,213 @@
+"""Typed schema of ``conf/train.yaml`` (``tsgm-train``), stored in Hydra's ConfigStore as
+``train_schema``: a misspelt key, a wrong type or an unknown choice (``model.mixer.update=crosss``)
+fails at composition, before anything runs, naming the key.
+
+Choices are ``str`` enums, so they compare equal to their names (``Update.cross == "cross"``) and
+the model code takes plain strings; :func:`model_kwargs` turns the ``model`` node into plain
+constructor arguments for :class:`tsgm.models.agent.TSGMAgent`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+
+__all__ = [
+    "AttentionConfig",
+    "CheckpointConfig",
+    "DataConfig",
+    "EncoderConfig",
+    "LossConfig",
+    "MemoryConfig",
+    "MixerConfig",
+    "ModelConfig",
+    "OptimConfig",
+    "PolicyConfig",
+    "TrainConfig",
+    "model_kwargs",
+]
+
+
+class Arch(str, Enum):
+    small = "small"
+    resnet18 = "resnet18"
+
+
+class Norm(str, Enum):
+    group = "group"
+    batch = "batch"
+
+
+class MemoryType(str, Enum):
+    graph = "graph"
+    none = "none"
+
+
+class CoMode(str, Enum):
+    detections = "detections"
+    memory = "memory"
+
+
+class CapacityPolicy(str, Enum):
+    drop = "drop"
+    replace_lru = "replace_lru"
+
+
+class Update(str, Enum):
+    none = "none"
+    visual = "visual"
+    object = "object"
+    cross = "cross"
+
+
+class Rnn(str, Enum):
+    gru = "gru"
+    lstm = "lstm"
+
+
+@dataclass
+class EncoderConfig:
+    """The learned panorama encoder (``tsgm.models.panorama.PanoramaEncoder``)."""
+
+    arch: Arch = Arch.small
+    out_dim: int = 128
+    width: int = 16
+    norm: Norm = Norm.group
+    use_depth: bool = True
+    max_depth: float = 10.0
+    spatial_channels: int = 16
+    image_height: int = 64
+    image_width: int = 252
+
+
+@dataclass
+class MemoryConfig:
+    """Graph memory: variant, frozen encoders and the GraphBuilder rules (docs/memory.md)."""
+
+    type: MemoryType = MemoryType.graph
+    objects: bool = True
+    image_checkpoint: str | None = None  # tsgm-pretrain-image output; null: PanoramaDescriptor
+    object_checkpoint: str | None = None  # tsgm-pretrain-object output; null: box statistics
+    fit_frames: int = 256  # panoramas of the training shards the descriptor is fitted on
+    max_image_nodes: int = 100
+    max_object_nodes: int = 500
+    image_threshold: float = 0.75  # tau_i
+    object_threshold: float = 0.8  # tau_o
+    max_objects_per_node: int = 32
+    co_threshold: float = 0.1
+    co_mode: CoMode = CoMode.detections
+    empty_co_passes: bool = False
+    num_candidates: int = 8
+    neighbor_hops: int = 1
+    max_neighbor_nodes: int = 8
+    connect_matched_objects: bool = True
+    relocalize_updates_current: bool = True
+    capacity_policy: CapacityPolicy = CapacityPolicy.drop
+
+
+@dataclass
+class MixerConfig:
+    """Cross graph mixer: update type (Table 3), depth L (2 in the paper), edge-network rank."""
+
+    update_type: Update = Update.cross
+    L: int = 2
+    rank: int = 4
+    hidden_dim: int | None = None
+
+
+@dataclass
+class AttentionConfig:
+    heads: int = 4
+    ff_mult: int = 2
+    dropout: float = 0.0
+
+
+@dataclass
+class PolicyConfig:
+    rnn: Rnn = Rnn.gru
+    hidden_dim: int = 256
+    num_layers: int = 1
+    action_embed_dim: int = 32
+
+
+@dataclass
+class ModelConfig:
+    _target_: str = "tsgm.models.agent.TSGMAgent"
+    dim: int = 128
+    category_dim: int = 32
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    mixer: MixerConfig = field(default_factory=MixerConfig)
+    attention: AttentionConfig = field(default_factory=AttentionConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+
+@dataclass
+class DataConfig:
+    """BC windows (tsgm.data.dataset): T = ``seq_len``, B = ``batch_size`` lanes."""
+
+    seq_len: int = 32
+    batch_size: int = 8
+    num_workers: int = 0
+    encode_in_workers: bool = False  # frozen graph encoders in the loader's collate (workers)
+    val_fraction: float = 0.05
+    verify: str = "size"  # none | size | sha256 (the shards' check when opening)
+    successful_only: bool = True
+
+
+@dataclass
+class LossConfig:
+    """``L_bc = L_act + aux_weight * (L_progress + L_goal_sensor)`` (Section 3.6)."""
+
+    aux_weight: float = 1.0
+
+
+@dataclass
+class OptimConfig:
+    """AdamW, linear warm-up, cosine decay to ``min_lr_ratio * lr`` over ``trainer.max_steps``."""
+
+    lr: float = 5.0e-4
+    weight_decay: float = 1.0e-4
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.1
+
+
+@dataclass
+class CheckpointConfig:
+    every_n_steps: int = 500  # a periodic checkpoint (the resume point after a kill)
+    save_top_k: int = 1  # periodic ones kept: 1 the newest, -1 all
+    dirname: str = "checkpoints"  # inside the run directory; the final one is last.ckpt
+
+
+@dataclass
+class TrainConfig:
+    """Typed schema of conf/train.yaml."""
+
+    seed: int = 0
+    num_threads: int | None = None  # torch intra-op threads; null = torch's default
+    data_dir: str | None = "data/trajectories/paper"  # a tsgm-collect output; null: tiny data
+    ckpt_path: str | None = None  # resume: a .ckpt file, or a directory (its newest .ckpt)
+    debug_nan_at_step: int | None = None  # test hook: the loss at this global step is NaN
+    final_fraction: float = 0.1  # metrics.json's train figures: over the last 10 % of steps
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    trainer: Any = None
+    logger: Any = None
+    debug: Any = None
+
+
+ConfigStore.instance().store(name="train_schema", node=TrainConfig)
+
+
+def model_kwargs(model: DictConfig | dict[str, Any]) -> dict[str, Any]:
+    """The ``model`` node as plain Python values (enums as strings), ``_target_`` included."""
+    if isinstance(model, DictConfig):
+        return OmegaConf.to_container(model, resolve=True, enum_to_str=True)  # type: ignore
+    return dict(model)

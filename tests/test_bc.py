@@ -1,0 +1,183 @@
+"""The behaviour-cloning stage ``tsgm-train``: a few CPU steps on two tiny collected episodes,
+checkpoint -> reloaded agent -> a step in the env; exact resume after a stop; the NaN guard;
+typed config errors; baselines and fast_dev_run; the standalone smoke run; a grouped multirun.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.hydra_config import HydraConfig
+from hydra.errors import ConfigCompositionException
+from omegaconf import open_dict
+
+import tsgm.env  # noqa: F401  (registers the env)
+from tsgm.config import CONF_DIR
+from tsgm.data.dataset import EpisodeLaneBatchSampler, TrajectoryDataset
+from tsgm.train.bc import NonFiniteLossError, load_agent, make_tiny_data, run
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory) -> Path:
+    """The smoke collection (2 easy episodes of house 1000), made by the stage's own helper."""
+    return make_tiny_data(tmp_path_factory.mktemp("bc") / "data")
+
+
+def train_cfg(out: Path, *overrides: str):
+    """conf/train.yaml composed as the app would (Hydra's runtime set, for the interpolations)."""
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("train", overrides=list(overrides), return_hydra_config=True)
+    with open_dict(cfg):
+        cfg.hydra.runtime.output_dir = str(out)
+    HydraConfig.instance().set_config(cfg)
+    return cfg
+
+
+def history(ckpt: Path) -> list[dict]:
+    return torch.load(ckpt, weights_only=True)["tsgm_bc"]["history"]
+
+
+def test_smoke_training_checkpoint_reload_and_env_step(tiny_data, tmp_path):
+    out = tmp_path / "run"
+    m = run(train_cfg(out, "debug=smoke", f"data_dir={tiny_data}", "trainer.max_steps=6",
+                      "seed=3"), out)
+    assert m["status"] == "completed" and m["steps"] == 6 and m["train_episodes"] == 2
+    assert m["descriptor_fit_frames"] == 32
+    first, last = m["train_first"], m["train"]
+    assert 0 < last["loss"] < 10 and 0 <= last["action_accuracy"] <= 1
+    assert set(last["per_action_accuracy"]) == {"stop", "move_forward", "turn_left", "turn_right"}
+    assert first["mean_image_nodes"] >= 1 and m["samples_per_second"] > 0
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["steps"] == 6 and saved["checkpoint"].endswith("last.ckpt")
+    assert (out / "checkpoints" / "step000004.ckpt").is_file()
+    assert (out / "csv" / "metrics.csv").is_file()
+    # the batches are the lane sampler's, reshuffled per epoch (seed 3 swaps the 2 episodes)
+    ds = TrajectoryDataset(tiny_data, seq_len=8, verify="none")
+    sampler = EpisodeLaneBatchSampler(ds, 2, seed=3)
+    expected = []
+    for epoch in (0, 1):
+        sampler.set_epoch(epoch)
+        expected += [[int(ds.window_episode[i]) if i >= 0 else -1 for i in b]
+                     for b in sampler.batches()]
+    hist = history(out / "checkpoints" / "last.ckpt")
+    assert [r["episodes"] for r in hist] == expected[:6]
+    assert [r["epoch"] for r in hist] == [0, 0, 0, 0, 1, 1] and expected[0] != expected[4]
+
+    agent = load_agent(out / "checkpoints" / "last.ckpt")
+    assert bool(agent.graph_encoders.fitted)  # the fitted descriptor travels in the checkpoint
+    env = gym.make("tsgm/ImageGoalNav-v0", split="test_mini")
+    obs, _ = env.reset(seed=0)
+    action, state, o = agent.act(obs)
+    assert action.shape == (1,) and 0 <= int(action) < 4
+    obs, _, term, trunc, info = env.step(int(action))
+    if not (term or trunc):
+        action, state, o = agent.act(obs, state)
+        assert int(o.num_image_nodes[0, 0]) >= 1 and int(state.graph.step[0]) == 2
+    env.close()
+
+
+def test_nan_stops_keeps_last_good_checkpoint_and_resume_continues_exactly(tiny_data, tmp_path):
+    """A: 10 uninterrupted steps. B: the same run hit by a NaN loss at step 7 (a crash), its
+    last good checkpoint is step 6, in the middle of the second epoch (4 batches an epoch).
+    C: resumed from B's checkpoint directory -> steps 7..10 are A's, to the bit (same next
+    batch, carried lanes, optimiser, schedule)."""
+    common = ("debug=smoke", f"data_dir={tiny_data}", "~logger", "trainer.max_steps=10",
+              "checkpoint.every_n_steps=2")
+    run(train_cfg(tmp_path / "a", *common), tmp_path / "a")
+    with pytest.raises(NonFiniteLossError, match="non-finite loss at global step 7"):
+        run(train_cfg(tmp_path / "b", *common, "debug_nan_at_step=7"), tmp_path / "b")
+    b = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert b["status"] == "non_finite_loss" and "global step 7" in b["message"]
+    ckpts = sorted(p.name for p in (tmp_path / "b" / "checkpoints").glob("*.ckpt"))
+    assert ckpts == ["step000002.ckpt", "step000004.ckpt", "step000006.ckpt"]  # none after
+    assert b["last_good_checkpoint"].endswith("step000006.ckpt")
+    good = torch.load(b["last_good_checkpoint"], weights_only=True)
+    assert good["global_step"] == 6 and good["epoch"] == 1
+    assert all(torch.isfinite(v).all() for v in good["state_dict"].values()
+               if v.is_floating_point())
+    # the lanes' graphs were carried across windows: after 2 windows of 8 steps, 16 updates
+    lanes = torch.load(tmp_path / "b" / "checkpoints" / "step000002.ckpt",
+                       weights_only=True)["tsgm_bc"]["lanes"]
+    assert lanes["graph"]["step"].tolist() == [16, 16]
+
+    c = run(train_cfg(tmp_path / "c", *common, f"ckpt_path={tmp_path / 'b' / 'checkpoints'}"),
+            tmp_path / "c")
+    assert c["resumed_from"].endswith("step000006.ckpt") and c["steps"] == 10
+    ha, hc = history(tmp_path / "a" / "checkpoints" / "last.ckpt"), \
+        history(tmp_path / "c" / "checkpoints" / "last.ckpt")
+    assert [r["step"] for r in hc] == list(range(10))
+    assert [r["loss"] for r in hc] == [r["loss"] for r in ha]
+    wa = torch.load(tmp_path / "a" / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
+    wc = torch.load(tmp_path / "c" / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
+    assert all(torch.equal(wa[k], wc[k]) for k in wa)
+
+
+@pytest.mark.parametrize("overrides", [["experiment=vgm"], ["experiment=rgbd_rl"],
+                                       ["model/policy=lstm", "model/mixer=object"]])
+def test_baselines_and_fast_dev_run(tiny_data, tmp_path, overrides):
+    out = tmp_path / "fdr"
+    m = run(train_cfg(out, "debug=fdr", f"data_dir={tiny_data}", *overrides), out)
+    assert m["status"] == "completed" and m["steps"] == 1 and m["checkpoint"] is None
+    assert m["experiment"] == {"experiment=vgm": "vgm", "experiment=rgbd_rl": "rgbd_rl"}.get(
+        overrides[0], "tsgm")
+    model = m["config"]["model"]
+    if overrides == ["experiment=vgm"]:
+        assert model["memory"]["objects"] is False and model["mixer"]["update_type"] == "none"
+        assert m["train"]["mean_object_nodes"] == 0 and m["train"]["mean_image_nodes"] >= 1
+    elif overrides == ["experiment=rgbd_rl"]:
+        assert model["memory"]["type"] == "none" and "mean_image_nodes" not in m["train"]
+    else:
+        assert model["policy"]["rnn"] == "lstm" and model["mixer"]["update_type"] == "object"
+
+
+def test_config_errors_name_the_key_before_anything_runs(tmp_path):
+    for bad, key in (("model.mixer.LL=3", "model.mixer.LL"), ("model.mixer.L=two", "model.mixer.L"),
+                     ("model.mixer.update_type=crosss", "update_type"),
+                     ("data.batch_size=eight", "data.batch_size")):
+        with pytest.raises(ConfigCompositionException) as err:
+            train_cfg(tmp_path, "debug=smoke", bad)
+        text = f"{err.value} {err.value.__cause__}"
+        assert key in text, text
+    with pytest.raises(FileNotFoundError, match="tsgm-collect"):
+        run(train_cfg(tmp_path, "debug=smoke", f"data_dir={tmp_path / 'none'}"), tmp_path)
+
+
+def run_app(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    code = ("import sys; from tsgm.train.bc import main; "
+            f"sys.argv = ['tsgm-train'] + {args!r}; main()")
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True,
+                          timeout=300, stdin=subprocess.DEVNULL)
+
+
+def test_tsgm_train_smoke_runs_standalone(tmp_path):
+    """``tsgm-train debug=smoke`` from nothing: it collects its own two episodes."""
+    out = tmp_path / "smoke"
+    res = run_app(["debug=smoke", f"hydra.run.dir={out}"], tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "completed" and m["steps"] == 12 and m["experiment"] == "tsgm"
+    assert (out / "data" / "manifest.json").is_file()
+    assert (out / "checkpoints" / "last.ckpt").is_file()
+    assert m["train"]["loss"] < m["train_first"]["loss"]  # it learns something on 2 episodes
+
+
+def test_multirun_sweeps_and_groups_runs(tiny_data, tmp_path):
+    sweep = tmp_path / "sweep"
+    res = run_app(["-m", "model/mixer=none,cross", "seed=0,1", "debug=fdr",
+                   f"data_dir={tiny_data}", f"hydra.sweep.dir={sweep}"], tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    runs = [json.loads((sweep / str(i) / "metrics.json").read_text()) for i in range(4)]
+    updates = [r["config"]["model"]["mixer"]["update_type"] for r in runs]
+    assert sorted(updates) == ["cross", "cross", "none", "none"]
+    groups = {r["run"]["group"] for r in runs}
+    assert groups == {"train/model/mixer=none", "train/model/mixer=cross"}  # seeds share a group
+    assert len({r["run"]["name"] for r in runs}) == 4 and all(r["run"]["multirun"] for r in runs)
