@@ -36,6 +36,7 @@ install: $(STAMP)
 
 demo: install
 	$(VENV)/bin/tsgm-explore
+	$(VENV)/bin/tsgm-draw-graph
 
 test: install
 	$(VENV)/bin/pytest -m "not slow" -q
