@@ -38,8 +38,9 @@ def _env_worker(args: tuple[str, int, int, list | None]) -> tuple[int, float, li
             index, actions = queue.pop(0)
         env.reset(options={"episode_index": index % len(u.episode_set)})
         ep = u.episode
-        # the goal panorama is rendered once per episode: part of the raw render's work too
+        # reset renders the goal and the start panoramas: part of the raw render's work too
         poses.append((ep.house_seed, *ep.goal_position, ep.goal_heading, False))
+        poses.append((ep.house_seed, *ep.start_position, ep.start_heading, False))
         taken, done = [], False
         while not done and n < steps and (queue is None or len(taken) < len(actions)):
             a = actions[len(taken)] if queue is not None else u.oracle_action()
@@ -101,6 +102,43 @@ def _stock_render(sim, poses) -> tuple[int, float]:
     return sum(is_step for *_, is_step in poses), time.perf_counter() - t0
 
 
+def _interleaved_worker(args: tuple[str, list]) -> tuple[float, float]:
+    """Env replay and the raw render of the same poses, alternating episode by episode in one
+    process: machine noise hits both alike, so their ratio is the env's overhead."""
+    split, episodes = args
+    import gymnasium as gym
+
+    import tsgm.env  # noqa: F401
+    from tsgm.sim.simulator import Simulator
+
+    env = gym.make("tsgm/ImageGoalNav-v0", split=split)
+    u = env.unwrapped
+    sim = Simulator()
+    t_env = t_raw = 0.0
+    steps = 0
+    for index, actions in episodes:
+        t0 = time.perf_counter()
+        env.reset(options={"episode_index": index % len(u.episode_set)})
+        ep = u.episode
+        # reset renders the goal and the start: both are the raw render's work too
+        poses = [(ep.goal_position, ep.goal_heading), (ep.start_position, ep.start_heading)]
+        for a in actions:
+            _, _, term, trunc, info = env.step(a)
+            poses.append((info["agent_position"], info["agent_heading"]))
+            if term or trunc:
+                break
+        t_env += time.perf_counter() - t0
+        sim.load_house(ep.house_seed)
+        t0 = time.perf_counter()
+        for (x, y), heading in poses:
+            sim.render_at(x, y, heading)
+        t_raw += time.perf_counter() - t0
+        steps += len(poses) - 2
+    env.close()
+    sim.close()
+    return steps / t_env, steps / t_raw
+
+
 def _parallel(fn, jobs: list) -> float:
     """Aggregate rate of jobs run in separate (spawned) processes at the same time."""
     ctx = mp.get_context("spawn")
@@ -136,9 +174,11 @@ def main() -> None:
                                       (args.split, args.steps // 2, 1500, None)])
     half = len(poses) // 2
     raw2 = _parallel(_raw_worker, [(poses[:half], False), (poses[half:], False)])
+    with ctx.Pool(1) as pool:
+        env_i, raw_i = pool.apply(_interleaved_worker, ((args.split, episodes),))
 
     rows = [
-        ("raw panorama render (tsgm PanoramaRenderer), same poses + goals", raw1, raw2),
+        ("raw panorama render (tsgm PanoramaRenderer), same poses + resets", raw1, raw2),
         ("stock mujoco.Renderer, same 12 views", stock1, math.nan),
         ("env step (RGB-D + detections), oracle actions replayed", env1, env2),
         ("env step + live oracle action (data collection)", oracle1, oracle2),
@@ -151,7 +191,10 @@ def main() -> None:
         two_s = f"{two:.0f}" if np.isfinite(two) else "-"
         print(f"| {name} | {one:.0f} | {two_s} | {scale} |")
     print()
-    print(f"env overhead over the raw render: {raw1 / env1 - 1:+.1%} (target <= +20%)")
+    print(f"env overhead over the raw render, interleaved in one process: "
+          f"{raw_i / env_i - 1:+.1%} (env {env_i:.0f} vs raw {raw_i:.0f} steps/s; "
+          f"target <= +20%)")
+    print(f"(from the separate rows above: {raw1 / env1 - 1:+.1%}; noisier)")
     print(f"low-level path vs stock Renderer: {raw1 / stock1:.2f}x")
     print(f"env steps/s per process: {env1:.0f} (target >= 150); "
           f"two processes: {env2:.0f} = {env2 / env1:.2f}x")
