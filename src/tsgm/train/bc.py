@@ -62,6 +62,7 @@ from tsgm.data.dataset import (
 )
 from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
 from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS
+from tsgm.train.common import flatten, quiet_lightning
 from tsgm.train.schema import TrainConfig, model_kwargs
 
 __all__ = [
@@ -567,7 +568,7 @@ def build_trainer(cfg: DictConfig, out: Path, has_val: bool, identity: dict[str,
         logger = hydra.utils.instantiate(cfg.logger, **extra)
         params = _plain_config(cfg)
         params["run"] = {k: v for k, v in identity.items() if k != "choices"}
-        logger.log_hyperparams(_flatten(params))
+        logger.log_hyperparams(flatten(params))
     callbacks: list[L.Callback] = [L.callbacks.ModelCheckpoint(
         dirpath=str(out / cfg.checkpoint.dirname), filename="step{step:06d}",
         every_n_train_steps=cfg.checkpoint.every_n_steps, save_top_k=cfg.checkpoint.save_top_k,
@@ -592,19 +593,9 @@ def _plain_config(cfg: DictConfig) -> dict[str, Any]:
     return OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
 
 
-def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
-    if not isinstance(d, dict):
-        return {prefix.rstrip("/"): d}
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        out.update(_flatten(v, f"{prefix}{k}/") if isinstance(v, dict) else {f"{prefix}{k}": v})
-    return out
-
-
 def _quiet() -> None:
-    warnings.filterwarnings("ignore", ".*does not have many workers.*")
+    quiet_lightning()
     warnings.filterwarnings("ignore", ".*module\\(s\\) in eval mode.*")  # the frozen encoders
-    warnings.filterwarnings("ignore", ".*LeafSpec.*")
     warnings.filterwarnings("ignore", ".*across ranks is zero.*")  # no validation set
     warnings.filterwarnings("ignore", ".*dirpath has changed.*")  # a resume writes a new run dir
     warnings.filterwarnings("ignore", ".*all_gather is deprecated.*")  # Lightning's DDP gather
@@ -718,7 +709,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     if trainer.is_global_zero:  # one metrics.json (DDP: rank 0's lanes and figures)
         write_metrics(out, metrics)
     if logger is not None:
-        flat = {f"final/{k}": float(v) for k, v in _flatten(metrics["train"]).items()
+        flat = {f"final/{k}": float(v) for k, v in flatten(metrics["train"]).items()
                 if isinstance(v, (int, float)) and not isinstance(v, bool)}
         logger.log_metrics(flat, step=int(trainer.global_step))
         logger.save()

@@ -51,14 +51,7 @@ from tsgm.config import CONF_DIR, run_dir
 from tsgm.data.panoramas import PanoramaDataConfig, PlacePanoramas, TrajectoryPanoramas
 from tsgm.models.encoders import ImageEncoder, prepare_panorama, save_encoder
 from tsgm.train import metrics as M
-from tsgm.train.losses import (
-    Prototypes,
-    estimate_concentration,
-    info_nce_loss,
-    proto_nce_loss,
-    spherical_kmeans,
-)
-from tsgm.train.pretrain_object import (
+from tsgm.train.common import (
     OptimConfig,
     build_trainer,
     configure_adamw,
@@ -66,6 +59,13 @@ from tsgm.train.pretrain_object import (
     loss_trend,
     quiet_lightning,
     set_threads,
+)
+from tsgm.train.losses import (
+    Prototypes,
+    estimate_concentration,
+    info_nce_loss,
+    proto_nce_loss,
+    spherical_kmeans,
 )
 
 __all__ = [

@@ -1,0 +1,121 @@
+"""Lightning plumbing shared by the training stages: optimiser config with warm-up + cosine
+schedule, thread setup, trainer/logger construction from the shared ``trainer``/``logger``
+groups, final-metric logging, config flattening."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import hydra
+import lightning.pytorch as L
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+
+@dataclass
+class OptimConfig:
+    """AdamW with linear warm-up then cosine decay to ``min_lr_ratio * lr`` (per step).
+
+    ``time_aware``: when the trainer has a ``max_time`` cap, the cosine follows whichever of
+    the step budget and the time budget is further spent, so a run that the cap cuts short
+    (a slower or busier machine) still ends with a decayed learning rate."""
+
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.01
+    time_aware: bool = True
+
+
+def _timer(trainer: L.Trainer) -> Any:
+    for cb in trainer.callbacks:
+        if isinstance(cb, L.callbacks.Timer) and cb.time_remaining() is not None:
+            return cb
+    return None
+
+
+def configure_adamw(module: L.LightningModule, cfg: Any) -> dict[str, Any]:
+    """AdamW + warm-up/cosine LambdaLR over ``trainer.estimated_stepping_batches`` (and the
+    ``max_time`` budget when ``cfg.time_aware``)."""
+    opt = torch.optim.AdamW(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    total = max(1, int(module.trainer.estimated_stepping_batches))
+    warm = max(0, min(int(cfg.warmup_steps), total - 1))
+    timer = _timer(module.trainer) if cfg.time_aware else None
+
+    def factor(step: int) -> float:
+        if step < warm:
+            return (step + 1) / warm
+        t = min(1.0, (step - warm) / max(1, total - warm))
+        if timer is not None:
+            elapsed = timer.time_elapsed()
+            t = max(t, min(1.0, elapsed / max(1e-9, elapsed + timer.time_remaining())))
+        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+    return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def set_threads(num_threads: int | None) -> None:
+    """Cap torch's intra-op threads (None: torch's default)."""
+    if num_threads:
+        torch.set_num_threads(int(num_threads))
+
+
+def build_trainer(cfg: DictConfig, **overrides: Any) -> tuple[L.Trainer, Any]:
+    """The Lightning Trainer of ``cfg.trainer`` (plus ``overrides``) with the logger of
+    ``cfg.logger`` (either may be null: a default Trainer / no logger). Returns
+    ``(trainer, logger or None)``."""
+    logger = hydra.utils.instantiate(cfg.logger) if cfg.get("logger") else None
+    callbacks = []
+    if logger is not None:
+        callbacks.append(L.callbacks.LearningRateMonitor(logging_interval="step"))
+        logger.log_hyperparams(flatten(OmegaConf.to_container(cfg, resolve=True)))
+    trainer_cfg = cfg.trainer if cfg.get("trainer") else {"_target_": "lightning.pytorch.Trainer"}
+    trainer = hydra.utils.instantiate(trainer_cfg, logger=logger or False, callbacks=callbacks,
+                                      **overrides)
+    return trainer, logger
+
+
+def finish_logging(logger: Any, metrics: dict[str, Any], step: int) -> None:
+    """Log the final top-level scalar metrics (and ``init/*``) under ``final/`` and flush the
+    logger; the full nested figures are in metrics.json."""
+    if logger is None:
+        return
+    flat = {f"final/{k}": float(v) for k, v in flatten(metrics).items()
+            if ("/" not in k or k.startswith("init/"))
+            and isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
+    logger.log_metrics(flat, step=step)
+    logger.save()
+    if type(logger).__name__ == "WandbLogger":
+        logger.experiment.finish()  # flush the (offline) run directory now
+
+
+def flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix.rstrip("/"): d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(flatten(v, f"{prefix}{k}/") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def loss_trend(history: list[float]) -> dict[str, float]:
+    """Mean training loss over the first and the last 10 % of steps (at least one step)."""
+    if not history:
+        return {"train_loss_first": float("nan"), "train_loss_last": float("nan")}
+    n = max(1, len(history) // 10)
+    return {"train_loss_first": float(np.mean(history[:n])),
+            "train_loss_last": float(np.mean(history[-n:]))}
+
+
+def quiet_lightning() -> None:
+    """Silence advice that does not apply here (few dataloader workers is deliberate: reading
+    the cache is cheap and workers would compete with training for the same cores)."""
+    warnings.filterwarnings("ignore", ".*does not have many workers.*")
+    warnings.filterwarnings("ignore", ".*LeafSpec.*")
+
+
