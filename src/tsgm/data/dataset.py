@@ -292,7 +292,8 @@ class EpisodeLaneBatchSampler(Sampler[list[int]]):
     lane i of batch b+1 is the next window of lane i's episode in batch b (``continues`` True),
     or the first window of its next episode (``continues`` False: reset that lane's state).
     Lanes with nothing left get :data:`PAD_INDEX`. Episode order is shuffled per epoch from
-    ``(seed, epoch)`` (call :meth:`set_epoch`; Lightning does). For DDP, rank r of
+    ``(seed, epoch)``: call :meth:`set_epoch` at each epoch start (Lightning 2.6 does not call
+    it on a batch sampler; tsgm-train does). For DDP, rank r of
     ``world_size`` plays episodes r, r + world_size, ... of the epoch's order, and every rank
     gets the same number of batches (the short ones padded), so collectives stay in step."""
 
