@@ -155,6 +155,13 @@ def train() -> None:
     main()
 
 
+def evaluate() -> None:
+    """tsgm-evaluate: an agent (oracle | random | checkpoint) on a fixed episode set."""
+    from tsgm.eval.evaluate import main
+
+    main()
+
+
 def collect() -> None:
     """tsgm-collect: oracle trajectories in the training houses, as shards + manifest."""
     from tsgm.data.collect import main
