@@ -6,8 +6,6 @@ typed config errors; baselines and fast_dev_run; the standalone smoke run; a gro
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -19,6 +17,7 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import open_dict
 
 import tsgm.env  # noqa: F401  (registers the env)
+from stages import run_stage
 from tsgm.config import CONF_DIR
 from tsgm.data.dataset import EpisodeLaneBatchSampler, TrajectoryDataset
 from tsgm.train.bc import NonFiniteLossError, load_agent, make_tiny_data, run
@@ -151,17 +150,10 @@ def test_config_errors_name_the_key_before_anything_runs(tmp_path):
         run(train_cfg(tmp_path, "debug=smoke", f"data_dir={tmp_path / 'none'}"), tmp_path)
 
 
-def run_app(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    code = ("import sys; from tsgm.train.bc import main; "
-            f"sys.argv = ['tsgm-train'] + {args!r}; main()")
-    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True,
-                          timeout=300, stdin=subprocess.DEVNULL)
-
-
 def test_tsgm_train_smoke_runs_standalone(tmp_path):
     """``tsgm-train debug=smoke`` from nothing: it collects its own two episodes."""
     out = tmp_path / "smoke"
-    res = run_app(["debug=smoke", f"hydra.run.dir={out}"], tmp_path)
+    res = run_stage("train", ["debug=smoke", f"hydra.run.dir={out}"], tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "completed" and m["steps"] == 12 and m["experiment"] == "tsgm"
@@ -172,7 +164,7 @@ def test_tsgm_train_smoke_runs_standalone(tmp_path):
 
 def test_multirun_sweeps_and_groups_runs(tiny_data, tmp_path):
     sweep = tmp_path / "sweep"
-    res = run_app(["-m", "model/mixer=none,cross", "seed=0,1", "debug=fdr",
+    res = run_stage("train", ["-m", "model/mixer=none,cross", "seed=0,1", "debug=fdr",
                    f"data_dir={tiny_data}", f"hydra.sweep.dir={sweep}"], tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     runs = [json.loads((sweep / str(i) / "metrics.json").read_text()) for i in range(4)]

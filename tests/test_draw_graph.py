@@ -3,24 +3,20 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 from PIL import Image
 
-
-def run(args: list[str], cwd) -> subprocess.CompletedProcess:
-    code = ("import sys; from tsgm.cli import draw_graph; "
-            f"sys.argv = ['tsgm-draw-graph'] + {args!r}; draw_graph()")
-    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True,
-                          timeout=300)
+from stages import run_stage
 
 
 def test_draw_graph_writes_png_gif_and_metrics(tmp_path):
     out = tmp_path / "g"
-    res = run(["debug=smoke", "gif=true", "gif_every=4", "episode_index=12",
-               f"hydra.run.dir={out}"], tmp_path)
+    res = run_stage(
+        "draw_graph",
+        ["debug=smoke", "gif=true", "gif_every=4", "episode_index=12", f"hydra.run.dir={out}"],
+        tmp_path,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["oracle_success"] and m["steps"] > 5
@@ -29,10 +25,16 @@ def test_draw_graph_writes_png_gif_and_metrics(tmp_path):
     assert 0.0 <= m["localization_accuracy"] <= 1.0
     png = np.asarray(Image.open(out / "graph.png").convert("RGB")).astype(int)
     # blue image-node circles and pink object-node triangles are on the map
-    blue = (abs(png[..., 0] - 0x2A) < 12) & (abs(png[..., 1] - 0x6F) < 12) & (
-        abs(png[..., 2] - 0xDB) < 12)
-    pink = (abs(png[..., 0] - 0xF0) < 12) & (abs(png[..., 1] - 0x6E) < 12) & (
-        abs(png[..., 2] - 0xAA) < 12)
+    blue = (
+        (abs(png[..., 0] - 0x2A) < 12)
+        & (abs(png[..., 1] - 0x6F) < 12)
+        & (abs(png[..., 2] - 0xDB) < 12)
+    )
+    pink = (
+        (abs(png[..., 0] - 0xF0) < 12)
+        & (abs(png[..., 1] - 0x6E) < 12)
+        & (abs(png[..., 2] - 0xAA) < 12)
+    )
     assert blue.sum() > 50 and pink.sum() > 20
     gif = Image.open(out / "graph.gif")
     assert gif.n_frames >= 3  # the graph grows frame by frame

@@ -3,20 +3,13 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
-
-def run(args: list[str], cwd) -> subprocess.CompletedProcess:
-    code = ("import sys; from tsgm.cli import evaluate; "
-            f"sys.argv = ['tsgm-evaluate'] + {args!r}; evaluate()")
-    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True,
-                          timeout=600)
+from stages import run_stage
 
 
 def test_oracle_smoke_writes_tables_and_resumes(tmp_path):
     out = tmp_path / "ev"
-    res = run(["debug=smoke", f"hydra.run.dir={out}"], tmp_path)
+    res = run_stage("evaluate", ["debug=smoke", f"hydra.run.dir={out}"], tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["episodes"] == 3 and m["overall"]["success"] == 1.0 and m["overall"]["spl"] > 0.95
@@ -27,7 +20,7 @@ def test_oracle_smoke_writes_tables_and_resumes(tmp_path):
     assert len((out / "results.csv").read_text().splitlines()) == 4  # header + 3 episodes
     # resume: 2 more episodes, the first 3 are not run again
     lines = (out / "episodes.jsonl").read_text().splitlines()
-    res = run(["debug=smoke", "max_episodes=5", f"hydra.run.dir={out}"], tmp_path)
+    res = run_stage("evaluate", ["debug=smoke", "max_episodes=5", f"hydra.run.dir={out}"], tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["episodes"] == 5 and m["resumed"] == 3 and m["evaluated"] == 2
@@ -36,32 +29,49 @@ def test_oracle_smoke_writes_tables_and_resumes(tmp_path):
 
 def test_random_is_the_lower_bound(tmp_path):
     out = tmp_path / "r"
-    res = run(["agent=random", "episodes=test_mini", "max_episodes=6", "progress=false",
-               f"hydra.run.dir={out}"], tmp_path)
+    res = run_stage(
+        "evaluate",
+        [
+            "agent=random",
+            "episodes=test_mini",
+            "max_episodes=6",
+            "progress=false",
+            f"hydra.run.dir={out}",
+        ],
+        tmp_path,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["overall"]["success"] <= 0.5 and m["overall"]["spl"] < 0.5
 
 
 def test_checkpoint_agent_needs_a_checkpoint(tmp_path):
-    res = run(["agent=checkpoint", f"hydra.run.dir={tmp_path / 'c'}"], tmp_path)
+    res = run_stage("evaluate", ["agent=checkpoint", f"hydra.run.dir={tmp_path / 'c'}"], tmp_path)
     assert res.returncode != 0 and "needs ckpt_path" in res.stderr
-    res = run(["agent=checkpoint", "ckpt_path=/nope/last.ckpt", f"hydra.run.dir={tmp_path / 'd'}"],
-              tmp_path)
+    res = run_stage(
+        "evaluate",
+        ["agent=checkpoint", "ckpt_path=/nope/last.ckpt", f"hydra.run.dir={tmp_path / 'd'}"],
+        tmp_path,
+    )
     assert res.returncode != 0 and "no checkpoint at /nope/last.ckpt" in res.stderr
 
 
 def test_trained_checkpoint_runs_through_the_evaluator(tmp_path):
-    code = ("import sys; from tsgm.train.bc import main; "
-            f"sys.argv = ['tsgm-train', 'debug=smoke', 'hydra.run.dir={tmp_path / 'train'}']; "
-            "main()")
-    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
-                         text=True, timeout=600)
+    res = run_stage("train", ["debug=smoke", f"hydra.run.dir={tmp_path / 'train'}"], tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     ckpt = tmp_path / "train" / "checkpoints" / "last.ckpt"
     out = tmp_path / "ev"
-    res = run(["agent=checkpoint", f"ckpt_path={ckpt}", "max_episodes=1", "progress=false",
-               f"hydra.run.dir={out}"], tmp_path)
+    res = run_stage(
+        "evaluate",
+        [
+            "agent=checkpoint",
+            f"ckpt_path={ckpt}",
+            "max_episodes=1",
+            "progress=false",
+            f"hydra.run.dir={out}",
+        ],
+        tmp_path,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["episodes"] == 1 and 1 <= m["overall"]["steps"] <= 500

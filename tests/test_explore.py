@@ -3,26 +3,16 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 from PIL import Image
 
-
-def run_stage(args: list[str], cwd) -> subprocess.CompletedProcess:
-    code = (
-        "import sys; from tsgm.cli import explore; sys.argv = ['tsgm-explore'] + "
-        f"{args!r}; explore()"
-    )
-    return subprocess.run(
-        [sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, timeout=300
-    )
+from stages import run_stage
 
 
 def test_explore_smoke_writes_map_panoramas_and_metrics(tmp_path):
     out = tmp_path / "run"
-    res = run_stage(["debug=smoke", f"hydra.run.dir={out}"], tmp_path)
+    res = run_stage("explore", ["debug=smoke", f"hydra.run.dir={out}"], tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["episodes"] == 1 and metrics["oracle_success"] == 1.0
@@ -35,9 +25,9 @@ def test_explore_smoke_writes_map_panoramas_and_metrics(tmp_path):
 
 
 def test_config_typo_fails_before_running_and_names_the_key(tmp_path):
-    res = run_stage(["num_episode=2", f"hydra.run.dir={tmp_path / 'x'}"], tmp_path)
+    res = run_stage("explore", ["num_episode=2", f"hydra.run.dir={tmp_path / 'x'}"], tmp_path)
     assert res.returncode != 0
     assert "num_episode" in res.stderr
     assert not (tmp_path / "x" / "metrics.json").exists()
-    res = run_stage(["num_episodes=three", f"hydra.run.dir={tmp_path / 'y'}"], tmp_path)
+    res = run_stage("explore", ["num_episodes=three", f"hydra.run.dir={tmp_path / 'y'}"], tmp_path)
     assert res.returncode != 0 and "num_episodes" in res.stderr

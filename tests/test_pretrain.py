@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
 
+from stages import run_stage
 from tsgm.models.encoders import (
     CheckpointError,
     ImageEncoder,
@@ -30,18 +29,6 @@ SMALL_IMAGE = dict(width=8, hidden_dim=16, embed_dim=12)
 def cache_dir(tmp_path_factory):
     """One pretraining-data cache for the whole module (the stage runs share it)."""
     return tmp_path_factory.mktemp("pretrain_cache")
-
-
-def run_stage(stage: str, args: list[str], cwd, env: dict | None = None
-              ) -> subprocess.CompletedProcess:
-    code = (
-        f"import sys; from tsgm.cli import {stage}; sys.argv = ['tsgm-{stage}'] + "
-        f"{args!r}; {stage}()"
-    )
-    return subprocess.run(
-        [sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, timeout=300,
-        stdin=subprocess.DEVNULL, env=env,
-    )
 
 
 # ------------------------------------------------------------------------- encoders
