@@ -155,6 +155,13 @@ def train() -> None:
     main()
 
 
+def finetune() -> None:
+    """tsgm-finetune: recurrent PPO fine-tuning from a BC checkpoint (or from scratch)."""
+    from tsgm.rl.ppo import main
+
+    main()
+
+
 def evaluate() -> None:
     """tsgm-evaluate: an agent (oracle | random | checkpoint) on a fixed episode set."""
     from tsgm.eval.evaluate import main

@@ -8,7 +8,10 @@ Two ways to get episodes:
   plays episode ``i``. ``episode_indices=[...]`` restricts the env to a subset (sharding over
   vector envs).
 - ``house_seed=<any int>``: build that house and sample an episode of ``difficulty`` at every
-  reset from the env's RNG (``reset(seed=s)`` makes it reproducible).
+  reset from the env's RNG (``reset(seed=s)`` makes it reproducible). ``house_seed=[...]`` (a
+  list, e.g. the training split for PPO) draws a house from the list every
+  ``episodes_per_house`` resets (a new house costs an MJCF compile, ~0.1-0.3 s);
+  ``difficulty=[...]`` draws the difficulty of each episode from the list.
 
 Observations (Dict; no pose unless ``include_pose=True`` - TSGM uses none):
 ``rgb`` (H, W, 3) uint8 and ``depth`` (H, W) float32 metres of the current panorama,
@@ -62,8 +65,9 @@ class ImageGoalNavEnv(gym.Env):
         self,
         split: str | None = "test",
         episodes: str | Path | EpisodeSet | None = None,
-        house_seed: int | None = None,
-        difficulty: str = "medium",
+        house_seed: int | list[int] | None = None,
+        difficulty: str | list[str] = "medium",
+        episodes_per_house: int = 1,
         episode_indices: list[int] | None = None,
         rig: CameraRig | dict | None = None,
         detector: str = "gt",
@@ -109,14 +113,28 @@ class ImageGoalNavEnv(gym.Env):
         self.episode_set: EpisodeSet | None = None
         self.house_seed: int | None = None
         if house_seed is not None:
-            if isinstance(house_seed, bool) or not isinstance(house_seed, (int, np.integer)):
-                raise ValueError(f"house_seed must be an int, got {house_seed!r}")
-            if difficulty not in DIFFICULTIES:
+            seeds = list(house_seed) if isinstance(house_seed, (list, tuple)) else [house_seed]
+            bad = [h for h in seeds
+                   if isinstance(h, bool) or not isinstance(h, (int, np.integer))]
+            if bad or not seeds:
+                raise ValueError(f"house_seed must be an int or a list of ints, got "
+                                 f"{house_seed!r}")
+            difficulties = (list(difficulty) if isinstance(difficulty, (list, tuple))
+                            else [difficulty])
+            unknown = [d for d in difficulties if d not in DIFFICULTIES]
+            if unknown or not difficulties:
                 raise ValueError(
-                    f"unknown difficulty {difficulty!r}; choose one of {list(DIFFICULTIES)}"
+                    f"unknown difficulty {unknown or difficulty!r}; choose one of "
+                    f"{list(DIFFICULTIES)} (or a list of them)"
                 )
-            self.house_seed = int(house_seed)
-            self.difficulty = difficulty
+            if int(episodes_per_house) < 1:
+                raise ValueError(f"episodes_per_house must be >= 1, got {episodes_per_house}")
+            self.house_seeds = [int(h) for h in seeds]
+            self.house_seed = self.house_seeds[0]
+            self.difficulties = difficulties
+            self.difficulty = difficulties[0]
+            self.episodes_per_house = int(episodes_per_house)
+            self._episodes_in_house = self.episodes_per_house  # draw at the first reset
         else:
             if isinstance(episodes, EpisodeSet):
                 self.episode_set = episodes
@@ -176,7 +194,16 @@ class ImageGoalNavEnv(gym.Env):
                 return self.episode_set[int(idx)]
             self._cursor = 0 if seed is not None else (self._cursor + 1) % len(self._indices)
             return self.episode_set[self._indices[self._cursor]]
-        difficulty = options.get("difficulty", self.difficulty)
+        if len(self.house_seeds) > 1:
+            if seed is not None or self._episodes_in_house >= self.episodes_per_house:
+                self.house_seed = self.house_seeds[int(self.np_random.integers(
+                    len(self.house_seeds)))]
+                self._episodes_in_house = 0
+            self._episodes_in_house += 1
+        difficulty = options.get("difficulty")
+        if difficulty is None:
+            difficulty = (self.difficulties[int(self.np_random.integers(len(self.difficulties)))]
+                          if len(self.difficulties) > 1 else self.difficulty)
         house = self.sim.get_house(self.house_seed)
         (ep,) = sample_episodes(
             house,

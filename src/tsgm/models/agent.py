@@ -74,6 +74,7 @@ __all__ = [
     "MemoryView",
     "TSGMAgent",
     "batch_observations",
+    "goal_segments",
 ]
 
 MEMORY_TYPES = ("graph", "none")
@@ -375,12 +376,47 @@ class MemoryBatch:
     starts: Tensor  #: (B, T) bool: recurrent state and graph were reset before this step
     view: MemoryView | None = None  #: G distinct graphs
     lane: Tensor | None = None  #: (G,) lane of each graph
+    step: Tensor | None = None  #: (G,) step at which each graph was snapshot
     source: Tensor | None = None  #: (B, T) long index into the G graphs
     image_features: Tensor | None = None  #: (B, T, Di) frozen features of the frames
-    goal_features: Tensor | None = None  #: (B, Di) frozen feature of the goal (None: cached)
+    #: frozen feature of the goal: (B, Di) one goal per lane, (B, T, Di) per-step goals (PPO
+    #: rollouts, whose lanes cross episodes), None: ``act``'s cache
+    goal_features: Tensor | None = None
     events: Tensor | None = None  #: (B, T) GraphEvent codes
     num_image_nodes: Tensor | None = None  #: (B, T)
     num_object_nodes: Tensor | None = None  #: (B, T)
+
+    def select(self, lanes: Tensor) -> MemoryBatch:
+        """The memory of the lanes ``lanes`` (B',) only, graphs and indices renumbered: PPO's
+        recurrent minibatches (whole lanes) read one ``build_memory`` of the whole rollout."""
+        lanes = lanes.to(self.starts.device)
+        out = MemoryBatch(B=lanes.numel(), T=self.T, starts=self.starts[lanes])
+        for key in ("image_features", "goal_features", "events", "num_image_nodes",
+                    "num_object_nodes"):
+            value = getattr(self, key)
+            setattr(out, key, None if value is None else value[lanes])
+        if self.view is None:
+            return out
+        new_lane = torch.full((self.B,), -1, dtype=torch.long, device=lanes.device)
+        new_lane[lanes] = torch.arange(lanes.numel(), device=lanes.device)
+        keep = (new_lane[self.lane] >= 0).nonzero().squeeze(1)
+        new_graph = torch.full((self.lane.numel(),), -1, dtype=torch.long, device=lanes.device)
+        new_graph[keep] = torch.arange(keep.numel(), device=lanes.device)
+        out.view = self.view.index(keep)
+        out.lane = new_lane[self.lane[keep]]
+        out.step = self.step[keep]
+        out.source = new_graph[self.source[lanes]]
+        return out
+
+
+def goal_segments(starts: Tensor) -> tuple[Tensor, Tensor]:
+    """Episode segments of (B, T) lanes for per-step goals: ``(first, segment)`` with
+    ``first`` (S,) the flat (b-major) index of each segment's first step (every lane's step 0
+    and each episode start) and ``segment`` (B T,) the segment of every step."""
+    seg = starts.bool().clone()
+    seg[:, 0] = True
+    flat = seg.flatten()
+    return flat.nonzero().squeeze(1), flat.long().cumsum(0) - 1
 
 
 # ----------------------------------------------------------------------------- state and outputs
@@ -413,6 +449,14 @@ class AgentState:
         return AgentState(rnn, None if self.graph is None else self.graph.clone(),
                           self.prev_action.clone(),
                           None if self.goal is None else self.goal.clone())
+
+    def select(self, lanes: Tensor) -> AgentState:
+        """The state of the lanes ``lanes`` (RNN, previous action, goal cache; the graph is
+        left out: a subset is read from a :class:`MemoryBatch`, not updated)."""
+        rnn = (tuple(h[:, lanes] for h in self.rnn) if isinstance(self.rnn, tuple)
+               else self.rnn[:, lanes])
+        return AgentState(rnn, None, self.prev_action[lanes],
+                          None if self.goal is None else self.goal[lanes])
 
     def state_dict(self, device: torch.device | str | None = "cpu") -> dict[str, Any]:
         """Plain tensors (for a training checkpoint), moved to ``device`` (None: kept where
@@ -598,8 +642,10 @@ class TSGMAgent(nn.Module):
         """The frozen half of a step: encode the frames, update the lanes' graphs step by step
         (``state.graph``, in place), snapshot each distinct graph. ``batch`` holds (B, T, ...)
         step keys (``rgb``, ``depth``, ``det_*``), ``mask`` (B, T), ``episode_start`` (B, T),
-        ``continues`` (B,) and ``goal_rgb``/``goal_depth`` (B, ...). Lanes start afresh (graph
-        and RNN) at step 0 where ``continues`` is False and at any ``episode_start``.
+        ``continues`` (B,) and ``goal_rgb``/``goal_depth``: (B, ...) one goal per lane (BC
+        windows), or (B, T, ...) per step (PPO rollouts, whose lanes cross episodes: each
+        episode segment's goal is encoded once). Lanes start afresh (graph and RNN) at step 0
+        where ``continues`` is False and at any ``episode_start``.
         ``goal=False`` skips the goal's frozen feature (``act`` has it cached)."""
         mask = batch["mask"].bool()
         B, T = mask.shape
@@ -609,12 +655,20 @@ class TSGMAgent(nn.Module):
         if not self.has_graph:
             return out
         dev = self.device
+        per_step_goal = batch["goal_rgb"].dim() == 5
         if FEATURE_KEYS[0] in batch:  # computed by the data loader's workers (same function)
             feats = {k: batch[k].to(dev) for k in FEATURE_KEYS if k in batch}
         else:
-            feats = self.graph_encoders.encode_batch(batch, goal, self.encode_chunk)
+            feats = self.graph_encoders.encode_batch(batch, goal and not per_step_goal,
+                                                     self.encode_chunk)
         img, obj = feats["graph_image_features"], feats["graph_object_features"]
-        if goal:
+        if goal and per_step_goal:  # one goal per episode segment, spread over its steps
+            first, segment = goal_segments(starts)
+            seg = self.graph_encoders.encode_images(
+                batch["goal_rgb"].flatten(0, 1)[first].to(dev),
+                batch["goal_depth"].flatten(0, 1)[first].to(dev)).float()
+            out.goal_features = seg[segment.to(dev)].view(B, T, -1)
+        elif goal:
             out.goal_features = feats["graph_goal_features"]
         builder = self._builder(B)
         builder.state = state.graph
@@ -624,7 +678,7 @@ class TSGMAgent(nn.Module):
         if not self.use_objects:  # the builder sees no detections: one always-masked slot
             cats, scores = cats[..., :1], scores[..., :1]
             det_mask, obj = torch.zeros_like(det_mask[..., :1]), obj[:, :, :1]
-        views, lanes = [], []
+        views, lanes, steps = [], [], []
         source = torch.empty(B, T, dtype=torch.long, device=dev)
         events = torch.empty(B, T, dtype=torch.long, device=dev)
         n_img = torch.empty(B, T, dtype=torch.long, device=dev)
@@ -644,6 +698,7 @@ class TSGMAgent(nn.Module):
             if idx.numel():
                 views.append(MemoryView.from_state(s, idx, self.use_objects))
                 lanes.append(idx)
+                steps.append(torch.full_like(idx, t))
                 source[:, t] = source[:, t - 1] if t else 0
                 source[idx, t] = count + torch.arange(idx.numel(), device=dev)
                 count += idx.numel()
@@ -655,6 +710,7 @@ class TSGMAgent(nn.Module):
                 n_obj[:, t] = s.num_object_nodes
         out.view = MemoryView.cat(views)
         out.lane = torch.cat(lanes)
+        out.step = torch.cat(steps)
         out.source = source
         out.image_features = img
         out.events, out.num_image_nodes, out.num_object_nodes = events, n_img, n_obj
@@ -684,12 +740,21 @@ class TSGMAgent(nn.Module):
         valid = batch["mask"].bool().flatten()
         pano = self._embed_frames(batch["rgb"].flatten(0, 1), batch["depth"].flatten(0, 1), valid)
         goal = state.goal if use_goal_cache else None
-        if goal is None:
-            goal_pano = self.encoder(batch["goal_rgb"], batch["goal_depth"])
-            goal = self._observation(goal_pano, mem.goal_features)
+        if batch["goal_rgb"].dim() == 5:  # per-step goals: embed each episode segment's once
+            first, segment = goal_segments(mem.starts)
+            goal_pano = self.encoder(batch["goal_rgb"].flatten(0, 1)[first],
+                                     batch["goal_depth"].flatten(0, 1)[first])
+            frozen_goal = (None if mem.goal_features is None
+                           else mem.goal_features.flatten(0, 1)[first])
+            g = self._observation(goal_pano, frozen_goal)[segment]  # (B T, d)
+            goal = g.view(B, T, -1)[:, -1]  # the lanes' current goals (act's cache)
+        else:
+            if goal is None:
+                goal_pano = self.encoder(batch["goal_rgb"], batch["goal_depth"])
+                goal = self._observation(goal_pano, mem.goal_features)
+            g = goal.repeat_interleave(T, 0)  # (B T, d)
         frozen = None if mem.image_features is None else mem.image_features.flatten(0, 1)
         x_t = self._observation(pano, frozen)  # (B T, d), b-major
-        g = goal.repeat_interleave(T, 0)  # (B T, d)
         parts: list[Tensor] = []
         attention = None
         if self.has_graph:
@@ -701,7 +766,8 @@ class TSGMAgent(nn.Module):
                 cats = self.category(v.object_categories.clamp(min=0)).to(feats.dtype)
                 ho = self.object_node(torch.cat([feats, cats, v.object_scores[..., None]], -1))
                 a_c, a_ob = v.affinities()
-            mi, mo = self.mixer(hi, ho, v.A_im, a_ob, a_c, goal[mem.lane], v.image_mask,
+            graph_goal = g[mem.lane * T + mem.step]  # the goal of each graph's episode
+            mi, mo = self.mixer(hi, ho, v.A_im, a_ob, a_c, graph_goal, v.image_mask,
                                 v.object_mask)
             src = mem.source.flatten()  # the graph each (lane, step) sees
             queries = torch.stack([g, x_t], 1)  # (B T, 2, d): goal and current observation

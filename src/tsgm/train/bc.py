@@ -48,7 +48,7 @@ import torch
 import torch.nn.functional as F
 from hydra.core.hydra_config import HydraConfig
 from lightning_utilities.core.apply_func import apply_to_collection
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 from torch.utils.data import DataLoader
 
@@ -62,7 +62,7 @@ from tsgm.data.dataset import (
 )
 from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
 from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS
-from tsgm.train.common import flatten, quiet_lightning
+from tsgm.train.common import flatten, plain_config, quiet_lightning
 from tsgm.train.schema import TrainConfig, model_kwargs
 
 __all__ = [
@@ -566,7 +566,7 @@ def build_trainer(cfg: DictConfig, out: Path, has_val: bool, identity: dict[str,
             extra["group"] = identity["group"]
             extra["name"] = identity["name"]
         logger = hydra.utils.instantiate(cfg.logger, **extra)
-        params = _plain_config(cfg)
+        params = plain_config(cfg)
         params["run"] = {k: v for k, v in identity.items() if k != "choices"}
         logger.log_hyperparams(flatten(params))
     callbacks: list[L.Callback] = [L.callbacks.ModelCheckpoint(
@@ -582,15 +582,6 @@ def build_trainer(cfg: DictConfig, out: Path, has_val: bool, identity: dict[str,
     trainer = hydra.utils.instantiate(cfg.trainer, logger=logger or False, callbacks=callbacks,
                                       **kwargs)
     return trainer, logger
-
-
-def _plain_config(cfg: DictConfig) -> dict[str, Any]:
-    """The config as plain values, without Hydra's own node (present when composed in tests)."""
-    if "hydra" in cfg:
-        cfg = cfg.copy()
-        with open_dict(cfg):
-            del cfg["hydra"]
-    return OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
 
 
 def _quiet() -> None:
@@ -667,7 +658,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         "val_episodes": 0 if data.val_set is None else data.val_set.num_episodes,
         "resumed_from": ckpt_path, "descriptor_fit_frames": fitted,
         "trainable_parameters": sum(p.numel() for p in agent.parameters() if p.requires_grad),
-        "config": _plain_config(cfg),
+        "config": plain_config(cfg),
     }
     print(f"tsgm-train: {base['train_episodes']} training episodes ({base['train_steps']} steps), "
           f"{base['val_episodes']} validation episodes, {base['trainable_parameters']:,} "

@@ -13,7 +13,7 @@ import hydra
 import lightning.pytorch as L
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 
 @dataclass
@@ -92,6 +92,15 @@ def finish_logging(logger: Any, metrics: dict[str, Any], step: int) -> None:
     logger.save()
     if type(logger).__name__ == "WandbLogger":
         logger.experiment.finish()  # flush the (offline) run directory now
+
+
+def plain_config(cfg: DictConfig) -> dict[str, Any]:
+    """The config as plain values, without Hydra's own node (present when composed in tests)."""
+    if "hydra" in cfg:
+        cfg = cfg.copy()
+        with open_dict(cfg):
+            del cfg["hydra"]
+    return OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
 
 
 def flatten(d: Any, prefix: str = "") -> dict[str, Any]:

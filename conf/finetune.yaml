@@ -1,0 +1,72 @@
+# tsgm-finetune: recurrent PPO fine-tuning (paper Section 3.6, Appendix A: 10M frames), from a
+# tsgm-train checkpoint (bc_checkpoint=...; its model config is used) or from scratch (the
+# model groups below, e.g. experiment=rgbd_rl). docs/rl.md.
+# debug=smoke (tiny, from scratch, two updates), debug=cpu (2-core scale), debug=gpu.
+defaults:
+  - finetune_schema
+  - model/encoder: small
+  - model/mixer: cross
+  - model/attention: decoder
+  - model/policy: gru
+  - logger: csv
+  - _self_
+  - experiment: tsgm
+  - debug: none
+  - preset/finetune@_global_: ${debug}
+
+seed: 0
+num_threads: null
+device: auto               # the learner: auto (cuda when available) | cpu | cuda
+bc_checkpoint: null         # a tsgm-train .ckpt; null: from scratch
+ckpt_path: null             # resume: a tsgm-finetune .pt, or its checkpoints/ directory
+fit_frames: 64              # from scratch: panoramas the descriptor is fitted on
+max_minutes: null           # time cap (stops after the update that crosses it, checkpointed)
+log_every_n_updates: 1
+progress: true
+debug_nan_at_update: null
+model:
+  _target_: tsgm.models.agent.TSGMAgent
+  dim: 128
+  category_dim: 32
+  memory:
+    type: graph
+    objects: true
+env:
+  split: train
+  house_seeds: null
+  difficulty: [easy, medium, hard]
+  episodes_per_house: 10
+  max_steps: 500
+  success_distance: 1.0
+  success_reward: 10.0
+  slack_reward: -0.01
+  detector: gt
+  vector: async
+ppo:                        # habitat-baselines PPO defaults (src/tsgm/rl/schema.py)
+  num_envs: 4
+  num_steps: 128
+  total_frames: 10000000
+  lr: 2.5e-4
+  anneal_lr: true
+  gamma: 0.99
+  gae_lambda: 0.95
+  num_minibatches: 2
+  update_epochs: 4
+  clip_coef: 0.2
+  ent_coef: 0.01
+  vf_coef: 0.5
+  aux_coef: 1.0
+  max_grad_norm: 0.5
+checkpoint:
+  every_n_updates: 10
+  keep: 2
+  dirname: checkpoints
+
+hydra:
+  run:
+    dir: outputs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra:job.num}
+  job:
+    name: finetune

@@ -1,0 +1,27 @@
+# @package _global_
+# the 2-core scale: 2 envs (one process each) over all training houses and difficulties,
+# 64-step rollouts, up to 20k frames or 20 minutes. Start it from the CPU BC run:
+#   tsgm-finetune debug=cpu bc_checkpoint=outputs/train/<run>/checkpoints/last.ckpt
+# (from scratch, the model is the BC CPU preset's: d = 64, small encoder).
+num_threads: 1
+device: cpu
+max_minutes: 20
+progress: true
+model:
+  dim: 64
+  category_dim: 16
+  mixer:
+    rank: 2
+  policy:
+    hidden_dim: 128
+    action_embed_dim: 16
+env:
+  vector: async
+ppo:
+  num_envs: 2
+  num_steps: 64
+  total_frames: 20480
+  num_minibatches: 2
+  update_epochs: 2
+checkpoint:
+  every_n_updates: 20

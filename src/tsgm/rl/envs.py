@@ -1,0 +1,54 @@
+"""The PPO training envs: ``tsgm/ImageGoalNav-v0`` over a list of houses, vectorised.
+
+``async`` runs one env per process, started with ``spawn`` (a forked child inherits the
+parent's GL/EGL state and can hang; docs/rendering.md), so the learner process never opens a GL
+context. Autoreset is gymnasium's ``SAME_STEP`` mode: the observation returned with
+``terminated | truncated`` is already the next episode's first one (the finished episode's
+last info is in ``info["final_info"]``).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any
+
+import gymnasium as gym
+from gymnasium.vector import AutoresetMode
+
+from tsgm.sim.splits import split_seeds
+
+__all__ = ["env_kwargs", "make_env", "make_vector_env"]
+
+
+def make_env(**kwargs: Any) -> gym.Env:
+    """One env (a module-level function, so a spawned worker can unpickle it)."""
+    import tsgm.env  # noqa: F401  (registers tsgm/ImageGoalNav-v0 in this process)
+
+    return gym.make("tsgm/ImageGoalNav-v0", **kwargs)
+
+
+def env_kwargs(env_cfg: Any) -> dict[str, Any]:
+    """``ImageGoalNavEnv`` arguments of a ``FinetuneEnvConfig``."""
+    houses = (list(env_cfg.house_seeds) if env_cfg.house_seeds
+              else list(split_seeds(env_cfg.split)))
+    return {
+        "house_seed": houses,
+        "difficulty": list(env_cfg.difficulty),
+        "episodes_per_house": int(env_cfg.episodes_per_house),
+        "max_steps": int(env_cfg.max_steps),
+        "success_distance": float(env_cfg.success_distance),
+        "success_reward": float(env_cfg.success_reward),
+        "slack_reward": float(env_cfg.slack_reward),
+        "detector": env_cfg.detector,
+    }
+
+
+def make_vector_env(env_cfg: Any, num_envs: int) -> gym.vector.VectorEnv:
+    """``num_envs`` envs, ``async`` (processes) or ``sync`` (in this process)."""
+    if env_cfg.vector not in ("async", "sync"):
+        raise ValueError(f"env.vector={env_cfg.vector!r}: choose 'async' or 'sync'")
+    fns = [partial(make_env, **env_kwargs(env_cfg)) for _ in range(num_envs)]
+    if env_cfg.vector == "sync":
+        return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+    return gym.vector.AsyncVectorEnv(fns, context="spawn",
+                                     autoreset_mode=AutoresetMode.SAME_STEP)

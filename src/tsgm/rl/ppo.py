@@ -1,0 +1,467 @@
+"""``tsgm-finetune``: recurrent PPO fine-tuning of a BC agent (paper Section 3.6, Appendix A).
+
+Readable top to bottom in the manner of CleanRL's ``ppo_atari_lstm.py``; one update is
+
+1. **rollout** (no gradient): ``num_steps`` steps of ``num_envs`` vectorised envs through
+   ``TSGMAgent.act`` - the same code as evaluation - with the graph builder batched over the
+   envs in this process; the state at the rollout's start is cloned first;
+2. **GAE** over the rollout (the bootstrap value from a cloned state, so the next rollout's
+   memory is untouched);
+3. **replay**: ``TSGMAgent.build_memory`` over the whole stored rollout from the cloned start
+   state rebuilds exactly the graphs the agent acted on (padded graph tensors of every step,
+   computed once per update); episode boundaries inside a lane reset graph and RNN as in the
+   rollout. ``replay_logprob_error`` (logged) checks it: the first minibatch's
+   log-probabilities before any gradient step equal the rollout's;
+4. **epochs x minibatches** split by env (whole sequences, from the rollout's start RNN
+   state): ``L_rl = L_ppo + aux_coef * L_aux`` with ``L_ppo`` the clipped surrogate, the
+   (clipped) value loss and the entropy bonus, ``L_aux`` the progress-monitor and goal-sensor
+   MSEs against the env's progress and goal-sensor signals (the BC auxiliary losses).
+
+The critic is a linear head on the policy RNN's output (``AgentOutput.features``); it is not
+part of BC checkpoints, so fine-tuning from BC starts it at zero-mean. Reward: the env's
+(geodesic progress, a per-step slack, +10 on success). Time-limit truncations are treated as
+terminal (no bootstrap), as in CleanRL.
+
+Checkpoints (``checkpoints/update_<n>.pt`` every ``checkpoint.every_n_updates`` and
+``last.pt``) hold the agent in the BC checkpoint's layout (``hyper_parameters`` +
+``state_dict`` with ``agent.`` keys: ``tsgm-evaluate agent=checkpoint`` and
+:func:`tsgm.train.bc.load_agent` read them), the critic, the optimiser, the update count and
+the RNG states; ``ckpt_path=`` resumes after a kill from the newest one (the envs start new
+episodes). A non-finite loss stops the run before the optimiser step, naming the update; the
+last good checkpoint stays.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+import torch
+import torch.nn.functional as F
+from omegaconf import DictConfig
+from torch import Tensor, nn
+
+from tsgm.config import CONF_DIR, run_dir
+from tsgm.models.agent import TSGMAgent
+from tsgm.rl.envs import make_vector_env
+from tsgm.rl.schema import FinetuneConfig  # noqa: F401  (registers finetune_schema)
+from tsgm.rl.storage import RolloutStorage, compute_gae
+from tsgm.train.common import finish_logging, flatten, plain_config, set_threads
+from tsgm.train.schema import model_kwargs
+from tsgm.utils import write_metrics
+
+__all__ = ["ActorCritic", "NonFiniteLossError", "finetune", "load_actor_critic", "main"]
+
+CHECKPOINT_KIND = "tsgm-finetune"
+
+
+class NonFiniteLossError(RuntimeError):
+    """A PPO update produced a NaN/inf loss; the run stops before the optimiser step."""
+
+
+class ActorCritic(nn.Module):
+    """The agent (actor, aux heads) plus a linear value head on its recurrent output."""
+
+    def __init__(self, agent: TSGMAgent) -> None:
+        super().__init__()
+        self.agent = agent
+        self.critic = nn.Linear(agent.policy.hidden_dim, 1)
+        nn.init.orthogonal_(self.critic.weight, gain=1.0)
+        nn.init.zeros_(self.critic.bias)
+
+    def value(self, features: Tensor) -> Tensor:
+        return self.critic(features.float()).squeeze(-1)
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def _newest(directory: Path) -> Path | None:
+    ckpts = sorted(directory.glob("*.pt"), key=lambda c: c.stat().st_mtime)
+    return ckpts[-1] if ckpts else None
+
+
+def resolve_resume(path: str | None) -> Path | None:
+    """A ``tsgm-finetune`` checkpoint file, or the newest ``*.pt`` of a directory."""
+    if not path:
+        return None
+    p = Path(path).expanduser()
+    if p.is_dir():
+        newest = _newest(p)
+        if newest is None:
+            raise FileNotFoundError(f"ckpt_path={path}: no *.pt checkpoints in this directory")
+        return newest
+    if not p.is_file():
+        raise FileNotFoundError(f"ckpt_path={path} does not exist")
+    return p
+
+
+def _load(path: Path, what: str) -> dict[str, Any]:
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated / not a torch file
+        raise ValueError(f"{what}={path}: not a readable checkpoint ({e})") from None
+    if not isinstance(ckpt, dict) or "hyper_parameters" not in ckpt or "state_dict" not in ckpt:
+        raise ValueError(f"{what}={path}: not a tsgm-train / tsgm-finetune checkpoint "
+                         "(no hyper_parameters / state_dict)")
+    return ckpt
+
+
+def _agent_from(ckpt: dict[str, Any]) -> TSGMAgent:
+    from tsgm.train.bc import build_agent
+
+    hp = ckpt["hyper_parameters"]
+    agent = build_agent(hp["model"], hp.get("graph_encoder_arch"))
+    agent.load_state_dict({k[len("agent."):]: v for k, v in ckpt["state_dict"].items()
+                           if k.startswith("agent.")})
+    return agent
+
+
+def load_actor_critic(path: str | Path) -> tuple[ActorCritic, dict[str, Any], dict[str, Any]]:
+    """``(actor_critic, model_config, checkpoint)`` of a ``tsgm-finetune`` checkpoint."""
+    ckpt = _load(Path(path), "ckpt_path")
+    if ckpt.get("kind") != CHECKPOINT_KIND:
+        raise ValueError(f"ckpt_path={path}: a {ckpt.get('kind', 'tsgm-train')} checkpoint, not "
+                         "a tsgm-finetune one (start from it with bc_checkpoint=...)")
+    ac = ActorCritic(_agent_from(ckpt))
+    ac.critic.load_state_dict(ckpt["critic"])
+    return ac, ckpt["hyper_parameters"]["model"], ckpt
+
+
+def save_checkpoint(path: Path, ac: ActorCritic, model_cfg: dict[str, Any],
+                    optimizer: torch.optim.Optimizer, progress: dict[str, Any]) -> Path:
+    """Write atomically (a temp name, then rename: a kill never leaves a torn file)."""
+    payload = {
+        "kind": CHECKPOINT_KIND,
+        "hyper_parameters": {"model": model_cfg,
+                             "graph_encoder_arch": ac.agent.graph_encoder_arch},
+        "state_dict": {f"agent.{k}": v for k, v in ac.agent.state_dict().items()},
+        "critic": ac.critic.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "torch_rng": torch.get_rng_state(),
+        **progress,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def _prune(directory: Path, keep: int) -> None:
+    periodic = sorted(directory.glob("update_*.pt"), key=lambda c: c.stat().st_mtime)
+    for old in periodic[: max(0, len(periodic) - keep)]:
+        old.unlink()
+
+
+# ----------------------------------------------------------------------------- set-up
+
+
+def build_actor_critic(cfg: DictConfig) -> tuple[ActorCritic, dict[str, Any], str]:
+    """From ``bc_checkpoint`` (its model config wins) or from scratch (``cfg.model``)."""
+    if cfg.bc_checkpoint:
+        path = Path(cfg.bc_checkpoint).expanduser()
+        if not path.is_file():
+            raise FileNotFoundError(f"bc_checkpoint={cfg.bc_checkpoint} does not exist")
+        ckpt = _load(path, "bc_checkpoint")
+        return ActorCritic(_agent_from(ckpt)), ckpt["hyper_parameters"]["model"], str(path)
+    from tsgm.train.bc import build_agent
+
+    model_cfg = model_kwargs(cfg.model)
+    return ActorCritic(build_agent(model_cfg)), model_cfg, "scratch"
+
+
+def fit_descriptor_from_envs(agent: TSGMAgent, envs: Any, frames: int, seed: int) -> int:
+    """From scratch, the panorama descriptor's mean comes from random-action panoramas of the
+    training envs (BC fits it on its shards instead). Returns the frames used."""
+    rng = np.random.default_rng(seed)
+    obs, _ = envs.reset(seed=seed)
+    rgbs, depths = [], []
+    while sum(len(r) for r in rgbs) < frames:
+        rgbs.append(np.asarray(obs["rgb"]))
+        depths.append(np.asarray(obs["depth"]))
+        obs, *_ = envs.step(rng.integers(1, 4, size=envs.num_envs))  # never STOP
+    rgb = torch.as_tensor(np.concatenate(rgbs)[:frames])
+    depth = torch.as_tensor(np.concatenate(depths)[:frames])
+    agent.graph_encoders.fit(rgb, depth)
+    return len(rgb)
+
+
+def _finished_episodes(info: dict[str, Any], done: np.ndarray) -> list[dict[str, float]]:
+    """The finished episodes' figures (SAME_STEP autoreset keeps them in ``final_info``)."""
+    final = info.get("final_info", {})
+    out = []
+    for i in np.flatnonzero(done):
+        out.append({k: float(final[k][i]) for k in ("success", "spl", "soft_spl", "steps",
+                                                      "distance_to_goal") if k in final})
+    return out
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
+    p = cfg.ppo
+    if p.num_envs < 1 or p.num_steps < 1:
+        raise ValueError(f"ppo.num_envs={p.num_envs} and ppo.num_steps={p.num_steps} must be "
+                         ">= 1")
+    if p.num_minibatches < 1 or p.num_envs % p.num_minibatches:
+        raise ValueError(f"ppo.num_minibatches={p.num_minibatches} must divide "
+                         f"ppo.num_envs={p.num_envs} (minibatches are whole envs)")
+    set_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    resume = resolve_resume(cfg.ckpt_path)
+    if resume is not None:
+        ac, model_cfg, ckpt = load_actor_critic(resume)
+        source = str(resume)
+    else:
+        ac, model_cfg, source = build_actor_critic(cfg)
+        ckpt = None
+    device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available()
+                          else "cpu" if cfg.device == "auto" else cfg.device)
+    ac.to(device)
+    agent = ac.agent
+    params = [q for q in ac.parameters() if q.requires_grad]  # the frozen encoders are not
+    optimizer = torch.optim.Adam(params, lr=p.lr, eps=p.adam_eps)
+    B, T = int(p.num_envs), int(p.num_steps)
+    num_updates = max(1, int(p.total_frames) // (B * T))
+    start_update, global_step, history = 0, 0, []
+    resumed_rows = 0
+    generator = torch.Generator(device=device).manual_seed(cfg.seed)  # actions, minibatches
+    if ckpt is not None:
+        optimizer.load_state_dict(ckpt["optimizer"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        generator.set_state(ckpt["generator"])
+        start_update, global_step = int(ckpt["update"]), int(ckpt["global_step"])
+        history = list(ckpt.get("history", []))
+    resumed_rows = len(history)
+    ckpt_dir = out / cfg.checkpoint.dirname
+    logger = hydra.utils.instantiate(cfg.logger) if cfg.get("logger") else None
+    if logger is not None:
+        logger.log_hyperparams(flatten(plain_config(cfg)))
+
+    envs = make_vector_env(cfg.env, B)
+    try:
+        fitted = 0
+        if agent.graph_encoders is not None and not bool(agent.graph_encoders.fitted):
+            fitted = fit_descriptor_from_envs(agent, envs, cfg.fit_frames, cfg.seed)
+        obs, info = envs.reset(seed=cfg.seed + 7919 * (start_update + 1))
+        state = agent.initial_state(B)
+        starts = torch.ones(B, dtype=torch.bool)
+        aux_targets = (info["progress"], info["goal_sensor"])
+        storage = RolloutStorage(T, B)
+        t_start = time.perf_counter()
+        stop_reason = "total_frames"
+        progress = {"update": start_update, "global_step": global_step,
+                    "generator": generator.get_state(), "history": history}
+        from tqdm import tqdm
+
+        bar = tqdm(total=num_updates, initial=start_update, disable=not cfg.progress,
+                   unit="update")
+        for update in range(start_update, num_updates):
+            t0 = time.perf_counter()
+            lr = p.lr * (1.0 - update / num_updates) if p.anneal_lr else p.lr
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+
+            # 1. rollout ------------------------------------------------------------------
+            ac.eval()
+            state.goal = None  # act's goal-embedding cache holds the previous parameters' values
+            start_state = state.clone()
+            episodes: list[dict[str, float]] = []
+            env_seconds = 0.0
+            for t in range(T):
+                storage.insert_observation(t, obs, state.prev_action, starts, *aux_targets)
+                with torch.no_grad():
+                    action, state, o = agent.act(obs, state, generator=generator)
+                    logp = F.log_softmax(o.logits[:, 0].float(), -1)
+                    logprob = logp.gather(1, action[:, None]).squeeze(1)
+                    value = ac.value(o.features[:, 0])
+                te = time.perf_counter()
+                obs, reward, term, trunc, info = envs.step(action.cpu().numpy())
+                env_seconds += time.perf_counter() - te
+                done = np.logical_or(term, trunc)
+                storage.insert_step(t, action, logprob, value, reward, done)
+                global_step += B
+                starts = torch.as_tensor(done)
+                if done.any():
+                    episodes += _finished_episodes(info, done)
+                    state = agent.reset_state(state, starts)
+                aux_targets = (info["progress"], info["goal_sensor"])
+
+            rollout_seconds = time.perf_counter() - t0
+
+            # 2. advantages ------------------------------------------------------------------
+            with torch.no_grad():
+                _, _, o = agent.act(obs, state.clone(),
+                                    generator=torch.Generator(device=device))
+                next_value = ac.value(o.features[:, 0])
+            adv, returns = compute_gae(storage.rewards, storage.values, storage.dones,
+                                       next_value.cpu(), p.gamma, p.gae_lambda)
+
+            # 3. replay the rollout's graphs once; 4. epochs x minibatches ----------------
+            ac.train()
+            batch = storage.batch(device)
+            with torch.no_grad():
+                mem = agent.build_memory(batch, start_state.clone())
+            adv_bt, ret_bt = adv.T.to(device), returns.T.to(device)
+            old_logp, old_v = storage.logprobs.T.to(device), storage.values.T.to(device)
+            actions = storage.actions.T.to(device)
+            progress_t = storage.progress.T.to(device)
+            goal_t = storage.goal_sensor.T.to(device)
+            per_mb = B // p.num_minibatches
+            stats: dict[str, list[float]] = defaultdict(list)
+            replay_error = None
+            for _epoch in range(p.update_epochs):
+                perm = torch.randperm(B, generator=generator, device=device)
+                for s in range(0, B, per_mb):
+                    lanes = perm[s:s + per_mb]
+                    sub = {k: v[lanes] for k, v in batch.items()}
+                    o, _ = agent.forward_memory(sub, mem.select(lanes), start_state.select(lanes))
+                    logp_all = F.log_softmax(o.logits.float(), -1)
+                    newlogp = logp_all.gather(-1, actions[lanes][..., None]).squeeze(-1)
+                    entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
+                    newv = ac.value(o.features)
+                    logratio = newlogp - old_logp[lanes]
+                    ratio = logratio.exp()
+                    with torch.no_grad():
+                        if replay_error is None:  # before any step: must be ~0
+                            replay_error = float(logratio.abs().max())
+                        stats["approx_kl"].append(float(((ratio - 1) - logratio).mean()))
+                        stats["clipfrac"].append(
+                            float(((ratio - 1).abs() > p.clip_coef).float().mean()))
+                    mb_adv = adv_bt[lanes]
+                    if p.norm_adv:
+                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                    pg_loss = torch.max(
+                        -mb_adv * ratio,
+                        -mb_adv * ratio.clamp(1 - p.clip_coef, 1 + p.clip_coef)).mean()
+                    ret = ret_bt[lanes]
+                    if p.clip_vloss:
+                        v_clipped = old_v[lanes] + (newv - old_v[lanes]).clamp(-p.clip_coef,
+                                                                                p.clip_coef)
+                        v_loss = 0.5 * torch.max((newv - ret) ** 2, (v_clipped - ret) ** 2).mean()
+                    else:
+                        v_loss = 0.5 * ((newv - ret) ** 2).mean()
+                    aux_loss = (F.mse_loss(o.progress.float(), progress_t[lanes])
+                                + F.mse_loss(o.goal_sensor.float(), goal_t[lanes]))
+                    loss = (pg_loss - p.ent_coef * entropy + p.vf_coef * v_loss
+                            + p.aux_coef * aux_loss)
+                    if cfg.debug_nan_at_update is not None and update == cfg.debug_nan_at_update:
+                        loss = loss * float("nan")
+                    if not torch.isfinite(loss):
+                        last = _newest(ckpt_dir) if ckpt_dir.is_dir() else None
+                        raise NonFiniteLossError(
+                            f"non-finite PPO loss at update {update} (frame {global_step}): "
+                            f"pg {pg_loss.item():.4g}, value {v_loss.item():.4g}, aux "
+                            f"{aux_loss.item():.4g}; stopped before the optimiser step. "
+                            f"Last good checkpoint: {last or 'none yet'}")
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    grad_norm = nn.utils.clip_grad_norm_(params, p.max_grad_norm)
+                    optimizer.step()
+                    for key, val in (("loss", loss), ("pg_loss", pg_loss), ("value_loss", v_loss),
+                                     ("entropy", entropy), ("aux_loss", aux_loss),
+                                     ("grad_norm", grad_norm)):
+                        stats[key].append(float(val.detach()))
+                if p.target_kl is not None and stats["approx_kl"][-1] > p.target_kl:
+                    break
+
+            # logging, checkpoints --------------------------------------------------------
+            y, v = returns.flatten(), storage.values.flatten()
+            var_y = float(y.var())
+            explained = float("nan") if var_y == 0 else 1.0 - float((y - v).var()) / var_y
+            seconds = time.perf_counter() - t0
+            row: dict[str, Any] = {
+                "update": update + 1, "frames": global_step, "lr": lr,
+                "sps": B * T / seconds, "env_fraction": env_seconds / seconds,
+                "env_seconds": env_seconds, "act_seconds": rollout_seconds - env_seconds,
+                "update_seconds": seconds - rollout_seconds,
+                "explained_variance": explained, "replay_logprob_error": replay_error,
+                "episodes": len(episodes),
+                **{k: float(np.mean(vals)) for k, vals in stats.items()},
+            }
+            if episodes:
+                for key in ("success", "spl", "soft_spl", "steps"):
+                    row[f"episode_{key}"] = float(np.mean([e[key] for e in episodes]))
+            history.append(row)
+            if logger is not None and (update + 1) % cfg.log_every_n_updates == 0:
+                logger.log_metrics({f"ppo/{k}": float(val) for k, val in row.items()
+                                    if isinstance(val, (int, float)) and val is not None
+                                    and math.isfinite(float(val))}, step=global_step)
+            bar.update(1)
+            bar.set_postfix(sps=f"{row['sps']:.0f}",
+                            success=f"{row.get('episode_success', float('nan')):.2f}")
+            progress = {"update": update + 1, "global_step": global_step,
+                        "generator": generator.get_state(), "history": history}
+            last_update = update + 1 == num_updates
+            timed_out = (cfg.max_minutes is not None
+                         and time.perf_counter() - t_start > 60 * cfg.max_minutes)
+            if (update + 1) % cfg.checkpoint.every_n_updates == 0 or last_update or timed_out:
+                save_checkpoint(ckpt_dir / f"update_{update + 1}.pt", ac, model_cfg, optimizer,
+                                progress)
+                _prune(ckpt_dir, cfg.checkpoint.keep)
+            if timed_out and not last_update:
+                stop_reason = "max_minutes"
+                break
+        bar.close()
+        save_checkpoint(ckpt_dir / "last.pt", ac, model_cfg, optimizer, progress)
+    finally:
+        envs.close()
+
+    elapsed = time.perf_counter() - t_start
+    new_rows = history[resumed_rows:]  # this run's updates (a resumed run's SPS is its own)
+    metrics = summarize_history(history)
+    metrics.update({
+        "source": source, "updates": len(history), "frames": global_step,
+        "num_envs": B, "num_steps": T, "stop_reason": stop_reason, "device": str(device),
+        "sps": float(np.mean([r["sps"] for r in new_rows])) if new_rows else float("nan"),
+        "seconds": elapsed, "descriptor_fit_frames": fitted,
+        "checkpoint": str(ckpt_dir / "last.pt"),
+        "history": history,
+        "config": plain_config(cfg),
+    })
+    finish_logging(logger, {k: v for k, v in metrics.items() if k != "history"}, global_step)
+    return metrics
+
+
+def summarize_history(history: list[dict[str, Any]], fraction: float = 0.25) -> dict[str, Any]:
+    """Episode success / SPL over the first and the last ``fraction`` of the updates (the
+    learning signal in one number each) and the last update's PPO diagnostics."""
+    if not history:
+        return {}
+    n = max(1, int(math.ceil(len(history) * fraction)))
+
+    def mean_over(rows: list[dict[str, Any]], key: str) -> float:
+        # weighted by episodes finished in each update
+        w = [r["episodes"] for r in rows if f"episode_{key}" in r]
+        x = [r[f"episode_{key}"] for r in rows if f"episode_{key}" in r]
+        return float(np.average(x, weights=w)) if w and sum(w) else float("nan")
+
+    last = history[-1]
+    return {
+        "success_first": mean_over(history[:n], "success"),
+        "success_last": mean_over(history[-n:], "success"),
+        "spl_first": mean_over(history[:n], "spl"),
+        "spl_last": mean_over(history[-n:], "spl"),
+        **{k: last[k] for k in ("approx_kl", "clipfrac", "explained_variance", "entropy",
+                                "replay_logprob_error") if k in last},
+    }
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="finetune")
+def main(cfg: DictConfig) -> dict[str, Any]:
+    out = run_dir()
+    metrics = finetune(cfg, out)
+    write_metrics(out, metrics)
+    print(f"tsgm-finetune: {metrics['updates']} updates, {metrics['frames']} frames, "
+          f"{metrics['sps']:.1f} frames/s; success {metrics.get('success_first', float('nan')):.2f}"
+          f" -> {metrics.get('success_last', float('nan')):.2f}; wrote {out}/metrics.json")
+    return metrics
+

@@ -1,0 +1,90 @@
+"""Typed schema of ``conf/finetune.yaml`` (``tsgm-finetune``), stored in Hydra's ConfigStore as
+``finetune_schema``: a misspelt key or a wrong type fails at composition, naming the key.
+
+PPO defaults are habitat-baselines' PPO settings (the setup VGM and TSGM build on; the paper
+gives no PPO hyper-parameters beyond the 10M frames): 128-step rollouts, 4 epochs, 2
+minibatches, clip 0.2, value coefficient 0.5, entropy 0.01, Adam 2.5e-4 (eps 1e-5) with linear
+decay, gradient norm 0.5, gamma 0.99, GAE lambda 0.95.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+
+from tsgm.train.schema import ModelConfig
+
+__all__ = ["FinetuneConfig", "FinetuneEnvConfig", "PPOConfig"]
+
+
+@dataclass
+class FinetuneEnvConfig:
+    """The training envs: ``tsgm/ImageGoalNav-v0`` over houses of ``split``, episodes sampled
+    at every reset (``docs/rl.md``)."""
+
+    split: str = "train"  # the houses (tsgm.sim.splits); ignored when house_seeds is set
+    house_seeds: list[int] | None = None  # explicit houses (e.g. one tiny house for tests)
+    difficulty: list[str] = field(default_factory=lambda: ["easy", "medium", "hard"])
+    episodes_per_house: int = 10  # resets before an env draws another house
+    max_steps: int = 500
+    success_distance: float = 1.0
+    success_reward: float = 10.0  # the paper's +10
+    slack_reward: float = -0.01  # per step
+    detector: str = "gt"  # gt | noisy
+    vector: str = "async"  # async: one spawned process per env; sync: all in this process
+
+
+@dataclass
+class PPOConfig:
+    num_envs: int = 4
+    num_steps: int = 128  # rollout length per env (T)
+    total_frames: int = 10_000_000  # the paper's 10M
+    lr: float = 2.5e-4
+    anneal_lr: bool = True  # linear decay to 0 over total_frames
+    adam_eps: float = 1.0e-5
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    num_minibatches: int = 2  # split by env, so sequences stay whole; divides num_envs
+    update_epochs: int = 4
+    norm_adv: bool = True
+    clip_coef: float = 0.2
+    clip_vloss: bool = True
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    aux_coef: float = 1.0  # lambda of L_rl = L_ppo + lambda L_aux
+    max_grad_norm: float = 0.5
+    target_kl: float | None = None  # stop an update's epochs early above this KL
+
+
+@dataclass
+class FinetuneCheckpointConfig:
+    every_n_updates: int = 10
+    keep: int = 2  # periodic checkpoints kept besides last.pt
+    dirname: str = "checkpoints"
+
+
+@dataclass
+class FinetuneConfig:
+    """Typed schema of conf/finetune.yaml."""
+
+    seed: int = 0
+    num_threads: int | None = None  # learner's torch threads (the envs use one core each)
+    device: str = "auto"  # the learner's: auto (cuda when available) | cpu | cuda | cuda:1 ...
+    bc_checkpoint: str | None = None  # a tsgm-train .ckpt to start from; null: from scratch
+    ckpt_path: str | None = None  # resume: a tsgm-finetune .pt, or a directory (its newest)
+    fit_frames: int = 64  # from scratch: random-action panoramas the descriptor is fitted on
+    max_minutes: float | None = None  # a time cap: stop (and checkpoint) after this long
+    log_every_n_updates: int = 1
+    progress: bool = True
+    debug_nan_at_update: int | None = None  # test hook: NaN loss at this update
+    model: ModelConfig = field(default_factory=ModelConfig)  # used from scratch only
+    env: FinetuneEnvConfig = field(default_factory=FinetuneEnvConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    checkpoint: FinetuneCheckpointConfig = field(default_factory=FinetuneCheckpointConfig)
+    logger: Any = None
+    debug: Any = None
+
+
+ConfigStore.instance().store(name="finetune_schema", node=FinetuneConfig)

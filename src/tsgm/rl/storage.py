@@ -1,0 +1,91 @@
+"""Rollout storage for recurrent PPO over the graph-memory agent.
+
+What is kept per (step t, env b): the observation the agent acted on (the keys the agent reads,
+goal included, so a lane may cross episodes), the previous action, whether an episode started
+at this step, the action, its log-probability, the value, the reward, whether the episode ended
+after it, and the aux targets (progress, goal sensor) of the observation. The recurrent state
+and the graph memories at the rollout's start are kept by the loop (``AgentState.clone()``);
+replaying the stored steps through ``TSGMAgent.build_memory`` from that state rebuilds exactly
+the graphs the agent saw (the builder is deterministic), so the update reads the padded graph
+tensors of every step without storing one copy per step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from tsgm.models.agent import GOAL_OBS_KEYS, STEP_OBS_KEYS, batch_observations
+
+__all__ = ["RolloutStorage", "compute_gae"]
+
+OBS_KEYS = (*STEP_OBS_KEYS, *GOAL_OBS_KEYS)
+
+
+class RolloutStorage:
+    """(T, B) buffers on the CPU; :meth:`batch` hands them to the agent as (B, T, ...)."""
+
+    def __init__(self, num_steps: int, num_envs: int) -> None:
+        self.T, self.B = num_steps, num_envs
+        self.obs: dict[str, Tensor] = {}
+        shape = (num_steps, num_envs)
+        self.prev_action = torch.full(shape, -1, dtype=torch.long)
+        self.starts = torch.zeros(shape, dtype=torch.bool)
+        self.actions = torch.zeros(shape, dtype=torch.long)
+        self.logprobs = torch.zeros(shape)
+        self.values = torch.zeros(shape)
+        self.rewards = torch.zeros(shape)
+        self.dones = torch.zeros(shape, dtype=torch.bool)  # the episode ended after step t
+        self.progress = torch.zeros(shape)
+        self.goal_sensor = torch.zeros(shape)
+
+    def insert_observation(self, t: int, obs: Mapping[str, Any], prev_action: Tensor,
+                           starts: Tensor, progress: np.ndarray, goal_sensor: np.ndarray
+                           ) -> None:
+        o = batch_observations(obs)
+        for key in OBS_KEYS:
+            if key not in self.obs:  # allocated on first use: shapes come from the env
+                self.obs[key] = torch.zeros((self.T, *o[key].shape), dtype=o[key].dtype)
+            self.obs[key][t] = o[key]
+        self.prev_action[t] = prev_action.cpu()
+        self.starts[t] = starts.cpu()
+        self.progress[t] = torch.as_tensor(np.asarray(progress, dtype=np.float32))
+        self.goal_sensor[t] = torch.as_tensor(np.asarray(goal_sensor, dtype=np.float32))
+
+    def insert_step(self, t: int, action: Tensor, logprob: Tensor, value: Tensor,
+                    reward: np.ndarray, done: np.ndarray) -> None:
+        self.actions[t] = action.cpu()
+        self.logprobs[t] = logprob.cpu()
+        self.values[t] = value.cpu()
+        self.rewards[t] = torch.as_tensor(np.asarray(reward, dtype=np.float32))
+        self.dones[t] = torch.as_tensor(np.asarray(done, dtype=bool))
+
+    def batch(self, device: torch.device | str = "cpu") -> dict[str, Tensor]:
+        """The rollout as the agent's (B, T, ...) batch: every step valid, lanes continue the
+        state the rollout started from, ``episode_start`` where an env had just reset."""
+        out = {k: v.transpose(0, 1).to(device) for k, v in self.obs.items()}
+        ones = torch.ones(self.B, self.T, dtype=torch.bool, device=device)
+        out.update(mask=ones, episode_start=self.starts.T.to(device), continues=ones[:, 0],
+                   prev_action=self.prev_action.T.to(device))
+        return out
+
+
+def compute_gae(rewards: Tensor, values: Tensor, dones: Tensor, next_value: Tensor,
+                gamma: float, lam: float) -> tuple[Tensor, Tensor]:
+    """Generalised advantage estimation over (T, B) buffers; ``dones[t]``: the episode ended
+    after step t (no bootstrap across it; time-limit truncations are treated as terminal, as
+    CleanRL does). Returns ``(advantages, returns)``."""
+    T = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(next_value)
+    for t in reversed(range(T)):
+        nonterminal = (~dones[t]).float()
+        nxt = next_value if t == T - 1 else values[t + 1]
+        delta = rewards[t] + gamma * nxt * nonterminal - values[t]
+        last = delta + gamma * lam * nonterminal * last
+        adv[t] = last
+    return adv, adv + values

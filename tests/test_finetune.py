@@ -1,0 +1,243 @@
+"""The PPO stage ``tsgm-finetune``: two updates on a tiny config (rollout replay exact, PPO
+diagnostics logged, checkpoints an evaluator loads), resume, the NaN guard, errors that name
+the field, starting from a BC checkpoint, GAE, the per-step-goal and lane-subset paths of the
+agent, the multi-house env; and (slow) PPO raising success on a tiny house."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.hydra_config import HydraConfig
+from hydra.errors import ConfigCompositionException
+from omegaconf import open_dict
+
+import tsgm.env  # noqa: F401  (registers the env)
+from stages import run_stage
+from tsgm.config import CONF_DIR
+from tsgm.rl.ppo import NonFiniteLossError, finetune
+from tsgm.rl.storage import compute_gae
+from tsgm.train.bc import build_agent, load_agent
+
+torch.set_num_threads(1)
+
+
+def ft_cfg(out: Path, *overrides: str):
+    """conf/finetune.yaml composed as the app would (Hydra's runtime set, for interpolations)."""
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("finetune", overrides=list(overrides), return_hydra_config=True)
+    with open_dict(cfg):
+        cfg.hydra.runtime.output_dir = str(out)
+    HydraConfig.instance().set_config(cfg)
+    return cfg
+
+
+def test_two_updates_replay_exact_diagnostics_and_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    m = finetune(ft_cfg(out, "debug=smoke", "seed=1"), out)
+    assert m["updates"] == 2 and m["frames"] == 2 * 2 * 8 and m["sps"] > 0
+    assert m["source"] == "scratch" and m["descriptor_fit_frames"] == 16
+    for row in m["history"]:
+        # the update's replay of the stored rollout rebuilds the graphs the agent acted on
+        assert row["replay_logprob_error"] < 1e-4
+        for key in ("approx_kl", "clipfrac", "explained_variance", "entropy", "value_loss",
+                    "pg_loss", "aux_loss", "sps", "lr"):
+            assert key in row and np.isfinite(row[key]), key
+        assert 0 < row["entropy"] <= np.log(4) + 1e-6
+    assert m["history"][1]["lr"] < m["history"][0]["lr"]  # linear annealing
+    csv = (out / "csv" / "metrics.csv").read_text()
+    assert "ppo/approx_kl" in csv and "ppo/sps" in csv and "ppo/explained_variance" in csv
+    # the checkpoint is an agent the evaluator loads; one env step with it
+    agent = load_agent(out / "checkpoints" / "last.pt")
+    env = gym.make("tsgm/ImageGoalNav-v0", split="val_mini")
+    obs, _ = env.reset(seed=0)
+    action, state, _ = agent.act(obs)
+    obs, *_ = env.step(int(action[0]))
+    action, state, _ = agent.act(obs, state)
+    assert 0 <= int(action[0]) < 4
+    env.close()
+
+
+def test_resume_continues_from_the_newest_checkpoint(tmp_path):
+    first = tmp_path / "first"
+    m1 = finetune(ft_cfg(first, "debug=smoke"), first)
+    second = tmp_path / "second"
+    m2 = finetune(ft_cfg(second, "debug=smoke", "ppo.total_frames=64",
+                         f"ckpt_path={first / 'checkpoints'}"), second)
+    assert m2["updates"] == 4 and m2["frames"] == 64
+    assert [r["update"] for r in m2["history"]] == [1, 2, 3, 4]
+    assert m2["history"][:2] == m1["history"]  # the first run's updates are kept as they were
+    ckpt = torch.load(second / "checkpoints" / "last.pt", weights_only=True)
+    assert ckpt["update"] == 4 and ckpt["global_step"] == 64
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(NonFiniteLossError, match="update 1 .*update_1.pt"):
+        finetune(ft_cfg(out, "debug=smoke", "ppo.total_frames=48", "debug_nan_at_update=1"),
+                 out)
+    ckpts = sorted(p.name for p in (out / "checkpoints").glob("*.pt"))
+    assert ckpts == ["update_1.pt"]
+    assert torch.load(out / "checkpoints" / "update_1.pt", weights_only=True)["update"] == 1
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["ppo.num_minibatches=3"], "ppo.num_minibatches=3 must divide ppo.num_envs=2"),
+    (["bc_checkpoint=/no/such.ckpt"], "bc_checkpoint=/no/such.ckpt does not exist"),
+    (["ckpt_path=/no/such/dir"], "ckpt_path=/no/such/dir does not exist"),
+    (["env.vector=threads"], "env.vector='threads'"),
+])
+def test_bad_settings_fail_naming_the_field(tmp_path, overrides, message):
+    out = tmp_path / "run"
+    with pytest.raises((ValueError, FileNotFoundError), match=message.replace("[", r"\[")):
+        finetune(ft_cfg(out, "debug=smoke", *overrides), out)
+
+
+def test_a_corrupt_checkpoint_and_a_misspelt_key_are_refused(tmp_path):
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match="bad.ckpt: not a readable checkpoint"):
+        finetune(ft_cfg(out, "debug=smoke", f"bc_checkpoint={bad}"), out)
+    with pytest.raises(ConfigCompositionException, match="num_env"):
+        ft_cfg(out, "debug=smoke", "ppo.num_env=3")
+
+
+def test_finetune_from_a_bc_checkpoint_standalone(tmp_path):
+    bc = tmp_path / "bc"
+    res = run_stage("train", ["debug=smoke", "trainer.max_steps=4", f"hydra.run.dir={bc}"],
+                    tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    ft = tmp_path / "ft"
+    res = run_stage("finetune", ["debug=smoke", f"bc_checkpoint={bc}/checkpoints/last.ckpt",
+                                 f"hydra.run.dir={ft}"], tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    m = json.loads((ft / "metrics.json").read_text())
+    assert m["source"].endswith("last.ckpt") and m["descriptor_fit_frames"] == 0
+    assert m["updates"] == 2 and m["sps"] > 0
+    assert m["config"]["model"]["dim"] == 32
+    # the BC agent's weights were the starting point: BC's model config, BC's fitted descriptor
+    bc_agent, ft_agent = load_agent(bc / "checkpoints" / "last.ckpt"), load_agent(
+        ft / "checkpoints" / "last.pt")
+    assert torch.equal(bc_agent.graph_encoders.image.mean, ft_agent.graph_encoders.image.mean)
+
+
+def test_gae_matches_a_hand_computation():
+    rewards = torch.tensor([[1.0], [0.0], [2.0]])
+    values = torch.tensor([[0.5], [0.2], [0.1]])
+    dones = torch.tensor([[False], [True], [False]])
+    next_value = torch.tensor([0.3])
+    g, lam = 0.9, 0.8
+    d2 = 2.0 + g * 0.3 - 0.1
+    d1 = 0.0 - 0.2  # the episode ended after step 1: no bootstrap
+    d0 = 1.0 + g * 0.2 - 0.5
+    a2, a1 = d2, d1
+    a0 = d0 + g * lam * a1
+    adv, ret = compute_gae(rewards, values, dones, next_value, g, lam)
+    assert torch.allclose(adv[:, 0], torch.tensor([a0, a1, a2]))
+    assert torch.allclose(ret, adv + values)
+
+
+def _tiny_agent():
+    cfg = ft_cfg(Path("/tmp"), "debug=smoke")
+    agent = build_agent(cfg.model).eval()
+    agent.graph_encoders.fit(torch.randint(0, 255, (8, 64, 252, 3), dtype=torch.uint8),
+                             torch.rand(8, 64, 252) * 5)
+    return agent
+
+
+def _rollout_batch(B: int, T: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    K = 6
+    batch = {
+        "rgb": torch.randint(0, 255, (B, T, 64, 252, 3), dtype=torch.uint8, generator=g),
+        "depth": torch.rand(B, T, 64, 252, generator=g) * 5,
+        "det_boxes": torch.rand(B, T, K, 4, generator=g).sort(-1).values * 60,
+        "det_categories": torch.randint(0, 20, (B, T, K), generator=g),
+        "det_scores": torch.rand(B, T, K, generator=g),
+        "det_mask": torch.rand(B, T, K, generator=g) > 0.3,
+        "prev_action": torch.randint(-1, 4, (B, T), generator=g),
+        "mask": torch.ones(B, T, dtype=torch.bool),
+        "episode_start": torch.zeros(B, T, dtype=torch.bool),
+        "continues": torch.ones(B, dtype=torch.bool),
+    }
+    goal_rgb = torch.randint(0, 255, (B, 64, 252, 3), dtype=torch.uint8, generator=g)
+    goal_depth = torch.rand(B, 64, 252, generator=g) * 5
+    return batch, goal_rgb, goal_depth
+
+
+@torch.no_grad()
+def test_per_step_goals_equal_per_lane_goals_and_lane_subsets_equal_separate_runs():
+    agent = _tiny_agent()
+    B, T = 3, 5
+    batch, goal_rgb, goal_depth = _rollout_batch(B, T)
+    lane_goal = dict(batch, goal_rgb=goal_rgb, goal_depth=goal_depth)
+    step_goal = dict(batch, goal_rgb=goal_rgb[:, None].expand(B, T, -1, -1, -1),
+                     goal_depth=goal_depth[:, None].expand(B, T, -1, -1))
+    a, _ = agent.forward_sequence(lane_goal, agent.initial_state(B))
+    b, _ = agent.forward_sequence(step_goal, agent.initial_state(B))
+    assert torch.allclose(a.logits, b.logits, atol=1e-5)
+    # a minibatch of lanes read from the whole batch's memory == a run on those lanes alone
+    state = agent.initial_state(B)
+    mem = agent.build_memory(step_goal, state.clone())
+    lanes = torch.tensor([2, 0])
+    sub = {k: v[lanes] for k, v in step_goal.items()}
+    c, _ = agent.forward_memory(sub, mem.select(lanes), state.select(lanes))
+    d, _ = agent.forward_sequence(sub, agent.initial_state(2))
+    assert torch.allclose(c.logits, d.logits, atol=1e-5)
+    assert torch.equal(c.num_image_nodes, d.num_image_nodes)
+
+
+@torch.no_grad()
+def test_a_goal_change_inside_a_lane_starts_a_new_episode_with_its_own_goal():
+    agent = _tiny_agent()
+    B, T = 2, 6
+    batch, goal_rgb, goal_depth = _rollout_batch(B, T, seed=1)
+    _, other_rgb, other_depth = _rollout_batch(B, T, seed=2)
+    # lane 0: goal A for steps 0-2, a new episode with goal B from step 3
+    g_rgb = goal_rgb[:, None].repeat(1, T, 1, 1, 1)
+    g_depth = goal_depth[:, None].repeat(1, T, 1, 1)
+    g_rgb[0, 3:], g_depth[0, 3:] = other_rgb[0], other_depth[0]
+    batch["episode_start"][0, 3] = True
+    batch["prev_action"][0, 3] = -1
+    whole, _ = agent.forward_sequence(dict(batch, goal_rgb=g_rgb, goal_depth=g_depth),
+                                      agent.initial_state(B))
+    second = {k: v[:1, 3:] for k, v in batch.items() if v.dim() >= 2}
+    second.update(continues=torch.zeros(1, dtype=torch.bool), goal_rgb=other_rgb[:1],
+                  goal_depth=other_depth[:1])
+    alone, _ = agent.forward_sequence(second, agent.initial_state(1))
+    assert torch.allclose(whole.logits[0, 3:], alone.logits[0], atol=1e-5)
+    assert whole.num_image_nodes[0, 3] == 1  # the graph was reset at the episode start
+
+
+def test_env_draws_houses_and_difficulties_from_lists():
+    env = gym.make("tsgm/ImageGoalNav-v0", house_seed=[1004, 1021], difficulty=["easy", "hard"],
+                   episodes_per_house=2)
+    seen_houses, seen_diffs = set(), set()
+    env.reset(seed=0)
+    for _ in range(12):
+        _, info = env.reset()
+        seen_houses.add(info["house_seed"])
+        seen_diffs.add(info["difficulty"])
+    assert seen_houses == {1004, 1021} and seen_diffs == {"easy", "hard"}
+    env.close()
+    with pytest.raises(ValueError, match="unknown difficulty"):
+        gym.make("tsgm/ImageGoalNav-v0", house_seed=[1004], difficulty=["easy", "hardest"])
+    with pytest.raises(ValueError, match="house_seed must be an int or a list of ints"):
+        gym.make("tsgm/ImageGoalNav-v0", house_seed=["1004"])
+
+
+@pytest.mark.slow
+def test_ppo_raises_success_on_a_tiny_house(tmp_path):
+    """From a random (untrained) start, PPO on easy episodes of the smallest training house."""
+    out = tmp_path / "run"
+    m = finetune(ft_cfg(out, "debug=smoke", "env.max_steps=60", "ppo.num_steps=64",
+                        "ppo.total_frames=16384", "ppo.lr=1e-3",
+                        "checkpoint.every_n_updates=50"), out)
+    assert m["success_first"] < 0.1
+    assert m["success_last"] >= m["success_first"] + 0.15
