@@ -121,19 +121,23 @@ def test_nan_stops_keeps_last_good_checkpoint_and_resume_continues_exactly(tiny_
 
 
 @pytest.mark.parametrize("overrides", [["experiment=vgm"], ["experiment=rgbd_rl"],
+                                       ["experiment=smt"],
                                        ["model/policy=lstm", "model/mixer=object"]])
 def test_baselines_and_fast_dev_run(tiny_data, tmp_path, overrides):
     out = tmp_path / "fdr"
     m = run(train_cfg(out, "debug=fdr", f"data_dir={tiny_data}", *overrides), out)
     assert m["status"] == "completed" and m["steps"] == 1 and m["checkpoint"] is None
-    assert m["experiment"] == {"experiment=vgm": "vgm", "experiment=rgbd_rl": "rgbd_rl"}.get(
-        overrides[0], "tsgm")
+    assert m["experiment"] == {"experiment=vgm": "vgm", "experiment=rgbd_rl": "rgbd_rl",
+                               "experiment=smt": "smt"}.get(overrides[0], "tsgm")
     model = m["config"]["model"]
     if overrides == ["experiment=vgm"]:
         assert model["memory"]["objects"] is False and model["mixer"]["update_type"] == "none"
         assert m["train"]["mean_object_nodes"] == 0 and m["train"]["mean_image_nodes"] >= 1
     elif overrides == ["experiment=rgbd_rl"]:
         assert model["memory"]["type"] == "none" and "mean_image_nodes" not in m["train"]
+    elif overrides == ["experiment=smt"]:  # every observation a memory entry, no graph network
+        assert model["mixer"]["L"] == 0 and model["memory"]["objects"] is False
+        assert m["train"]["mean_image_nodes"] == 8  # the smoke window: 8 steps, 8 entries
     else:
         assert model["policy"]["rnn"] == "lstm" and model["mixer"]["update_type"] == "object"
 

@@ -52,6 +52,7 @@ from tsgm.models.agent import TSGMAgent
 from tsgm.rl.envs import make_vector_env
 from tsgm.rl.schema import FinetuneConfig  # noqa: F401  (registers finetune_schema)
 from tsgm.rl.storage import RolloutStorage, compute_gae
+from tsgm.sim.actions import Action
 from tsgm.train.common import finish_logging, flatten, plain_config, set_threads
 from tsgm.train.schema import model_kwargs
 from tsgm.utils import write_metrics
@@ -174,7 +175,10 @@ def build_actor_critic(cfg: DictConfig) -> tuple[ActorCritic, dict[str, Any], st
     from tsgm.train.bc import build_agent
 
     model_cfg = model_kwargs(cfg.model)
-    return ActorCritic(build_agent(model_cfg)), model_cfg, "scratch"
+    ac = ActorCritic(build_agent(model_cfg))
+    with torch.no_grad():
+        ac.agent.policy.actor.bias[int(Action.STOP)] = float(cfg.ppo.stop_logit_bias)
+    return ac, model_cfg, "scratch"
 
 
 def fit_descriptor_from_envs(agent: TSGMAgent, envs: Any, frames: int, seed: int) -> int:

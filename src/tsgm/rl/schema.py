@@ -56,6 +56,10 @@ class PPOConfig:
     aux_coef: float = 1.0  # lambda of L_rl = L_ppo + lambda L_aux
     max_grad_norm: float = 0.5
     target_kl: float | None = None  # stop an update's epochs early above this KL
+    #: from scratch only: the STOP logit's initial bias. 0 leaves STOP at 1/4 per step, so
+    #: random episodes end after ~4 steps, almost never near the goal, and PPO's first lesson
+    #: is to stop at once; -3 (STOP ~1.6 %) lets random episodes wander and find the goal
+    stop_logit_bias: float = 0.0
 
 
 @dataclass
