@@ -13,7 +13,9 @@ Variants by config (``memory``):
   builder (so, as in VGM, localisation is by image similarity alone: ``empty_co_passes`` is
   forced on) and no object memory exists;
 * RGBD + RL: ``type="none"``: no graph memory; the policy sees the panorama embeddings only.
-  (SMT, a memory of every past observation, fits as another ``type`` over the same attention.)
+* SMT: ``type="graph"``, ``objects=False``, ``image_threshold`` above 1 (every step adds an
+  image node: a memory of every past observation) and a mixer with ``L=0`` (no message
+  passing): the attention reads the raw memory (``conf/experiment/smt.yaml``).
 
 **One code path.** :meth:`TSGMAgent.act` (one env step, PPO rollouts and evaluation) and
 :meth:`TSGMAgent.forward_sequence` (BC windows of T steps) both run :meth:`build_memory` (no
