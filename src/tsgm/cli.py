@@ -162,6 +162,13 @@ def finetune() -> None:
     main()
 
 
+def report() -> None:
+    """tsgm-report: the tables and figures of a set of runs on one Markdown page."""
+    from tsgm.viz.report import main
+
+    main()
+
+
 def evaluate() -> None:
     """tsgm-evaluate: an agent (oracle | random | checkpoint) on a fixed episode set."""
     from tsgm.eval.evaluate import main

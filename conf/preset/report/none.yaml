@@ -1,0 +1,2 @@
+# @package _global_
+# no preset: conf/report.yaml as it is

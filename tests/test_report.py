@@ -1,0 +1,54 @@
+"""``tsgm-report``: real stage runs (a random-agent evaluation, a smoke PPO run) gathered on one
+page with the paper's tables and learning curves; bad inputs named."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from stages import run_stage
+from tsgm.viz.report import build_report, find_runs, load_run, read_csv_log
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report") / "pipeline"
+    res = run_stage("evaluate", ["agent=random", "episodes=test_mini", "max_episodes=2",
+                                 "progress=false", f"hydra.run.dir={root / 'eval_random'}"],
+                    root.parent)
+    assert res.returncode == 0, res.stderr[-2000:]
+    res = run_stage("finetune", ["debug=smoke", f"hydra.run.dir={root / 'ppo'}"], root.parent)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return root
+
+
+def test_report_gathers_tables_and_curves(runs, tmp_path):
+    found = find_runs(runs)
+    assert sorted((r.name, r.stage) for r in found) == [("eval_random", "evaluate"),
+                                                         ("ppo", "finetune")]
+    report = build_report(found, tmp_path / "out", "demo")
+    text = report.read_text()
+    assert "### Table 1" in text and "### Table 2" in text
+    row = next(line for line in text.splitlines() if line.startswith("| eval_random |"))
+    assert row.split("|")[2].strip() == "2"  # episodes
+    assert "## PPO fine-tuning: `ppo`" in text and "frames/s" in text
+    png = tmp_path / "out" / "figures" / "finetune_ppo_curves.png"
+    assert png.is_file() and png.stat().st_size > 1000
+    assert "figures/finetune_ppo_curves.png" in text
+    series = read_csv_log(runs / "ppo" / "csv" / "metrics.csv")
+    assert len(series["ppo/sps"][0]) == 2  # one point per update
+
+
+def test_report_stage_standalone_and_bad_inputs(runs, tmp_path):
+    out = tmp_path / "rep"
+    res = run_stage("report", [f"root={runs}", f"hydra.run.dir={out}"], tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert json.loads((out / "metrics.json").read_text())["stages"] == ["evaluate", "finetune"]
+    with pytest.raises(FileNotFoundError, match="no metrics.json"):
+        load_run(tmp_path / "nowhere")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "metrics.json").write_text("{not json")
+    with pytest.raises(ValueError, match="bad/metrics.json: not valid JSON"):
+        load_run(bad)
