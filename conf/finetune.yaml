@@ -34,6 +34,8 @@ model:
 env:
   split: train
   house_seeds: null
+  episodes: null            # a fixed episode set instead (name or file), played in order
+  episode_indices: null
   difficulty: [easy, medium, hard]
   episodes_per_house: 10
   max_steps: 500

@@ -28,13 +28,19 @@ def make_env(**kwargs: Any) -> gym.Env:
 
 
 def env_kwargs(env_cfg: Any) -> dict[str, Any]:
-    """``ImageGoalNavEnv`` arguments of a ``FinetuneEnvConfig``."""
-    houses = (list(env_cfg.house_seeds) if env_cfg.house_seeds
-              else list(split_seeds(env_cfg.split)))
+    """``ImageGoalNavEnv`` arguments of a ``FinetuneEnvConfig``: sampled episodes in the
+    configured houses, or a fixed episode set (``env.episodes``)."""
+    if env_cfg.get("episodes"):
+        source: dict[str, Any] = {"episodes": env_cfg.episodes}
+        if env_cfg.get("episode_indices"):
+            source["episode_indices"] = list(env_cfg.episode_indices)
+    else:
+        houses = (list(env_cfg.house_seeds) if env_cfg.house_seeds
+                  else list(split_seeds(env_cfg.split)))
+        source = {"house_seed": houses, "difficulty": list(env_cfg.difficulty),
+                  "episodes_per_house": int(env_cfg.episodes_per_house)}
     return {
-        "house_seed": houses,
-        "difficulty": list(env_cfg.difficulty),
-        "episodes_per_house": int(env_cfg.episodes_per_house),
+        **source,
         "max_steps": int(env_cfg.max_steps),
         "success_distance": float(env_cfg.success_distance),
         "success_reward": float(env_cfg.success_reward),

@@ -25,6 +25,10 @@ class FinetuneEnvConfig:
     at every reset (``docs/rl.md``)."""
 
     split: str = "train"  # the houses (tsgm.sim.splits); ignored when house_seeds is set
+    #: a fixed episode set instead (a committed set's name or an episode file, played in
+    #: order by every env), optionally restricted to ``episode_indices``
+    episodes: str | None = None
+    episode_indices: list[int] | None = None
     house_seeds: list[int] | None = None  # explicit houses (e.g. one tiny house for tests)
     difficulty: list[str] = field(default_factory=lambda: ["easy", "medium", "hard"])
     episodes_per_house: int = 10  # resets before an env draws another house
