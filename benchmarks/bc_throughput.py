@@ -3,6 +3,9 @@
 * **pipeline**: training steps as ``tsgm-train`` runs them - the lane DataLoader (HDF5 read,
   decompression, collate), the frozen encoders and the step-by-step graph building
   (``TSGMAgent.build_memory``), then the model's forward, backward and AdamW step.
+* **pipeline, cached features**: the same, the loader joining the frozen features cached by
+  ``tsgm.data.features.cache_features`` (``data.cache_features``) instead of the encoders
+  running (the one-off caching time is reported too).
 * **limit**: the same model's forward + backward + step on random tensors of exactly the same
   shapes (same batches' masks, graph sizes and deduplicated-graph layout; random pixels and node
   features), i.e. what the step would cost if data and graph memory were free.
@@ -30,6 +33,7 @@ from omegaconf import OmegaConf
 
 from tsgm.config import CONF_DIR
 from tsgm.data.dataset import EpisodeLaneBatchSampler, TrajectoryDataset, collate_windows
+from tsgm.data.features import cache_features
 from tsgm.models.agent import FEATURE_KEYS, MemoryBatch, MemoryView
 from tsgm.train.bc import EncodingCollate, bc_losses, build_agent, fit_graph_encoders
 
@@ -136,9 +140,10 @@ def main() -> None:
     total = args.batches + 2
     ds = TrajectoryDataset(root, seq_len=cfg.data.seq_len, verify="size")
 
-    def loader(workers: int, collate) -> torch.utils.data.DataLoader:
-        sampler = EpisodeLaneBatchSampler(ds, cfg.data.batch_size, seed=0)
-        return torch.utils.data.DataLoader(ds, batch_sampler=sampler, collate_fn=collate,
+    def loader(workers: int, collate, dataset: TrajectoryDataset = ds
+               ) -> torch.utils.data.DataLoader:
+        sampler = EpisodeLaneBatchSampler(dataset, cfg.data.batch_size, seed=0)
+        return torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate,
                                            num_workers=workers, persistent_workers=workers > 0)
 
     parts = ("data", "encode", "graph", "model")
@@ -152,6 +157,19 @@ def main() -> None:
                    and agent.graph_encoders is not None else collate_windows)
         with_workers, samples_w, _ = pipeline(loader(workers, collate), total, record=False)
         assert samples_w == samples
+    cached = cached_workers = None
+    if agent.graph_encoders is not None:
+        t0 = time.perf_counter()
+        feats = cache_features(root, agent.graph_encoders, chunk=agent.encode_chunk,
+                               progress=False)
+        cache_s = time.perf_counter() - t0
+        ds_cached = TrajectoryDataset(root, seq_len=cfg.data.seq_len, verify="size",
+                                      features_dir=feats)
+        cached, samples_c, _ = pipeline(loader(0, collate_windows, ds_cached), total, False)
+        assert samples_c == samples
+        if workers > 0:
+            cached_workers, _, _ = pipeline(loader(workers, collate_windows, ds_cached), total,
+                                            record=False)
     limit = limit_cpu = 0.0
     for batch, mem, st in recorded:
         b, m = randomized(batch, mem)
@@ -170,15 +188,23 @@ def main() -> None:
         print(f"distinct graphs per batch (mixer inputs, of B*T = {slots}): "
               f"mean {sum(n_graphs) / len(n_graphs):.0f}")
     print()
-    print("| part (one process, serial) | wall s | share | CPU s | share |")
-    print("| --- | ---: | ---: | ---: | ---: |")
+    head = "| part (one process, serial) | wall s | share | CPU s | share |"
+    rule = "| --- | ---: | ---: | ---: | ---: |"
+    if cached is not None:
+        head += " cached features: wall s | CPU s |"
+        rule += " ---: | ---: |"
+    print(head)
+    print(rule)
     for k, label in (("data", "data loading (HDF5 + collate)"),
                      ("encode", "frozen graph encoders"),
                      ("graph", "graph building (Algorithm 1) + snapshots"),
                      ("model", "model forward + backward + AdamW")):
         c = serial[f"{k}_cpu"]
-        print(f"| {label} | {serial[k]:.3f} | {serial[k] / t_serial:.1%} | {c:.3f} | "
-              f"{c / c_serial:.1%} |")
+        row = (f"| {label} | {serial[k]:.3f} | {serial[k] / t_serial:.1%} | {c:.3f} | "
+               f"{c / c_serial:.1%} |")
+        if cached is not None:
+            row += f" {cached[k]:.3f} | {cached[f'{k}_cpu']:.3f} |"
+        print(row)
     print()
     print("| run | samples/s (wall) | s per batch (wall) | over the limit (wall) | "
           "training process CPU over the limit's CPU |")
@@ -186,9 +212,18 @@ def main() -> None:
     rows = [("pipeline, one process (num_workers=0)", t_serial, c_serial)]
     if with_workers is not None:
         what = "data + frozen encoders" if cfg.data.encode_in_workers else "data"
-        rows.append((f"pipeline, {workers} loader worker(s) doing {what} (the preset)",
+        preset = "" if cfg.data.cache_features else " (the preset)"
+        rows.append((f"pipeline, {workers} loader worker(s) doing {what}{preset}",
                      sum(with_workers[k] for k in parts),
                      sum(with_workers[f"{k}_cpu"] for k in parts)))
+    if cached is not None:
+        rows.append(("pipeline, cached features, one process",
+                     sum(cached[k] for k in parts), sum(cached[f"{k}_cpu"] for k in parts)))
+    if cached_workers is not None:
+        preset = " (the preset)" if cfg.data.cache_features else ""
+        rows.append((f"pipeline, cached features, {workers} loader worker(s) doing data{preset}",
+                     sum(cached_workers[k] for k in parts),
+                     sum(cached_workers[f"{k}_cpu"] for k in parts)))
     rows.append(("limit: same model on random tensors of the same shapes", limit, limit_cpu))
     for label, t, c in rows:
         print(f"| {label} | {samples / t:.1f} | {t / args.batches:.3f} | {t / limit - 1:+.1%} | "
@@ -196,6 +231,9 @@ def main() -> None:
     if with_workers is not None:
         print(f"\n(with workers, the training process waited {with_workers['data']:.3f} s "
               f"wall for batches; graph building took {with_workers['graph_cpu']:.3f} s CPU)")
+    if cached is not None:
+        print(f"(cache_features took {cache_s:.2f} s for {ds.num_episodes} episodes: a run "
+              f"that finds the files complete only checks them)")
     print("target: data loading + graph building <= 15 % over the limit")
 
 

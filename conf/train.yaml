@@ -30,6 +30,8 @@ data:
   batch_size: 8             # B lanes
   num_workers: 0             # DataLoader worker processes
   encode_in_workers: false  # run the frozen graph encoders in the workers' collate (CPU)
+  cache_features: false     # compute the frozen features once into <data_dir>/features/<hash>/
+                            # and read them (then encode_in_workers is not needed)
   val_fraction: 0.05        # episodes held out (stable hash) for validation
   verify: size              # shard check on opening: none | size | sha256
   successful_only: true

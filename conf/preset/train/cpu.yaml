@@ -2,13 +2,14 @@
 # the 2-core CPU preset (about 30 min): d = 64 with the default (small) panorama encoder, on the
 # debug=cpu collection (data/trajectories/small: 600 episodes, 22k steps; make it with
 # `tsgm-collect debug=cpu`). The encoder is left to the model/encoder group.
-num_threads: 1              # the second core is the loader worker's (data + frozen encoders)
+num_threads: 1              # the second core is the loader worker's (reading shards + features)
 data_dir: data/trajectories/small
 data:
   seq_len: 32
   batch_size: 8
   num_workers: 1
-  encode_in_workers: true
+  encode_in_workers: true   # (unused while cache_features is on)
+  cache_features: true      # frozen features computed once, read every epoch
   val_fraction: 0.05
 model:
   dim: 64

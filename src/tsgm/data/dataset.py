@@ -35,6 +35,9 @@ episode_key               ()               int64    the episode's index in this 
 house_seed, episode_index ()               int64    where the episode comes from
 difficulty, path_type     ()               int64    codes into DIFFICULTY_LABELS / PATH_TYPES
 geodesic_distance         ()               float32
+graph_image_features      (T, Di)          float32  only with ``features_dir``: cached frozen
+graph_object_features     (T, K, Do)       float32  features (:mod:`tsgm.data.features`), zeros
+graph_goal_features       (Di,)            float32  in padding; batched: ``FEATURE_KEYS`` shapes
 ========================  ===============  =======  =============================================
 
 Carrying the RNN state across windows needs batches in which lane i of batch b+1 holds the next
@@ -55,6 +58,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from tsgm.data.features import FeatureReader, open_features
 from tsgm.data.shards import (
     DIFFICULTY_LABELS,
     GOAL_FIELDS,
@@ -94,12 +98,16 @@ _PAD_VALUE = {"action": IGNORE_ACTION, "det_instance_ids": -1}
 class TrajectoryDataset(Dataset):
     """Windows of ``seq_len`` steps over the shards of a collection directory.
 
-    ``keys`` / ``goal_keys`` restrict what is read (e.g. leave out ``rgb`` when features are
-    cached); ``verify`` ("none" | "size" | "sha256") and ``on_error`` ("raise" | "skip") are
+    ``keys`` / ``goal_keys`` restrict what is read (e.g. only ``rgb``/``depth`` for a
+    descriptor fit); ``verify`` ("none" | "size" | "sha256") and ``on_error`` ("raise" | "skip") are
     passed to :func:`tsgm.data.shards.open_shards`. ``successful_only`` drops the (rare)
     episodes where the oracle did not succeed. ``episode_filter`` is called once per episode
     with its metadata (``house_seed``, ``episode_index``, ``difficulty``, ``path_type``,
-    ``success``, ``length``) and keeps the episode if it returns True."""
+    ``success``, ``length``) and keeps the episode if it returns True. ``features_dir``: a
+    ``features/<encoder hash>`` directory of :func:`tsgm.data.features.cache_features`; its
+    frozen features are joined into the items (``graph_image_features``,
+    ``graph_object_features``, ``graph_goal_features``), every shard's file checked against
+    the shard when opening (a mismatch raises FeatureError naming the file)."""
 
     def __init__(
         self,
@@ -112,6 +120,7 @@ class TrajectoryDataset(Dataset):
         on_error: str = "raise",
         successful_only: bool = True,
         episode_filter: Callable[[dict[str, Any]], bool] | None = None,
+        features_dir: str | Path | None = None,
     ) -> None:
         if seq_len < 1:
             raise ValueError(f"seq_len must be >= 1, got {seq_len}")
@@ -132,6 +141,13 @@ class TrajectoryDataset(Dataset):
         if len(dims) != 1:
             raise ValueError(f"{self.root}: shards disagree on panorama/detection sizes {dims}")
         self.dims = dict(self.readers[0].dims)
+        self.features_dir = None if features_dir is None else Path(features_dir)
+        self.feature_readers: list[FeatureReader] | None = None
+        self.feature_dims: dict[str, int] = {}  # Di, Do of the cached features
+        if self.features_dir is not None:
+            self.feature_readers = open_features(self.features_dir, self.readers)
+            first = self.feature_readers[0]
+            self.feature_dims = {"Di": first.image_dim, "Do": first.object_dim}
 
         # episode table (kept episodes only) and the window index
         ep_shard, ep_row, ep_len = [], [], []
@@ -225,6 +241,15 @@ class TrajectoryDataset(Dataset):
         goal = reader.read_goal(row, list(self.goal_keys))
         for k, v in goal.items():
             out[k] = torch.from_numpy(np.asarray(v, dtype=_ITEM_DTYPES[k[len("goal_") :]]))
+        if self.feature_readers is not None:
+            feats = self.feature_readers[int(self.episode_shard[ep])]
+            off = int(reader.episodes["offset"][row]) + start
+            for k, arr in feats.read_steps(off, off + n).items():
+                buf = np.zeros((t_len, *arr.shape[1:]), np.float32)  # encode_batch's padding
+                buf[:n] = arr
+                out[k] = torch.from_numpy(buf)
+            for k, arr in feats.read_goal(row).items():
+                out[k] = torch.from_numpy(np.asarray(arr, np.float32))
         e = reader.episodes
         out["length"] = torch.tensor(n)
         out["window_index"] = torch.tensor(w)
@@ -282,6 +307,12 @@ class TrajectoryDataset(Dataset):
             out[key] = torch.tensor(0)
         out["episode_key"] = torch.tensor(-1)
         out["geodesic_distance"] = torch.tensor(0.0)
+        if self.feature_readers is not None:  # as the live path: zeros, the zero goal's feature
+            di, do = self.feature_dims["Di"], self.feature_dims["Do"]
+            out["graph_image_features"] = torch.from_numpy(np.zeros((t, di), np.float32))
+            out["graph_object_features"] = torch.from_numpy(np.zeros((t, k, do), np.float32))
+            for key, arr in self.feature_readers[0].padding_goal().items():
+                out[key] = torch.from_numpy(arr.copy())
         return out
 
 
@@ -382,7 +413,8 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
     ``val_fraction`` of the episodes (a stable hash of house and episode index) go to
     validation. ``carry_state=True`` uses :class:`EpisodeLaneBatchSampler` (stateful truncated
     BPTT; with DDP pass ``use_distributed_sampler=False`` to the Trainer - the sampler shards
-    by rank itself); ``False`` shuffles windows independently."""
+    by rank itself); ``False`` shuffles windows independently. ``features_dir``: cached frozen
+    features joined into the items of both sets (see :class:`TrajectoryDataset`)."""
 
     def __init__(
         self,
@@ -397,6 +429,7 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
         keys: Sequence[str] | None = None,
         successful_only: bool = True,
         pin_memory: bool = False,
+        features_dir: str | Path | None = None,
     ) -> None:
         super().__init__()
         if not 0.0 <= val_fraction < 1.0:
@@ -412,6 +445,7 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
         self.keys = keys
         self.successful_only = successful_only
         self.pin_memory = pin_memory
+        self.features_dir = features_dir
         self.train_set: TrajectoryDataset | None = None
         self.val_set: TrajectoryDataset | None = None
 
@@ -419,7 +453,8 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
         if self.train_set is not None:
             return
         frac = self.val_fraction
-        kw = dict(seq_len=self.seq_len, keys=self.keys, successful_only=self.successful_only)
+        kw = dict(seq_len=self.seq_len, keys=self.keys, successful_only=self.successful_only,
+                  features_dir=self.features_dir)
         self.train_set = TrajectoryDataset(
             self.root,
             verify=self.verify,

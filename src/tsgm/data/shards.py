@@ -44,9 +44,9 @@ lists every completed shard with its counts, byte size and sha256, the data-defi
 the plan (all shard names the config asks for); it is updated under an exclusive file lock, so
 several collection processes (Hydra multirun over shard ranges) can share one directory.
 
-Cached encoder features (a later stage) go *beside* the shards, never into them (shards stay
-immutable and keep their checksums): ``features/<encoder_hash>/<shard name>`` with datasets
-``/steps/<key>`` and ``/episodes/<key>`` aligned row for row with the shard (see
+Cached encoder features (:mod:`tsgm.data.features`) go *beside* the shards, never into them
+(shards stay immutable and keep their checksums): ``features/<encoder_hash>/<shard name>`` with
+datasets ``/steps/<key>`` and ``/episodes/<key>`` aligned row for row with the shard (see
 :func:`feature_shard_path`).
 """
 
@@ -208,7 +208,7 @@ def tmp_path(path: str | Path) -> Path:
 
 
 def feature_shard_path(root: str | Path, encoder_hash: str, name: str) -> Path:
-    """Where cached encoder features for shard ``name`` live (hook for a later stage).
+    """Where cached encoder features for shard ``name`` live (:mod:`tsgm.data.features`).
 
     Features are sidecar files keyed by the encoder checkpoint's hash, aligned row for row with
     the shard's ``/steps`` and ``/episodes``; shards themselves are never modified."""

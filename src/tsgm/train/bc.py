@@ -27,6 +27,11 @@ accuracy, per-action accuracy, progress MAE, goal-sensor accuracy, graph sizes),
 the start, validation figures when ``data.val_fraction > 0`` (a full validation pass after
 training; ``trainer.val_check_interval`` adds periodic ones), throughput, checkpoint path.
 
+``data.cache_features``: after the descriptor fit, the frozen graph features of every shard are
+written once into ``<data_dir>/features/<encoder hash>/`` (:func:`tsgm.data.features.
+cache_features`; a later run, or a resume, with the same encoders reuses them) and the loaders
+join them into the batches, so ``build_memory`` reads them instead of running the encoders.
+
 With no ``data_dir`` (``debug=smoke``) the stage first collects the tiny collection of
 ``conf/preset/collect/smoke.yaml`` (2 easy episodes) into ``<run dir>/data``.
 """
@@ -35,6 +40,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import time
 import warnings
 from dataclasses import dataclass
@@ -60,6 +66,7 @@ from tsgm.data.dataset import (
     TrajectoryDataset,
     collate_windows,
 )
+from tsgm.data.features import cache_features
 from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
 from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS
 from tsgm.train.common import flatten, plain_config, quiet_lightning
@@ -592,6 +599,15 @@ def _quiet() -> None:
     warnings.filterwarnings("ignore", ".*all_gather is deprecated.*")  # Lightning's DDP gather
 
 
+def _feature_device(cfg: DictConfig) -> str | None:
+    """Where :func:`cache_features` runs the encoders: this process's GPU when training on
+    one, else where they are (the CPU)."""
+    accelerator = str((cfg.trainer or {}).get("accelerator", "auto"))
+    if accelerator in ("gpu", "cuda", "auto") and torch.cuda.is_available():
+        return f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+    return None
+
+
 def _newest_checkpoint(directory: Path) -> str | None:
     ckpts = sorted(directory.glob("*.ckpt"), key=lambda c: c.stat().st_mtime)
     return str(ckpts[-1]) if ckpts else None
@@ -630,15 +646,23 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
                 {k[len(prefix):]: v for k, v in saved.items() if k.startswith(prefix)})
     else:
         fitted = fit_graph_encoders(agent, root, cfg.model.memory.fit_frames, cfg.seed)
+    features = None
+    feature_s = 0.0
+    if cfg.data.cache_features and agent.graph_encoders is not None:
+        t1 = time.perf_counter()  # once per encoders: a rerun or a resume only checks the files
+        features = cache_features(root, agent.graph_encoders, chunk=agent.encode_chunk,
+                                  progress=True, device=_feature_device(cfg),
+                                  verify=cfg.data.verify)
+        feature_s = time.perf_counter() - t1
     collate: Any = collate_windows
-    if cfg.data.encode_in_workers and agent.graph_encoders is not None:
+    if cfg.data.encode_in_workers and agent.graph_encoders is not None and features is None:
         collate = EncodingCollate(copy.deepcopy(agent.graph_encoders).cpu())
     progress = LaneProgress()
     d = cfg.data
     data = BCDataModule(root, progress, collate=collate, seq_len=d.seq_len,
                         batch_size=d.batch_size, num_workers=d.num_workers,
                         val_fraction=d.val_fraction, seed=cfg.seed, verify=d.verify,
-                        successful_only=d.successful_only)
+                        successful_only=d.successful_only, features_dir=features)
     data.setup()
     module = BCModule(model=model_kwargs(cfg.model),
                       loss=OmegaConf.to_container(cfg.loss, resolve=True),
@@ -657,6 +681,8 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         "train_steps": data.train_set.num_steps,
         "val_episodes": 0 if data.val_set is None else data.val_set.num_episodes,
         "resumed_from": ckpt_path, "descriptor_fit_frames": fitted,
+        "features_dir": None if features is None else str(features),
+        "feature_cache_seconds": feature_s,
         "trainable_parameters": sum(p.numel() for p in agent.parameters() if p.requires_grad),
         "config": plain_config(cfg),
     }

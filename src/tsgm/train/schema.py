@@ -154,6 +154,7 @@ class DataConfig:
     batch_size: int = 8
     num_workers: int = 0
     encode_in_workers: bool = False  # frozen graph encoders in the loader's collate (workers)
+    cache_features: bool = False  # frozen features cached beside the shards (features/<hash>/)
     val_fraction: float = 0.05
     verify: str = "size"  # none | size | sha256 (the shards' check when opening)
     successful_only: bool = True
