@@ -1,5 +1,5 @@
 # tsgm-evaluate: an agent on a fixed episode set -> results.csv, results.md (the paper's
-# Table 1 / Table 2 layout), episodes.jsonl (resumable), metrics.json.
+# Table 1 / Table 2 layout), episodes.jsonl (resumable), metrics.json. docs/evaluation.md.
 defaults:
   - evaluate_schema
   - _self_
@@ -10,9 +10,28 @@ agent: oracle              # oracle | random | checkpoint
 ckpt_path: null            # agent=checkpoint: a tsgm-train checkpoint (.ckpt)
 episodes: test_mini        # a committed set (test, test_mini, val, val_mini) or a file
 max_episodes: null         # the first n episodes of the set
+max_steps: 500             # an episode is truncated after this many actions (the paper: 500)
 deterministic: true        # checkpoint agent: argmax actions (false: sample)
 detector: gt               # gt | noisy (the paper tests with a real detector)
-seed: 0
+device: cpu                # checkpoint agent: where it runs (cpu | cuda)
+seed: 0                    # episode i is reset with seed + i; the random agent's seed
+num_envs: 1                # >1: episodes spread over this many envs, the agent batched over them
+vector: async              # num_envs > 1: async (one process per env, spawn) | sync (in-process)
+figures: 0                 # draw the first n evaluated episodes into <run dir>/figures/
+video: false               # figures: also a GIF per drawn episode
+video_every: 0             # GIF: one frame every k steps (0: about 60 frames in all)
+localization: false        # true: the appendix's localisation experiment instead (oracle only)
+graph:                     # localization=true: frozen encoders and graph builder
+  encoder: descriptor      # descriptor (training-free) | checkpoint
+  image_checkpoint: null   # encoder=checkpoint: tsgm-pretrain-image's encoder.pt
+  object_checkpoint: null  # encoder=checkpoint: tsgm-pretrain-object's encoder.pt
+  fit_poses: 120           # descriptor: training-house panoramas its mean spectrum is fitted on
+  max_image_nodes: 100
+  max_object_nodes: 500
+  image_threshold: 0.75
+  object_threshold: 0.8
+  co_threshold: 0.1
+  return_trip: false       # the oracle also walks back to the start (revisits: loop closures)
 progress: true
 
 hydra:

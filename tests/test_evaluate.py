@@ -1,10 +1,41 @@
-"""tsgm-evaluate: bounds, tables, resume, a trained checkpoint through the same path."""
+"""tsgm-evaluate: bounds, tables, resume, a trained checkpoint through the same path;
+vectorised evaluation equals the sequential one; figures; mean ± std over seeds."""
 
 from __future__ import annotations
 
+import csv
 import json
 
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+from PIL import Image
+
 from stages import run_stage
+
+
+@pytest.fixture(scope="module")
+def trained_ckpt(tmp_path_factory):
+    """A tiny TSGM checkpoint (tsgm-train debug=smoke, ~10 s)."""
+    tmp = tmp_path_factory.mktemp("train")
+    res = run_stage("train", ["debug=smoke", f"hydra.run.dir={tmp / 'train'}"], tmp)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return tmp / "train" / "checkpoints" / "last.ckpt"
+
+
+def _cfg(**overrides):
+    from tsgm.eval.evaluate import EvaluateConfig
+
+    cfg = OmegaConf.structured(EvaluateConfig)
+    cfg.progress = False
+    for k, v in overrides.items():
+        OmegaConf.update(cfg, k, v)
+    return cfg
+
+
+def _rows(out):
+    with (out / "results.csv").open() as f:
+        return list(csv.DictReader(f))
 
 
 def test_oracle_smoke_writes_tables_and_resumes(tmp_path):
@@ -56,10 +87,8 @@ def test_checkpoint_agent_needs_a_checkpoint(tmp_path):
     assert res.returncode != 0 and "no checkpoint at /nope/last.ckpt" in res.stderr
 
 
-def test_trained_checkpoint_runs_through_the_evaluator(tmp_path):
-    res = run_stage("train", ["debug=smoke", f"hydra.run.dir={tmp_path / 'train'}"], tmp_path)
-    assert res.returncode == 0, res.stderr[-3000:]
-    ckpt = tmp_path / "train" / "checkpoints" / "last.ckpt"
+def test_trained_checkpoint_runs_through_the_evaluator(tmp_path, trained_ckpt):
+    ckpt = trained_ckpt
     out = tmp_path / "ev"
     res = run_stage(
         "evaluate",
@@ -76,3 +105,99 @@ def test_trained_checkpoint_runs_through_the_evaluator(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["episodes"] == 1 and 1 <= m["overall"]["steps"] <= 500
     assert "| last.ckpt |" in (out / "results.md").read_text()
+
+
+def test_bad_settings_name_the_field(tmp_path):
+    res = run_stage("evaluate", ["num_env=2", f"hydra.run.dir={tmp_path / 'a'}"], tmp_path)
+    assert res.returncode != 0 and "num_env" in res.stderr  # the typed schema rejects it
+    res = run_stage("evaluate", ["debug=smoke", "num_envs=2", "vector=fork",
+                                 f"hydra.run.dir={tmp_path / 'b'}"], tmp_path)
+    assert res.returncode != 0 and "vector='fork'" in res.stderr
+
+
+@pytest.mark.parametrize("agent", ["oracle", "random", "checkpoint"])
+def test_vector_evaluation_equals_sequential(tmp_path, trained_ckpt, agent):
+    """2 sync envs give the same row per episode as one env, and resume from episodes.jsonl."""
+    from tsgm.eval.evaluate import evaluate
+
+    common = {"agent": agent, "max_episodes": 4, "max_steps": 12}
+    if agent == "checkpoint":
+        common |= {"ckpt_path": str(trained_ckpt), "deterministic": True}
+    seq, vec = tmp_path / "seq", tmp_path / "vec"
+    seq.mkdir()
+    vec.mkdir()
+    evaluate(_cfg(**common), seq)
+    m = evaluate(_cfg(**common | {"max_episodes": 1}, num_envs=2, vector="sync"), vec)
+    assert m["num_envs"] == 1  # never more lanes than episodes to play
+    # resume: episodes 1-3 over 2 lanes (the first lane to finish takes the third)
+    m = evaluate(_cfg(**common, num_envs=2, vector="sync"), vec)
+    assert m["resumed"] == 1 and m["evaluated"] == 3 and m["num_envs"] == 2
+    assert _rows(seq) == _rows(vec)
+    assert [r["index"] for r in _rows(seq)] == ["0", "1", "2", "3"]
+
+
+def test_vector_figures_draw_the_graph(tmp_path, trained_ckpt):
+    """figures=2 over 2 lanes: the checkpoint agent's graph drawn (blue image nodes, pink
+    object nodes) on the top-down map, a GIF with video=true."""
+    from tsgm.eval.evaluate import evaluate
+
+    out = tmp_path / "fig"
+    out.mkdir()
+    m = evaluate(_cfg(agent="checkpoint", ckpt_path=str(trained_ckpt), max_episodes=3,
+                      max_steps=12, num_envs=2, vector="sync", figures=2, video=True,
+                      video_every=3), out)
+    pngs = sorted((out / "figures").glob("*.png"))
+    assert [p.name[:6] for p in pngs] == ["ep0000", "ep0001"]
+    assert len(list((out / "figures").glob("*.gif"))) == 2 and len(m["figures"]) == 4
+    png = np.asarray(Image.open(pngs[0]).convert("RGB")).astype(int)
+    blue = (abs(png - [0x2A, 0x6F, 0xDB]) < 12).all(-1)
+    pink = (abs(png - [0xF0, 0x6E, 0xAA]) < 12).all(-1)
+    assert blue.sum() > 30 and pink.sum() > 10
+    assert Image.open(sorted((out / "figures").glob("*.gif"))[0]).n_frames >= 3
+
+
+def test_aggregate_mean_std_over_seeds(tmp_path):
+    """Two real runs (random agent, seeds 0 and 1) laid out as a Hydra multirun -> one row of
+    mean ± std per table cell."""
+    from tsgm.eval.aggregate import aggregate, main
+    from tsgm.eval.evaluate import evaluate
+    from tsgm.utils import write_metrics
+
+    root = tmp_path / "multirun"
+    runs = []
+    for seed in (0, 1):
+        out = root / str(seed)
+        out.mkdir(parents=True)
+        m = evaluate(_cfg(agent="random", max_episodes=2, max_steps=30, seed=seed), out)
+        write_metrics(out, m)
+        runs.append(m)
+    result = aggregate([root])
+    (g,) = result["groups"]
+    assert g["seeds"] == [0, 1] and g["episodes"] == 2
+    soft = [r["overall"]["soft_spl"] for r in runs]
+    assert g["overall"]["soft_spl"]["mean"] == pytest.approx(np.mean(soft))
+    assert g["overall"]["soft_spl"]["std"] == pytest.approx(np.std(soft, ddof=1))
+    md = (root / "results.md").read_text()
+    assert "| random (2 seeds) |" in md and "±" in md and "Table 2" in md
+    assert (root / "aggregate.json").exists()
+    with pytest.raises(ValueError, match="is a run directory"):
+        main([str(root / "0")])
+
+
+def test_resume_drops_a_torn_line_and_refuses_another_set(tmp_path):
+    from tsgm.eval.evaluate import evaluate
+
+    out = tmp_path / "ev"
+    out.mkdir()
+    evaluate(_cfg(max_episodes=2), out)
+    with (out / "episodes.jsonl").open("a") as f:
+        f.write('{"episode_id": "test-0')  # killed mid-write
+    m = evaluate(_cfg(max_episodes=3, num_envs=2, vector="sync"), out)
+    assert m["resumed"] == 2 and m["evaluated"] == 1
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert [json.loads(line)["index"] for line in lines] == [0, 1, 2]
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "episodes.jsonl").write_text(json.dumps({"index": 0, "episode_id": "val-1"}) + "\n")
+    with pytest.raises(ValueError, match="resume into a fresh hydra.run.dir"):
+        evaluate(_cfg(max_episodes=1), other)

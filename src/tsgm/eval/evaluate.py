@@ -1,14 +1,26 @@
 """``tsgm-evaluate``: run an agent on a fixed episode set and tabulate the paper's metrics.
 
 Agents: ``oracle`` (the shortest-path follower: the upper bound), ``random`` (uniform over the
-four actions, seeded: the lower bound) and ``checkpoint`` (a ``tsgm-train`` checkpoint).
+four actions, seeded per episode: the lower bound) and ``checkpoint`` (a ``tsgm-train``
+checkpoint, through the same ``TSGMAgent.act`` that PPO rollouts use).
 
 Per episode: success (STOP within 1 m), SPL, soft SPL, final distance to goal, episode length,
 collisions. Tables: the paper's Table 1 (easy / medium / hard / overall) and Table 2 (straight /
 curved x difficulty), and per house. Results stream into ``episodes.jsonl`` in the run
 directory, one line per finished episode: rerunning with the same ``hydra.run.dir`` skips the
-episodes already there (an interrupted evaluation resumes). Episodes run one after another in
-one env (vectorised evaluation is a later step).
+episodes already there (an interrupted evaluation resumes).
+
+``num_envs=1`` plays the episodes one after another in one env; ``num_envs=N`` spreads them over
+N envs (``vector=async``: processes; ``sync``: in this process; :mod:`tsgm.eval.vector`), each
+env taking the next unplayed episode when it finishes one, the checkpoint agent batched over
+the envs. Every episode is reset with the seed ``seed + index`` whichever env plays it, so a
+deterministic agent (oracle; checkpoint with ``deterministic=true``; random, whose generator is
+seeded per episode) gives the same row per episode for any ``num_envs`` (tested).
+
+``figures=N`` draws the first N evaluated episodes (:mod:`tsgm.eval.figures`);
+``localization=true`` runs the appendix's localisation experiment instead
+(:mod:`tsgm.eval.localization`). ``python -m tsgm.eval.aggregate <multirun dir>`` tabulates
+mean ± std over seeds (:mod:`tsgm.eval.aggregate`). docs/evaluation.md.
 """
 
 from __future__ import annotations
@@ -16,8 +28,9 @@ from __future__ import annotations
 import csv
 import json
 import time
-from collections.abc import Iterable
-from dataclasses import dataclass
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -27,9 +40,13 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from tsgm.config import CONF_DIR, run_dir
+from tsgm.eval.localization import LocalizationGraphConfig
 
 METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "steps", "collisions")
+ROW_KEYS = ("episode_id", "house_seed", "difficulty", "path_type", "geodesic_distance", *METRICS)
 DIFFICULTIES = ("easy", "medium", "hard")
+PATH_TYPES = ("straight", "curved")
+AGENTS = ("oracle", "random", "checkpoint")
 
 
 @dataclass
@@ -40,83 +57,254 @@ class EvaluateConfig:
     ckpt_path: str | None = None
     episodes: str = "test_mini"
     max_episodes: int | None = None
+    max_steps: int = 500
     deterministic: bool = True
     detector: str = "gt"
+    device: str = "cpu"
     seed: int = 0
+    num_envs: int = 1
+    vector: str = "async"  # async | sync
+    figures: int = 0
+    video: bool = False
+    video_every: int = 0
+    localization: bool = False
+    graph: LocalizationGraphConfig = field(default_factory=LocalizationGraphConfig)
     progress: bool = True
     debug: Any = None
 
 
 ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)
 
+#: per lane, the oracle's next action (only the oracle agent asks: a round trip to the envs)
+OracleFn = Callable[[], Sequence[int]]
+
 
 class OracleAgent:
-    def reset(self) -> None:
+    """The shortest-path follower of each env."""
+
+    def start(self, lanes: Sequence[int], indices: Sequence[int]) -> None:
         pass
 
-    def act(self, env, obs: dict) -> int:
-        return env.oracle_action()
+    def act(self, obs: dict, oracle: OracleFn) -> np.ndarray:
+        return np.asarray(oracle(), dtype=np.int64)
+
+    def lane_graph(self, lane: int) -> None:
+        return None
 
 
 class RandomAgent:
-    def __init__(self, seed: int) -> None:
-        self.rng = np.random.default_rng(seed)
+    """Uniform actions from a generator seeded by ``(seed, episode index)``: an episode's
+    actions do not depend on which env plays it or on what was played before (resume)."""
 
-    def reset(self) -> None:
-        pass
+    def __init__(self, seed: int, num_lanes: int) -> None:
+        self.seed = seed
+        self.rngs = [np.random.default_rng([seed, 0]) for _ in range(num_lanes)]
 
-    def act(self, env, obs: dict) -> int:
-        return int(self.rng.integers(4))
+    def start(self, lanes: Sequence[int], indices: Sequence[int]) -> None:
+        for lane, index in zip(lanes, indices, strict=True):
+            self.rngs[lane] = np.random.default_rng([self.seed, index])
+
+    def act(self, obs: dict, oracle: OracleFn) -> np.ndarray:
+        return np.array([int(rng.integers(4)) for rng in self.rngs], dtype=np.int64)
+
+    def lane_graph(self, lane: int) -> None:
+        return None
 
 
 class CheckpointAgent:
-    """A trained agent, one env: the same ``TSGMAgent.act`` that PPO rollouts use."""
+    """A trained agent over B lanes: one batched ``TSGMAgent.act`` per step, per-lane
+    ``reset_state`` when a lane starts an episode."""
 
-    def __init__(self, path: str, deterministic: bool, seed: int) -> None:
+    def __init__(self, path: str, deterministic: bool, seed: int, num_lanes: int,
+                 device: str = "cpu") -> None:
         import torch
 
         from tsgm.train.bc import load_agent
 
         if not Path(path).is_file():
             raise FileNotFoundError(f"ckpt_path: no checkpoint at {path}")
-        self.agent = load_agent(path)
+        self.agent = load_agent(path, map_location=device)
         self.deterministic = deterministic
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generator = torch.Generator(device=device).manual_seed(seed)
+        self.num_lanes = num_lanes
         self.state = None
+        self.out = None
 
-    def reset(self) -> None:
-        self.state = None
+    def start(self, lanes: Sequence[int], indices: Sequence[int]) -> None:
+        if self.state is None or not len(lanes):  # the first act starts every lane afresh
+            return
+        mask = np.zeros(self.num_lanes, dtype=bool)
+        mask[list(lanes)] = True
+        self.state = self.agent.reset_state(self.state, mask)
 
-    def act(self, env, obs: dict) -> int:
+    def act(self, obs: dict, oracle: OracleFn) -> np.ndarray:
         import torch
 
         with torch.no_grad():
-            actions, self.state, _ = self.agent.act(obs, self.state, self.deterministic,
-                                                    generator=self.generator)
-        return int(actions[0])
+            actions, self.state, self.out = self.agent.act(
+                obs, self.state, self.deterministic, generator=self.generator)
+        return actions.cpu().numpy()
+
+    def lane_graph(self, lane: int):
+        """``(graph of the lane (leading dim 1), its event, detection-feature fn)`` after the
+        last act, None without a graph memory (figures)."""
+        if self.state is None or self.state.graph is None:
+            return None
+        import torch
+
+        enc = self.agent.graph_encoders
+        dev = self.agent.device
+
+        def object_features(obs: dict) -> Any:
+            return enc.encode_objects(torch.as_tensor(obs["rgb"])[None].to(dev),
+                                      torch.as_tensor(obs["det_boxes"])[None].to(dev),
+                                      torch.as_tensor(obs["det_mask"])[None].bool().to(dev))
+
+        return (self.state.graph[lane:lane + 1], int(self.out.events[lane, 0]),
+                object_features if enc.obj is not None else None)
 
 
-def make_agent(cfg: DictConfig):
+def make_agent(cfg: DictConfig, num_lanes: int = 1):
     if cfg.agent == "oracle":
         return OracleAgent()
     if cfg.agent == "random":
-        return RandomAgent(cfg.seed)
+        return RandomAgent(cfg.seed, num_lanes)
     if cfg.agent == "checkpoint":
         if not cfg.ckpt_path:
             raise ValueError("agent=checkpoint needs ckpt_path=<a tsgm-train .ckpt>")
-        return CheckpointAgent(cfg.ckpt_path, cfg.deterministic, cfg.seed)
-    raise ValueError(f"agent={cfg.agent!r}: choose oracle, random or checkpoint")
+        return CheckpointAgent(cfg.ckpt_path, cfg.deterministic, cfg.seed, num_lanes, cfg.device)
+    raise ValueError(f"agent={cfg.agent!r}: choose one of {', '.join(AGENTS)}")
 
 
-def run_episode(env, agent, index: int, seed: int) -> dict[str, Any]:
+# ----------------------------------------------------------------------------- episode loops
+
+
+def _row(info: dict[str, Any], index: int) -> dict[str, Any]:
+    return {k: info[k] for k in ROW_KEYS} | {"index": index}
+
+
+def _lane_obs(obs: dict, lane: int) -> dict:
+    return {k: v[lane] for k, v in obs.items()}
+
+
+class _Figures:
+    """Traces of the episodes to draw (``figures=N``: the first N this run evaluates)."""
+
+    def __init__(self, cfg: DictConfig, episode_set, indices: Sequence[int], out: Path) -> None:
+        self.indices = set(indices)
+        self.episode_set = episode_set
+        self.cfg = cfg
+        self.out = out / "figures"
+        self.houses: dict[int, Any] = {}
+        self.traces: dict[int, Any] = {}  # lane -> EpisodeTrace
+        self.files: list[str] = []
+
+    def start(self, lane: int, index: int, info: dict) -> None:
+        self.traces.pop(lane, None)
+        if index not in self.indices:
+            return
+        from tsgm.eval.figures import EpisodeTrace
+        from tsgm.sim.house import generate_house
+
+        ep, es = self.episode_set[index], self.episode_set
+        if ep.house_seed not in self.houses:  # drawn here: the envs may live in other processes
+            self.houses[ep.house_seed] = generate_house(ep.house_seed, es.agent_radius,
+                                                        es.nav_resolution)
+        trace = EpisodeTrace(index, ep, self.houses[ep.house_seed])
+        trace.pose(info)
+        self.traces[lane] = trace
+
+    def acted(self, agent, lane: int, obs: dict) -> None:
+        trace = self.traces.get(lane)
+        graph = agent.lane_graph(lane) if trace is not None else None
+        if graph is not None:
+            s, event, features = graph
+            trace.graph(s, event, lambda: features(obs), obs["det_instance_ids"])
+
+    def stepped(self, lane: int, info: dict) -> None:
+        if lane in self.traces:
+            self.traces[lane].pose(info)
+
+    def finish(self, agent, lane: int) -> None:
+        trace = self.traces.pop(lane, None)
+        if trace is None:
+            return
+        graph = agent.lane_graph(lane)
+        trace.finish(None if graph is None else graph[0])
+        name = _agent_name(self.cfg)
+        self.files += [str(p) for p in trace.save(self.out, name, self.cfg.video,
+                                                  self.cfg.video_every)]
+
+
+def run_episode(env, agent, index: int, seed: int, figures: _Figures | None = None
+                ) -> dict[str, Any]:
+    """One episode in one env (``num_envs=1``)."""
     obs, info = env.reset(seed=seed, options={"episode_index": index})
-    agent.reset()
+    agent.start([0], [index])
+    if figures is not None:
+        figures.start(0, index, info)
+    oracle = lambda: [env.unwrapped.oracle_action()]  # noqa: E731
     done = False
     while not done:
-        obs, _, term, trunc, info = env.step(agent.act(env.unwrapped, obs))
+        action = int(agent.act(obs, oracle)[0])
+        if figures is not None:
+            figures.acted(agent, 0, obs)
+        obs, _, term, trunc, info = env.step(action)
         done = term or trunc
-    return {k: info[k] for k in ("episode_id", "house_seed", "difficulty", "path_type",
-                                  "geodesic_distance", *METRICS)} | {"index": index}
+        if figures is not None:
+            figures.stepped(0, info)
+    if figures is not None:
+        figures.finish(agent, 0)
+    return _row(info, index)
+
+
+def run_vector(envs, agent, todo: Sequence[int], seed: int,
+               on_row: Callable[[dict[str, Any]], None], figures: _Figures | None = None) -> None:
+    """The episodes ``todo`` over the lanes of ``envs`` (:func:`make_eval_vector_env`, at most
+    ``len(todo)`` lanes): each lane takes the next unplayed episode when its own ends; the
+    finished lanes are reset together (one ``reset_mask`` call) before the next step."""
+    from tsgm.eval.vector import IDLE, lane_info
+
+    B = envs.num_envs
+    queue = deque(todo)
+    playing = [queue.popleft() for _ in range(B)]
+    obs, infos = envs.reset(seed=[seed + i for i in playing], options={"episode_index": playing})
+    agent.start(range(B), playing)
+    if figures is not None:
+        for lane, index in enumerate(playing):
+            figures.start(lane, index, lane_info(infos, lane))
+    oracle = lambda: envs.call("oracle_action")  # noqa: E731
+    while any(i != IDLE for i in playing):
+        actions = agent.act(obs, oracle)
+        active = [lane for lane in range(B) if playing[lane] != IDLE]
+        if figures is not None:
+            for lane in active:
+                figures.acted(agent, lane, _lane_obs(obs, lane))
+        obs, _, term, trunc, infos = envs.step(actions)
+        done = np.zeros(B, dtype=bool)
+        for lane in active:
+            info = lane_info(infos, lane)
+            if figures is not None:
+                figures.stepped(lane, info)
+            if term[lane] or trunc[lane]:
+                on_row(_row(info, playing[lane]))
+                if figures is not None:
+                    figures.finish(agent, lane)
+                done[lane] = True
+                playing[lane] = queue.popleft() if queue else IDLE
+        if not done.any():
+            continue
+        seeds = [seed + playing[b] if done[b] and playing[b] != IDLE else None for b in range(B)]
+        obs, infos = envs.reset(seed=seeds, options={"reset_mask": done,
+                                                     "episode_index": list(playing)})
+        started = [b for b in range(B) if done[b] and playing[b] != IDLE]
+        agent.start(started, [playing[b] for b in started])
+        if figures is not None:
+            for lane in started:
+                figures.start(lane, playing[lane], lane_info(infos, lane))
+
+
+# ----------------------------------------------------------------------------- tables
 
 
 def _mean(rows: list[dict], key: str) -> float:
@@ -135,7 +323,7 @@ def summarize(rows: list[dict]) -> dict[str, Any]:
     out["path_type"] = {t: {d: block(r for r in rows if r["difficulty"] == d
                                      and r["path_type"] == t) for d in (*DIFFICULTIES,)}
                         | {"overall": block(r for r in rows if r["path_type"] == t)}
-                        for t in ("straight", "curved")}
+                        for t in PATH_TYPES}
     out["house"] = {str(h): block(r for r in rows if r["house_seed"] == h)
                     for h in sorted({r["house_seed"] for r in rows})}
     return out
@@ -145,66 +333,149 @@ def _pct(x: float) -> str:
     return "-" if not np.isfinite(x) else f"{100 * x:.1f}"
 
 
-def markdown_tables(summary: dict[str, Any], name: str) -> str:
+#: a table cell: (block of the summary, e.g. ("easy",) or ("path_type", "curved", "hard"),
+#: metric) -> its text
+Cell = Callable[[tuple[str, ...], str], str]
+
+
+def block_of(summary: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:
+    for key in path:
+        summary = summary[key]
+    return summary
+
+
+def tables(methods: Sequence[tuple[str, Cell]]) -> str:
+    """The paper's Table 1 and Table 2 (success / SPL), one row per method (per path type)."""
     cols = [*DIFFICULTIES, "overall"]
     head = "| Method | " + " | ".join(f"{c.title()} Success | {c.title()} SPL" for c in cols)
     sep = "| --- |" + " ---: | ---: |" * len(cols)
-    t1 = "\n".join([head + " |", sep, f"| {name} | " + " | ".join(
-        f"{_pct(summary[c]['success'])} | {_pct(summary[c]['spl'])}" for c in cols) + " |"])
-    rows = []
-    for t in ("straight", "curved"):
-        pt = summary["path_type"][t]
-        rows.append(f"| {t} | {name} | " + " | ".join(
-            f"{_pct(pt[c]['success'])} | {_pct(pt[c]['spl'])}" for c in cols) + " |")
-    t2 = "\n".join(["| Path type |" + head[1:] + " |", "| --- " + sep, *rows])
-    return (f"## Table 1 (success / SPL, %)\n\n{t1}\n\n"
-            f"## Table 2 (straight / curved)\n\n{t2}\n")
+
+    def cells(cell: Cell, prefix: tuple[str, ...]) -> str:
+        return " | ".join(f"{cell((*prefix, c), 'success')} | {cell((*prefix, c), 'spl')}"
+                          for c in cols)
+
+    t1 = [head + " |", sep, *(f"| {name} | {cells(cell, ())} |" for name, cell in methods)]
+    t2 = ["| Path type |" + head[1:] + " |", "| --- " + sep,
+          *(f"| {t} | {name} | {cells(cell, ('path_type', t))} |"
+            for t in PATH_TYPES for name, cell in methods)]
+    return ("## Table 1 (success / SPL, %)\n\n" + "\n".join(t1) + "\n\n"
+            "## Table 2 (straight / curved)\n\n" + "\n".join(t2) + "\n")
+
+
+def markdown_tables(summary: dict[str, Any], name: str) -> str:
+    return tables([(name, lambda path, m: _pct(block_of(summary, path)[m]))])
+
+
+# ----------------------------------------------------------------------------- the stage
+
+
+def _agent_name(cfg: DictConfig) -> str:
+    return cfg.agent if cfg.agent != "checkpoint" else Path(cfg.ckpt_path).name
+
+
+def _check(cfg: DictConfig) -> None:
+    if cfg.agent not in AGENTS:
+        raise ValueError(f"agent={cfg.agent!r}: choose one of {', '.join(AGENTS)}")
+    if cfg.num_envs < 1:
+        raise ValueError(f"num_envs={cfg.num_envs}: must be >= 1")
+    if cfg.vector not in ("async", "sync"):
+        raise ValueError(f"vector={cfg.vector!r}: choose 'async' or 'sync'")
+    if cfg.figures < 0:
+        raise ValueError(f"figures={cfg.figures}: must be >= 0 (episodes to draw)")
+    if cfg.max_steps < 1:
+        raise ValueError(f"max_steps={cfg.max_steps}: must be >= 1")
+    if cfg.max_episodes is not None and cfg.max_episodes < 1:
+        raise ValueError(f"max_episodes={cfg.max_episodes}: must be >= 1 (or null: all)")
+
+
+def _read_log(log: Path, episode_set) -> list[dict]:
+    """The finished episodes of an earlier run into the same directory. A torn last line (the
+    run was killed mid-write) is dropped and cut from the file, so new lines stay parseable."""
+    rows: list[dict] = []
+    if not log.exists():
+        return rows
+    lines = log.read_text().splitlines()
+    for line in lines:
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    if len(rows) < len(lines):
+        log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    for r in rows:  # a run directory of another episode set must not be mixed in
+        i = r["index"]
+        if i >= len(episode_set) or episode_set[i].episode_id != r["episode_id"]:
+            raise ValueError(f"{log}: episode {i} is {r['episode_id']!r}, not an episode of "
+                             f"{episode_set.name} at that index: resume into a fresh "
+                             "hydra.run.dir")
+    return rows
 
 
 def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
     import gymnasium as gym
 
     import tsgm.env  # noqa: F401
+    from tsgm.env.episodes import load_episode_set, resolve_episode_file
 
-    env = gym.make("tsgm/ImageGoalNav-v0", episodes=cfg.episodes, detector=cfg.detector)
-    n = len(env.unwrapped.episode_set)
+    _check(cfg)
+    episode_set = load_episode_set(resolve_episode_file(cfg.episodes))
+    n = len(episode_set)
     indices = list(range(n if cfg.max_episodes is None else min(n, cfg.max_episodes)))
     log = out / "episodes.jsonl"
-    done_rows: list[dict] = []
-    if log.exists():  # resume: keep the finished episodes (a torn last line is dropped)
-        for line in log.read_text().splitlines():
-            try:
-                done_rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                break
+    done_rows = _read_log(log, episode_set)
     finished = {r["index"] for r in done_rows}
     todo = [i for i in indices if i not in finished]
-    agent = make_agent(cfg)
+    num_envs = max(1, min(cfg.num_envs, len(todo)))
+    agent = make_agent(cfg, num_envs)
+    figures = _Figures(cfg, episode_set, todo[:cfg.figures], out) if cfg.figures else None
+    env_kwargs = {"episodes": cfg.episodes, "detector": cfg.detector,
+                  "max_steps": cfg.max_steps}
     from tqdm import tqdm
 
     t0 = time.perf_counter()
     rows = [r for r in done_rows if r["index"] in set(indices)]
+    played = 0
     with log.open("a") as f, tqdm(total=len(indices), initial=len(indices) - len(todo),
                                   disable=not cfg.progress, unit="ep") as bar:
-        for i in todo:
-            row = run_episode(env, agent, i, cfg.seed + i)
+        def on_row(row: dict[str, Any]) -> None:
+            nonlocal played
             f.write(json.dumps(row) + "\n")
             f.flush()
             rows.append(row)
+            played += 1
             bar.update(1)
-            bar.set_postfix(ep_per_min=f"{bar.n / max(time.perf_counter() - t0, 1e-9) * 60:.0f}")
-    env.close()
+            rate = played / max(time.perf_counter() - t0, 1e-9) * 60
+            bar.set_postfix(ep_per_min=f"{rate:.1f}")
+
+        if todo and num_envs == 1:
+            env = gym.make("tsgm/ImageGoalNav-v0", **env_kwargs)
+            try:
+                for i in todo:
+                    on_row(run_episode(env, agent, i, cfg.seed + i, figures))
+            finally:
+                env.close()
+        elif todo:
+            from tsgm.eval.vector import make_eval_vector_env
+
+            envs = make_eval_vector_env(num_envs, cfg.vector, **env_kwargs)
+            try:
+                run_vector(envs, agent, todo, cfg.seed, on_row, figures)
+            finally:
+                envs.close()
+    elapsed = time.perf_counter() - t0
     rows.sort(key=lambda r: r["index"])
     summary = summarize(rows)
     with (out / "results.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    name = cfg.agent if cfg.agent != "checkpoint" else Path(cfg.ckpt_path).name
+    name = _agent_name(cfg)
     (out / "results.md").write_text(f"# {name} on {cfg.episodes} ({len(rows)} episodes)\n\n"
                                     + markdown_tables(summary, name))
-    return {"agent": cfg.agent, "episodes": len(rows), "resumed": len(finished),
-            "evaluated": len(todo), **summary,
+    return {"agent": cfg.agent, "name": name, "episodes": len(rows), "resumed": len(finished),
+            "evaluated": len(todo), "num_envs": num_envs,
+            "episodes_per_minute": len(todo) / max(elapsed, 1e-9) * 60,
+            "figures": [] if figures is None else figures.files, **summary,
             "config": OmegaConf.to_container(cfg, resolve=True)}
 
 
@@ -213,12 +484,23 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     from tsgm.utils import write_metrics
 
     out = run_dir()
+    if cfg.localization:
+        from tsgm.eval.localization import localization_experiment
+
+        metrics = localization_experiment(cfg, out)
+        write_metrics(out, metrics)
+        loc = metrics["localization"]
+        print(f"localisation on {cfg.episodes} ({metrics['episodes']} episodes): with object "
+              f"nodes {_pct(loc['objects']['accuracy'])} %, without "
+              f"{_pct(loc['no_objects']['accuracy'])} %; wrote {out}/localization.md")
+        return metrics
     metrics = evaluate(cfg, out)
     write_metrics(out, metrics)
     o = metrics["overall"]
-    print(f"{cfg.agent} on {cfg.episodes}: {metrics['episodes']} episodes, success "
+    print(f"{metrics['name']} on {cfg.episodes}: {metrics['episodes']} episodes, success "
           f"{_pct(o['success'])} %, SPL {_pct(o['spl'])} %; wrote {out}/results.md")
     return metrics
 
 
-__all__ = ["EvaluateConfig", "evaluate", "main", "markdown_tables", "summarize"]
+__all__ = ["EvaluateConfig", "evaluate", "main", "markdown_tables", "run_episode", "run_vector",
+           "summarize", "tables"]

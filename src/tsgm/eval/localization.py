@@ -1,0 +1,241 @@
+"""The appendix's localisation experiment (``tsgm-evaluate localization=true``).
+
+"Object helps localization": the oracle drives each episode of the set while the graph memory
+is built along it from the frozen encoders, twice on the same observations:
+
+* ``objects`` (TSGM): image nodes and object nodes; a place is recognised only if the
+  cosine of the image features passes τ_i *and* the CO gate (shared objects) passes;
+* ``no_objects`` (image similarity only, as VGM): the builder gets no detections and
+  ``empty_co_passes=True``, so localisation is by τ_i alone (what ``TSGMAgent`` does for
+  ``memory.objects=false``).
+
+A step is localised correctly when the builder's current node is the valid image node created
+closest to the agent (:mod:`tsgm.memory.localization`). The paper: 38.5 % without object nodes,
+68.2 % with (with the attention's top node as the chosen one; here the builder's current node,
+as the oracle has no attention). Encoders: the training-free descriptors (fitted on training
+houses, as ``tsgm-draw-graph`` does) or ``graph.encoder=checkpoint`` with ``image_checkpoint`` /
+``object_checkpoint``.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+__all__ = ["VARIANTS", "LocalizationGraphConfig", "localization_experiment", "run_localization",
+           "with_return_trips"]
+
+VARIANTS = ("objects", "no_objects")
+_DIFFICULTIES = ("easy", "medium", "hard")
+
+
+@dataclass
+class LocalizationGraphConfig:
+    """``graph:`` of conf/evaluate.yaml: encoders and graph builder of the experiment."""
+
+    encoder: str = "descriptor"  # descriptor | checkpoint
+    image_checkpoint: str | None = None
+    object_checkpoint: str | None = None
+    fit_poses: int = 120  # descriptor: training-house panoramas its mean spectrum is fitted on
+    max_image_nodes: int = 100
+    max_object_nodes: int = 500
+    image_threshold: float = 0.75
+    object_threshold: float = 0.8
+    co_threshold: float = 0.1
+    return_trip: bool = False  # the oracle also walks back to the start, keeping the graph
+
+
+def _builders(g: Any) -> dict[str, Any]:
+    from tsgm.memory import GraphBuilder
+
+    common = {"max_image_nodes": g.max_image_nodes, "image_threshold": g.image_threshold,
+              "object_threshold": g.object_threshold, "co_threshold": g.co_threshold}
+    return {"objects": GraphBuilder(1, max_object_nodes=g.max_object_nodes, **common),
+            # as TSGMAgent for objects=False: CO is undefined, localise on images alone
+            "no_objects": GraphBuilder(1, max_object_nodes=1, empty_co_passes=True, **common)}
+
+
+def with_return_trips(episode_set):
+    """The set followed by each episode reversed (goal pose -> start), so that episode ``i``
+    and ``n + i`` are a round trip: the way back passes the places of the way out."""
+    from dataclasses import replace
+
+    back = [replace(e, episode_id=f"{e.episode_id}-back", start_position=e.goal_position,
+                    start_heading=e.goal_heading, goal_position=e.start_position,
+                    goal_heading=e.start_heading) for e in episode_set.episodes]
+    return replace(episode_set, name=f"{episode_set.name}+return",
+                   episodes=(*episode_set.episodes, *back))
+
+
+def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, seed: int,
+                     progress: bool = False, return_trip: bool = False) -> list[dict[str, Any]]:
+    """Per episode of ``indices``: steps, and per variant the correct / evaluable step counts,
+    the re-localisations (steps that moved the current node to an *older* node: where
+    recognising a place matters) and how many were correct, and the final node counts.
+    ``env`` is a ``tsgm/ImageGoalNav-v0`` of the set (of :func:`with_return_trips` of it with
+    ``return_trip``: the graph is kept from the way out to the way back);
+    ``image_fn(rgb, depth) -> (1, Di)``, ``object_fn(rgb, boxes, mask) -> (1, K, Do)``."""
+    import torch
+    from tqdm import tqdm
+
+    from tsgm.memory import GraphEvent, NodePositionRecorder
+
+    builders = _builders(graph)
+    recorders = {v: NodePositionRecorder(1, graph.max_image_nodes, position_dim=2)
+                 for v in VARIANTS}
+    n = len(env.unwrapped.episode_set) // (2 if return_trip else 1)
+    rows = []
+    for i in tqdm(indices, disable=not progress, unit="ep"):
+        for v in VARIANTS:
+            builders[v].reset()
+            recorders[v].reset()
+        # correct, evaluable, re-localised, re-localised correctly; the current node
+        counts = {v: [0, 0, 0, 0] for v in VARIANTS}
+        current = dict.fromkeys(VARIANTS, -1)
+        steps = 0
+        for leg in ([i, n + i] if return_trip else [i]):
+            obs, info = env.reset(seed=seed + i, options={"episode_index": leg})
+            done = False
+            while True:  # the last observation (at the goal) is localised too
+                t = {k: torch.as_tensor(obs[k])[None] for k in
+                     ("rgb", "depth", "det_boxes", "det_categories", "det_scores", "det_mask")}
+                mask = t["det_mask"].bool()
+                img = image_fn(t["rgb"], t["depth"])
+                objf = object_fn(t["rgb"], t["det_boxes"], mask)
+                pos = torch.tensor([info["agent_position"]], dtype=torch.float64)
+                for v in VARIANTS:
+                    b = builders[v]
+                    if v == "objects":
+                        ev = b.update(img, objf, t["det_categories"], t["det_scores"], mask)
+                    else:  # no detections reach the builder: one always-masked slot
+                        ev = b.update(img, objf[:, :1], t["det_categories"][:, :1],
+                                      t["det_scores"][:, :1], torch.zeros_like(mask[:, :1]))
+                    node = b.state.current_node
+                    recorders[v].record(ev, node, pos)
+                    correct, evaluable = recorders[v].correct(node, pos)
+                    ok = bool(correct[0] & evaluable[0])
+                    c = counts[v]
+                    c[0] += ok
+                    c[1] += bool(evaluable[0])
+                    if int(ev[0]) == int(GraphEvent.LOCALIZED) and int(node[0]) != current[v]:
+                        c[2] += 1
+                        c[3] += ok
+                    current[v] = int(node[0])
+                if done:
+                    break
+                obs, _, term, trunc, info = env.step(env.unwrapped.oracle_action())
+                done = term or trunc
+            steps += info["steps"]
+        ep = env.unwrapped.episode_set[i]
+        row: dict[str, Any] = {"index": i, "episode_id": ep.episode_id,
+                               "difficulty": ep.difficulty, "steps": steps}
+        for v in VARIANTS:
+            s = builders[v].state
+            c = counts[v]
+            row |= {f"{v}_correct": c[0], f"{v}_evaluable": c[1],
+                    f"{v}_accuracy": c[0] / c[1] if c[1] else float("nan"),
+                    f"{v}_relocalized": c[2], f"{v}_relocalized_correct": c[3],
+                    f"{v}_image_nodes": int(s.num_image_nodes[0]),
+                    f"{v}_object_nodes": int(s.num_object_nodes[0]) if v == "objects" else 0}
+        rows.append(row)
+    return rows
+
+
+def summarize_localization(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per variant: accuracy over all evaluable steps (and per difficulty), the mean of the
+    per-episode accuracies, mean node counts."""
+    out: dict[str, Any] = {}
+    for v in VARIANTS:
+        def acc(sel: list[dict], v: str = v) -> float:
+            e = sum(r[f"{v}_evaluable"] for r in sel)
+            return sum(r[f"{v}_correct"] for r in sel) / e if e else float("nan")
+
+        reloc = sum(r[f"{v}_relocalized"] for r in rows)
+        out[v] = {"accuracy": acc(rows),
+                  "episode_mean_accuracy": float(np.nanmean([r[f"{v}_accuracy"] for r in rows])),
+                  **{d: acc([r for r in rows if r["difficulty"] == d]) for d in _DIFFICULTIES},
+                  "image_nodes": float(np.mean([r[f"{v}_image_nodes"] for r in rows])),
+                  "object_nodes": float(np.mean([r[f"{v}_object_nodes"] for r in rows])),
+                  "steps": sum(r[f"{v}_evaluable"] for r in rows),
+                  "relocalized": reloc, "relocalized_accuracy":
+                      sum(r[f"{v}_relocalized_correct"] for r in rows) / reloc if reloc
+                      else float("nan")}
+    return out
+
+
+def localization_markdown(summary: dict[str, Any], title: str) -> str:
+    def pct(x: float) -> str:
+        return "-" if not np.isfinite(x) else f"{100 * x:.1f}"
+
+    names = {"objects": "with object nodes (TSGM)", "no_objects": "without (image only, VGM)"}
+    paper = {"objects": "68.2", "no_objects": "38.5"}
+    lines = [f"# {title}", "",
+             "| Graph | Easy | Medium | Hard | Overall | Paper | Re-localisations (correct %) "
+             "| Image nodes | Object nodes |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for v in VARIANTS:
+        s = summary[v]
+        lines.append(f"| {names[v]} | {pct(s['easy'])} | {pct(s['medium'])} | {pct(s['hard'])} "
+                     f"| {pct(s['accuracy'])} | {paper[v]} | {s['relocalized']} "
+                     f"({pct(s['relocalized_accuracy'])}) | {s['image_nodes']:.1f} "
+                     f"| {s['object_nodes']:.1f} |")
+    lines += ["", "Localisation accuracy (%): steps whose current node is the image node created "
+              "closest to the agent, over all steps of the oracle's episodes. Re-localisations: "
+              "steps that moved the current node to an older node (place recognition), and the "
+              "share of them that picked the closest node. Node counts: means per episode, at "
+              "its end."]
+    return "\n".join(lines) + "\n"
+
+
+def localization_experiment(cfg: Any, out: Path) -> dict[str, Any]:
+    """The stage's ``localization=true`` mode: ``localization.csv`` (per episode),
+    ``localization.md``; returns the metrics (written to metrics.json by the stage)."""
+    import gymnasium as gym
+    import torch
+    from omegaconf import OmegaConf
+
+    import tsgm.env  # noqa: F401
+    from tsgm.cli import _graph_encoders
+    from tsgm.env.episodes import load_episode_set, resolve_episode_file
+
+    if cfg.agent != "oracle":
+        raise ValueError(f"localization=true drives the oracle; agent={cfg.agent!r} is not used "
+                         "(leave agent=oracle)")
+    g = cfg.graph
+    if g.encoder not in ("descriptor", "checkpoint"):
+        raise ValueError(f"graph.encoder={g.encoder!r}: choose 'descriptor' or 'checkpoint'")
+    if g.encoder == "checkpoint" and not (g.image_checkpoint and g.object_checkpoint):
+        raise ValueError("graph.encoder=checkpoint needs graph.image_checkpoint and "
+                         "graph.object_checkpoint")
+    t0 = time.perf_counter()
+    image_fn, object_fn = _graph_encoders(SimpleNamespace(
+        encoder=g.encoder, image_checkpoint=g.image_checkpoint,
+        object_checkpoint=g.object_checkpoint, fit_poses=g.fit_poses, seed=cfg.seed))
+    episode_set = load_episode_set(resolve_episode_file(cfg.episodes))
+    n = len(episode_set)
+    indices = list(range(n if cfg.max_episodes is None else min(n, cfg.max_episodes)))
+    env = gym.make("tsgm/ImageGoalNav-v0", detector=cfg.detector, max_steps=cfg.max_steps,
+                   episodes=with_return_trips(episode_set) if g.return_trip else episode_set)
+    try:
+        with torch.no_grad():
+            rows = run_localization(env, image_fn, object_fn, indices, g, cfg.seed,
+                                    cfg.progress, g.return_trip)
+    finally:
+        env.close()
+    summary = summarize_localization(rows)
+    with (out / "localization.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    title = (f"Localisation, oracle on {cfg.episodes} ({len(rows)} episodes"
+             f"{', there and back' if g.return_trip else ''}), {g.encoder} encoders")
+    (out / "localization.md").write_text(localization_markdown(summary, title))
+    return {"mode": "localization", "episodes": len(rows), "localization": summary,
+            "seconds": time.perf_counter() - t0,
+            "config": OmegaConf.to_container(cfg, resolve=True)}

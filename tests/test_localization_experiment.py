@@ -1,0 +1,76 @@
+"""tsgm-evaluate localization=true: the appendix's experiment (graph with / without object
+nodes along oracle episodes, localisation accuracy of each)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from stages import run_stage
+
+
+def _check(loc: dict, rows: int) -> None:
+    for v in ("objects", "no_objects"):
+        assert 0.0 <= loc[v]["accuracy"] <= 1.0
+        assert loc[v]["steps"] > rows  # every step of every episode is scored
+        assert loc[v]["image_nodes"] >= 1
+    assert loc["objects"]["object_nodes"] > 0  # TSGM's graph has object nodes ...
+    assert loc["no_objects"]["object_nodes"] == 0  # ... the image-only one none
+
+
+def test_localization_stage_writes_both_variants(tmp_path):
+    out = tmp_path / "loc"
+    res = run_stage("evaluate", ["debug=smoke", "localization=true", "max_episodes=2",
+                                 f"hydra.run.dir={out}"], tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["mode"] == "localization" and m["episodes"] == 2
+    _check(m["localization"], 2)
+    md = (out / "localization.md").read_text()
+    assert "| with object nodes (TSGM) |" in md and "| without (image only, VGM) |" in md
+    assert len((out / "localization.csv").read_text().splitlines()) == 3
+    assert not (out / "results.md").exists()  # no agent evaluation in this mode
+    res = run_stage("evaluate", ["debug=smoke", "localization=true", "agent=random",
+                                 f"hydra.run.dir={tmp_path / 'r'}"], tmp_path)
+    assert res.returncode != 0 and "agent='random' is not used" in res.stderr
+
+
+def test_return_trip_revisits_places():
+    """With the way back, the graph is kept: the agent re-localises to nodes of the way out."""
+    import gymnasium as gym
+    import torch
+    from omegaconf import OmegaConf
+
+    import tsgm.env  # noqa: F401
+    from tsgm.env.episodes import load_episode_set, resolve_episode_file
+    from tsgm.eval.localization import (
+        LocalizationGraphConfig,
+        run_localization,
+        summarize_localization,
+        with_return_trips,
+    )
+    from tsgm.models.descriptors import ObjectDescriptor, PanoramaDescriptor
+
+    es = load_episode_set(resolve_episode_file("test_mini"))
+    env = gym.make("tsgm/ImageGoalNav-v0", episodes=with_return_trips(es))
+    assert len(env.unwrapped.episode_set) == 2 * len(es)
+    back = env.unwrapped.episode_set[len(es)]
+    assert back.start_position == es[0].goal_position and back.goal_position == es[0].start_position
+    # the descriptor fitted on a few panoramas of the episodes' own starts: enough for a test
+    rgbs, depths = [], []
+    for i in (0, 1):
+        obs, _ = env.reset(options={"episode_index": i})
+        rgbs.append(obs["rgb"])
+        depths.append(obs["depth"])
+    image = PanoramaDescriptor().fit(torch.as_tensor(np.stack(rgbs)),
+                                     torch.as_tensor(np.stack(depths)))
+    g = OmegaConf.structured(LocalizationGraphConfig)
+    with torch.no_grad():
+        rows = run_localization(env, image, ObjectDescriptor(), [0, 1], g, 0, return_trip=True)
+    env.close()
+    assert all(r["steps"] > 2 * 5 for r in rows)  # out and back
+    loc = summarize_localization(rows)
+    _check(loc, 2)
+    assert loc["objects"]["relocalized"] > 0
+    assert 0.0 <= loc["objects"]["relocalized_accuracy"] <= 1.0
