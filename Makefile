@@ -14,7 +14,7 @@ export MUJOCO_GL ?= egl
 # pip on these machines warns once per missing local index entry: keep the log readable
 PIP_FILTER := { grep -v '^WARNING: Location' || true; }
 
-.PHONY: demo test test-all lint system-deps install episodes bench graph clean
+.PHONY: demo reproduce explore test test-all lint system-deps install episodes bench graph clean
 
 system-deps:
 	@if ! dpkg -s $(APT_PACKAGES) >/dev/null 2>&1; then \
@@ -34,7 +34,18 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# the main job: collect -> pretrain -> BC (TSGM, VGM, RGBD+RL) -> PPO -> evaluate -> report,
+# ~20 min on 2 cores, into outputs/pipeline/<date>/ (report/report.md). ARGS: more overrides,
+# e.g. ARGS="hydra.run.dir=outputs/pipeline/<date>" resumes a killed run.
 demo: install
+	$(VENV)/bin/tsgm-pipeline debug=demo $(ARGS)
+
+# the same pipeline at every stage's 2-core cpu preset, four agents (~2.5-3 h on 2 cores)
+reproduce: install
+	$(VENV)/bin/tsgm-pipeline debug=reproduce $(ARGS)
+
+# a quick look (about a minute): a house, the oracle, maps, panoramas, the graph memory
+explore: install
 	$(VENV)/bin/tsgm-explore
 	$(VENV)/bin/tsgm-draw-graph
 

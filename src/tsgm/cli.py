@@ -162,6 +162,13 @@ def finetune() -> None:
     main()
 
 
+def pipeline() -> None:
+    """tsgm-pipeline: collect -> pretrain -> BC -> PPO -> evaluate -> report, one command."""
+    from tsgm.pipeline import main
+
+    main()
+
+
 def report() -> None:
     """tsgm-report: the tables and figures of a set of runs on one Markdown page."""
     from tsgm.viz.report import main

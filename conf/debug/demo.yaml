@@ -1,0 +1,2 @@
+# the main job's scale (make demo, about 20 min for the whole pipeline on 2 cores):
+# selects conf/preset/<stage>/demo.yaml

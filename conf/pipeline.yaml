@@ -1,0 +1,30 @@
+# tsgm-pipeline: collect -> pretrain encoders -> BC (TSGM and baselines) -> short PPO ->
+# evaluate every agent and the bounds -> report (src/tsgm/pipeline.py, docs/pipeline.md).
+# make demo = tsgm-pipeline debug=demo (~20 min, 2 cores); make reproduce = debug=reproduce.
+# Rerunning with the same hydra.run.dir resumes (finished steps are skipped).
+defaults:
+  - pipeline_schema
+  - _self_
+  - debug: none
+  - preset/pipeline@_global_: ${debug}
+
+stage_preset: demo          # debug=<this> for collect, pretraining, BC and PPO
+encoders: pretrained        # pretrained | descriptors (training-free, no pretraining steps)
+thresholds: measured        # measured: tau_i / tau_o from the pretraining runs | paper: 0.75 / 0.8
+agents: [tsgm, vgm, rgbd_rl]
+finetune: [tsgm]
+eval_episodes: test_mini
+eval_per_difficulty: 3      # a balanced subset; null: the whole set
+eval_num_envs: 2
+bounds: true                # oracle and random too
+seed: 0
+extra: {}                   # e.g. extra={train:[trainer.max_steps=50]}
+
+hydra:
+  run:
+    dir: outputs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra:job.num}
+  job:
+    name: pipeline

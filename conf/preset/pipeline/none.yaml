@@ -1,0 +1,2 @@
+# @package _global_
+# no preset: conf/pipeline.yaml as it is

@@ -1,0 +1,195 @@
+"""``tsgm-pipeline``: the whole job in one command - collect -> pretrain the two encoders ->
+behaviour cloning of TSGM and the baselines -> a short PPO fine-tuning -> evaluation of every
+agent and the two bounds on a fixed episode set -> the report.
+
+Each step is one stage, run as its console script in a fresh process (as a user would), with
+its run directory ``<root>/<step>`` and its output in ``<root>/<step>.log``; a step whose run
+directory already holds ``metrics.json`` is skipped, so rerunning the same ``root`` after a
+kill resumes where it stopped. ``stage_preset`` is the ``debug=`` preset every training stage
+runs with (``demo`` for ``make demo``, ``cpu`` for ``make reproduce``, ``gpu`` for the paper's
+scale). With pretrained encoders the graph thresholds tau_i / tau_o are the ones the
+pretraining stages measured on their encoders (``thresholds: measured``; ``paper``: 0.75 / 0.8).
+``<root>/pipeline.json`` records every step's command, status and wall time.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import hydra
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig
+
+from tsgm.config import CONF_DIR, run_dir
+
+__all__ = ["PipelineConfig", "Step", "agent_steps", "data_and_encoder_steps", "main"]
+
+
+@dataclass
+class PipelineConfig:
+    """Typed schema of conf/pipeline.yaml."""
+
+    stage_preset: str = "demo"  # debug=<this> for collect, pretraining, BC and PPO
+    encoders: str = "pretrained"  # pretrained (both pretraining stages) | descriptors
+    thresholds: str = "measured"  # measured (the pretraining stages' tau) | paper
+    agents: list[str] = field(default_factory=lambda: ["tsgm", "vgm", "rgbd_rl"])
+    finetune: list[str] = field(default_factory=lambda: ["tsgm"])  # BC agents PPO continues
+    eval_episodes: str = "test_mini"
+    eval_per_difficulty: int | None = 3  # a balanced subset of the set; null: all of it
+    eval_num_envs: int = 2
+    bounds: bool = True  # evaluate the oracle (upper) and a random agent (lower) too
+    seed: int = 0
+    #: extra overrides per step kind (collect, pretrain_object, pretrain_image, train,
+    #: finetune, evaluate, report)
+    extra: dict[str, list[str]] = field(default_factory=dict)
+    debug: Any = None
+
+
+ConfigStore.instance().store(name="pipeline_schema", node=PipelineConfig)
+
+
+@dataclass
+class Step:
+    name: str  #: its run directory under the root
+    stage: str  #: the console script is tsgm-<stage>
+    args: list[str]
+
+
+def _threshold_args(root: Path, cfg: DictConfig) -> list[str]:
+    if cfg.encoders != "pretrained" or cfg.thresholds != "measured":
+        return []
+    out = []
+    for stage, key, arg in (("pretrain_image", "tau_i", "image_threshold"),
+                            ("pretrain_object", "tau_o", "object_threshold")):
+        m = json.loads((root / stage / "metrics.json").read_text())
+        out.append(f"model.memory.{arg}={float(m[key]):.4f}")
+    return out
+
+
+def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
+    """Collection and the two pretraining stages (the later steps' arguments need their
+    outputs: :func:`agent_steps` is called after these ran)."""
+    if cfg.encoders not in ("pretrained", "descriptors"):
+        raise ValueError(f"encoders={cfg.encoders!r}: choose 'pretrained' or 'descriptors'")
+    if cfg.thresholds not in ("measured", "paper"):
+        raise ValueError(f"thresholds={cfg.thresholds!r}: choose 'measured' or 'paper'")
+    unknown = [a for a in cfg.finetune if a not in cfg.agents]
+    if unknown:
+        raise ValueError(f"finetune={list(cfg.finetune)}: {unknown} not among agents="
+                         f"{list(cfg.agents)}")
+    p = f"debug={cfg.stage_preset}"
+    extra = {k: list(v) for k, v in (cfg.extra or {}).items()}
+    steps = [Step("collect", "collect",
+                                    [p, f"out_dir={root / 'data'}", *extra.get("collect", [])])]
+    if cfg.encoders == "pretrained":
+        steps += [Step("pretrain_object", "pretrain_object",
+                       [p, f"seed={cfg.seed}", *extra.get("pretrain_object", [])]),
+                  Step("pretrain_image", "pretrain_image",
+                       [p, f"seed={cfg.seed}", *extra.get("pretrain_image", [])])]
+    return steps
+
+
+def agent_steps(cfg: DictConfig, root: Path) -> list[Step]:
+    """BC of every agent, PPO of ``finetune``'s, evaluation of all of them and the bounds."""
+    p = f"debug={cfg.stage_preset}"
+    extra = {k: list(v) for k, v in (cfg.extra or {}).items()}
+    enc: list[str] = []
+    if cfg.encoders == "pretrained":
+        enc = [f"model.memory.image_checkpoint={root / 'pretrain_image' / 'image_encoder.pt'}",
+               f"model.memory.object_checkpoint={root / 'pretrain_object' / 'object_encoder.pt'}",
+               *_threshold_args(root, cfg)]
+    steps = [Step(f"train_{a}", "train", [p, f"experiment={a}", f"data_dir={root / 'data'}",
+                                          f"seed={cfg.seed}", *enc, *extra.get("train", [])])
+             for a in cfg.agents]
+    steps += [Step(f"finetune_{a}", "finetune",
+                   [p, f"bc_checkpoint={root / f'train_{a}' / 'checkpoints' / 'last.ckpt'}",
+                    f"seed={cfg.seed}", *extra.get("finetune", [])]) for a in cfg.finetune]
+    episodes = str(root / "eval_episodes.json") if cfg.eval_per_difficulty else cfg.eval_episodes
+    common = [f"episodes={episodes}", f"num_envs={cfg.eval_num_envs}", "progress=false",
+              f"seed={cfg.seed}", *extra.get("evaluate", [])]
+    agents: list[tuple[str, list[str]]] = []
+    if cfg.bounds:
+        agents += [("oracle", ["agent=oracle"]), ("random", ["agent=random"])]
+    agents += [(f"{a}_bc", ["agent=checkpoint",
+                            f"ckpt_path={root / f'train_{a}' / 'checkpoints' / 'last.ckpt'}"])
+               for a in cfg.agents]
+    agents += [(f"{a}_ppo", ["agent=checkpoint",
+                             f"ckpt_path={root / f'finetune_{a}' / 'checkpoints' / 'last.pt'}"])
+               for a in cfg.finetune]
+    steps += [Step(f"eval_{name}", "evaluate", [*args, *common]) for name, args in agents]
+    return steps
+
+
+def _eval_subset(cfg: DictConfig, root: Path) -> None:
+    """A balanced subset (``eval_per_difficulty`` per difficulty) of the evaluation set."""
+    if not cfg.eval_per_difficulty:
+        return
+    from tsgm.env.episodes import load_episode_set, resolve_episode_file
+
+    full = load_episode_set(resolve_episode_file(cfg.eval_episodes))
+    sub = full.subset(int(cfg.eval_per_difficulty), f"{full.name}_{cfg.eval_per_difficulty}pd")
+    sub.save(root / "eval_episodes.json")
+
+
+def run_step(step: Step, root: Path) -> dict[str, Any]:
+    """Run one step (skipped when its metrics.json exists); raises naming the step and log."""
+    out = root / step.name
+    log = root / f"{step.name}.log"
+    script = Path(sys.executable).parent / f"tsgm-{step.stage.replace('_', '-')}"
+    cmd = [str(script), *step.args, f"hydra.run.dir={out}"]
+    record: dict[str, Any] = {"step": step.name, "command": " ".join(cmd)}
+    if (out / "metrics.json").is_file():
+        return record | {"status": "skipped (done)", "seconds": 0.0}
+    print(f"[pipeline] {step.name}: {' '.join(cmd[1:])}", flush=True)
+    t0 = time.perf_counter()
+    with log.open("w") as f:
+        rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    seconds = time.perf_counter() - t0
+    if rc != 0:
+        tail = "".join(log.read_text().splitlines(keepends=True)[-15:])
+        raise RuntimeError(f"pipeline step {step.name} failed (exit {rc}); log {log}:\n{tail}")
+    print(f"[pipeline] {step.name}: done in {seconds:.0f} s", flush=True)
+    return record | {"status": "done", "seconds": seconds}
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="pipeline")
+def main(cfg: DictConfig) -> dict[str, Any]:
+    from tsgm.utils import write_metrics
+
+    root = run_dir()
+    t0 = time.perf_counter()
+    records: list[dict[str, Any]] = []
+
+    def save(status: str) -> None:
+        (root / "pipeline.json").write_text(json.dumps(
+            {"status": status, "seconds": time.perf_counter() - t0, "steps": records},
+            indent=2) + "\n")
+
+    try:
+        for step in data_and_encoder_steps(cfg, root):
+            records.append(run_step(step, root))
+            save("running")
+        _eval_subset(cfg, root)
+        for step in agent_steps(cfg, root):
+            records.append(run_step(step, root))
+            save("running")
+        records.append(run_step(Step("report", "report", [
+            f"root={root}", f"title=tsgm pipeline ({cfg.stage_preset})",
+            *(cfg.extra or {}).get("report", [])]), root))
+    except Exception:
+        save("failed")
+        raise
+    save("completed")
+    metrics = {"root": str(root), "seconds": time.perf_counter() - t0,
+               "steps": {r["step"]: r["seconds"] for r in records},
+               "report": str(root / "report" / "report.md")}
+    write_metrics(root, metrics, name="pipeline_metrics.json")
+    print(f"tsgm-pipeline: {len(records)} steps in {metrics['seconds'] / 60:.1f} min; report "
+          f"{metrics['report']}")
+    return metrics
