@@ -16,6 +16,7 @@ finetune: [tsgm]
 eval_episodes: test_mini
 eval_per_difficulty: 3      # a balanced subset; null: the whole set
 eval_num_envs: 2
+eval_deterministic: false   # sampled actions (habitat-baselines' evaluation); true: argmax
 bounds: true                # oracle and random too
 seed: 0
 extra: {}                   # e.g. extra={train:[trainer.max_steps=50]}

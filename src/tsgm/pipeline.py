@@ -43,6 +43,9 @@ class PipelineConfig:
     eval_episodes: str = "test_mini"
     eval_per_difficulty: int | None = 3  # a balanced subset of the set; null: all of it
     eval_num_envs: int = 2
+    #: sampled actions by default, as habitat-baselines evaluates: an argmax policy trained
+    #: by imitation pushes into a wall until the step limit (the oracle data has no collisions)
+    eval_deterministic: bool = False
     bounds: bool = True  # evaluate the oracle (upper) and a random agent (lower) too
     seed: int = 0
     #: extra overrides per step kind (collect, pretrain_object, pretrain_image, train,
@@ -112,7 +115,8 @@ def agent_steps(cfg: DictConfig, root: Path) -> list[Step]:
                     f"seed={cfg.seed}", *extra.get("finetune", [])]) for a in cfg.finetune]
     episodes = str(root / "eval_episodes.json") if cfg.eval_per_difficulty else cfg.eval_episodes
     common = [f"episodes={episodes}", f"num_envs={cfg.eval_num_envs}", "progress=false",
-              f"seed={cfg.seed}", *extra.get("evaluate", [])]
+              f"deterministic={str(cfg.eval_deterministic).lower()}", f"seed={cfg.seed}",
+              *extra.get("evaluate", [])]
     agents: list[tuple[str, list[str]]] = []
     if cfg.bounds:
         agents += [("oracle", ["agent=oracle"]), ("random", ["agent=random"])]
@@ -180,7 +184,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
             records.append(run_step(step, root))
             save("running")
         records.append(run_step(Step("report", "report", [
-            f"root={root}", f"title=tsgm pipeline ({cfg.stage_preset})",
+            f"root={root}", f"title='tsgm pipeline, {cfg.stage_preset} preset'",
             *(cfg.extra or {}).get("report", [])]), root))
     except Exception:
         save("failed")

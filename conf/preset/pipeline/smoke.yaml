@@ -7,3 +7,5 @@ agents: [tsgm]
 finetune: [tsgm]
 eval_per_difficulty: 1
 eval_num_envs: 1
+extra:
+  evaluate: [max_steps=60]
