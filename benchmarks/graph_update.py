@@ -1,6 +1,7 @@
 """Time one GraphBuilder.update step versus graph size, against the bare similarity matmul.
 
 Run by hand:  .venv/bin/python benchmarks/graph_update.py  [--quick] [--threads T] [--new-rate R]
+                                                            [--ops]
 
 For each N (image nodes; M = 5 N object nodes) and B (envs) the graph is pre-filled to 95% of
 capacity with synthetic nodes (chain + loop closures, 12 objects per node, shared with the
@@ -11,7 +12,8 @@ they localise). The pre-filled graph is restored (untimed) whenever an env's gra
 up, so every timed step does the full work. Reported: the median wall time per update step, the
 median of the bare similarity search ``(B, 1, Di) @ (B, Di, N)`` on the same tensors (the limit
 of any implementation), and their ratio. Medians, because the machine is noisy; compare ratios
-within one run.
+within one run. ``--ops`` also counts the aten ops one update dispatches (views included): the
+fixed cost of a step is mostly their per-op overhead.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from torch.utils._python_dispatch import TorchDispatchMode
 
 try:
     from tsgm.memory import GraphBuilder, GraphEvent
@@ -137,6 +140,37 @@ def run(
     }
 
 
+class _OpCounter(TorchDispatchMode):
+    """Counts the aten ops dispatched inside the context."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # noqa: ANN001
+        self.count += 1
+        return func(*args, **(kwargs or {}))
+
+
+def count_ops(n_images: int, num_envs: int, steps: int, new_rate: float) -> float:
+    """Mean aten ops per update step on the benchmark's stream."""
+    g = torch.Generator().manual_seed(0)
+    gb = GraphBuilder(num_envs, n_images, 5 * n_images, 0.75, 0.8,
+                      image_dim=IMAGE_DIM, object_dim=OBJECT_DIM)
+    prefill(gb, fill=0.95, g=g)
+    snapshot = gb.state.clone()
+    counts = []
+    for _ in range(steps):
+        o = observation(gb, g, new_rate)
+        s = gb.state
+        if ((s.num_image_nodes >= n_images) | (s.num_object_nodes > 5 * n_images - K_VALID)).any():
+            gb.state = snapshot.clone()  # as in run()
+        with _OpCounter() as c:
+            gb.update(*o)
+        counts.append(c.count)
+    return statistics.mean(counts)
+
+
 def time_a_ob(n_images: int, num_envs: int, reps: int, dtype: torch.dtype) -> float:
     g = torch.Generator().manual_seed(0)
     gb = GraphBuilder(num_envs, n_images, 5 * n_images, 0.75, 0.8,
@@ -153,6 +187,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="N <= 1000 only, fewer repetitions")
     ap.add_argument("--new-rate", type=float, default=0.5,
                     help="fraction of envs seeing a new place each step (default 0.5)")
+    ap.add_argument("--ops", action="store_true",
+                    help="also count the aten ops per update step (N = 100)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     sizes = [10, 100, 1000] if args.quick else [10, 100, 1000, 10000]
@@ -172,6 +208,12 @@ def main() -> None:
             print(f"| {n:6d} | {5 * n:6d} | {b:2d} | {r['update_ms']:9.3f} | "
                   f"{r['bare_ms']:14.3f} | {ratio:5.1f} | {r['localized']:9.2f} | "
                   f"{r['new']:3.2f} |", flush=True)
+    if args.ops:
+        print()
+        print("aten ops per update step (views included), N = 100, M = 500, mean of 40 steps:")
+        print()
+        for b in (1, 16):
+            print(f"- B = {b:2d}: {count_ops(100, b, 40, args.new_rate):.1f}")
     print()
     print("A_ob = A_c^T (A_im + I) A_c on demand (not part of update), ms:")
     print()

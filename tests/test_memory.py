@@ -631,6 +631,9 @@ def assert_invariants(s: GraphState) -> None:
     assert (s.object_mask.gather(1, listed.flatten(1)).view_as(listed) | (s.node_objects < 0)).all()
     assert not (s.node_objects[~s.image_mask] >= 0).any()
     assert not s.A_im[~s.image_mask].any()
+    # symmetric, zero diagonal (update's unmasked edge write relies on the diagonal)
+    assert torch.equal(s.A_im, s.A_im.transpose(-1, -2))
+    assert not s.A_im.diagonal(dim1=-2, dim2=-1).any()
     n = s.num_image_nodes
     assert ((s.current_node >= 0) == (n > 0)).all() and (s.current_node < n.clamp(min=1)).all()
 
@@ -722,6 +725,19 @@ def test_inactive_envs_are_untouched():
     assert ev[1] == GraphEvent.INACTIVE and (ev[[0, 2]] != GraphEvent.INACTIVE).all()
     assert_states_equal(gb.state[1], before[1])
     assert gb.state.step.tolist() == [6, 5, 6]
+
+
+@pytest.mark.parametrize("policy", ["drop", "replace_lru"])
+def test_all_active_fast_path_equals_an_all_true_active_mask(policy):
+    """active=None skips the `active` masks: the same events and the same state, exactly."""
+    seq = random_sequences(3, 40, seed=8)
+    kw = dict(n=6, m=12, max_objects_per_node=6, capacity_policy=policy)
+    fast, masked = builder(3, **kw), builder(3, **kw)
+    for x in seq:
+        assert torch.equal(fast.update(*x), masked.update(*x, active=torch.ones(3, dtype=bool)))
+    for f in fields(GraphState):
+        assert torch.equal(getattr(fast.state, f.name), getattr(masked.state, f.name)), f.name
+    assert_invariants(fast.state)
 
 
 def test_state_container_utilities():

@@ -287,23 +287,30 @@ _NO_OBJECT = _NO_DETECTION + 1
 _EVENT_ORDER = (GraphEvent.STAY, GraphEvent.LOCALIZED, GraphEvent.NEW_NODE, GraphEvent.DROPPED)
 
 
-def _rows(table: Tensor, ids: Tensor, envs: Tensor) -> Tensor:
-    """``table[envs[e], ids[e, p]]`` for a (B, R, ...) ``table``, (E, P) ``ids`` and (E,)
-    ``envs``: one flat row gather (much cheaper on CPU than advanced indexing)."""
-    flat = (ids + envs[:, None] * table.shape[1]).reshape(-1)
+def _rows(table: Tensor, ids: Tensor, off: Tensor) -> Tensor:
+    """``table[e, ids[e, ...]]`` for a (B, R, ...) ``table`` and (E, ...) ``ids``, ``off`` (E,)
+    being ``R *`` the env of each row (``_env_offsets``): one flat row gather (much cheaper on
+    CPU than advanced indexing)."""
+    flat = (ids + off.view(-1, *(1,) * (ids.ndim - 1))).reshape(-1)
     rows = table.reshape(-1, *table.shape[2:]).index_select(0, flat)
     return rows.view(*ids.shape, *table.shape[2:])
 
 
 def _pack(ids: Tensor) -> Tensor:
     """Move the valid ids (>= 0) of each row (last dim) to the front, keeping their order."""
-    return ids.gather(-1, (ids < 0).to(torch.uint8).argsort(dim=-1, stable=True))
+    valid = (ids >= 0).view(torch.uint8)  # valid first: descending, stable
+    return ids.gather(-1, valid.argsort(dim=-1, descending=True, stable=True))
 
 
 def _trim(ids: Tensor) -> tuple[Tensor, Tensor]:
     """Left-packed id lists (..., W) cut to the longest list (at least 1), and their lengths."""
     counts = (ids >= 0).sum(-1)
     return ids[..., : max(1, int(counts.max()))], counts
+
+
+def _pick(x: Tensor, envs: Tensor, num_envs: int) -> Tensor:
+    """The rows ``envs`` of ``x``; ``x`` itself when ``envs`` are all ``num_envs`` envs."""
+    return x if envs.shape[0] == num_envs else x.index_select(0, envs)
 
 
 class _Detections(NamedTuple):
@@ -313,7 +320,10 @@ class _Detections(NamedTuple):
     c: Tensor  # (B, K) categories; _NO_DETECTION where invalid, so equal to no category
     s: Tensor  # (B, K) scores
     m: Tensor  # (B, K) valid
-    n_dropped: Tensor  # (B,) valid detections beyond max_objects_per_node
+
+    def pick(self, envs: Tensor, num_envs: int) -> _Detections:
+        """The detections of the envs ``envs`` (see ``_pick``)."""
+        return _Detections(*(_pick(x, envs, num_envs) for x in self))
 
 
 class GraphBuilder(nn.Module):
@@ -321,7 +331,8 @@ class GraphBuilder(nn.Module):
 
     Encoders are not part of it: ``update`` takes already-encoded features. Cosines are computed
     on L2-normalised features, and features are stored normalised. Everything runs under
-    ``torch.no_grad`` (the memory is built from frozen pretrained encoders).
+    ``torch.no_grad`` (the memory is built from frozen pretrained encoders; the step itself in
+    ``torch.inference_mode``).
 
     One step, per env (``t`` = ``state.step``, ``l`` = ``state.current_node`` before the step):
 
@@ -469,17 +480,42 @@ class GraphBuilder(nn.Module):
         self._make_consts(device)
 
     def _make_consts(self, device: torch.device) -> None:
-        B, K = self.num_envs, self.config.max_objects_per_node
+        c = self.config
+        B, N, K = self.num_envs, c.max_image_nodes, c.max_objects_per_node
+        bix = torch.arange(B, device=device)
+
+        def scalar(value: float, dtype: torch.dtype) -> Tensor:
+            return torch.tensor(value, dtype=dtype, device=device)
+
         self._consts = {
-            "bix": torch.arange(B, device=device),
-            "true": torch.ones(B, dtype=torch.bool, device=device),
+            "bix": bix,
+            "img_off": bix * N,  # env b's first row in a (B * N, ...) view (see _rows)
+            "obj_off": bix * c.max_object_nodes,
             "false": torch.zeros(B, dtype=torch.bool, device=device),
             "zero": torch.zeros(B, dtype=torch.long, device=device),
             "codes": torch.tensor([int(e) for e in _EVENT_ORDER], device=device),
-            "slots": torch.arange(self.config.max_object_nodes, device=device),
+            "slots": torch.arange(c.max_object_nodes, device=device),
             # [k, k'] is True when k' < k: "an earlier (higher-scoring) detection"
             "earlier": torch.ones(K, K, dtype=torch.bool, device=device).tril(-1),
+            # 0-dim operands instead of Python scalars, which cost a conversion in every eager
+            # op; in the dtype of the tensors they meet (the value a Python scalar casts to)
+            "tau_i": scalar(c.image_threshold, self.dtype),
+            # every cosine is > -2: the same test, and the -inf of "no object" never passes it
+            "tau_o": scalar(max(c.object_threshold, -2.0), self.dtype),
+            "tau_co": scalar(c.co_threshold, torch.get_default_dtype()),  # CO: long / long
+            "-inf": scalar(float("-inf"), self.dtype),
+            "-1": scalar(-1, torch.long),
+            "0": scalar(0, torch.long),
+            "True": scalar(True, torch.bool),
+            "no_detection": scalar(_NO_DETECTION, torch.long),
+            "no_object": scalar(_NO_OBJECT, torch.long),
         }
+
+    def _env_offsets(self, envs: Tensor, table: str) -> Tensor:
+        """``_rows`` offsets of the envs ``envs`` (all of them: the precomputed ones) in the
+        image (``table="img"``) or object (``"obj"``) tables."""
+        off = self._consts[f"{table}_off"]
+        return off if envs.shape[0] == self.num_envs else off.index_select(0, envs)
 
     @property
     def state(self) -> GraphState:
@@ -525,9 +561,9 @@ class GraphBuilder(nn.Module):
         super()._apply(fn, recurse)
         if self._state is not None:
             self._state = self._state.apply(fn)
-            self._make_consts(self._state.device)
             self._device = self._state.device
             self.dtype = self._state.image_features.dtype
+            self._make_consts(self._state.device)
         return self
 
     @torch.no_grad()
@@ -595,17 +631,38 @@ class GraphBuilder(nn.Module):
             raise ValueError(f"image_features dim {image_features.shape[1]} != {self.image_dim}")
         if object_features.shape[2] != s.object_features.shape[-1]:
             raise ValueError(f"object_features dim {object_features.shape[2]} != {self.object_dim}")
+        # Inference mode skips the autograd bookkeeping of every op (~10 % of the step). The
+        # state's tensors stay normal tensors (updated in place); the returned codes are cloned
+        # out of inference mode so that callers may use them in any way.
+        with torch.inference_mode():
+            events = self._step(s, image_features, object_features, object_categories,
+                                object_scores, object_mask, active)
+        return events.clone()
 
+    def _step(
+        self,
+        s: GraphState,
+        image_features: Tensor,
+        object_features: Tensor,
+        object_categories: Tensor,
+        object_scores: Tensor,
+        object_mask: Tensor,
+        active: Tensor | None,
+    ) -> Tensor:
+        """The body of ``update`` (inputs checked, state allocated)."""
         c = self.config
+        k = self._consts
+        B = self.num_envs
         dev = s.device
         N = c.max_image_nodes
-        bix = self._consts["bix"]
+        bix = k["bix"]
         t, last = s.step, s.current_node  # last = l, the last localised node before this step
         last0 = last.clamp(min=0)
-        act = self._consts["true"] if active is None else active.to(dev, torch.bool)
+        # the usual call has every env active: then no `act &` masks are computed at all
+        act = None if active is None else active.to(dev, torch.bool)
         f = F.normalize(image_features.to(dev, self.dtype), dim=-1)
-        det = self._prepare_detections(object_features, object_categories, object_scores,
-                                       object_mask)
+        det, n_dropped_det = self._prepare_detections(object_features, object_categories,
+                                                      object_scores, object_mask)
 
         # ---- 1. localisation: sim >= tau_i and CO > co_threshold, the most similar such node
         n_img = s.image_mask.sum(1)
@@ -617,102 +674,107 @@ class GraphBuilder(nn.Module):
         # (one more is looked at to detect truncation), trimmed to what this batch needs (exact;
         # usually 0 or 1 node, and 0 skips the CO work).
         top_sim, top = sims.topk(min(c.num_candidates + 1, N), dim=1)  # most similar first
-        similar = top_sim[:, : c.num_candidates] >= c.image_threshold
+        similar = top_sim[:, : c.num_candidates] >= k["tau_i"]
         C = int(similar.sum(1).max())
-        has_loc, loc_node = self._consts["false"], last0
+        has_loc, loc_node = k["false"], last0
         if C > 0:
-            cand_sim, cand = top_sim[:, :C], top[:, :C]
-            co = self._common_objects(s, cand, det)
-            loc_ok = (cand_sim >= c.image_threshold) & (co > c.co_threshold)
-            has_loc = act & loc_ok.any(1)
-            first = loc_ok.to(torch.uint8).argmax(1, keepdim=True)  # first True = most similar
+            cand = top[:, :C]
+            loc_ok = similar[:, :C] & self._passes_co(self._common_objects(s, cand, det))
+            has_loc = loc_ok.any(1) if act is None else act & loc_ok.any(1)
+            first = loc_ok.view(torch.uint8).argmax(1, keepdim=True)  # first True: most similar
             loc_node = torch.where(has_loc, cand.gather(1, first).squeeze(1), last0)
-        rest = act & ~has_loc
-        truncated_cand = rest & (top_sim[:, -1] >= c.image_threshold)
+        rest = ~has_loc if act is None else act & ~has_loc
         if c.num_candidates >= N:
-            truncated_cand = self._consts["false"]
+            truncated_cand = k["false"]
+        else:
+            truncated_cand = rest & (top_sim[:, -1] >= k["tau_i"])
 
         # ---- 2. a new node when the view is not similar to l (or the graph is empty)
-        new_place = empty | (sims.gather(1, last0[:, None]).squeeze(1) <= c.image_threshold)
+        new_place = empty | (sims.gather(1, last0[:, None]).squeeze(1) <= k["tau_i"])
         is_new = rest & new_place
         stay = rest & ~new_place
         full = n_img >= N
         slot = n_img.clamp(max=N - 1)
-        evicted = self._consts["false"]
-        if c.capacity_policy == "replace_lru" and bool((is_new & full).any()):
+        dropped = is_new & full
+        evicted = k["false"]
+        if c.capacity_policy == "replace_lru" and bool(dropped.any()):
             big = torch.iinfo(torch.long).max
             key = s.image_last_visit.masked_fill(~s.image_mask, big)
             key[bix, last0] = big  # never evict the node the agent is at
             vkey, victim = key.min(1)
-            evicted = is_new & full & (vkey < big)
+            evicted = dropped & (vkey < big)
             slot = torch.where(full, victim, slot)
             vb = evicted.nonzero().squeeze(1)
             s.A_im[vb, slot[vb], :] = False  # the evicted node's edges go with it
             s.A_im[vb, :, slot[vb]] = False
-        added = is_new & (~full | evicted)
-        dropped = is_new & ~added
+            dropped = dropped & ~evicted
+        added = is_new ^ dropped  # (dropped is a subset of is_new)
 
         ab = added.nonzero().squeeze(1)  # envs that add a node: the object work is theirs only
-        n_dropped_obj = n_evicted_obj = self._consts["zero"]
-        truncated_nb = self._consts["false"]
-        if ab.numel():
-            det_ab = det if ab.numel() == B else _Detections(*(x.index_select(0, ab) for x in det))
+        E = ab.shape[0]
+        n_dropped_obj = n_evicted_obj = k["zero"]
+        truncated_nb = k["false"]
+        if E:
+            a_slot, a_t = _pick(slot, ab, B), _pick(t, ab, B)
             row, dropped_ab, evicted_ab, truncated_ab = self._process_objects(
-                s, ab, last0[ab], t[ab], det_ab
+                s, ab, _pick(last0, ab, B), a_t, det.pick(ab, B)
             )
-            n_dropped_obj = n_dropped_obj.index_copy(0, ab, dropped_ab)
-            n_evicted_obj = n_evicted_obj.index_copy(0, ab, evicted_ab)
-            truncated_nb = truncated_nb.index_copy(0, ab, truncated_ab)
+            n_dropped_obj = k["zero"].index_copy(0, ab, dropped_ab)
+            if c.capacity_policy == "replace_lru":
+                n_evicted_obj = k["zero"].index_copy(0, ab, evicted_ab)
+            if c.neighbor_hops == 1 and c.max_neighbor_nodes > 0:
+                truncated_nb = k["false"].index_copy(0, ab, truncated_ab)
+            s.image_mask.index_put_((ab, a_slot), k["True"])
+            s.image_created.index_put_((ab, a_slot), a_t)
+            s.node_objects.index_put_((ab, a_slot), row)
 
         # ---- image-node writes
         write = has_loc | added
         target = torch.where(added, slot, loc_node)  # l for STAY / DROPPED / inactive envs
+        moved = target != last0  # a node other than l was written (l >= 0 then)
         if c.relocalize_feature_update == "always":
             write_feature = write
         elif c.relocalize_feature_update == "other":
-            write_feature = added | (has_loc & (loc_node != last))
+            write_feature = added | (has_loc & moved)
         else:
             write_feature = added
         old = s.image_features[bix, target]
-        s.image_features[bix, target] = torch.where(write_feature[:, None], f, old)
+        s.image_features.index_put_((bix, target), torch.where(write_feature[:, None], f, old))
         # the node the agent is at after this step is stamped as visited
-        s.image_last_visit[bix, target] = torch.where(act, t, s.image_last_visit[bix, target])
-        if ab.numel():
-            a_slot = slot[ab]
-            s.image_mask[ab, a_slot] = True
-            s.image_created[ab, a_slot] = t[ab]
-            s.node_objects[ab, a_slot] = row
-        eb = (write & ~empty & (target != last)).nonzero().squeeze(1)
-        e_new, e_last = target[eb], last[eb]
-        s.A_im[eb, e_new, e_last] = True
-        s.A_im[eb, e_last, e_new] = True
+        if act is None:
+            s.image_last_visit.index_put_((bix, target), t)
+        else:
+            stamp = torch.where(act, t, s.image_last_visit[bix, target])
+            s.image_last_visit.index_put_((bix, target), stamp)
+        # The edge l -- target where a node other than l was written. Everywhere else (STAY,
+        # DROPPED, inactive, localised at l, empty graph) target == l0: (target, l0) is on the
+        # zero diagonal, and writing `moved` (False) keeps it zero, so one unmasked write does.
+        s.A_im.index_put_((bix, torch.stack([target, last0]), torch.stack([last0, target])),
+                          moved)
         s.current_node.copy_(
             torch.where(write if c.relocalize_updates_current else added, target, last)
         )
 
-        s.stats += torch.stack(
-            [
-                dropped.long(),
-                n_dropped_obj,
-                evicted.long(),
-                n_evicted_obj,
-                det.n_dropped * act,
-                truncated_cand.long(),
-                truncated_nb.long(),
-            ],
+        if act is not None:
+            n_dropped_det = n_dropped_det * act
+        s.stats += torch.stack(  # bool columns are promoted to long
+            [dropped, n_dropped_obj, evicted, n_evicted_obj, n_dropped_det, truncated_cand,
+             truncated_nb],
             dim=1,
         )
-        s.step += act.long()
+        s.step += 1 if act is None else act
         # the masks are mutually exclusive; INACTIVE (0) where none is set
         masks = torch.stack([stay, has_loc, added, dropped], dim=1)
-        return (masks * self._consts["codes"]).sum(1)
+        return (masks * k["codes"]).sum(1)
 
     # -- helpers -------------------------------------------------------------------------------
 
     def _prepare_detections(
         self, feats: Tensor, cats: Tensor, scores: Tensor, mask: Tensor
-    ) -> _Detections:
-        """Sort detections by score (highest first) and keep at most max_objects_per_node."""
+    ) -> tuple[_Detections, Tensor]:
+        """Sort detections by score (highest first) and keep at most max_objects_per_node; and
+        the numbers (B,) of valid detections beyond that."""
+        k = self._consts
         dev = self.device
         Kn = self.config.max_objects_per_node
         B, K, Do = feats.shape
@@ -721,74 +783,94 @@ class GraphBuilder(nn.Module):
             cats = torch.zeros(B, 1, dtype=torch.long)
             scores = torch.zeros(B, 1)
             mask = torch.zeros(B, 1, dtype=torch.bool)
+            K = 1
         mask = mask.to(dev, torch.bool)
-        key = scores.to(dev, self.dtype).masked_fill(~mask, float("-inf"))
+        key = torch.where(mask, scores.to(dev, self.dtype), k["-inf"])
         det_s, order = key.sort(dim=1, descending=True, stable=True)
         n_valid = mask.sum(1)
         width = max(1, min(Kn, int(n_valid.max())))  # valid ones come first: cut the padding
         det_s, order = det_s[:, :width], order[:, :width]
         det_m = mask.gather(1, order)
-        det_c = torch.where(det_m, cats.to(dev, torch.long).gather(1, order), _NO_DETECTION)
-        det_f = F.normalize(_rows(feats.to(dev, self.dtype), order, self._consts["bix"]), dim=-1)
-        return _Detections(det_f, det_c, det_s, det_m, (n_valid - Kn).clamp(min=0))
+        det_c = torch.where(det_m, cats.to(dev, torch.long).gather(1, order), k["no_detection"])
+        if f"det_off{K}" not in k:  # _rows offsets of a (B, K, Do) input, cached per K
+            k[f"det_off{K}"] = k["bix"] * K
+        det_f = F.normalize(_rows(feats.to(dev, self.dtype), order, k[f"det_off{K}"]), dim=-1)
+        n_dropped = (n_valid - Kn).clamp(min=0) if Kn < K else k["zero"]
+        return _Detections(det_f, det_c, det_s, det_m), n_dropped
 
     def _object_matches(
-        self, s: GraphState, envs: Tensor, ids: Tensor, det: _Detections
-    ) -> tuple[Tensor, Tensor]:
-        """Cosines (E, K, P) between the detections of the envs ``envs`` and their objects
-        ``ids`` (E, P) (-1 = none), and whether they match: cosine >= object_threshold and the
-        same category (a valid detection and a valid object; see ``_Detections.c``)."""
-        ids0 = ids.clamp(min=0)
-        cos = torch.bmm(det.f, _rows(s.object_features, ids0, envs).transpose(1, 2))
-        cats = torch.where(ids >= 0, _rows(s.object_categories, ids0, envs), _NO_OBJECT)
-        return cos, (cos >= self.config.object_threshold) & (det.c[:, :, None] == cats[:, None, :])
+        self, s: GraphState, off: Tensor, ids: Tensor, det: _Detections
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Cosines (E, K, P) between the detections of E envs (their ``_rows`` offsets ``off``)
+        and their objects ``ids`` (E, ...) (-1 = none; P = the size of the trailing dims), and
+        whether they have the same category (a valid detection and a valid object, see
+        ``_Detections.c``; a match also needs cosine >= object_threshold). Also ``ids``
+        clamped to >= 0, flattened to (E, P)."""
+        k = self._consts
+        E = ids.shape[0]
+        ids0 = ids.clamp(min=0).reshape(E, -1)
+        flat = (ids0 + off[:, None]).view(-1)
+        objs = s.object_features.reshape(-1, s.object_features.shape[-1]).index_select(0, flat)
+        cos = torch.bmm(det.f, objs.view(E, ids0.shape[1], -1).transpose(1, 2))
+        cats = s.object_categories.reshape(-1).index_select(0, flat).view_as(ids0)
+        cats = torch.where((ids >= 0).reshape_as(ids0), cats, k["no_object"])
+        return cos, det.c[:, :, None] == cats[:, None, :], ids0
+
+    def _passes_co(self, co: Tensor) -> Tensor:
+        tau = self._consts["tau_co"]  # the default dtype may have changed since it was made
+        return co > (tau if tau.dtype == co.dtype else self.config.co_threshold)
 
     def _common_objects(self, s: GraphState, cand: Tensor, det: _Detections) -> Tensor:
         """(B, C) CO(x_m, x_t) for the candidate image nodes ``cand`` (see class docstring)."""
         c = self.config
+        k = self._consts
         B, C = cand.shape
-        ids, n_m = _trim(_rows(s.node_objects, cand, self._consts["bix"]))  # (B, C, W), |O(x_m)|
+        ids, n_m = _trim(_rows(s.node_objects, cand, k["img_off"]))  # (B, C, W), |O(x_m)|
         W = ids.shape[2]
         if c.co_mode == "detections":
-            _, match = self._object_matches(s, self._consts["bix"], ids.reshape(B, C * W), det)
-            match = match.view(B, -1, C, W)  # (B, K, C, W)
+            cos, same, _ = self._object_matches(s, k["obj_off"], ids, det)
+            match = ((cos >= k["tau_o"]) & same).view(B, -1, C, W)
             inter = match.any(1).sum(2)  # objects of m seen again
             unmatched = (det.m[:, :, None] & ~match.any(3)).sum(1)  # detections new to m
             union = n_m + unmatched
         else:
             cos = torch.bmm(det.f, s.object_features.transpose(1, 2))  # (B, K, M)
             same = det.c[:, :, None] == s.object_categories[:, None, :]
-            seen = ((cos >= c.object_threshold) & same & s.object_mask[:, None, :]).any(1)  # O(x_t)
+            seen = ((cos >= k["tau_o"]) & same & s.object_mask[:, None, :]).any(1)  # O(x_t)
             inter = (seen.gather(1, ids.reshape(B, -1).clamp(min=0)).view(B, C, W) & (ids >= 0))
             inter = inter.sum(2)
             union = n_m + seen.sum(1, keepdim=True) - inter
-        empty_value = 1.0 if c.empty_co_passes else 0.0
-        return torch.where(union > 0, inter / union.clamp(min=1), empty_value)
+        if c.empty_co_passes:
+            return torch.where(union > 0, inter / union.clamp(min=1), 1.0)
+        return inter / union.clamp(min=1)  # union 0 means inter 0: 0 / 1, failing the gate
 
     def _neighbouring_objects(
         self, s: GraphState, envs: Tensor, last0: Tensor
     ) -> tuple[Tensor, Tensor]:
-        """O_l of the envs ``envs`` (E,) whose last nodes are ``last0`` (E,): object ids (E, P)
-        (-1 pad, duplicates possible) connected to ``l`` and, with ``neighbor_hops=1``, to up to
-        ``max_neighbor_nodes`` image neighbours of ``l`` (most recently visited first); and
-        whether that bound cut some off (E,). An empty graph's node 0 has no objects."""
+        """O_l of the envs ``envs`` (E,) whose last nodes are ``last0`` (E,): object ids
+        (E, 1 + H, W) (-1 pad, duplicates possible) connected to ``l`` and, with
+        ``neighbor_hops=1``, to up to ``max_neighbor_nodes`` image neighbours of ``l`` (most
+        recently visited first); and whether that bound cut some off (E,). An empty graph's node
+        0 has no objects."""
         c = self.config
+        k = self._consts
         E = envs.shape[0]
+        off = self._env_offsets(envs, "img")
         pool_nodes = last0[:, None]
-        truncated = torch.zeros(E, dtype=torch.bool, device=envs.device)
+        truncated = k["false"][:E]
         if c.neighbor_hops == 1 and c.max_neighbor_nodes > 0:
-            nb = _rows(s.A_im, pool_nodes, envs).squeeze(1)  # (E, N) image neighbours of l
+            nb = _rows(s.A_im, last0, off)  # (E, N) image neighbours of l
             degree = nb.sum(1)
             truncated = degree > c.max_neighbor_nodes
             H = min(c.max_neighbor_nodes, int(degree.max()))  # trimmed to what the batch needs
             if H > 0:
-                visits = s.image_last_visit.index_select(0, envs)
-                nb_visit, nb_idx = torch.where(nb, visits, -1).topk(H, dim=1)
+                visits = s.image_last_visit
+                visits = visits if self.num_envs == E else visits.index_select(0, envs)
+                nb_visit, nb_idx = torch.where(nb, visits, k["-1"]).topk(H, dim=1)
                 # topk fills up with non-neighbours: those repeat l (duplicates are harmless)
-                nb_idx = torch.where(nb_visit >= 0, nb_idx, pool_nodes)
+                nb_idx = torch.where(nb_visit >= k["0"], nb_idx, pool_nodes)
                 pool_nodes = torch.cat([pool_nodes, nb_idx], 1)
-        pool = _trim(_rows(s.node_objects, pool_nodes, envs))[0].reshape(E, -1)
-        return pool, truncated
+        return _trim(_rows(s.node_objects, pool_nodes, off))[0], truncated
 
     @torch.no_grad()
     def neighbouring_objects(self) -> list[list[int]]:
@@ -796,7 +878,7 @@ class GraphBuilder(nn.Module):
         matched against (empty for an empty graph). For inspection and visualisation."""
         s = self.state
         pool, _ = self._neighbouring_objects(s, self._consts["bix"], s.current_node.clamp(min=0))
-        return [sorted({i for i in ids if i >= 0}) for ids in pool.tolist()]
+        return [sorted({i for i in ids if i >= 0}) for ids in pool.flatten(1).tolist()]
 
     def _process_objects(
         self, s: GraphState, envs: Tensor, last0: Tensor, t: Tensor, det: _Detections
@@ -808,25 +890,31 @@ class GraphBuilder(nn.Module):
         the numbers of dropped and evicted object nodes (E,) and whether ``O_l`` was truncated.
         """
         c = self.config
+        k = self._consts
         E, K = det.m.shape
         M = c.max_object_nodes
+        all_envs = self.num_envs == E  # then envs is 0..B-1: index with it or not, the same
+        off = self._env_offsets(envs, "obj")
         pool, truncated_nb = self._neighbouring_objects(s, envs, last0)
 
-        # each detection's most similar matching object of O_l
-        cos, match = self._object_matches(s, envs, pool, det)  # (E, K, P)
-        best_cos, best = torch.where(match, cos, -2.0).max(2)  # -2: below any cosine
-        matched = best_cos > -2.0
-        obj_id = torch.where(matched, pool.gather(1, best), -1)
+        # each detection's most similar matching object of O_l: the most similar one of its
+        # category, if that one is similar enough
+        cos, same, pool0 = self._object_matches(s, off, pool, det)  # (E, K, P)
+        best_cos, best = torch.where(same, cos, k["-inf"]).max(2)
+        matched = best_cos >= k["tau_o"]
+        obj0 = pool0.gather(1, best)
+        obj_id = torch.where(matched, obj0, k["-1"])
         # several detections on one object: the first (highest score) is its only candidate
-        dup = ((obj_id[:, :, None] == obj_id[:, None, :]) & self._consts["earlier"][:K, :K]).any(2)
+        dup = ((obj_id[:, :, None] == obj_id[:, None, :]) & k["earlier"][:K, :K]).any(2)
         winner = matched & ~dup
-        replace = winner & (det.s > _rows(s.object_scores, obj_id.clamp(min=0), envs))
+        replace = winner & (det.s > _rows(s.object_scores, obj0, off))
 
         # new objects take the next free slots, highest score first
         new = det.m & ~matched
-        oslot = s.object_mask.index_select(0, envs).sum(1, keepdim=True) + new.cumsum(1) - 1
+        n_obj = s.object_mask.sum(1, keepdim=True)
+        oslot = (n_obj if all_envs else n_obj.index_select(0, envs)) + new.cumsum(1) - 1
         fits = oslot < M
-        n_evicted = torch.zeros(E, dtype=torch.long, device=envs.device)
+        n_evicted = k["zero"][:E]
         if c.capacity_policy == "replace_lru" and bool((new & ~fits).any()):
             oslot, fits, n_evicted = self._evict_objects(s, envs, new & ~fits, oslot, fits,
                                                          matched, obj_id)
@@ -834,18 +922,20 @@ class GraphBuilder(nn.Module):
         target = torch.where(matched, obj_id, oslot)
 
         wb, wk = (replace | new_ok).nonzero(as_tuple=True)
-        we, wt = envs[wb], target[wb, wk]
-        s.object_features[we, wt] = det.f[wb, wk]
-        s.object_scores[we, wt] = det.s[wb, wk]
-        s.object_categories[we, wt] = det.c[wb, wk]
-        s.object_mask[we, wt] = True
+        we, wt = (wb if all_envs else envs[wb]), target[wb, wk]
+        s.object_features.index_put_((we, wt), det.f[wb, wk])
+        s.object_scores.index_put_((we, wt), det.s[wb, wk])
+        s.object_categories.index_put_((we, wt), det.c[wb, wk])
+        s.object_mask.index_put_((we, wt), k["True"])
         vb, vk = (matched | new_ok).nonzero(as_tuple=True)  # duplicates write the same step
-        s.object_last_seen[envs[vb], target[vb, vk]] = t[vb]
+        s.object_last_seen.index_put_(((vb if all_envs else envs[vb]), target[vb, vk]), t[vb])
 
         connect = (winner | new_ok) if c.connect_matched_objects else new_ok
-        row = torch.full((E, c.max_objects_per_node), -1, dtype=torch.long, device=envs.device)
-        row[:, :K] = _pack(torch.where(connect, target, -1))
-        return row, (new & ~fits).sum(1), n_evicted, truncated_nb
+        # the new node's list: the connected targets left-packed in score order (column j + 1
+        # of `row` gets the j-th; column 0 takes the scattered rest)
+        row = torch.full((E, c.max_objects_per_node + 1), -1, dtype=torch.long, device=s.device)
+        row.scatter_(1, torch.where(connect, connect.cumsum(1), k["0"]), target)
+        return row[:, 1:], (new & ~fits).sum(1), n_evicted, truncated_nb
 
     def _evict_objects(
         self, s: GraphState, envs: Tensor, overflow: Tensor, oslot: Tensor, fits: Tensor,
