@@ -17,6 +17,7 @@ eval_episodes: test_mini
 eval_per_difficulty: 3      # a balanced subset; null: the whole set
 eval_num_envs: 2
 eval_deterministic: false   # sampled actions (habitat-baselines' evaluation); true: argmax
+eval_figures: 2             # trajectory figures per learned agent (into the report)
 bounds: true                # oracle and random too
 seed: 0
 extra: {}                   # e.g. extra={train:[trainer.max_steps=50]}

@@ -6,6 +6,7 @@ agent, the multi-house env; and (slow) PPO raising success on a tiny house."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -232,12 +233,53 @@ def test_env_draws_houses_and_difficulties_from_lists():
         gym.make("tsgm/ImageGoalNav-v0", house_seed=["1004"])
 
 
+def _compose(root: str, out: Path, *overrides: str):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(root, overrides=list(overrides), return_hydra_config=True)
+    with open_dict(cfg):
+        cfg.hydra.runtime.output_dir = str(out)
+    HydraConfig.instance().set_config(cfg)
+    return cfg
+
+
 @pytest.mark.slow
-def test_ppo_raises_success_on_a_tiny_house(tmp_path):
-    """From a random (untrained) start, PPO on easy episodes of the smallest training house."""
-    out = tmp_path / "run"
-    m = finetune(ft_cfg(out, "debug=smoke", "env.max_steps=60", "ppo.num_steps=64",
-                        "ppo.total_frames=16384", "ppo.lr=1e-3",
-                        "checkpoint.every_n_updates=50"), out)
-    assert m["success_first"] < 0.1
-    assert m["success_last"] >= m["success_first"] + 0.15
+def test_ppo_raises_the_success_of_a_weak_bc_agent_on_a_tiny_house(tmp_path):
+    """PPO on easy episodes from random starts in the smallest training house (1004, 21 m2),
+    starting from a short BC run on oracle episodes of that house; success measured before and
+    after on 12 fixed easy episodes of the house, same seeds, sampled actions. (From a random
+    policy, PPO at this budget only learns to stop at once: docs/rl.md.)"""
+    from omegaconf import OmegaConf
+
+    from tsgm.data.collect import CollectConfig, run_collection
+    from tsgm.env.episodes import generate_episode_set
+    from tsgm.eval.evaluate import evaluate
+    from tsgm.sim.house import generate_house
+    from tsgm.train.bc import run
+
+    data = tmp_path / "data"
+    run_collection(OmegaConf.merge(OmegaConf.structured(CollectConfig), {
+        "name": "tiny", "out_dir": str(data), "houses": [1004], "episodes_per_house": 24,
+        "episodes_per_shard": 24, "difficulty_mix": ["easy"], "workers": 1, "progress": False}))
+    bc = tmp_path / "bc"
+    run(_compose("train", bc, "debug=smoke", f"data_dir={data}", "trainer.max_steps=150",
+                 "data.batch_size=4"), bc)
+    every = generate_episode_set([generate_house(1004)], 12, seed=99, name="tiny_easy")
+    easy = replace(every, episodes=tuple(e for e in every.episodes if e.difficulty == "easy"))
+    ep_file = easy.save(tmp_path / "easy.json")
+
+    def success(ckpt: Path, name: str) -> float:
+        out = tmp_path / name
+        m = evaluate(_compose("evaluate", out, "agent=checkpoint", f"ckpt_path={ckpt}",
+                              f"episodes={ep_file}", "deterministic=false", "max_steps=60",
+                              "progress=false", "seed=5"), out)
+        return m["overall"]["success"]
+
+    before = success(bc / "checkpoints" / "last.ckpt", "eval_bc")
+    ft = tmp_path / "ft"
+    m = finetune(ft_cfg(ft, "debug=smoke", f"bc_checkpoint={bc / 'checkpoints' / 'last.ckpt'}",
+                        "env.max_steps=60", "ppo.num_steps=64", "ppo.total_frames=8192",
+                        "checkpoint.every_n_updates=50"), ft)
+    after = success(ft / "checkpoints" / "last.pt", "eval_ppo")
+    print(f"success before PPO {before:.2f}, after {after:.2f}; in training "
+          f"{m['success_first']:.2f} -> {m['success_last']:.2f}")
+    assert after >= before + 0.15

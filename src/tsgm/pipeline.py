@@ -46,6 +46,7 @@ class PipelineConfig:
     #: sampled actions by default, as habitat-baselines evaluates: an argmax policy trained
     #: by imitation pushes into a wall until the step limit (the oracle data has no collisions)
     eval_deterministic: bool = False
+    eval_figures: int = 2  # trajectory figures (map, path, graph nodes) per learned agent
     bounds: bool = True  # evaluate the oracle (upper) and a random agent (lower) too
     seed: int = 0
     #: extra overrides per step kind (collect, pretrain_object, pretrain_image, train,
@@ -120,10 +121,11 @@ def agent_steps(cfg: DictConfig, root: Path) -> list[Step]:
     agents: list[tuple[str, list[str]]] = []
     if cfg.bounds:
         agents += [("oracle", ["agent=oracle"]), ("random", ["agent=random"])]
-    agents += [(f"{a}_bc", ["agent=checkpoint",
+    figures = f"figures={cfg.eval_figures}"
+    agents += [(f"{a}_bc", ["agent=checkpoint", figures,
                             f"ckpt_path={root / f'train_{a}' / 'checkpoints' / 'last.ckpt'}"])
                for a in cfg.agents]
-    agents += [(f"{a}_ppo", ["agent=checkpoint",
+    agents += [(f"{a}_ppo", ["agent=checkpoint", figures,
                              f"ckpt_path={root / f'finetune_{a}' / 'checkpoints' / 'last.pt'}"])
                for a in cfg.finetune]
     steps += [Step(f"eval_{name}", "evaluate", [*args, *common]) for name, args in agents]
