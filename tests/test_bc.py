@@ -11,14 +11,10 @@ from pathlib import Path
 import gymnasium as gym
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.hydra_config import HydraConfig
 from hydra.errors import ConfigCompositionException
-from omegaconf import open_dict
 
 import tsgm.env  # noqa: F401  (registers the env)
-from stages import run_stage
-from tsgm.config import CONF_DIR
+from stages import compose_stage, run_stage
 from tsgm.data.dataset import EpisodeLaneBatchSampler, TrajectoryDataset
 from tsgm.train.bc import NonFiniteLossError, load_agent, make_tiny_data, run
 
@@ -32,13 +28,7 @@ def tiny_data(tmp_path_factory) -> Path:
 
 
 def train_cfg(out: Path, *overrides: str):
-    """conf/train.yaml composed as the app would (Hydra's runtime set, for the interpolations)."""
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("train", overrides=list(overrides), return_hydra_config=True)
-    with open_dict(cfg):
-        cfg.hydra.runtime.output_dir = str(out)
-    HydraConfig.instance().set_config(cfg)
-    return cfg
+    return compose_stage("train", out, *overrides)
 
 
 def history(ckpt: Path) -> list[dict]:

@@ -13,14 +13,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.hydra_config import HydraConfig
 from hydra.errors import ConfigCompositionException
-from omegaconf import open_dict
 
 import tsgm.env  # noqa: F401  (registers the env)
-from stages import run_stage
-from tsgm.config import CONF_DIR
+from stages import compose_stage, run_stage
 from tsgm.rl.ppo import NonFiniteLossError, finetune
 from tsgm.rl.storage import compute_gae
 from tsgm.train.bc import build_agent, load_agent
@@ -29,13 +25,7 @@ torch.set_num_threads(1)
 
 
 def ft_cfg(out: Path, *overrides: str):
-    """conf/finetune.yaml composed as the app would (Hydra's runtime set, for interpolations)."""
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("finetune", overrides=list(overrides), return_hydra_config=True)
-    with open_dict(cfg):
-        cfg.hydra.runtime.output_dir = str(out)
-    HydraConfig.instance().set_config(cfg)
-    return cfg
+    return compose_stage("finetune", out, *overrides)
 
 
 def test_two_updates_replay_exact_diagnostics_and_checkpoint(tmp_path):
@@ -233,15 +223,6 @@ def test_env_draws_houses_and_difficulties_from_lists():
         gym.make("tsgm/ImageGoalNav-v0", house_seed=["1004"])
 
 
-def _compose(root: str, out: Path, *overrides: str):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(root, overrides=list(overrides), return_hydra_config=True)
-    with open_dict(cfg):
-        cfg.hydra.runtime.output_dir = str(out)
-    HydraConfig.instance().set_config(cfg)
-    return cfg
-
-
 @pytest.mark.slow
 def test_ppo_raises_the_success_of_a_weak_bc_agent_on_a_tiny_house(tmp_path):
     """PPO on easy episodes from random starts in the smallest training house (1004, 21 m2),
@@ -261,7 +242,7 @@ def test_ppo_raises_the_success_of_a_weak_bc_agent_on_a_tiny_house(tmp_path):
         "name": "tiny", "out_dir": str(data), "houses": [1004], "episodes_per_house": 24,
         "episodes_per_shard": 24, "difficulty_mix": ["easy"], "workers": 1, "progress": False}))
     bc = tmp_path / "bc"
-    run(_compose("train", bc, "debug=smoke", f"data_dir={data}", "trainer.max_steps=150",
+    run(compose_stage("train", bc, "debug=smoke", f"data_dir={data}", "trainer.max_steps=150",
                  "data.batch_size=4"), bc)
     every = generate_episode_set([generate_house(1004)], 12, seed=99, name="tiny_easy")
     easy = replace(every, episodes=tuple(e for e in every.episodes if e.difficulty == "easy"))
@@ -269,7 +250,8 @@ def test_ppo_raises_the_success_of_a_weak_bc_agent_on_a_tiny_house(tmp_path):
 
     def success(ckpt: Path, name: str) -> float:
         out = tmp_path / name
-        m = evaluate(_compose("evaluate", out, "agent=checkpoint", f"ckpt_path={ckpt}",
+        out.mkdir()
+        m = evaluate(compose_stage("evaluate", out, "agent=checkpoint", f"ckpt_path={ckpt}",
                               f"episodes={ep_file}", "deterministic=false", "max_steps=60",
                               "progress=false", "seed=5"), out)
         return m["overall"]["success"]

@@ -50,6 +50,7 @@ import numpy as np
 import torch
 
 from tsgm.data.shards import (
+    LazyHDF5Reader,
     ShardError,
     ShardReader,
     feature_shard_path,
@@ -183,18 +184,18 @@ def _shard_sha(reader: ShardReader) -> str:
     return reader.info.sha256 if reader.info is not None else ""
 
 
-class FeatureReader:
+class FeatureReader(LazyHDF5Reader):
     """Read access to the cached features of one shard, validated against it on opening:
     present, byte size as the manifest entry ``info`` says, readable HDF5 of this format, the
     encoder hash of its directory, computed from this shard (its sha256), row counts equal to
     the shard's ``/steps`` and ``/episodes``, K detection slots. Any mismatch: FeatureError
     naming the file. Like :class:`ShardReader`, the h5py handle opens lazily per process."""
 
+    error = FeatureError
+
     def __init__(self, path: str | Path, shard: ShardReader,
                  info: Mapping[str, Any] | None = None) -> None:
         self.path = Path(path)
-        self._file: h5py.File | None = None
-        self._pid: int | None = None
         bad = lambda reason: FeatureError(self.path, reason)
         if not self.path.is_file():
             raise bad("file is missing (run tsgm.data.features.cache_features for this "
@@ -252,33 +253,6 @@ class FeatureReader:
                 raise bad(f"/{key} and /steps/graph_image_features disagree on the image "
                           f"feature size")
         self.num_steps, self.num_episodes, self.K = n, m, k
-
-    def _handle(self) -> h5py.File:
-        if self._file is None or self._pid != os.getpid():
-            try:
-                self._file = h5py.File(self.path, "r")
-            except OSError as e:
-                raise FeatureError(self.path, f"unreadable HDF5 ({e})") from None
-            self._pid = os.getpid()
-        return self._file
-
-    def close(self) -> None:
-        if self._file is not None and self._pid == os.getpid():
-            self._file.close()
-        self._file = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_file"] = None  # h5py handles do not cross processes
-        state["_pid"] = None
-        return state
-
-    def read(self, group: str, name: str, sel: slice | int) -> np.ndarray:
-        """``/<group>/<name>[sel]``; a failing chunk (fletcher32) raises FeatureError."""
-        try:
-            return self._handle()[group][name][sel]
-        except (OSError, KeyError, ValueError, RuntimeError) as e:
-            raise FeatureError(self.path, f"reading /{group}/{name}[{sel}] failed: {e}") from None
 
     def read_steps(self, start: int, stop: int) -> dict[str, np.ndarray]:
         """Step features of shard rows ``start:stop`` (absolute rows of ``/steps``)."""

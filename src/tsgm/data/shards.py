@@ -519,7 +519,46 @@ def check_file(path: str | Path, info: ShardInfo | None, verify: str = "size") -
             raise ShardError(path, f"sha256 {digest[:12]}... != manifest {info.sha256[:12]}...")
 
 
-class ShardReader:
+class LazyHDF5Reader:
+    """A read-only HDF5 file opened on first use in each process, so a reader can be pickled
+    into DataLoader workers (h5py handles do not cross processes). Subclasses set ``path`` and
+    ``error`` (the :class:`ShardError` subclass that names their file)."""
+
+    error: type[ShardError] = ShardError
+    path: Path
+    _file: h5py.File | None = None
+    _pid: int | None = None
+
+    def _handle(self) -> h5py.File:
+        if self._file is None or self._pid != os.getpid():
+            try:
+                self._file = h5py.File(self.path, "r")
+            except OSError as e:
+                raise self.error(self.path, f"unreadable HDF5 ({e})") from None
+            self._pid = os.getpid()
+        return self._file
+
+    def close(self) -> None:
+        if self._file is not None and self._pid == os.getpid():
+            self._file.close()
+        self._file = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_file"] = None
+        state["_pid"] = None
+        return state
+
+    def read(self, group: str, name: str, sel: slice | int) -> np.ndarray:
+        """``/<group>/<name>[sel]``; a chunk that fails to decompress or checksum (fletcher32)
+        raises ``error`` naming the file and dataset."""
+        try:
+            return self._handle()[group][name][sel]
+        except (OSError, KeyError, ValueError, RuntimeError) as e:
+            raise self.error(self.path, f"reading /{group}/{name}[{sel}] failed: {e}") from None
+
+
+class ShardReader(LazyHDF5Reader):
     """Read access to one validated shard.
 
     Opening checks the structure (readable HDF5, format version, every dataset present with the
@@ -530,8 +569,6 @@ class ShardReader:
     def __init__(self, path: str | Path, info: ShardInfo | None = None) -> None:
         self.path = Path(path)
         self.info = info
-        self._file: h5py.File | None = None
-        self._pid: int | None = None
         try:
             with h5py.File(self.path, "r") as f:
                 self._validate(f)
@@ -588,35 +625,6 @@ class ShardReader:
             or np.any(lengths < 1)
         ):
             raise bad("episode offsets/lengths do not tile /steps")
-
-    # --- lazy, per-process handle ---
-    def _handle(self) -> h5py.File:
-        if self._file is None or self._pid != os.getpid():
-            try:
-                self._file = h5py.File(self.path, "r")
-            except OSError as e:
-                raise ShardError(self.path, f"unreadable HDF5 ({e})") from None
-            self._pid = os.getpid()
-        return self._file
-
-    def close(self) -> None:
-        if self._file is not None and self._pid == os.getpid():
-            self._file.close()
-        self._file = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_file"] = None  # h5py handles do not cross processes
-        state["_pid"] = None
-        return state
-
-    def read(self, group: str, name: str, sel: slice | int) -> np.ndarray:
-        """``/<group>/<name>[sel]``; a chunk that fails to decompress or checksum raises
-        ShardError naming the file and dataset."""
-        try:
-            return self._handle()[group][name][sel]
-        except (OSError, KeyError, ValueError, RuntimeError) as e:
-            raise ShardError(self.path, f"reading /{group}/{name}[{sel}] failed: {e}") from None
 
     def read_steps(self, episode: int, start: int, stop: int, keys: list[str]) -> dict:
         """Step fields ``keys`` of rows ``start:stop`` (relative to the episode's first step)."""
