@@ -1,1 +1,1 @@
-# make reproduce: selects conf/preset/<stage>/reproduce.yaml (the pipeline's; its stages run at cpu)
+# make reproduce: selects conf/preset/pipeline/reproduce.yaml (its stages run at their cpu presets, ~2 h)

@@ -1,6 +1,15 @@
 # @package _global_
-# make reproduce: every stage at its 2-core cpu preset (~25-30 min each), all four agents
-# (tsgm, vgm, rgbd_rl, smt), PPO for TSGM, the whole test_mini set (30 episodes)
+# make reproduce: the largest scale that fits in about two hours on 2 cores. Every stage at its
+# cpu preset (600 episodes of 24 houses; ResNet18 encoders; d = 64 agents), with time caps
+# cut to fit: encoders 12 min each, BC 15 min per agent (four agents: tsgm, vgm, rgbd_rl,
+# smt) after its one-off feature caching (~10 min per encoder set with the ResNet18
+# encoders), PPO 10 min for TSGM; the whole test_mini set (30 episodes) per agent. Estimated
+# from the stages' measured times (docs/pipeline.md): 2-2.5 h; not yet run end to end.
 stage_preset: cpu
 agents: [tsgm, vgm, rgbd_rl, smt]
 eval_per_difficulty: null
+extra:
+  pretrain_object: ["trainer.max_time=00:00:12:00"]
+  pretrain_image: ["trainer.max_time=00:00:12:00"]
+  train: ["trainer.max_time=00:00:15:00"]
+  finetune: [max_minutes=10]
