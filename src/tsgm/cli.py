@@ -12,9 +12,9 @@ from typing import Any
 
 import hydra
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig
 
-from tsgm.config import CONF_DIR, run_dir
+from tsgm.config import CONF_DIR, plain_config, run_dir
 
 
 @dataclass
@@ -126,7 +126,7 @@ def explore(cfg: DictConfig) -> dict:
         "oracle_spl": float(np.mean([r["spl"] for r in results])),
         "mean_steps": float(np.mean([r["steps"] for r in results])),
         "steps_per_second": steps / elapsed,
-        "config": OmegaConf.to_container(cfg, resolve=True),
+        "config": plain_config(cfg),
     }
     write_metrics(out, metrics)
     env.close()
@@ -252,7 +252,7 @@ def draw_graph(cfg: DictConfig) -> dict:
         "object_nodes": len(last.object_positions), "image_edges": len(last.image_edges),
         "localization_accuracy": episode.localization_accuracy,
         "oracle_success": bool(episode.info["success"]),
-        "config": OmegaConf.to_container(cfg, resolve=True),
+        "config": plain_config(cfg),
     }
     write_metrics(out, metrics)
     env.close()

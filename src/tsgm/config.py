@@ -14,8 +14,10 @@ Every stage follows one pattern (see conf/explore.yaml):
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
 
@@ -23,3 +25,13 @@ CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
 def run_dir() -> Path:
     """The current Hydra run's output directory."""
     return Path(HydraConfig.get().runtime.output_dir)
+
+
+def plain_config(cfg: DictConfig) -> dict[str, Any]:
+    """The config as plain values (enums as names) for metrics.json and loggers, without
+    Hydra's own node (present when a config is composed in tests)."""
+    if "hydra" in cfg:
+        cfg = cfg.copy()
+        with open_dict(cfg):
+            del cfg["hydra"]
+    return OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)

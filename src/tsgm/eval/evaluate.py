@@ -37,9 +37,9 @@ from typing import Any
 import hydra
 import numpy as np
 from hydra.core.config_store import ConfigStore
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from tsgm.config import CONF_DIR, run_dir
+from tsgm.config import CONF_DIR, plain_config, run_dir
 from tsgm.eval.localization import LocalizationGraphConfig
 
 METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "steps", "collisions")
@@ -476,7 +476,7 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
             "evaluated": len(todo), "num_envs": num_envs,
             "episodes_per_minute": len(todo) / max(elapsed, 1e-9) * 60,
             "figures": [] if figures is None else figures.files, **summary,
-            "config": OmegaConf.to_container(cfg, resolve=True)}
+            "config": plain_config(cfg)}
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="evaluate")

@@ -198,10 +198,10 @@ def localization_experiment(cfg: Any, out: Path) -> dict[str, Any]:
     ``localization.md``; returns the metrics (written to metrics.json by the stage)."""
     import gymnasium as gym
     import torch
-    from omegaconf import OmegaConf
 
     import tsgm.env  # noqa: F401
     from tsgm.cli import _graph_encoders
+    from tsgm.config import plain_config
     from tsgm.env.episodes import load_episode_set, resolve_episode_file
 
     if cfg.agent != "oracle":
@@ -238,4 +238,4 @@ def localization_experiment(cfg: Any, out: Path) -> dict[str, Any]:
     (out / "localization.md").write_text(localization_markdown(summary, title))
     return {"mode": "localization", "episodes": len(rows), "localization": summary,
             "seconds": time.perf_counter() - t0,
-            "config": OmegaConf.to_container(cfg, resolve=True)}
+            "config": plain_config(cfg)}

@@ -47,13 +47,13 @@ import torch.nn.functional as F
 from omegaconf import DictConfig
 from torch import Tensor, nn
 
-from tsgm.config import CONF_DIR, run_dir
+from tsgm.config import CONF_DIR, plain_config, run_dir
 from tsgm.models.agent import TSGMAgent
 from tsgm.rl.envs import make_vector_env
 from tsgm.rl.schema import FinetuneConfig  # noqa: F401  (registers finetune_schema)
 from tsgm.rl.storage import RolloutStorage, compute_gae
 from tsgm.sim.actions import Action
-from tsgm.train.common import finish_logging, flatten, plain_config, set_threads
+from tsgm.train.common import finish_logging, flatten, set_threads
 from tsgm.train.schema import model_kwargs
 from tsgm.utils import write_metrics
 

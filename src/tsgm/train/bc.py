@@ -58,7 +58,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 from torch.utils.data import DataLoader
 
-from tsgm.config import CONF_DIR, run_dir
+from tsgm.config import CONF_DIR, plain_config, run_dir
 from tsgm.data.dataset import (
     IGNORE_ACTION,
     EpisodeLaneBatchSampler,
@@ -69,7 +69,7 @@ from tsgm.data.dataset import (
 from tsgm.data.features import cache_features
 from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
 from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS
-from tsgm.train.common import flatten, plain_config, quiet_lightning
+from tsgm.train.common import flatten, quiet_lightning
 from tsgm.train.schema import TrainConfig, model_kwargs
 
 __all__ = [

@@ -13,7 +13,9 @@ import hydra
 import lightning.pytorch as L
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig
+
+from tsgm.config import plain_config
 
 
 @dataclass
@@ -73,7 +75,7 @@ def build_trainer(cfg: DictConfig, **overrides: Any) -> tuple[L.Trainer, Any]:
     callbacks = []
     if logger is not None:
         callbacks.append(L.callbacks.LearningRateMonitor(logging_interval="step"))
-        logger.log_hyperparams(flatten(OmegaConf.to_container(cfg, resolve=True)))
+        logger.log_hyperparams(flatten(plain_config(cfg)))
     trainer_cfg = cfg.trainer if cfg.get("trainer") else {"_target_": "lightning.pytorch.Trainer"}
     trainer = hydra.utils.instantiate(trainer_cfg, logger=logger or False, callbacks=callbacks,
                                       **overrides)
@@ -92,15 +94,6 @@ def finish_logging(logger: Any, metrics: dict[str, Any], step: int) -> None:
     logger.save()
     if type(logger).__name__ == "WandbLogger":
         logger.experiment.finish()  # flush the (offline) run directory now
-
-
-def plain_config(cfg: DictConfig) -> dict[str, Any]:
-    """The config as plain values, without Hydra's own node (present when composed in tests)."""
-    if "hydra" in cfg:
-        cfg = cfg.copy()
-        with open_dict(cfg):
-            del cfg["hydra"]
-    return OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
 
 
 def flatten(d: Any, prefix: str = "") -> dict[str, Any]:

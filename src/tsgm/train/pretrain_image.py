@@ -47,7 +47,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 from torchvision.ops import roi_align
 
-from tsgm.config import CONF_DIR, run_dir
+from tsgm.config import CONF_DIR, plain_config, run_dir
 from tsgm.data.panoramas import PanoramaDataConfig, PlacePanoramas, TrajectoryPanoramas
 from tsgm.models.encoders import ImageEncoder, prepare_panorama, save_encoder
 from tsgm.train import metrics as M
@@ -405,7 +405,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         "eval_split": data_cfg.eval_split, "steps": metrics["steps"]}
     ckpt = save_encoder(encoder, out / cfg.checkpoint, meta)
     metrics["checkpoint"] = str(ckpt)
-    metrics["config"] = OmegaConf.to_container(cfg, resolve=True)
+    metrics["config"] = plain_config(cfg)
     write_metrics(out, metrics)
     finish_logging(logger, {k: v for k, v in metrics.items() if k != "config"},
                    trainer.global_step)
