@@ -209,19 +209,23 @@ def main() -> None:
     print("| run | samples/s (wall) | s per batch (wall) | over the limit (wall) | "
           "training process CPU over the limit's CPU |")
     print("| --- | ---: | ---: | ---: | ---: |")
-    rows = [("pipeline, one process (num_workers=0)", t_serial, c_serial)]
+    def tag(cached_run: bool, worker_run: bool) -> str:  # which row is what the preset runs
+        is_preset = (cached_run == bool(cfg.data.cache_features)
+                     and worker_run == (workers > 0))
+        return " (the preset)" if is_preset else ""
+
+    rows = [(f"pipeline, one process (num_workers=0){tag(False, False)}", t_serial, c_serial)]
     if with_workers is not None:
         what = "data + frozen encoders" if cfg.data.encode_in_workers else "data"
-        preset = "" if cfg.data.cache_features else " (the preset)"
-        rows.append((f"pipeline, {workers} loader worker(s) doing {what}{preset}",
+        rows.append((f"pipeline, {workers} loader worker(s) doing {what}{tag(False, True)}",
                      sum(with_workers[k] for k in parts),
                      sum(with_workers[f"{k}_cpu"] for k in parts)))
     if cached is not None:
-        rows.append(("pipeline, cached features, one process",
+        rows.append((f"pipeline, cached features, one process{tag(True, False)}",
                      sum(cached[k] for k in parts), sum(cached[f"{k}_cpu"] for k in parts)))
     if cached_workers is not None:
-        preset = " (the preset)" if cfg.data.cache_features else ""
-        rows.append((f"pipeline, cached features, {workers} loader worker(s) doing data{preset}",
+        rows.append((f"pipeline, cached features, {workers} loader worker(s) doing data"
+                     f"{tag(True, True)}",
                      sum(cached_workers[k] for k in parts),
                      sum(cached_workers[f"{k}_cpu"] for k in parts)))
     rows.append(("limit: same model on random tensors of the same shapes", limit, limit_cpu))

@@ -2,13 +2,13 @@
 # the 2-core CPU preset (about 30 min): d = 64 with the default (small) panorama encoder, on the
 # debug=cpu collection (data/trajectories/small: 600 episodes, 22k steps; make it with
 # `tsgm-collect debug=cpu`). The encoder is left to the model/encoder group.
-num_threads: 1              # the second core is the loader worker's (reading shards + features)
+num_threads: 1
 data_dir: data/trajectories/small
 data:
   seq_len: 32
   batch_size: 8
-  num_workers: 1
-  encode_in_workers: true   # (unused while cache_features is on)
+  num_workers: 0            # with cached features one process is faster than a loader
+                            # worker (benchmarks/bc_throughput.py: 170 vs 165 samples/s)
   cache_features: true      # frozen features computed once, read every epoch
   val_fraction: 0.05
 model:
