@@ -1,4 +1,4 @@
-"""Mean ± std over evaluation runs (seeds): ``python -m tsgm.eval.aggregate <dir> [<dir> ...]``.
+"""Mean ± std over evaluation runs (seeds): ``tsgm-evaluate-aggregate <dir> [<dir> ...]``.
 
 A Hydra multirun ``tsgm-evaluate -m seed=0,1,2`` leaves one run directory per seed
 (``multirun/evaluate/<date>/<n>/metrics.json``). :func:`aggregate` reads every ``metrics.json``
@@ -103,7 +103,7 @@ def aggregate(dirs: Sequence[str | Path], out: str | Path | None = None) -> dict
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m tsgm.eval.aggregate", description=__doc__,
+    p = argparse.ArgumentParser(prog="tsgm-evaluate-aggregate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("dirs", nargs="+", help="run directories (searched recursively)")
     p.add_argument("--out", default=None, help="where results.md goes (default: first dir)")
