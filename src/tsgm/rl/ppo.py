@@ -53,17 +53,21 @@ from tsgm.rl.envs import make_vector_env
 from tsgm.rl.schema import FinetuneConfig  # noqa: F401  (registers finetune_schema)
 from tsgm.rl.storage import RolloutStorage, compute_gae
 from tsgm.sim.actions import Action
-from tsgm.train.common import finish_logging, flatten, set_threads
+from tsgm.train.bc import agent_from_checkpoint, build_agent
+from tsgm.train.common import (
+    NonFiniteLossError,
+    finish_logging,
+    flatten,
+    newest_checkpoint,
+    resolve_checkpoint,
+    set_threads,
+)
 from tsgm.train.schema import model_kwargs
 from tsgm.utils import write_metrics
 
 __all__ = ["ActorCritic", "NonFiniteLossError", "finetune", "load_actor_critic", "main"]
 
 CHECKPOINT_KIND = "tsgm-finetune"
-
-
-class NonFiniteLossError(RuntimeError):
-    """A PPO update produced a NaN/inf loss; the run stops before the optimiser step."""
 
 
 class ActorCritic(nn.Module):
@@ -83,26 +87,6 @@ class ActorCritic(nn.Module):
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def _newest(directory: Path) -> Path | None:
-    ckpts = sorted(directory.glob("*.pt"), key=lambda c: c.stat().st_mtime)
-    return ckpts[-1] if ckpts else None
-
-
-def resolve_resume(path: str | None) -> Path | None:
-    """A ``tsgm-finetune`` checkpoint file, or the newest ``*.pt`` of a directory."""
-    if not path:
-        return None
-    p = Path(path).expanduser()
-    if p.is_dir():
-        newest = _newest(p)
-        if newest is None:
-            raise FileNotFoundError(f"ckpt_path={path}: no *.pt checkpoints in this directory")
-        return newest
-    if not p.is_file():
-        raise FileNotFoundError(f"ckpt_path={path} does not exist")
-    return p
-
-
 def _load(path: Path, what: str) -> dict[str, Any]:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
@@ -114,23 +98,13 @@ def _load(path: Path, what: str) -> dict[str, Any]:
     return ckpt
 
 
-def _agent_from(ckpt: dict[str, Any]) -> TSGMAgent:
-    from tsgm.train.bc import build_agent
-
-    hp = ckpt["hyper_parameters"]
-    agent = build_agent(hp["model"], hp.get("graph_encoder_arch"))
-    agent.load_state_dict({k[len("agent."):]: v for k, v in ckpt["state_dict"].items()
-                           if k.startswith("agent.")})
-    return agent
-
-
 def load_actor_critic(path: str | Path) -> tuple[ActorCritic, dict[str, Any], dict[str, Any]]:
     """``(actor_critic, model_config, checkpoint)`` of a ``tsgm-finetune`` checkpoint."""
     ckpt = _load(Path(path), "ckpt_path")
     if ckpt.get("kind") != CHECKPOINT_KIND:
         raise ValueError(f"ckpt_path={path}: a {ckpt.get('kind', 'tsgm-train')} checkpoint, not "
                          "a tsgm-finetune one (start from it with bc_checkpoint=...)")
-    ac = ActorCritic(_agent_from(ckpt))
+    ac = ActorCritic(agent_from_checkpoint(ckpt))
     ac.critic.load_state_dict(ckpt["critic"])
     return ac, ckpt["hyper_parameters"]["model"], ckpt
 
@@ -171,9 +145,8 @@ def build_actor_critic(cfg: DictConfig) -> tuple[ActorCritic, dict[str, Any], st
         if not path.is_file():
             raise FileNotFoundError(f"bc_checkpoint={cfg.bc_checkpoint} does not exist")
         ckpt = _load(path, "bc_checkpoint")
-        return ActorCritic(_agent_from(ckpt)), ckpt["hyper_parameters"]["model"], str(path)
-    from tsgm.train.bc import build_agent
-
+        model_cfg = ckpt["hyper_parameters"]["model"]
+        return ActorCritic(agent_from_checkpoint(ckpt)), model_cfg, str(path)
     model_cfg = model_kwargs(cfg.model)
     ac = ActorCritic(build_agent(model_cfg))
     with torch.no_grad():
@@ -220,7 +193,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
                          f"ppo.num_envs={p.num_envs} (minibatches are whole envs)")
     set_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
-    resume = resolve_resume(cfg.ckpt_path)
+    resume = resolve_checkpoint(cfg.ckpt_path, ".pt")
     if resume is not None:
         ac, model_cfg, ckpt = load_actor_critic(resume)
         source = str(resume)
@@ -360,7 +333,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
                     if cfg.debug_nan_at_update is not None and update == cfg.debug_nan_at_update:
                         loss = loss * float("nan")
                     if not torch.isfinite(loss):
-                        last = _newest(ckpt_dir) if ckpt_dir.is_dir() else None
+                        last = newest_checkpoint(ckpt_dir, ".pt") if ckpt_dir.is_dir() else None
                         raise NonFiniteLossError(
                             f"non-finite PPO loss at update {update} (frame {global_step}): "
                             f"pg {pg_loss.item():.4g}, value {v_loss.item():.4g}, aux "

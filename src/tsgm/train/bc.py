@@ -43,6 +43,7 @@ import math
 import os
 import time
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -69,13 +70,21 @@ from tsgm.data.dataset import (
 from tsgm.data.features import cache_features
 from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
 from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS
-from tsgm.train.common import flatten, quiet_lightning
+from tsgm.train.common import (
+    NonFiniteLossError,
+    close_logger,
+    flatten,
+    newest_checkpoint,
+    quiet_lightning,
+    resolve_checkpoint,
+)
 from tsgm.train.schema import TrainConfig, model_kwargs
 
 __all__ = [
     "BCDataModule",
     "BCModule",
     "NonFiniteLossError",
+    "agent_from_checkpoint",
     "bc_losses",
     "build_agent",
     "load_agent",
@@ -85,10 +94,6 @@ __all__ = [
 
 CKPT_KEY = "tsgm_bc"
 ACTION_KEYS = tuple(n.lower() for n in ACTION_NAMES)  # stop, move_forward, turn_left, turn_right
-
-
-class NonFiniteLossError(RuntimeError):
-    """Training produced a NaN/inf loss or gradient; the run stops before any update with it."""
 
 
 # ------------------------------------------------------------------------------- the agent
@@ -110,11 +115,17 @@ def load_agent(path: str | Path, map_location: str | torch.device = "cpu") -> TS
     """The agent of a ``tsgm-train`` checkpoint, in eval mode (no data, no Lightning needed;
     the frozen encoders' weights and the fitted descriptor are inside the checkpoint)."""
     ckpt = torch.load(Path(path), map_location=map_location, weights_only=True)
+    return agent_from_checkpoint(ckpt).to(map_location).eval()
+
+
+def agent_from_checkpoint(ckpt: Mapping[str, Any]) -> TSGMAgent:
+    """The agent of a loaded ``tsgm-train`` / ``tsgm-finetune`` checkpoint dict: its recorded
+    model config and frozen-encoder architecture, its ``agent.*`` weights."""
     hp = ckpt["hyper_parameters"]
     agent = build_agent(hp["model"], hp.get("graph_encoder_arch"))
-    state = {k[len("agent."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("agent.")}
-    agent.load_state_dict(state)
-    return agent.to(map_location).eval()
+    agent.load_state_dict({k[len("agent."):]: v for k, v in ckpt["state_dict"].items()
+                           if k.startswith("agent.")})
+    return agent
 
 
 # ------------------------------------------------------------------------------- losses, metrics
@@ -534,19 +545,9 @@ def fit_graph_encoders(agent: TSGMAgent, root: Path, frames: int, seed: int) -> 
 
 
 def resolve_ckpt_path(path: str | None) -> str | None:
-    """A checkpoint file, or the newest ``*.ckpt`` of a directory (e.g. a killed run's
-    ``checkpoints/``); errors name the path."""
-    if not path:
-        return None
-    p = Path(path).expanduser()
-    if p.is_dir():
-        ckpts = sorted(p.glob("*.ckpt"), key=lambda c: c.stat().st_mtime)
-        if not ckpts:
-            raise FileNotFoundError(f"ckpt_path={path}: no *.ckpt files in this directory")
-        return str(ckpts[-1])
-    if not p.is_file():
-        raise FileNotFoundError(f"ckpt_path={path} does not exist")
-    return str(p)
+    """A checkpoint file, or the newest ``*.ckpt`` of a directory; errors name the path."""
+    p = resolve_checkpoint(path, ".ckpt")
+    return None if p is None else str(p)
 
 
 def run_identity(cfg: DictConfig) -> dict[str, Any]:
@@ -606,11 +607,6 @@ def _feature_device(cfg: DictConfig) -> str | None:
     if accelerator in ("gpu", "cuda", "auto") and torch.cuda.is_available():
         return f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
     return None
-
-
-def _newest_checkpoint(directory: Path) -> str | None:
-    ckpts = sorted(directory.glob("*.ckpt"), key=lambda c: c.stat().st_mtime)
-    return str(ckpts[-1]) if ckpts else None
 
 
 def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
@@ -693,7 +689,8 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     try:
         trainer.fit(module, datamodule=data, ckpt_path=ckpt_path)
     except NonFiniteLossError as err:
-        last = _newest_checkpoint(ckpt_dir)
+        last = newest_checkpoint(ckpt_dir, ".ckpt")
+        last = None if last is None else str(last)
         if trainer.is_global_zero:
             write_metrics(out, {**base, "status": "non_finite_loss", "message": str(err),
                                 "steps": int(trainer.global_step), "last_good_checkpoint": last})
@@ -729,9 +726,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         flat = {f"final/{k}": float(v) for k, v in flatten(metrics["train"]).items()
                 if isinstance(v, (int, float)) and not isinstance(v, bool)}
         logger.log_metrics(flat, step=int(trainer.global_step))
-        logger.save()
-        if type(logger).__name__ == "WandbLogger":
-            logger.experiment.finish()
+        close_logger(logger)
     tr = metrics["train"]
     if tr and trainer.is_global_zero:
         print(f"step {metrics['steps']}: loss {tr['loss']:.4f} (first "

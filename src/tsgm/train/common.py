@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import hydra
@@ -82,6 +83,40 @@ def build_trainer(cfg: DictConfig, **overrides: Any) -> tuple[L.Trainer, Any]:
     return trainer, logger
 
 
+class NonFiniteLossError(RuntimeError):
+    """Training produced a NaN/inf loss or gradient; the run stops before any update with it
+    (BC and PPO), keeping the last good checkpoint."""
+
+
+def newest_checkpoint(directory: Path, suffix: str) -> Path | None:
+    """The most recently written ``*<suffix>`` file of ``directory`` (None: none there)."""
+    ckpts = sorted(directory.glob(f"*{suffix}"), key=lambda c: c.stat().st_mtime)
+    return ckpts[-1] if ckpts else None
+
+
+def resolve_checkpoint(path: str | None, suffix: str) -> Path | None:
+    """``ckpt_path=``: a checkpoint file, or the newest ``*<suffix>`` of a directory (e.g. a
+    killed run's ``checkpoints/``); errors name the path."""
+    if not path:
+        return None
+    p = Path(path).expanduser()
+    if p.is_dir():
+        newest = newest_checkpoint(p, suffix)
+        if newest is None:
+            raise FileNotFoundError(f"ckpt_path={path}: no *{suffix} files in this directory")
+        return newest
+    if not p.is_file():
+        raise FileNotFoundError(f"ckpt_path={path} does not exist")
+    return p
+
+
+def close_logger(logger: Any) -> None:
+    """Flush a Lightning logger (and finish an offline wandb run's directory now)."""
+    logger.save()
+    if type(logger).__name__ == "WandbLogger":
+        logger.experiment.finish()
+
+
 def finish_logging(logger: Any, metrics: dict[str, Any], step: int) -> None:
     """Log the final top-level scalar metrics (and ``init/*``) under ``final/`` and flush the
     logger; the full nested figures are in metrics.json."""
@@ -91,9 +126,7 @@ def finish_logging(logger: Any, metrics: dict[str, Any], step: int) -> None:
             if ("/" not in k or k.startswith("init/"))
             and isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
     logger.log_metrics(flat, step=step)
-    logger.save()
-    if type(logger).__name__ == "WandbLogger":
-        logger.experiment.finish()  # flush the (offline) run directory now
+    close_logger(logger)
 
 
 def flatten(d: Any, prefix: str = "") -> dict[str, Any]:
