@@ -105,6 +105,53 @@ def test_trained_checkpoint_runs_through_the_evaluator(tmp_path, trained_ckpt):
     m = json.loads((out / "metrics.json").read_text())
     assert m["episodes"] == 1 and 1 <= m["overall"]["steps"] <= 500
     assert "| last.ckpt |" in (out / "results.md").read_text()
+    # the paper's localisation measure: every act after the first node is scored
+    (row,) = _rows(out)
+    assert int(row["loc_steps"]) == int(row["steps"])
+    for key in ("loc_attention_correct", "loc_current_node_correct"):
+        assert 0 <= int(row[key]) <= int(row["loc_steps"])
+    loc = m["localization"]
+    assert loc["steps"] == int(row["steps"])
+    assert loc["attention"]["overall"] == int(row["loc_attention_correct"]) / loc["steps"]
+    assert "## Localisation" in (out / "results.md").read_text()
+
+
+def test_agent_localization_scores_attention_and_current_node():
+    """Hand-made steps of two lanes: the top-attention node and the current node are each
+    right only when they are the node created closest to the agent; idle lanes and an
+    all-null attention (no node chosen) are handled."""
+    import torch
+
+    from tsgm.eval.localization import AgentLocalization, summarize_agent_localization
+    from tsgm.memory import GraphEvent
+
+    NEW, STAY = int(GraphEvent.NEW_NODE), int(GraphEvent.STAY)
+    loc = AgentLocalization(num_lanes=2, max_image_nodes=4)
+    loc.start([0, 1])
+    nan = [np.nan, np.nan]
+    steps = [  # events, current node, attention (B, 4), positions, what lane 0 gets right
+        ([NEW, NEW], [0, 0], [[1, 0, 0, 0], [0, 0, 0, 0]], [[0, 0], [5, 5]]),  # both right
+        ([NEW, STAY], [1, 0], [[.7, .3, 0, 0], [1, 0, 0, 0]], [[1, 0], nan]),  # attention wrong
+        ([STAY, STAY], [1, 0], [[.9, .1, 0, 0], [1, 0, 0, 0]], [[.2, 0], nan]),  # node wrong
+    ]
+    for events, node, att, pos in steps:
+        pos = np.asarray(pos, dtype=float)
+        loc.record(torch.tensor(events), torch.tensor(node), torch.tensor(att), np.nan_to_num(pos),
+                   ~np.isnan(pos).any(1))
+    assert loc.row(0) == {"loc_attention_correct": 2, "loc_current_node_correct": 2,
+                          "loc_steps": 3}
+    # lane 1: one scored step, its attention all on the null token: no node chosen
+    assert loc.row(1) == {"loc_attention_correct": 0, "loc_current_node_correct": 1,
+                          "loc_steps": 1}
+    rows = [{"difficulty": "easy", **loc.row(0)}, {"difficulty": "hard", **loc.row(1)}]
+    summary = summarize_agent_localization(rows)
+    assert summary["attention"]["overall"] == pytest.approx(2 / 4)
+    assert summary["current_node"]["overall"] == pytest.approx(3 / 4)
+    assert summary["attention"]["hard"] == 0 and np.isnan(summary["attention"]["medium"])
+    loc.start([0])  # a new episode on lane 0: its nodes and counts are gone, lane 1's stay
+    assert loc.row(0)["loc_steps"] == 0 and loc.row(1)["loc_steps"] == 1
+    assert not loc.recorder.mask[0].any() and loc.recorder.mask[1, 0]
+    assert summarize_agent_localization([{"difficulty": "easy"}]) is None
 
 
 def test_bad_settings_name_the_field(tmp_path):

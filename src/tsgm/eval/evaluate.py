@@ -40,7 +40,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
 from tsgm.config import CONF_DIR, plain_config, run_dir
-from tsgm.eval.localization import LocalizationGraphConfig
+from tsgm.eval.localization import LocalizationGraphConfig, summarize_agent_localization
 
 METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "steps", "collisions")
 ROW_KEYS = ("episode_id", "house_seed", "difficulty", "path_type", "geodesic_distance", *METRICS)
@@ -85,11 +85,14 @@ class OracleAgent:
     def start(self, lanes: Sequence[int], indices: Sequence[int]) -> None:
         pass
 
-    def act(self, obs: dict, oracle: OracleFn) -> np.ndarray:
+    def act(self, obs: dict, oracle: OracleFn, positions: np.ndarray) -> np.ndarray:
         return np.asarray(oracle(), dtype=np.int64)
 
     def lane_graph(self, lane: int) -> None:
         return None
+
+    def episode_stats(self, lane: int) -> dict[str, Any]:
+        return {}
 
 
 class RandomAgent:
@@ -104,16 +107,20 @@ class RandomAgent:
         for lane, index in zip(lanes, indices, strict=True):
             self.rngs[lane] = np.random.default_rng([self.seed, index])
 
-    def act(self, obs: dict, oracle: OracleFn) -> np.ndarray:
+    def act(self, obs: dict, oracle: OracleFn, positions: np.ndarray) -> np.ndarray:
         return np.array([int(rng.integers(4)) for rng in self.rngs], dtype=np.int64)
 
     def lane_graph(self, lane: int) -> None:
         return None
 
+    def episode_stats(self, lane: int) -> dict[str, Any]:
+        return {}
+
 
 class CheckpointAgent:
     """A trained agent over B lanes: one batched ``TSGMAgent.act`` per step, per-lane
-    ``reset_state`` when a lane starts an episode."""
+    ``reset_state`` when a lane starts an episode. With a graph memory it also scores the
+    paper's localisation measure (:class:`~tsgm.eval.localization.AgentLocalization`)."""
 
     def __init__(self, path: str, deterministic: bool, seed: int, num_lanes: int,
                  device: str = "cpu") -> None:
@@ -129,21 +136,39 @@ class CheckpointAgent:
         self.num_lanes = num_lanes
         self.state = None
         self.out = None
+        self.localization = None  # AgentLocalization, made at the first act (needs N)
 
     def start(self, lanes: Sequence[int], indices: Sequence[int]) -> None:
+        if self.localization is not None and len(lanes):
+            self.localization.start(list(lanes))
         if self.state is None or not len(lanes):  # the first act starts every lane afresh
             return
         mask = np.zeros(self.num_lanes, dtype=bool)
         mask[list(lanes)] = True
         self.state = self.agent.reset_state(self.state, mask)
 
-    def act(self, obs: dict, oracle: OracleFn) -> np.ndarray:
+    def act(self, obs: dict, oracle: OracleFn, positions: np.ndarray) -> np.ndarray:
+        """``positions`` (B, 2): each lane's true position (NaN: an idle lane), for scoring
+        localisation only; the agent never sees it."""
         import torch
+
+        from tsgm.eval.localization import AgentLocalization
 
         with torch.no_grad():
             actions, self.state, self.out = self.agent.act(
                 obs, self.state, self.deterministic, generator=self.generator)
+        graph, out = self.state.graph, self.out
+        if graph is not None and out.image_attention is not None:
+            if self.localization is None:
+                self.localization = AgentLocalization(self.num_lanes, graph.image_mask.shape[-1])
+            self.localization.record(out.events[:, 0], graph.current_node,
+                                     out.image_attention[:, 0], np.nan_to_num(positions),
+                                     ~np.isnan(positions).any(1))
         return actions.cpu().numpy()
+
+    def episode_stats(self, lane: int) -> dict[str, Any]:
+        """The finished episode's ``loc_*`` counts (none without a graph memory)."""
+        return {} if self.localization is None else self.localization.row(lane)
 
     def lane_graph(self, lane: int):
         """``(graph of the lane (leading dim 1), its event, detection-feature fn)`` after the
@@ -246,7 +271,7 @@ def run_episode(env, agent, index: int, seed: int, figures: _Figures | None = No
     oracle = lambda: [env.unwrapped.oracle_action()]  # noqa: E731
     done = False
     while not done:
-        action = int(agent.act(obs, oracle)[0])
+        action = int(agent.act(obs, oracle, np.array([info["agent_position"]]))[0])
         if figures is not None:
             figures.acted(agent, 0, obs)
         obs, _, term, trunc, info = env.step(action)
@@ -255,7 +280,7 @@ def run_episode(env, agent, index: int, seed: int, figures: _Figures | None = No
             figures.stepped(0, info)
     if figures is not None:
         figures.finish(agent, 0)
-    return _row(info, index)
+    return _row(info, index) | agent.episode_stats(0)
 
 
 def run_vector(envs, agent, todo: Sequence[int], seed: int,
@@ -270,12 +295,15 @@ def run_vector(envs, agent, todo: Sequence[int], seed: int,
     playing = [queue.popleft() for _ in range(B)]
     obs, infos = envs.reset(seed=[seed + i for i in playing], options={"episode_index": playing})
     agent.start(range(B), playing)
+    positions = np.full((B, 2), np.nan)  # each lane's true position; NaN: idle (scoring only)
+    for lane in range(B):
+        positions[lane] = lane_info(infos, lane)["agent_position"]
     if figures is not None:
         for lane, index in enumerate(playing):
             figures.start(lane, index, lane_info(infos, lane))
     oracle = lambda: envs.call("oracle_action")  # noqa: E731
     while any(i != IDLE for i in playing):
-        actions = agent.act(obs, oracle)
+        actions = agent.act(obs, oracle, positions)
         active = [lane for lane in range(B) if playing[lane] != IDLE]
         if figures is not None:
             for lane in active:
@@ -286,12 +314,14 @@ def run_vector(envs, agent, todo: Sequence[int], seed: int,
             info = lane_info(infos, lane)
             if figures is not None:
                 figures.stepped(lane, info)
+            positions[lane] = info["agent_position"]
             if term[lane] or trunc[lane]:
-                on_row(_row(info, playing[lane]))
+                on_row(_row(info, playing[lane]) | agent.episode_stats(lane))
                 if figures is not None:
                     figures.finish(agent, lane)
                 done[lane] = True
                 playing[lane] = queue.popleft() if queue else IDLE
+                positions[lane] = np.nan
         if not done.any():
             continue
         seeds = [seed + playing[b] if done[b] and playing[b] != IDLE else None for b in range(B)]
@@ -299,6 +329,8 @@ def run_vector(envs, agent, todo: Sequence[int], seed: int,
                                                      "episode_index": list(playing)})
         started = [b for b in range(B) if done[b] and playing[b] != IDLE]
         agent.start(started, [playing[b] for b in started])
+        for lane in started:
+            positions[lane] = lane_info(infos, lane)["agent_position"]
         if figures is not None:
             for lane in started:
                 figures.start(lane, playing[lane], lane_info(infos, lane))
@@ -364,6 +396,21 @@ def tables(methods: Sequence[tuple[str, Cell]]) -> str:
 
 def markdown_tables(summary: dict[str, Any], name: str) -> str:
     return tables([(name, lambda path, m: _pct(block_of(summary, path)[m]))])
+
+
+def localization_table(loc: dict[str, Any]) -> str:
+    """The agent's localisation accuracies (``summarize_agent_localization``) as Markdown."""
+    cols = [*DIFFICULTIES, "overall"]
+    lines = ["## Localisation (%)", "",
+             "| Chosen node | " + " | ".join(c.title() for c in cols) + " |",
+             "| --- |" + " ---: |" * len(cols)]
+    for key, label in (("attention", "highest attention (the paper's measure)"),
+                       ("current_node", "graph builder's current node")):
+        lines.append(f"| {label} | " + " | ".join(_pct(loc[key][c]) for c in cols) + " |")
+    lines += ["", f"A step is correct when the chosen image node is the one created closest to "
+              f"the agent ({loc['steps']} scored steps). The paper (hard episodes): 68.2 with "
+              "object nodes, 38.5 without."]
+    return "\n".join(lines) + "\n"
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -465,17 +512,21 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
     elapsed = time.perf_counter() - t0
     rows.sort(key=lambda r: r["index"])
     summary = summarize(rows)
+    localization = summarize_agent_localization(rows)
     with (out / "results.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
         w.writeheader()
         w.writerows(rows)
     name = _agent_name(cfg)
-    (out / "results.md").write_text(f"# {name} on {cfg.episodes} ({len(rows)} episodes)\n\n"
-                                    + markdown_tables(summary, name))
+    page = f"# {name} on {cfg.episodes} ({len(rows)} episodes)\n\n" + markdown_tables(summary, name)
+    if localization is not None:
+        page += "\n" + localization_table(localization)
+    (out / "results.md").write_text(page)
     return {"agent": cfg.agent, "name": name, "episodes": len(rows), "resumed": len(finished),
             "evaluated": len(todo), "num_envs": num_envs,
             "episodes_per_minute": len(todo) / max(elapsed, 1e-9) * 60,
             "figures": [] if figures is None else figures.files, **summary,
+            **({} if localization is None else {"localization": localization}),
             "config": plain_config(cfg)}
 
 

@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["VARIANTS", "LocalizationGraphConfig", "localization_experiment", "run_localization",
-           "with_return_trips"]
+__all__ = ["VARIANTS", "AgentLocalization", "LocalizationGraphConfig", "localization_experiment",
+           "run_localization", "summarize_agent_localization", "with_return_trips"]
 
 VARIANTS = ("objects", "no_objects")
 _DIFFICULTIES = ("easy", "medium", "hard")
@@ -49,6 +49,80 @@ class LocalizationGraphConfig:
     object_threshold: float = 0.8
     co_threshold: float = 0.1
     return_trip: bool = False  # the oracle also walks back to the start, keeping the graph
+
+
+class AgentLocalization:
+    """The paper's localisation measure for a trained agent, per lane of an evaluation.
+
+    After every ``act``: the image node with the highest attention of the current observation
+    (``AgentOutput.image_attention``, "the agent draws the best image memory given the current
+    observation") and the graph builder's current node are each scored against the valid image
+    node created closest to the agent (:class:`~tsgm.memory.NodePositionRecorder`; positions
+    are the env's, for scoring only). ``row(lane)`` gives the episode's counts (the
+    ``loc_*`` columns of ``results.csv``); :func:`summarize_agent_localization` the accuracies.
+    """
+
+    def __init__(self, num_lanes: int, max_image_nodes: int) -> None:
+        from tsgm.memory import NodePositionRecorder
+
+        self.recorder = NodePositionRecorder(num_lanes, max_image_nodes, position_dim=2)
+        # per lane: attention correct, current node correct, evaluable steps
+        self.counts = np.zeros((num_lanes, 3), dtype=np.int64)
+
+    def start(self, lanes: list[int] | range) -> None:
+        import torch
+
+        mask = torch.zeros(self.counts.shape[0], dtype=torch.bool)
+        mask[list(lanes)] = True
+        self.recorder.reset(mask)
+        self.counts[list(lanes)] = 0
+
+    def record(self, events: Any, current_node: Any, attention: Any, positions: Any,
+               active: Any) -> None:
+        """One step: ``events`` / ``current_node`` (B,) of the step's graph update,
+        ``attention`` (B, n) over its image nodes, ``positions`` (B, 2), ``active`` (B,)
+        bool (idle lanes are not scored)."""
+        import torch
+
+        active = torch.as_tensor(np.asarray(active, dtype=bool))
+        events = torch.where(active, events.cpu(), 0)  # 0 = INACTIVE: no node recorded
+        pos = torch.as_tensor(np.asarray(positions, dtype=np.float64))
+        node = current_node.cpu()
+        self.recorder.record(events, node, pos)
+        w = attention.float().cpu()
+        top = w.argmax(-1)
+        top = torch.where(w.amax(-1) > 0, top, -1)  # all weight on the null token: none chosen
+        att_ok, evaluable = self.recorder.correct(top, pos)
+        node_ok, _ = self.recorder.correct(node, pos)
+        scored = (evaluable & active).numpy()
+        self.counts[:, 0] += (att_ok.numpy() & scored)
+        self.counts[:, 1] += (node_ok.numpy() & scored)
+        self.counts[:, 2] += scored
+
+    def row(self, lane: int) -> dict[str, int]:
+        a, c, e = (int(x) for x in self.counts[lane])
+        return {"loc_attention_correct": a, "loc_current_node_correct": c, "loc_steps": e}
+
+
+def summarize_agent_localization(rows: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Accuracy of the attention's top node and of the builder's current node over all scored
+    steps, per difficulty and overall; None when the rows have no ``loc_*`` columns (agents
+    without a graph memory, the bounds)."""
+    rows = [r for r in rows if "loc_steps" in r]
+    if not rows:
+        return None
+
+    def acc(sel: list[dict[str, Any]], key: str) -> float:
+        n = sum(r["loc_steps"] for r in sel)
+        return sum(r[key] for r in sel) / n if n else float("nan")
+
+    out: dict[str, Any] = {}
+    for name, key in (("attention", "loc_attention_correct"),
+                      ("current_node", "loc_current_node_correct")):
+        out[name] = {d: acc([r for r in rows if r["difficulty"] == d], key)
+                     for d in _DIFFICULTIES} | {"overall": acc(rows, key)}
+    out["steps"] = sum(r["loc_steps"] for r in rows)
+    return out
 
 
 def _builders(g: Any) -> dict[str, Any]:
