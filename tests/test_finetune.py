@@ -53,6 +53,23 @@ def test_two_updates_replay_exact_diagnostics_and_checkpoint(tmp_path):
     env.close()
 
 
+@pytest.mark.parametrize("vector", ["sync", "async"])
+def test_env_groups_stepped_in_turn_give_the_same_run(tmp_path, vector):
+    """ppo.env_groups=2: two vector envs of one env each, the learner acting for one while the
+    other steps (async processes), give the run of one vector env of two: same episodes and
+    losses (to float rounding: the agent acts on batches of 1 instead of 2), exact replay."""
+    ref = finetune(ft_cfg(tmp_path / "one", "debug=smoke", "seed=1"), tmp_path / "one")
+    m = finetune(ft_cfg(tmp_path / "two", "debug=smoke", "seed=1", "ppo.env_groups=2",
+                        f"env.vector={vector}"), tmp_path / "two")
+    assert m["env_groups"] == 2 and m["frames"] == ref["frames"] == 32
+    assert m["descriptor_fit_frames"] == ref["descriptor_fit_frames"]
+    for a, b in zip(ref["history"], m["history"], strict=True):
+        assert b["replay_logprob_error"] < 1e-4
+        assert a["episodes"] == b["episodes"] and a.get("episode_steps") == b.get("episode_steps")
+        for key in ("loss", "entropy", "value_loss", "pg_loss", "aux_loss"):
+            assert b[key] == pytest.approx(a[key], rel=1e-4, abs=1e-6), key
+
+
 def test_resume_continues_from_the_newest_checkpoint(tmp_path):
     first = tmp_path / "first"
     m1 = finetune(ft_cfg(first, "debug=smoke"), first)
@@ -78,6 +95,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
 
 @pytest.mark.parametrize("overrides, message", [
     (["ppo.num_minibatches=3"], "ppo.num_minibatches=3 must divide ppo.num_envs=2"),
+    (["ppo.env_groups=3"], "ppo.env_groups=3 must divide ppo.num_envs=2"),
     (["bc_checkpoint=/no/such.ckpt"], "bc_checkpoint=/no/such.ckpt does not exist"),
     (["ckpt_path=/no/such/dir"], "ckpt_path=/no/such/dir does not exist"),
     (["env.vector=threads"], "env.vector='threads'"),
@@ -181,6 +199,36 @@ def test_per_step_goals_equal_per_lane_goals_and_lane_subsets_equal_separate_run
     d, _ = agent.forward_sequence(sub, agent.initial_state(2))
     assert torch.allclose(c.logits, d.logits, atol=1e-5)
     assert torch.equal(c.num_image_nodes, d.num_image_nodes)
+
+
+@torch.no_grad()
+def test_frozen_features_given_to_act_and_kept_in_a_rollout_change_nothing():
+    """PPO encodes each observation once (``frozen_features``) and keeps the features for the
+    replay: acting on them, and replaying a batch that carries them, equal the encoding path."""
+    agent = _tiny_agent()
+    B, T = 2, 4
+    batch, goal_rgb, goal_depth = _rollout_batch(B, T, seed=3)
+    s1, s2 = agent.initial_state(B), agent.initial_state(B)
+    for t in range(T):
+        obs = {k: v[:, t] for k, v in batch.items()
+               if v.dim() >= 2 and k not in ("mask", "episode_start", "prev_action")}
+        obs.update(goal_rgb=goal_rgb, goal_depth=goal_depth)
+        feats = agent.frozen_features(obs)
+        assert feats["graph_image_features"].shape[0] == B
+        g = torch.Generator().manual_seed(t)
+        a1, s1, o1 = agent.act(obs, s1, generator=g)
+        g = torch.Generator().manual_seed(t)
+        a2, s2, o2 = agent.act({**obs, **feats}, s2, generator=g)
+        assert torch.equal(a1, a2) and torch.allclose(o1.logits, o2.logits, atol=1e-6)
+        assert torch.equal(s1.graph.image_mask, s2.graph.image_mask)
+    step_goal = dict(batch, goal_rgb=goal_rgb[:, None].expand(B, T, -1, -1, -1),
+                     goal_depth=goal_depth[:, None].expand(B, T, -1, -1))
+    ones = torch.ones(B, T, dtype=torch.bool)
+    cached = agent.graph_encoders.encode_batch(dict(batch, mask=ones), goal=False)
+    x, _ = agent.forward_sequence(step_goal, agent.initial_state(B))
+    y, _ = agent.forward_sequence({**step_goal, **cached}, agent.initial_state(B))
+    assert torch.allclose(x.logits, y.logits, atol=1e-6)
+    assert torch.equal(x.num_image_nodes, y.num_image_nodes)
 
 
 @torch.no_grad()

@@ -460,6 +460,20 @@ class AgentState:
         return AgentState(rnn, None, self.prev_action[lanes],
                           None if self.goal is None else self.goal[lanes])
 
+    @staticmethod
+    def cat(states: Sequence[AgentState]) -> AgentState:
+        """The lanes of ``states`` one after the other (e.g. env groups stepped apart, merged
+        for one PPO update); the goal cache is dropped."""
+        first = states[0]
+        if isinstance(first.rnn, tuple):
+            rnn: RNNState = tuple(torch.cat(hs, 1) for hs in zip(*(x.rnn for x in states),
+                                                                   strict=True))
+        else:
+            rnn = torch.cat([x.rnn for x in states], 1)
+        graph = (None if first.graph is None
+                 else GraphState.cat([x.graph for x in states]))
+        return AgentState(rnn, graph, torch.cat([x.prev_action for x in states]))
+
     def state_dict(self, device: torch.device | str | None = "cpu") -> dict[str, Any]:
         """Plain tensors (for a training checkpoint), moved to ``device`` (None: kept where
         they are); the goal cache is not kept."""
@@ -494,10 +508,13 @@ def batch_observations(obs: Mapping[str, Any], device: torch.device | str | None
                        ) -> dict[str, Tensor]:
     """Env observations -> tensors with a leading env dim: one env's dict (``rgb`` (H, W, 3))
     gets one, a vector env's (``rgb`` (B, H, W, 3)) keeps its own. Only the keys the agent
-    reads are converted (``det_mask`` to bool, categories to long)."""
+    reads are converted (``det_mask`` to bool, categories to long), and frozen graph features
+    where the caller has computed them (:meth:`TSGMAgent.frozen_features`)."""
     single = np.ndim(obs["rgb"]) == 3
     out: dict[str, Tensor] = {}
-    for key in (*STEP_OBS_KEYS, *GOAL_OBS_KEYS):
+    for key in (*STEP_OBS_KEYS, *GOAL_OBS_KEYS, *FEATURE_KEYS[:2]):
+        if key in FEATURE_KEYS and key not in obs:
+            continue
         t = torch.as_tensor(np.asarray(obs[key]) if not torch.is_tensor(obs[key]) else obs[key])
         if single:
             t = t[None]
@@ -658,8 +675,11 @@ class TSGMAgent(nn.Module):
             return out
         dev = self.device
         per_step_goal = batch["goal_rgb"].dim() == 5
-        if FEATURE_KEYS[0] in batch:  # computed by the data loader's workers (same function)
+        if FEATURE_KEYS[0] in batch:  # computed by the data loader's workers or by the caller
             feats = {k: batch[k].to(dev) for k in FEATURE_KEYS if k in batch}
+            if goal and not per_step_goal and FEATURE_KEYS[2] not in feats:
+                feats[FEATURE_KEYS[2]] = self.graph_encoders.encode_images(
+                    batch["goal_rgb"].to(dev), batch["goal_depth"].to(dev)).float()
         else:
             feats = self.graph_encoders.encode_batch(batch, goal and not per_step_goal,
                                                      self.encode_chunk)
@@ -803,6 +823,21 @@ class TSGMAgent(nn.Module):
     forward = forward_sequence
 
     @torch.no_grad()
+    def frozen_features(self, obs: Mapping[str, Any]) -> dict[str, Tensor]:
+        """The graph encoders' features of one step's observations (``obs`` as :meth:`act`
+        takes them): ``graph_image_features`` (B, Di), ``graph_object_features`` (B, K, Do);
+        empty without a graph memory. Passed along in ``obs``, ``act`` uses them instead of
+        encoding again, and a rollout that keeps them replays without encoding (PPO)."""
+        if not self.has_graph:
+            return {}
+        o = batch_observations(obs, self.device)
+        ones = torch.ones(o["rgb"].shape[0], 1, dtype=torch.bool, device=self.device)
+        feats = self.graph_encoders.encode_batch(
+            {**{k: o[k][:, None] for k in STEP_OBS_KEYS}, "mask": ones}, goal=False,
+            chunk=self.encode_chunk)
+        return {k: v[:, 0] for k, v in feats.items()}
+
+    @torch.no_grad()
     def act(self, obs: Mapping[str, Any], state: AgentState | None = None,
             deterministic: bool = False, generator: torch.Generator | None = None
             ) -> tuple[Tensor, AgentState, AgentOutput]:
@@ -813,7 +848,8 @@ class TSGMAgent(nn.Module):
         o = batch_observations(obs, self.device)
         B = o["rgb"].shape[0]
         state = self.initial_state(B) if state is None else state
-        batch: dict[str, Tensor] = {k: o[k][:, None] for k in STEP_OBS_KEYS}
+        batch: dict[str, Tensor] = {k: o[k][:, None] for k in (*STEP_OBS_KEYS, *FEATURE_KEYS)
+                                    if k in o}
         batch.update({k: o[k] for k in GOAL_OBS_KEYS})
         ones = torch.ones(B, 1, dtype=torch.bool, device=self.device)
         batch.update(prev_action=state.prev_action[:, None], mask=ones,

@@ -4,7 +4,9 @@ Readable top to bottom in the manner of CleanRL's ``ppo_atari_lstm.py``; one upd
 
 1. **rollout** (no gradient): ``num_steps`` steps of ``num_envs`` vectorised envs through
    ``TSGMAgent.act`` - the same code as evaluation - with the graph builder batched over the
-   envs in this process; the state at the rollout's start is cloned first;
+   envs in this process; the state at the rollout's start is cloned first. With
+   ``ppo.env_groups = G > 1`` the envs are G vector envs stepped in turn: the learner acts for
+   one group while the others' env processes step (:class:`EnvGroup`);
 2. **GAE** over the rollout (the bootstrap value from a cloned state, so the next rollout's
    memory is untouched);
 3. **replay**: ``TSGMAgent.build_memory`` over the whole stored rollout from the cloned start
@@ -37,6 +39,7 @@ import math
 import os
 import time
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +51,7 @@ from omegaconf import DictConfig
 from torch import Tensor, nn
 
 from tsgm.config import CONF_DIR, plain_config, run_dir
-from tsgm.models.agent import TSGMAgent
+from tsgm.models.agent import AgentState, TSGMAgent
 from tsgm.rl.envs import make_vector_env
 from tsgm.rl.schema import FinetuneConfig  # noqa: F401  (registers finetune_schema)
 from tsgm.rl.storage import RolloutStorage, compute_gae
@@ -154,16 +157,22 @@ def build_actor_critic(cfg: DictConfig) -> tuple[ActorCritic, dict[str, Any], st
     return ac, model_cfg, "scratch"
 
 
-def fit_descriptor_from_envs(agent: TSGMAgent, envs: Any, frames: int, seed: int) -> int:
+def fit_descriptor_from_envs(agent: TSGMAgent, groups: Sequence[Any], frames: int,
+                             seed: int) -> int:
     """From scratch, the panorama descriptor's mean comes from random-action panoramas of the
-    training envs (BC fits it on its shards instead). Returns the frames used."""
+    training envs (BC fits it on its shards instead): ``groups`` are the vector envs of the
+    env groups, in lane order (the same frames for any grouping). Returns the frames used."""
     rng = np.random.default_rng(seed)
-    obs, _ = envs.reset(seed=seed)
+    sizes = [envs.num_envs for envs in groups]
+    starts = np.cumsum([0, *sizes])
+    obs = [envs.reset(seed=seed + int(s))[0] for envs, s in zip(groups, starts, strict=False)]
     rgbs, depths = [], []
     while sum(len(r) for r in rgbs) < frames:
-        rgbs.append(np.asarray(obs["rgb"]))
-        depths.append(np.asarray(obs["depth"]))
-        obs, *_ = envs.step(rng.integers(1, 4, size=envs.num_envs))  # never STOP
+        rgbs.append(np.concatenate([np.asarray(o["rgb"]) for o in obs]))
+        depths.append(np.concatenate([np.asarray(o["depth"]) for o in obs]))
+        actions = rng.integers(1, 4, size=sum(sizes))  # never STOP
+        obs = [envs.step(actions[a:a + n])[0]
+               for envs, a, n in zip(groups, starts, sizes, strict=False)]
     rgb = torch.as_tensor(np.concatenate(rgbs)[:frames])
     depth = torch.as_tensor(np.concatenate(depths)[:frames])
     agent.graph_encoders.fit(rgb, depth)
@@ -183,6 +192,36 @@ def _finished_episodes(info: dict[str, Any], done: np.ndarray) -> list[dict[str,
 # ----------------------------------------------------------------------------- the loop
 
 
+class EnvGroup:
+    """A slice ``lanes`` of the rollout's envs: its own vector env, the agent state of its
+    lanes, their latest observations and the step in flight. An async vector env steps in its
+    processes between :meth:`send` and :meth:`receive` (the learner meanwhile acts for the
+    other groups); a sync one steps inside :meth:`send`."""
+
+    def __init__(self, envs: Any, lanes: slice, state: Any) -> None:
+        self.envs, self.lanes, self.state = envs, lanes, state
+        self.obs: Any = None
+        self.starts = torch.ones(envs.num_envs, dtype=torch.bool)
+        self.aux: tuple[Any, Any] = (None, None)  # progress, goal sensor of self.obs
+        self.acted: tuple[Tensor, Tensor, Tensor] | None = None  # action, logprob, value
+        self._result: Any = None
+
+    def reset(self, seed: int) -> None:
+        self.obs, info = self.envs.reset(seed=seed)
+        self.aux = (info["progress"], info["goal_sensor"])
+
+    def send(self, actions: np.ndarray) -> None:
+        if hasattr(self.envs, "step_async"):
+            self.envs.step_async(actions)
+        else:
+            self._result = self.envs.step(actions)
+
+    def receive(self) -> tuple[Any, ...]:
+        result, self._result = self._result, None
+        return result if result is not None else self.envs.step_wait()
+
+
+
 def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
     p = cfg.ppo
     if p.num_envs < 1 or p.num_steps < 1:
@@ -191,7 +230,12 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
     if p.num_minibatches < 1 or p.num_envs % p.num_minibatches:
         raise ValueError(f"ppo.num_minibatches={p.num_minibatches} must divide "
                          f"ppo.num_envs={p.num_envs} (minibatches are whole envs)")
+    if p.env_groups < 1 or p.num_envs % p.env_groups:
+        raise ValueError(f"ppo.env_groups={p.env_groups} must divide ppo.num_envs={p.num_envs}")
     set_threads(cfg.num_threads)
+    # while the envs wait for the update, the learner may use their cores too
+    rollout_threads = torch.get_num_threads()
+    update_threads = int(cfg.update_threads or rollout_threads)
     torch.manual_seed(cfg.seed)
     resume = resolve_checkpoint(cfg.ckpt_path, ".pt")
     if resume is not None:
@@ -223,15 +267,50 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
     if logger is not None:
         logger.log_hyperparams(flatten(plain_config(cfg)))
 
-    envs = make_vector_env(cfg.env, B)
+    G = int(p.env_groups)
+    Bg = B // G
+    groups: list[EnvGroup] = []
+    episodes: list[dict[str, float]] = []
+    env_seconds = 0.0
+
+    def act_group(g: EnvGroup, t: int) -> None:
+        """Store group ``g``'s step-``t`` observation, act on it, send the actions."""
+        obs = {**g.obs, **agent.frozen_features(g.obs)}  # encoded once: kept for the replay
+        storage.insert_observation(t, obs, g.state.prev_action, g.starts, *g.aux,
+                                   lanes=g.lanes)
+        with torch.no_grad():
+            action, g.state, o = agent.act(obs, g.state, generator=generator)
+            logp = F.log_softmax(o.logits[:, 0].float(), -1)
+            logprob = logp.gather(1, action[:, None]).squeeze(1)
+            value = ac.value(o.features[:, 0])
+        g.acted = (action, logprob, value)
+        g.send(action.cpu().numpy())
+
+    def finish_group(g: EnvGroup, t: int) -> None:
+        """Wait for group ``g``'s step ``t``, store its outcome, reset finished lanes."""
+        nonlocal env_seconds, global_step
+        te = time.perf_counter()
+        g.obs, reward, term, trunc, info = g.receive()
+        env_seconds += time.perf_counter() - te
+        done = np.logical_or(term, trunc)
+        storage.insert_step(t, *g.acted, reward, done, lanes=g.lanes)
+        global_step += Bg
+        g.starts = torch.as_tensor(done)
+        if done.any():
+            episodes.extend(_finished_episodes(info, done))
+            g.state = agent.reset_state(g.state, g.starts)
+        g.aux = (info["progress"], info["goal_sensor"])
+
     try:
+        for gi in range(G):
+            groups.append(EnvGroup(make_vector_env(cfg.env, Bg), slice(gi * Bg, (gi + 1) * Bg),
+                                   agent.initial_state(Bg)))
         fitted = 0
         if agent.graph_encoders is not None and not bool(agent.graph_encoders.fitted):
-            fitted = fit_descriptor_from_envs(agent, envs, cfg.fit_frames, cfg.seed)
-        obs, info = envs.reset(seed=cfg.seed + 7919 * (start_update + 1))
-        state = agent.initial_state(B)
-        starts = torch.ones(B, dtype=torch.bool)
-        aux_targets = (info["progress"], info["goal_sensor"])
+            fitted = fit_descriptor_from_envs(agent, [g.envs for g in groups], cfg.fit_frames,
+                                              cfg.seed)
+        for gi, g in enumerate(groups):  # env i of the run gets seed + i, whatever G
+            g.reset(cfg.seed + 7919 * (start_update + 1) + gi * Bg)
         storage = RolloutStorage(T, B)
         t_start = time.perf_counter()
         stop_reason = "total_frames"
@@ -249,40 +328,38 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
 
             # 1. rollout ------------------------------------------------------------------
             ac.eval()
-            state.goal = None  # act's goal-embedding cache holds the previous parameters' values
-            start_state = state.clone()
-            episodes: list[dict[str, float]] = []
+            for g in groups:  # act's goal-embedding cache holds the previous parameters' values
+                g.state.goal = None
+            start_state = AgentState.cat([g.state for g in groups])  # a copy: lanes in order
+            episodes.clear()
             env_seconds = 0.0
+            # After acting for group gi, wait for the group acted for before it (G > 1: its
+            # envs stepped while this one was acted for); G = 1: act, then wait.
             for t in range(T):
-                storage.insert_observation(t, obs, state.prev_action, starts, *aux_targets)
-                with torch.no_grad():
-                    action, state, o = agent.act(obs, state, generator=generator)
-                    logp = F.log_softmax(o.logits[:, 0].float(), -1)
-                    logprob = logp.gather(1, action[:, None]).squeeze(1)
-                    value = ac.value(o.features[:, 0])
-                te = time.perf_counter()
-                obs, reward, term, trunc, info = envs.step(action.cpu().numpy())
-                env_seconds += time.perf_counter() - te
-                done = np.logical_or(term, trunc)
-                storage.insert_step(t, action, logprob, value, reward, done)
-                global_step += B
-                starts = torch.as_tensor(done)
-                if done.any():
-                    episodes += _finished_episodes(info, done)
-                    state = agent.reset_state(state, starts)
-                aux_targets = (info["progress"], info["goal_sensor"])
+                for gi, g in enumerate(groups):
+                    act_group(g, t)
+                    h = (gi + 1) % G
+                    if h <= gi:
+                        finish_group(groups[h], t)
+                    elif t > 0:
+                        finish_group(groups[h], t - 1)
+            for h in range(1, G):
+                finish_group(groups[h], T - 1)
 
             rollout_seconds = time.perf_counter() - t0
 
             # 2. advantages ------------------------------------------------------------------
             with torch.no_grad():
-                _, _, o = agent.act(obs, state.clone(),
-                                    generator=torch.Generator(device=device))
-                next_value = ac.value(o.features[:, 0])
+                next_value = torch.cat([
+                    ac.value(agent.act(g.obs, g.state.clone(),
+                                       generator=torch.Generator(device=device))[2].features[:, 0])
+                    for g in groups])
             adv, returns = compute_gae(storage.rewards, storage.values, storage.dones,
                                        next_value.cpu(), p.gamma, p.gae_lambda)
 
             # 3. replay the rollout's graphs once; 4. epochs x minibatches ----------------
+            if update_threads != rollout_threads:
+                torch.set_num_threads(update_threads)
             ac.train()
             batch = storage.batch(device)
             with torch.no_grad():
@@ -350,6 +427,9 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
                 if p.target_kl is not None and stats["approx_kl"][-1] > p.target_kl:
                     break
 
+            if update_threads != rollout_threads:
+                torch.set_num_threads(rollout_threads)
+
             # logging, checkpoints --------------------------------------------------------
             y, v = returns.flatten(), storage.values.flatten()
             var_y = float(y.var())
@@ -390,14 +470,16 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
         bar.close()
         save_checkpoint(ckpt_dir / "last.pt", ac, model_cfg, optimizer, progress)
     finally:
-        envs.close()
+        for g in groups:
+            g.envs.close()
 
     elapsed = time.perf_counter() - t_start
     new_rows = history[resumed_rows:]  # this run's updates (a resumed run's SPS is its own)
     metrics = summarize_history(history)
     metrics.update({
         "source": source, "updates": len(history), "frames": global_step,
-        "num_envs": B, "num_steps": T, "stop_reason": stop_reason, "device": str(device),
+        "num_envs": B, "env_groups": G, "num_steps": T, "stop_reason": stop_reason,
+        "device": str(device),
         "sps": float(np.mean([r["sps"] for r in new_rows])) if new_rows else float("nan"),
         "seconds": elapsed, "descriptor_fit_frames": fitted,
         "checkpoint": str(ckpt_dir / "last.pt"),

@@ -43,6 +43,9 @@ class FinetuneEnvConfig:
 @dataclass
 class PPOConfig:
     num_envs: int = 4
+    #: env groups stepped in turn: while one group's envs step (async processes), the learner
+    #: acts for the others, so the agent's step overlaps the envs'; divides num_envs
+    env_groups: int = 1
     num_steps: int = 128  # rollout length per env (T)
     total_frames: int = 10_000_000  # the paper's 10M
     lr: float = 2.5e-4
@@ -78,7 +81,9 @@ class FinetuneConfig:
     """Typed schema of conf/finetune.yaml."""
 
     seed: int = 0
-    num_threads: int | None = None  # learner's torch threads (the envs use one core each)
+    num_threads: int | None = None  # learner's torch threads while the envs step (rollout)
+    #: learner's torch threads in the PPO update, when the envs wait (null: num_threads)
+    update_threads: int | None = None
     device: str = "auto"  # the learner's: auto (cuda when available) | cpu | cuda | cuda:1 ...
     bc_checkpoint: str | None = None  # a tsgm-train .ckpt to start from; null: from scratch
     ckpt_path: str | None = None  # resume: a tsgm-finetune .pt, or a directory (its newest)

@@ -1,7 +1,8 @@
 """Rollout storage for recurrent PPO over the graph-memory agent.
 
 What is kept per (step t, env b): the observation the agent acted on (the keys the agent reads,
-goal included, so a lane may cross episodes), the previous action, whether an episode started
+goal included, so a lane may cross episodes, and the frozen graph features it was encoded to,
+so the update's replay does not encode again), the previous action, whether an episode started
 at this step, the action, its log-probability, the value, the reward, whether the episode ended
 after it, and the aux targets (progress, goal sensor) of the observation. The recurrent state
 and the graph memories at the rollout's start are kept by the loop (``AgentState.clone()``);
@@ -44,25 +45,27 @@ class RolloutStorage:
         self.goal_sensor = torch.zeros(shape)
 
     def insert_observation(self, t: int, obs: Mapping[str, Any], prev_action: Tensor,
-                           starts: Tensor, progress: np.ndarray, goal_sensor: np.ndarray
-                           ) -> None:
+                           starts: Tensor, progress: np.ndarray, goal_sensor: np.ndarray,
+                           lanes: slice = slice(None)) -> None:
+        """Step ``t`` of the envs ``lanes`` (all by default; an env group's slice)."""
         o = batch_observations(obs)
-        for key in OBS_KEYS:
+        for key in o:  # OBS_KEYS, and the frozen graph features when the loop computed them
             if key not in self.obs:  # allocated on first use: shapes come from the env
-                self.obs[key] = torch.zeros((self.T, *o[key].shape), dtype=o[key].dtype)
-            self.obs[key][t] = o[key]
-        self.prev_action[t] = prev_action.cpu()
-        self.starts[t] = starts.cpu()
-        self.progress[t] = torch.as_tensor(np.asarray(progress, dtype=np.float32))
-        self.goal_sensor[t] = torch.as_tensor(np.asarray(goal_sensor, dtype=np.float32))
+                shape = (self.T, self.B, *o[key].shape[1:])
+                self.obs[key] = torch.zeros(shape, dtype=o[key].dtype)
+            self.obs[key][t, lanes] = o[key]
+        self.prev_action[t, lanes] = prev_action.cpu()
+        self.starts[t, lanes] = starts.cpu()
+        self.progress[t, lanes] = torch.as_tensor(np.asarray(progress, dtype=np.float32))
+        self.goal_sensor[t, lanes] = torch.as_tensor(np.asarray(goal_sensor, dtype=np.float32))
 
     def insert_step(self, t: int, action: Tensor, logprob: Tensor, value: Tensor,
-                    reward: np.ndarray, done: np.ndarray) -> None:
-        self.actions[t] = action.cpu()
-        self.logprobs[t] = logprob.cpu()
-        self.values[t] = value.cpu()
-        self.rewards[t] = torch.as_tensor(np.asarray(reward, dtype=np.float32))
-        self.dones[t] = torch.as_tensor(np.asarray(done, dtype=bool))
+                    reward: np.ndarray, done: np.ndarray, lanes: slice = slice(None)) -> None:
+        self.actions[t, lanes] = action.cpu()
+        self.logprobs[t, lanes] = logprob.cpu()
+        self.values[t, lanes] = value.cpu()
+        self.rewards[t, lanes] = torch.as_tensor(np.asarray(reward, dtype=np.float32))
+        self.dones[t, lanes] = torch.as_tensor(np.asarray(done, dtype=bool))
 
     def batch(self, device: torch.device | str = "cpu") -> dict[str, Tensor]:
         """The rollout as the agent's (B, T, ...) batch: every step valid, lanes continue the
