@@ -40,6 +40,30 @@ def test_report_gathers_tables_and_curves(runs, tmp_path):
     assert len(series["ppo/sps"][0]) == 2  # one point per update
 
 
+def test_report_shows_the_localisation_of_agents_that_have_it(runs, tmp_path):
+    """An evaluation whose metrics carry the agent localisation measure gets rows in a
+    Localisation table; the random agent (no graph) has none."""
+    import shutil
+
+    tsgm = tmp_path / "eval_tsgm"
+    shutil.copytree(runs / "eval_random", tsgm)
+    m = json.loads((tsgm / "metrics.json").read_text())
+    m["localization"] = {
+        "attention": {"easy": 0.5, "medium": 0.25, "hard": 0.125, "overall": 0.3},
+        "current_node": {"easy": 1.0, "medium": 0.9, "hard": 0.8, "overall": 0.9}, "steps": 40}
+    (tsgm / "metrics.json").write_text(json.dumps(m))
+    page = build_report([load_run(runs / "eval_random"), load_run(tsgm)], tmp_path / "o")
+    text = page.read_text()
+    assert "### Localisation" in text
+    rows = [line for line in text.splitlines() if line.startswith("| eval_tsgm | ")
+            and ("attention" in line or "current node" in line)]
+    assert [r.split("|")[4:8] for r in rows] == [[" 50.0 ", " 25.0 ", " 12.5 ", " 30.0 "],
+                                                 [" 100.0 ", " 90.0 ", " 80.0 ", " 90.0 "]]
+    assert not any(line.startswith("| eval_random | highest") for line in text.splitlines())
+    alone = build_report([load_run(runs / "eval_random")], tmp_path / "p").read_text()
+    assert "### Localisation" not in alone
+
+
 def test_report_stage_standalone_and_bad_inputs(runs, tmp_path):
     out = tmp_path / "rep"
     res = run_stage("report", [f"root={runs}", f"hydra.run.dir={out}"], tmp_path)

@@ -190,6 +190,27 @@ def navigation_tables(runs: list[Run]) -> str:
                          *t2_rows]) + "\n")
 
 
+def localization_rows(runs: list[Run]) -> str | None:
+    """The paper's localisation measure of the evaluated agents that have a graph memory
+    (``tsgm-evaluate``'s ``localization``: the highest-attention node, and the builder's
+    current node, being the node created closest to the agent); None when no run has it."""
+    runs = [r for r in runs if isinstance(r.metrics.get("localization"), dict)
+            and "attention" in r.metrics["localization"]]
+    if not runs:
+        return None
+    cols = (*DIFFICULTIES, "overall")
+    lines = ["| Method | chosen node | steps | " + " | ".join(c.title() for c in cols) + " |",
+             "| --- | --- | ---: |" + " ---: |" * len(cols)]
+    for r in runs:
+        loc = r.metrics["localization"]
+        for key, label in (("attention", "highest attention"), ("current_node", "current node")):
+            lines.append(f"| {r.name} | {label} | {loc.get('steps', '-')} | "
+                         + " | ".join(_pct(loc[key], c) for c in cols) + " |")
+    return ("Localisation, % of steps whose chosen image node is the one created closest to "
+            "the agent (paper, hard episodes: 68.2 with object nodes, 38.5 without).\n\n"
+            + "\n".join(lines) + "\n")
+
+
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
@@ -244,6 +265,9 @@ def build_report(runs: list[Run], out: Path, title: str = "tsgm report") -> Path
     evals = [r for r in runs if r.stage == "evaluate"]
     if evals:
         parts.append("## Navigation\n\n" + navigation_tables(evals))
+        loc = localization_rows(evals)
+        if loc is not None:
+            parts.append("### Localisation\n\n" + loc)
         for r in evals:
             figs = sorted((r.path / "figures").glob("*.png")) if (r.path / "figures").is_dir() \
                 else []
