@@ -55,6 +55,7 @@ def test_report_shows_the_localisation_of_agents_that_have_it(runs, tmp_path):
     page = build_report([load_run(runs / "eval_random"), load_run(tsgm)], tmp_path / "o")
     text = page.read_text()
     assert "### Localisation" in text
+    assert "| Method | chosen node | steps | Easy | Medium | Hard | Overall |" in text
     rows = [line for line in text.splitlines() if line.startswith("| eval_tsgm | ")
             and ("attention" in line or "current node" in line)]
     assert [r.split("|")[4:8] for r in rows] == [[" 50.0 ", " 25.0 ", " 12.5 ", " 30.0 "],

@@ -1,11 +1,10 @@
 # @package _global_
-# make reproduce: meant as the largest scale that fits in about two hours on 2 cores. Every stage at its
+# make reproduce: the largest scale that fits in about two hours on 2 cores. Every stage at its
 # cpu preset (600 episodes of 24 houses; ResNet18 encoders; d = 64 agents), with time caps
 # cut to fit: encoders 12 min each, BC 15 min per agent (four agents: tsgm, vgm, rgbd_rl,
 # smt) after its one-off feature caching (~10 min per encoder set with the ResNet18
 # encoders), PPO 10 min for TSGM; the whole test_mini set (30 episodes) per agent. Measured
-# (docs/pipeline.md): training part 1 h 53 min; the evaluation of five trained agents ~2 h
-# more at 0.3-0.4 s per agent step: over the budget, to be cut once measured per agent.
+# (docs/pipeline.md): 2 h 17 min end to end, 1 h 53 min of it training.
 stage_preset: cpu
 agents: [tsgm, vgm, rgbd_rl, smt]
 eval_per_difficulty: null

@@ -198,7 +198,7 @@ def localization_rows(runs: list[Run]) -> str | None:
             and "attention" in r.metrics["localization"]]
     if not runs:
         return None
-    cols = (*DIFFICULTIES, "overall")
+    cols = DIFFICULTIES  # overall included
     lines = ["| Method | chosen node | steps | " + " | ".join(c.title() for c in cols) + " |",
              "| --- | --- | ---: |" + " ---: |" * len(cols)]
     for r in runs:
