@@ -269,9 +269,13 @@ class GraphEncoders(nn.Module):
         out = {"graph_image_features": img.view(B, T, -1),
                "graph_object_features": obj.view(B, T, K, -1)}
         if goal:
-            out["graph_goal_features"] = self.encode_images(
-                batch["goal_rgb"].to(dev), batch["goal_depth"].to(dev)).float()
+            out["graph_goal_features"] = self.encode_goals(batch)
         return out
+
+    def encode_goals(self, batch: Mapping[str, Tensor]) -> Tensor:
+        """(B, Di) features of a batch's per-lane goals (``goal_rgb`` / ``goal_depth``)."""
+        dev = self.fitted.device
+        return self.encode_images(batch["goal_rgb"].to(dev), batch["goal_depth"].to(dev)).float()
 
 
 # ----------------------------------------------------------------------------- memory snapshots
@@ -512,9 +516,8 @@ def batch_observations(obs: Mapping[str, Any], device: torch.device | str | None
     where the caller has computed them (:meth:`TSGMAgent.frozen_features`)."""
     single = np.ndim(obs["rgb"]) == 3
     out: dict[str, Tensor] = {}
-    for key in (*STEP_OBS_KEYS, *GOAL_OBS_KEYS, *FEATURE_KEYS[:2]):
-        if key in FEATURE_KEYS and key not in obs:
-            continue
+    given = tuple(k for k in FEATURE_KEYS[:2] if k in obs)
+    for key in (*STEP_OBS_KEYS, *GOAL_OBS_KEYS, *given):
         t = torch.as_tensor(np.asarray(obs[key]) if not torch.is_tensor(obs[key]) else obs[key])
         if single:
             t = t[None]
@@ -678,8 +681,7 @@ class TSGMAgent(nn.Module):
         if FEATURE_KEYS[0] in batch:  # computed by the data loader's workers or by the caller
             feats = {k: batch[k].to(dev) for k in FEATURE_KEYS if k in batch}
             if goal and not per_step_goal and FEATURE_KEYS[2] not in feats:
-                feats[FEATURE_KEYS[2]] = self.graph_encoders.encode_images(
-                    batch["goal_rgb"].to(dev), batch["goal_depth"].to(dev)).float()
+                feats[FEATURE_KEYS[2]] = self.graph_encoders.encode_goals(batch)
         else:
             feats = self.graph_encoders.encode_batch(batch, goal and not per_step_goal,
                                                      self.encode_chunk)

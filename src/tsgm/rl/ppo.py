@@ -165,14 +165,14 @@ def fit_descriptor_from_envs(agent: TSGMAgent, groups: Sequence[Any], frames: in
     rng = np.random.default_rng(seed)
     sizes = [envs.num_envs for envs in groups]
     starts = np.cumsum([0, *sizes])
-    obs = [envs.reset(seed=seed + int(s))[0] for envs, s in zip(groups, starts, strict=False)]
+    obs = [envs.reset(seed=seed + int(s))[0] for envs, s in zip(groups, starts[:-1], strict=True)]
     rgbs, depths = [], []
     while sum(len(r) for r in rgbs) < frames:
         rgbs.append(np.concatenate([np.asarray(o["rgb"]) for o in obs]))
         depths.append(np.concatenate([np.asarray(o["depth"]) for o in obs]))
         actions = rng.integers(1, 4, size=sum(sizes))  # never STOP
         obs = [envs.step(actions[a:a + n])[0]
-               for envs, a, n in zip(groups, starts, sizes, strict=False)]
+               for envs, a, n in zip(groups, starts[:-1], sizes, strict=True)]
     rgb = torch.as_tensor(np.concatenate(rgbs)[:frames])
     depth = torch.as_tensor(np.concatenate(depths)[:frames])
     agent.graph_encoders.fit(rgb, depth)
