@@ -1,13 +1,15 @@
 # tsgm: the whole set-up is `make demo` (main job) and `make test` (tests).
 # Both work on a fresh Debian/Ubuntu machine as root from a clean clone: they create .venv,
-# install the EGL + Mesa libraries MuJoCo's CPU rendering needs, and the package.
+# install the EGL + Mesa libraries MuJoCo's CPU rendering needs, a C compiler (the native
+# graph step) and the package.
 SHELL := /bin/bash
 .SHELLFLAGS := -eo pipefail -c
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.tsgm-installed
-APT_PACKAGES := libegl1 libopengl0 libgl1-mesa-dri
+# EGL + Mesa for MuJoCo's CPU rendering; a C compiler for the native graph step (tsgm/memory/native)
+APT_PACKAGES := libegl1 libopengl0 libgl1-mesa-dri gcc libc6-dev
 # torch/torchvision pinned to the builds that lie on this project's machines (see README)
 TORCH_PINS := torch==2.14.1 torchvision==0.29.1
 export MUJOCO_GL ?= egl

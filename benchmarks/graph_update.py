@@ -1,4 +1,4 @@
-"""Time one GraphBuilder.update step versus graph size, against the bare similarity matmul.
+"""Time one GraphBuilder.update step versus graph size (both backends), against the bare matmul.
 
 Run by hand:  .venv/bin/python benchmarks/graph_update.py  [--quick] [--threads T] [--new-rate R]
                                                             [--ops]
@@ -9,11 +9,14 @@ neighbouring nodes). Then ``update`` runs on a stream where a fraction ``--new-r
 the envs sees a new place (a new node with 12 detections, matched against O_l) and the others
 revisit a stored place (a noisy copy of a node's feature and objects, so the CO test runs and
 they localise). The pre-filled graph is restored (untimed) whenever an env's graph would fill
-up, so every timed step does the full work. Reported: the median wall time per update step, the
-median of the bare similarity search ``(B, 1, Di) @ (B, Di, N)`` on the same tensors (the limit
-of any implementation), and their ratio. Medians, because the machine is noisy; compare ratios
-within one run. ``--ops`` also counts the aten ops one update dispatches (views included): the
-fixed cost of a step is mostly their per-op overhead.
+up, so every timed step does the full work. Both backends (``torch``: batched aten ops;
+``native``: one C call, see tsgm/memory/native) step through the same stream, alternating step by
+step so that both see the same machine load; their events are compared at every step. Reported:
+the median wall time per update step of each, the median of the bare similarity search
+``(B, 1, Di) @ (B, Di, N)`` on the same tensors (the limit of any implementation), and the
+ratios. Medians, because the machine is noisy; compare ratios within one run. ``--ops`` also
+counts the aten ops one update dispatches (views included): the fixed cost of a torch step is
+mostly their per-op overhead.
 """
 
 from __future__ import annotations
@@ -105,38 +108,52 @@ def median_ms(fn, reps: int) -> float:
     return 1e3 * statistics.median(times)
 
 
+BACKENDS = ("torch", "native")
+
+
+def builder(n_images: int, num_envs: int, backend: str) -> GraphBuilder:
+    return GraphBuilder(num_envs, n_images, 5 * n_images, 0.75, 0.8, image_dim=IMAGE_DIM,
+                        object_dim=OBJECT_DIM, backend=backend)
+
+
 def run(
     n_images: int, num_envs: int, reps: int, new_rate: float, seed: int = 0
 ) -> dict[str, float]:
     g = torch.Generator().manual_seed(seed)
-    gb = GraphBuilder(num_envs, n_images, 5 * n_images, 0.75, 0.8,
-                      image_dim=IMAGE_DIM, object_dim=OBJECT_DIM)
-    prefill(gb, fill=0.95, g=g)
-    snapshot = gb.state.clone()
+    gbs = {b: builder(n_images, num_envs, b) for b in BACKENDS}
+    prefill(gbs["torch"], fill=0.95, g=g)
+    snapshot = gbs["torch"].state.clone()
+    gbs["native"].state = snapshot.clone()
     N, M = n_images, 5 * n_images
-    obs = [observation(gb, g, new_rate) for _ in range(reps + 3)]
     events: list[torch.Tensor] = []
-    times: list[float] = []
-    for i, o in enumerate(obs):
-        s = gb.state
+    times: dict[str, list[float]] = {b: [] for b in BACKENDS}
+    mismatches = 0
+    for i in range(reps + 3):
         # stay near capacity without filling up (a full graph skips the object work)
-        if (s.num_image_nodes >= N).any() or (s.num_object_nodes > M - K_VALID).any():
-            gb.state = snapshot.clone()
-        t0 = time.perf_counter()
-        ev = gb.update(*o)
-        if i >= 3:  # the first steps are warm-up
-            times.append(time.perf_counter() - t0)
-            events.append(ev)
-    t_update = 1e3 * statistics.median(times)
-    feats = gb.state.image_features
-    f = F.normalize(obs[0][0], dim=-1)
+        if any((gb.state.num_image_nodes >= N).any() or
+               (gb.state.num_object_nodes > M - K_VALID).any() for gb in gbs.values()):
+            for gb in gbs.values():
+                gb.state = snapshot.clone()
+        o = observation(gbs["torch"], g, new_rate)
+        step_events = {}
+        for b in (BACKENDS if i % 2 else BACKENDS[::-1]):  # alternate who goes first
+            t0 = time.perf_counter()
+            step_events[b] = gbs[b].update(*o)
+            if i >= 3:  # the first steps are warm-up
+                times[b].append(time.perf_counter() - t0)
+        if i >= 3:
+            events.append(step_events["torch"])
+            mismatches += int((step_events["torch"] != step_events["native"]).sum())
+    feats = gbs["torch"].state.image_features
+    f = F.normalize(torch.randn(num_envs, IMAGE_DIM, generator=g), dim=-1)
     t_bare = median_ms(lambda: torch.bmm(f[:, None, :], feats.transpose(1, 2)), reps)
     ev = torch.stack(events)
     return {
-        "update_ms": t_update,
+        **{f"{b}_ms": 1e3 * statistics.median(times[b]) for b in BACKENDS},
         "bare_ms": t_bare,
         "localized": float((ev == GraphEvent.LOCALIZED).float().mean()),
         "new": float((ev == GraphEvent.NEW_NODE).float().mean()),
+        "mismatch": mismatches / ev.numel(),
     }
 
 
@@ -152,11 +169,10 @@ class _OpCounter(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-def count_ops(n_images: int, num_envs: int, steps: int, new_rate: float) -> float:
+def count_ops(n_images: int, num_envs: int, steps: int, new_rate: float, backend: str) -> float:
     """Mean aten ops per update step on the benchmark's stream."""
     g = torch.Generator().manual_seed(0)
-    gb = GraphBuilder(num_envs, n_images, 5 * n_images, 0.75, 0.8,
-                      image_dim=IMAGE_DIM, object_dim=OBJECT_DIM)
+    gb = builder(n_images, num_envs, backend)
     prefill(gb, fill=0.95, g=g)
     snapshot = gb.state.clone()
     counts = []
@@ -173,8 +189,7 @@ def count_ops(n_images: int, num_envs: int, steps: int, new_rate: float) -> floa
 
 def time_a_ob(n_images: int, num_envs: int, reps: int, dtype: torch.dtype) -> float:
     g = torch.Generator().manual_seed(0)
-    gb = GraphBuilder(num_envs, n_images, 5 * n_images, 0.75, 0.8,
-                      image_dim=IMAGE_DIM, object_dim=OBJECT_DIM)
+    gb = builder(n_images, num_envs, "torch")
     prefill(gb, fill=0.95, g=g)
     return median_ms(lambda: gb.state.object_affinity(dtype), reps)
 
@@ -196,24 +211,28 @@ def main() -> None:
           f"Do={OBJECT_DIM}, K={K} detection slots ({K_VALID} valid), new-place rate "
           f"{args.new_rate}, medians")
     print()
-    print("|      N |      M |  B | update ms | bare matmul ms | ratio | localised | new |")
-    print("|-------:|-------:|---:|----------:|---------------:|------:|----------:|----:|")
+    print("|      N |      M |  B | torch ms | native ms | bare matmul ms | native / bare "
+          "| torch / native | localised | new | events differ |")
+    print("|-------:|-------:|---:|---------:|----------:|---------------:|--------------:"
+          "|---------------:|----------:|----:|--------------:|")
     for n in sizes:
         for b in (1, 16):
             reps = 200 if n <= 100 else (60 if n <= 1000 else 15)
             if args.quick:
                 reps = max(10, reps // 4)
             r = run(n, b, reps, args.new_rate)
-            ratio = r["update_ms"] / r["bare_ms"]
-            print(f"| {n:6d} | {5 * n:6d} | {b:2d} | {r['update_ms']:9.3f} | "
-                  f"{r['bare_ms']:14.3f} | {ratio:5.1f} | {r['localized']:9.2f} | "
-                  f"{r['new']:3.2f} |", flush=True)
+            print(f"| {n:6d} | {5 * n:6d} | {b:2d} | {r['torch_ms']:8.3f} | "
+                  f"{r['native_ms']:9.3f} | {r['bare_ms']:14.3f} | "
+                  f"{r['native_ms'] / r['bare_ms']:13.1f} | "
+                  f"{r['torch_ms'] / r['native_ms']:14.1f} | {r['localized']:9.2f} | "
+                  f"{r['new']:3.2f} | {r['mismatch']:13.4f} |", flush=True)
     if args.ops:
         print()
         print("aten ops per update step (views included), N = 100, M = 500, mean of 40 steps:")
         print()
         for b in (1, 16):
-            print(f"- B = {b:2d}: {count_ops(100, b, 40, args.new_rate):.1f}")
+            counts = {be: count_ops(100, b, 40, args.new_rate, be) for be in BACKENDS}
+            print(f"- B = {b:2d}: " + ", ".join(f"{be} {c:.1f}" for be, c in counts.items()))
     print()
     print("A_ob = A_c^T (A_im + I) A_c on demand (not part of update), ms:")
     print()

@@ -50,6 +50,7 @@ model:
     image_threshold: 0.75   # tau_i (Appendix A)
     object_threshold: 0.8   # tau_o
     co_threshold: 0.1       # CO > 10 % (Appendix B)
+    backend: auto           # graph step: auto (C on CPU where it applies) | torch | native
 loss:
   aux_weight: 1.0           # lambda
 optim:

@@ -17,6 +17,14 @@ NEW, LOC, STAY = GraphEvent.NEW_NODE, GraphEvent.LOCALIZED, GraphEvent.STAY
 DROP = GraphEvent.DROPPED
 
 
+@pytest.fixture(autouse=True, params=["torch", "auto"])
+def backend(request, monkeypatch):
+    """Every rule test runs on the torch path and on the default backend ("auto": the native C
+    step on a CPU float32 graph, see test_memory_native.py)."""
+    monkeypatch.setitem(GraphBuilder.__init__.__kwdefaults__, "backend", request.param)
+    return request.param
+
+
 def e(i: int, d: int = DI) -> torch.Tensor:
     v = torch.zeros(d)
     v[i] = 1.0

@@ -23,6 +23,8 @@ work (candidates x objects-per-node x detections), independent of M.
 from __future__ import annotations
 
 import enum
+import functools
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from typing import Any, Literal, NamedTuple
@@ -31,11 +33,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["GraphBuilder", "GraphConfig", "GraphEvent", "GraphState", "Stat"]
+from tsgm.memory import native
+
+__all__ = ["BACKENDS", "GraphBuilder", "GraphConfig", "GraphEvent", "GraphState", "Stat"]
 
 CapacityPolicy = Literal["drop", "replace_lru"]
 FeatureUpdate = Literal["always", "other", "never"]
 CoMode = Literal["detections", "memory"]
+Backend = Literal["auto", "torch", "native"]
+BACKENDS = ("auto", "torch", "native")
 
 
 class GraphEvent(enum.IntEnum):
@@ -278,6 +284,12 @@ class GraphConfig:
             raise ValueError("num_candidates must be >= 1 and max_neighbor_nodes >= 0")
 
 
+@functools.cache
+def _warn_native_unavailable(why: str) -> None:
+    warnings.warn(f"GraphBuilder: the native graph step is unavailable, using the torch path "
+                  f"({why})", RuntimeWarning, stacklevel=4)
+
+
 # Category sentinels: an invalid detection / a missing object then equals no real category, so
 # one equality test also checks validity.
 _NO_DETECTION = torch.iinfo(torch.long).min
@@ -406,6 +418,15 @@ class GraphBuilder(nn.Module):
     first inputs); ``.to(device)`` moves it; inputs are moved to it. ``update`` reads back a few
     scalars (sizes of this step's candidate, neighbour and detection sets) to trim its work to
     what the batch needs -- a handful of host syncs per step on a GPU.
+
+    **Backends.** ``backend="torch"`` runs the step as batched torch ops (any device and dtype).
+    ``"native"`` runs it as one C call (``tsgm/memory/native``: compiled on first use with the
+    system C compiler; CPU, float32, contiguous state tensors): the same rules, tested to give
+    the same graphs, without the fixed cost of ~250 small torch ops per step. The image
+    similarities are the torch path's own ``bmm`` in both; the object cosines are summed in
+    another order, so a cosine within float rounding of ``object_threshold`` may decide
+    differently. ``"auto"`` (default) uses the native step where it applies and the torch path
+    elsewhere (a GPU state, float64, no C compiler -- the last with one warning).
     """
 
     def __init__(
@@ -431,11 +452,19 @@ class GraphBuilder(nn.Module):
         relocalize_feature_update: FeatureUpdate = "other",
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
+        backend: Backend = "auto",
     ) -> None:
         super().__init__()
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        # choices may come as str Enums (Hydra schemas): keep their plain values
+        co_mode, capacity_policy, relocalize_feature_update, backend = (
+            getattr(x, "value", x)
+            for x in (co_mode, capacity_policy, relocalize_feature_update, backend))
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.num_envs = num_envs
+        self.backend = backend
         self.config = GraphConfig(
             max_image_nodes=max_image_nodes,
             max_object_nodes=max_object_nodes,
@@ -510,6 +539,7 @@ class GraphBuilder(nn.Module):
             "no_detection": scalar(_NO_DETECTION, torch.long),
             "no_object": scalar(_NO_OBJECT, torch.long),
         }
+        self._native_config = None  # built on the first native step (it needs the dims)
 
     def _env_offsets(self, envs: Tensor, table: str) -> Tensor:
         """``_rows`` offsets of the envs ``envs`` (all of them: the precomputed ones) in the
@@ -544,6 +574,12 @@ class GraphBuilder(nn.Module):
             if tuple(getattr(value, name).shape) != shape:
                 raise ValueError(f"state.{name} has shape {tuple(getattr(value, name).shape)}, "
                                  f"this builder needs {shape}")
+        # the ids the step indexes with (the C step trusts them: check once, here)
+        for name, bound in (("node_objects", M), ("current_node", N)):
+            ids = getattr(value, name)
+            lo, hi = int(ids.min()), int(ids.max())
+            if lo < -1 or hi >= bound:
+                raise ValueError(f"state.{name} holds ids in [{lo}, {hi}], outside [-1, {bound})")
         self.image_dim = value.image_features.shape[-1]
         self.object_dim = value.object_features.shape[-1]
         self.dtype = value.image_features.dtype
@@ -634,10 +670,65 @@ class GraphBuilder(nn.Module):
         # Inference mode skips the autograd bookkeeping of every op (~10 % of the step). The
         # state's tensors stay normal tensors (updated in place); the returned codes are cloned
         # out of inference mode so that callers may use them in any way.
+        step = self._native_step if self.uses_native() else self._step
         with torch.inference_mode():
-            events = self._step(s, image_features, object_features, object_categories,
-                                object_scores, object_mask, active)
+            events = step(s, image_features, object_features, object_categories, object_scores,
+                          object_mask, active)
         return events.clone()
+
+    def uses_native(self) -> bool:
+        """Whether ``update`` runs the native (C) step for the current state (see Backends)."""
+        if self.backend == "torch" or self._state is None:
+            return False
+        s = self._state
+        why = None
+        if s.device.type != "cpu":
+            why = f"the graph is on {s.device}"
+        else:
+            for name, dtype in native.STATE_FIELDS:
+                x = getattr(s, name)
+                if x.dtype != dtype or not x.is_contiguous():
+                    what = x.dtype if x.dtype != dtype else "not contiguous"
+                    why = f"state.{name} is {what} (the C step needs contiguous {dtype})"
+                    break
+        if why is None:
+            ok, reason = native.available()
+            if not ok:
+                if self.backend == "auto":
+                    _warn_native_unavailable(reason)
+                    return False
+                why = reason
+        if why is not None and self.backend == "native":
+            raise RuntimeError(f"GraphBuilder(backend='native'): {why}")
+        return why is None
+
+    def _native_step(
+        self,
+        s: GraphState,
+        image_features: Tensor,
+        object_features: Tensor,
+        object_categories: Tensor,
+        object_scores: Tensor,
+        object_mask: Tensor,
+        active: Tensor | None,
+    ) -> Tensor:
+        """``_step`` as one C call on the CPU state (``tsgm.memory.native``)."""
+        if self._native_config is None:
+            self._native_config = native.make_config(
+                self.config, self.num_envs, s.image_features.shape[-1],
+                s.object_features.shape[-1], float(self._consts["tau_o"]))
+        # the torch path's own ops for f and its similarities: identical in both backends
+        cpu = torch.device("cpu")
+        f = F.normalize(image_features.to(cpu, torch.float32), dim=-1).contiguous()
+        sims = torch.bmm(f[:, None, :], s.image_features.transpose(1, 2)).squeeze(1)
+        return native.step(
+            self._native_config, s, f, sims.contiguous(),
+            object_features.to(cpu, torch.float32).contiguous(),
+            object_categories.to(cpu, torch.long).contiguous(),
+            object_scores.to(cpu, torch.float32).contiguous(),
+            object_mask.to(cpu, torch.bool).contiguous(),
+            None if active is None else active.to(cpu, torch.bool).contiguous(),
+        )
 
     def _step(
         self,

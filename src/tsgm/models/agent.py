@@ -85,7 +85,7 @@ BUILDER_KEYS = (
     "max_image_nodes", "max_object_nodes", "image_threshold", "object_threshold",
     "max_objects_per_node", "co_threshold", "co_mode", "empty_co_passes", "num_candidates",
     "neighbor_hops", "max_neighbor_nodes", "connect_matched_objects",
-    "relocalize_updates_current", "capacity_policy",
+    "relocalize_updates_current", "capacity_policy", "relocalize_feature_update", "backend",
 )
 STEP_OBS_KEYS = ("rgb", "depth", "det_boxes", "det_categories", "det_scores", "det_mask")
 #: frozen features a batch may carry precomputed (GraphEncoders.encode_batch, e.g. in workers)

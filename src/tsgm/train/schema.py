@@ -57,6 +57,18 @@ class CapacityPolicy(str, Enum):
     replace_lru = "replace_lru"
 
 
+class FeatureUpdate(str, Enum):
+    always = "always"
+    other = "other"
+    never = "never"
+
+
+class GraphBackend(str, Enum):
+    auto = "auto"
+    torch = "torch"
+    native = "native"
+
+
 class Update(str, Enum):
     none = "none"
     visual = "visual"
@@ -107,6 +119,9 @@ class MemoryConfig:
     connect_matched_objects: bool = True
     relocalize_updates_current: bool = True
     capacity_policy: CapacityPolicy = CapacityPolicy.drop
+    relocalize_feature_update: FeatureUpdate = FeatureUpdate.other
+    # how the step runs, not a rule: the C step on CPU where it applies (GraphBuilder Backends)
+    backend: GraphBackend = GraphBackend.auto
 
 
 @dataclass
