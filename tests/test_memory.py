@@ -131,6 +131,41 @@ def test_new_node_iff_not_similar_to_last_node(cos, expected):
     assert gb.state.num_image_nodes.tolist() == [3 if expected == NEW else 2]
 
 
+def at_cos_three_quarters(a: int, others: tuple[int, int, int, int]) -> torch.Tensor:
+    """A unit vector whose cosine with e(a) is exactly 0.75 in float32: (3, 2, 1, 1, 1) / 4."""
+    v = 0.75 * e(a)
+    for i, x in zip(others, (0.5, 0.25, 0.25, 0.25), strict=True):
+        v[i] = x
+    return v
+
+
+def test_thresholds_at_exactly_tau():
+    """sim == tau_i is "similar" (a candidate, >= tau_i) and also "new" (<= tau_i); cos ==
+    tau_o is a match (>=)."""
+    x = at_cos_three_quarters(1, (2, 3, 4, 5))
+    assert float(x @ e(1)) == 0.75 and float(x.norm()) == 1.0
+    gb = builder()
+    step(gb, e(0), [(obj(0), 1, 0.5)])
+    step(gb, e(1), [(obj(1), 1, 0.5)])
+    # at exactly tau_i from the last node, no common objects: not localised, so a new node
+    assert step(gb, x, [(obj(5), 1, 0.5)]) == NEW
+    # a view at exactly tau_i from node 1 whose detection is at exactly tau_o from node 1's
+    # object: CO = 1/1, localised there
+    o = mix(obj(1), obj(6), 0.8)
+    gb = builder()
+    step(gb, e(0), [(obj(0), 1, 0.5)])
+    step(gb, e(1), [(obj(1), 1, 0.5)])
+    step(gb, e(7), [(obj(7), 1, 0.5)])
+    assert float(o @ obj(1)) == torch.tensor(0.8).item()
+    assert step(gb, x, [(o, 1, 0.5)]) == LOC
+    assert gb.state.current_node.tolist() == [1]
+    # a new node's detection at exactly tau_o from an object of O_l is that object
+    gb = builder()
+    step(gb, e(0), [(obj(1), 1, 0.5)])
+    assert step(gb, e(1), [(o, 1, 0.4)]) == NEW
+    assert gb.state.num_object_nodes.tolist() == [1] and node_objs(gb, 1) == {0}
+
+
 def test_empty_co_passes_option_localises_without_objects():
     gb = builder(empty_co_passes=True, relocalize_feature_update="always")
     step(gb, e(0))
@@ -563,6 +598,18 @@ def test_image_capacity_replace_lru():
     assert s.stat(Stat.EVICTED_IMAGE_NODES).tolist() == [1]
     assert s.num_object_nodes.tolist() == [4]  # B's object stays, connected to nothing
     assert not s.A_c[0, :, 1].any()
+
+
+def test_image_capacity_replace_lru_ties_evict_the_lowest_slot():
+    gb = builder(n=3, capacity_policy="replace_lru")
+    for i in range(3):
+        step(gb, e(i), [(obj(i), 1, 0.5)])
+    state = gb.state.clone()
+    state.image_last_visit[0] = torch.tensor([1, 1, 2])  # nodes 0 and 1 visited equally long ago
+    gb.state = state
+    assert step(gb, e(3), [(obj(3), 1, 0.5)]) == NEW
+    assert gb.state.current_node.tolist() == [0]
+    assert torch.equal(gb.state.image_features[0, 0], e(3))
 
 
 def test_image_capacity_replace_lru_never_evicts_current_node():
