@@ -702,6 +702,12 @@ class GraphBuilder(nn.Module):
             raise RuntimeError(f"GraphBuilder(backend='native'): {why}")
         return why is None
 
+    def _image_similarities(self, s: GraphState, image_features: Tensor) -> tuple[Tensor, Tensor]:
+        """The current image features L2-normalised (B, Di) and their cosines to every image
+        slot (B, N). Both backends take them from here: their image decisions are identical."""
+        f = F.normalize(image_features.to(s.device, self.dtype), dim=-1)
+        return f, torch.bmm(f[:, None, :], s.image_features.transpose(1, 2)).squeeze(1)
+
     def _native_step(
         self,
         s: GraphState,
@@ -717,12 +723,10 @@ class GraphBuilder(nn.Module):
             self._native_config = native.make_config(
                 self.config, self.num_envs, s.image_features.shape[-1],
                 s.object_features.shape[-1], float(self._consts["tau_o"]))
-        # the torch path's own ops for f and its similarities: identical in both backends
         cpu = torch.device("cpu")
-        f = F.normalize(image_features.to(cpu, torch.float32), dim=-1).contiguous()
-        sims = torch.bmm(f[:, None, :], s.image_features.transpose(1, 2)).squeeze(1)
+        f, sims = self._image_similarities(s, image_features)
         return native.step(
-            self._native_config, s, f, sims.contiguous(),
+            self._native_config, s, f.contiguous(), sims.contiguous(),
             object_features.to(cpu, torch.float32).contiguous(),
             object_categories.to(cpu, torch.long).contiguous(),
             object_scores.to(cpu, torch.float32).contiguous(),
@@ -751,14 +755,13 @@ class GraphBuilder(nn.Module):
         last0 = last.clamp(min=0)
         # the usual call has every env active: then no `act &` masks are computed at all
         act = None if active is None else active.to(dev, torch.bool)
-        f = F.normalize(image_features.to(dev, self.dtype), dim=-1)
+        f, sims = self._image_similarities(s, image_features)
         det, n_dropped_det = self._prepare_detections(object_features, object_categories,
                                                       object_scores, object_mask)
 
         # ---- 1. localisation: sim >= tau_i and CO > co_threshold, the most similar such node
         n_img = s.image_mask.sum(1)
         empty = n_img == 0
-        sims = torch.bmm(f[:, None, :], s.image_features.transpose(1, 2)).squeeze(1)  # (B, N)
         if c.image_threshold <= 0:  # else the zero features of empty slots never pass anyway
             sims = sims.masked_fill(~s.image_mask, float("-inf"))
         # Only nodes at sim >= tau_i can pass: CO is tested on the top num_candidates of them
