@@ -18,6 +18,9 @@ Representation (see ``docs/memory.md`` for the reasoning and the measured costs)
 
 Per step the work is O(N * Di) for the image similarity search plus a bounded amount of object
 work (candidates x objects-per-node x detections), independent of M.
+
+The step has two implementations of the same rules: batched torch ops (``_step``, any device)
+and one C call (``tsgm.memory.native``, CPU float32; the default there). See "Backends" below.
 """
 
 from __future__ import annotations
@@ -539,7 +542,8 @@ class GraphBuilder(nn.Module):
             "no_detection": scalar(_NO_DETECTION, torch.long),
             "no_object": scalar(_NO_OBJECT, torch.long),
         }
-        self._native_config = None  # built on the first native step (it needs the dims)
+        # built on the first native step (it needs the dims)
+        self._native_config: native.Config | None = None
 
     def _env_offsets(self, envs: Tensor, table: str) -> Tensor:
         """``_rows`` offsets of the envs ``envs`` (all of them: the precomputed ones) in the
