@@ -859,6 +859,31 @@ def test_non_contiguous_inputs():
     assert_states_equal(g1.state, g2.state)
 
 
+@pytest.mark.parametrize("field", ["image", "object", "score", "padded"])
+def test_non_finite_inputs_are_refused_naming_the_input_and_env(field):
+    gb = builder(num_envs=2)
+    img = torch.stack([e(0), e(1)])
+    feats, cats, scores, mask = dets_tensors([[(obj(0), 1, 0.5)], [(obj(1), 1, 0.5)]], k=2)
+    if field == "image":
+        img[1, 3] = float("nan")
+    elif field == "object":
+        feats[1, 0, 2] = float("inf")
+    elif field in ("score", "padded"):
+        scores[1, 0 if field == "score" else 1] = float("nan")  # slot 1 is padding
+    if field == "padded":
+        assert gb.update(img, feats, cats, scores, mask).tolist() == [NEW, NEW]
+        return
+    # an inactive env's inputs are not read
+    active = torch.tensor([True, False])
+    assert gb.update(img, feats, cats, scores, mask, active=active).tolist() == [NEW, 0]
+    before = gb.state.clone()
+    with pytest.raises(ValueError, match=r"(image_features|object_features|object_scores).* "
+                                         r"of env 1 is not finite"):
+        gb.update(img, feats, cats, scores, mask)
+    for f in fields(GraphState):  # nothing was written
+        assert torch.equal(getattr(gb.state, f.name), getattr(before, f.name)), f.name
+
+
 def test_no_detections_tensor():
     gb = builder()
     ev = gb.update(e(0)[None], torch.zeros(1, 0, DO), torch.zeros(1, 0, dtype=torch.long),

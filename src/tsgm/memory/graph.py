@@ -293,6 +293,29 @@ def _warn_native_unavailable(why: str) -> None:
                   f"({why})", RuntimeWarning, stacklevel=4)
 
 
+def _check_finite(image_features: Tensor, object_features: Tensor, object_scores: Tensor,
+                  object_mask: Tensor, active: Tensor | None) -> None:
+    """NaN / inf in an input would silently corrupt the graph (a NaN similarity passes no test,
+    so every step adds a node): refuse them, naming the input and the env. Padded detections
+    (mask False) and inactive envs may hold anything."""
+    with torch.no_grad():
+        dev = image_features.device
+        valid = object_mask.to(dev, torch.bool)
+        bad = torch.stack([
+            ~image_features.isfinite().all(-1),
+            (valid & ~object_features.to(dev).isfinite().all(-1)).any(-1),
+            (valid & ~object_scores.to(dev).isfinite()).any(-1),
+        ], dim=0)
+        if active is not None:
+            bad &= active.to(dev, torch.bool)
+        if not bool(bad.any()):
+            return
+        which, env = (int(x) for x in bad.nonzero()[0])
+        name = ("image_features", "object_features of a valid detection",
+                "object_scores of a valid detection")[which]
+        raise ValueError(f"GraphBuilder.update: {name} of env {env} is not finite (NaN or inf)")
+
+
 # Category sentinels: an invalid detection / a missing object then equals no real category, so
 # one equality test also checks validity.
 _NO_DETECTION = torch.iinfo(torch.long).min
@@ -671,6 +694,7 @@ class GraphBuilder(nn.Module):
             raise ValueError(f"image_features dim {image_features.shape[1]} != {self.image_dim}")
         if object_features.shape[2] != s.object_features.shape[-1]:
             raise ValueError(f"object_features dim {object_features.shape[2]} != {self.object_dim}")
+        _check_finite(image_features, object_features, object_scores, object_mask, active)
         # Inference mode skips the autograd bookkeeping of every op (~10 % of the step). The
         # state's tensors stay normal tensors (updated in place); the returned codes are cloned
         # out of inference mode so that callers may use them in any way.
