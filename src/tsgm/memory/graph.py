@@ -296,24 +296,27 @@ def _warn_native_unavailable(why: str) -> None:
 def _check_finite(image_features: Tensor, object_features: Tensor, object_scores: Tensor,
                   object_mask: Tensor, active: Tensor | None) -> None:
     """NaN / inf in an input would silently corrupt the graph (a NaN similarity passes no test,
-    so every step adds a node): refuse them, naming the input and the env. Padded detections
-    (mask False) and inactive envs may hold anything."""
-    with torch.no_grad():
-        dev = image_features.device
-        valid = object_mask.to(dev, torch.bool)
-        bad = torch.stack([
-            ~image_features.isfinite().all(-1),
-            (valid & ~object_features.to(dev).isfinite().all(-1)).any(-1),
-            (valid & ~object_scores.to(dev).isfinite()).any(-1),
-        ], dim=0)
-        if active is not None:
-            bad &= active.to(dev, torch.bool)
-        if not bool(bad.any()):
-            return
+    so every step adds a node): refuse them, naming the input and the env, before anything is
+    written. Padded detections (mask False) and inactive envs may hold anything. (The torch
+    step's check; the C step makes the same one in C, at no cost.)"""
+    dev = image_features.device
+    valid = object_mask.to(dev, torch.bool)
+    feats, scores = object_features.to(dev), object_scores.to(dev)
+    # one sum is not finite when any term is not (or, rarely, overflows): the cheap first test
+    total = (image_features.sum() + torch.where(valid, scores, 0).sum()
+             + torch.where(valid[..., None], feats, 0).sum())
+    if torch.isfinite(total):
+        return
+    bad = torch.stack([
+        ~image_features.isfinite().all(-1),
+        (valid & ~feats.isfinite().all(-1)).any(-1),
+        (valid & ~scores.isfinite()).any(-1),
+    ], dim=0)
+    if active is not None:
+        bad &= active.to(dev, torch.bool)
+    if bool(bad.any()):
         which, env = (int(x) for x in bad.nonzero()[0])
-        name = ("image_features", "object_features of a valid detection",
-                "object_scores of a valid detection")[which]
-        raise ValueError(f"GraphBuilder.update: {name} of env {env} is not finite (NaN or inf)")
+        raise ValueError(native.non_finite_message(which, env))
 
 
 # Category sentinels: an invalid detection / a missing object then equals no real category, so
@@ -694,7 +697,6 @@ class GraphBuilder(nn.Module):
             raise ValueError(f"image_features dim {image_features.shape[1]} != {self.image_dim}")
         if object_features.shape[2] != s.object_features.shape[-1]:
             raise ValueError(f"object_features dim {object_features.shape[2]} != {self.object_dim}")
-        _check_finite(image_features, object_features, object_scores, object_mask, active)
         # Inference mode skips the autograd bookkeeping of every op (~10 % of the step). The
         # state's tensors stay normal tensors (updated in place); the returned codes are cloned
         # out of inference mode so that callers may use them in any way.
@@ -773,6 +775,7 @@ class GraphBuilder(nn.Module):
         active: Tensor | None,
     ) -> Tensor:
         """The body of ``update`` (inputs checked, state allocated)."""
+        _check_finite(image_features, object_features, object_scores, object_mask, active)
         c = self.config
         k = self._consts
         B = self.num_envs

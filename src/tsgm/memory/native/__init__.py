@@ -31,7 +31,7 @@ if TYPE_CHECKING:
 
 __all__ = ["NativeUnavailable", "available", "cache_dir", "library", "make_config", "step"]
 
-ABI = 1  # TSGM_GRAPH_ABI of graph_step.c: the layout of the structs below
+ABI = 2  # TSGM_GRAPH_ABI of graph_step.c: the layout of the structs below
 SOURCE = Path(__file__).with_name("graph_step.c")
 # No -march=native: one cached library must run on any CPU of the architecture (a cache in a
 # shared home directory is used by several machines). No -ffast-math: comparisons with the
@@ -143,7 +143,7 @@ def library() -> ctypes.CDLL:
         raise NativeUnavailable(f"{path} has ABI {lib.tsgm_graph_abi()}, expected {ABI}")
     lib.tsgm_graph_step.restype = _i32
     lib.tsgm_graph_step.argtypes = [ctypes.POINTER(Config), ctypes.POINTER(State),
-                                    ctypes.POINTER(Inputs), _ptr]
+                                    ctypes.POINTER(Inputs), _ptr, _ptr]
     return lib
 
 
@@ -189,6 +189,20 @@ def step(config: Config, state: GraphState, f: Tensor, sims: Tensor, det_feature
                     det_categories.data_ptr(), det_scores.data_ptr(), det_mask.data_ptr(),
                     None if active is None else active.data_ptr())
     events = torch.empty(config.B, dtype=torch.long)
-    if library().tsgm_graph_step(config, cstate, inputs, events.data_ptr()) != 0:
+    bad = (ctypes.c_int64 * 2)()
+    rc = library().tsgm_graph_step(config, cstate, inputs, events.data_ptr(), bad)
+    if rc == -2:
+        raise ValueError(non_finite_message(int(bad[0]), int(bad[1])))
+    if rc != 0:
         raise MemoryError("graph step: out of memory for its scratch buffers")
     return events
+
+
+NON_FINITE_INPUTS = ("image_features", "object_features of a valid detection",
+                     "object_scores of a valid detection")
+
+
+def non_finite_message(which: int, env: int) -> str:
+    """The error for a NaN / inf input (both backends say the same)."""
+    return (f"GraphBuilder.update: {NON_FINITE_INPUTS[which]} of env {env} is not finite "
+            "(NaN or inf)")

@@ -18,12 +18,13 @@
  * structs below mirror the ctypes Structures there: change both together and bump
  * TSGM_GRAPH_ABI.
  */
+#include <float.h>
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
-#define TSGM_GRAPH_ABI 1
+#define TSGM_GRAPH_ABI 2
 #define NUM_STATS 7 /* columns of GraphState.stats, in the order of tsgm.memory.Stat */
 #define BIG INT64_MAX
 
@@ -440,10 +441,48 @@ static void env_step(const Config *c, State *s, const Inputs *in, int64_t b, int
     *event = stay ? EV_STAY : has_loc ? EV_LOCALIZED : added ? EV_NEW_NODE : EV_DROPPED;
 }
 
-/* Apply one step to every env. Returns 0, or -1 when scratch memory cannot be allocated (the
- * state is then untouched). */
-int32_t tsgm_graph_step(const Config *c, State *s, const Inputs *in, int64_t *events) {
+static int finite(float x) { return fabsf(x) <= FLT_MAX; } /* false for NaN and +-inf */
+
+/* The first active env with a non-finite input, by input (0: the image feature, 1: a valid
+ * detection's feature, 2: a valid detection's score), as GraphBuilder's own check orders them;
+ * returns 0 and sets bad[0] = input, bad[1] = env, or returns 1 when all are finite. A NaN or
+ * inf image feature leaves a NaN in its normalised f, which is what is checked here. */
+static int inputs_finite(const Config *c, const Inputs *in, int64_t *bad) {
+    const int64_t B = c->B, K = c->K, Di = c->Di, Do = c->Do;
+    for (int which = 0; which < 3; which++) {
+        for (int64_t b = 0; b < B; b++) {
+            if (in->active && !in->active[b]) continue;
+            int ok = 1;
+            if (which == 0) {
+                for (int64_t d = 0; d < Di && ok; d++) ok = finite(in->f[b * Di + d]);
+            } else {
+                for (int64_t k = 0; k < K && ok; k++) {
+                    if (!in->det_mask[b * K + k]) continue;
+                    if (which == 2) {
+                        ok = finite(in->det_scores[b * K + k]);
+                    } else {
+                        const float *x = in->det_features + (b * K + k) * Do;
+                        for (int64_t d = 0; d < Do && ok; d++) ok = finite(x[d]);
+                    }
+                }
+            }
+            if (!ok) {
+                bad[0] = which;
+                bad[1] = b;
+                return 0;
+            }
+        }
+    }
+    return 1;
+}
+
+/* Apply one step to every env. Returns 0; -2 when an input of an active env is not finite
+ * (bad: see inputs_finite); -1 when scratch memory cannot be allocated. The state is untouched
+ * in both error cases. */
+int32_t tsgm_graph_step(const Config *c, State *s, const Inputs *in, int64_t *events,
+                        int64_t *bad) {
     const int64_t B = c->B, K = c->K, Kn = c->Kn, M = c->M, Do = c->Do;
+    if (!inputs_finite(c, in, bad)) return -2;
     /* the torch path trims the detections to the widest valid set of the batch (inactive envs
      * included); the object LRU depends on it (its victim ranks are clamped to min(width, M)) */
     int64_t width = 1;
