@@ -163,6 +163,29 @@ def test_native_step_on_real_valued_features_matches_up_to_rounding():
             assert torch.equal(x, y), f.name
 
 
+@pytest.mark.parametrize("num_candidates", [8, 1])  # 1: the tie is at the candidate bound
+def test_native_ties_in_image_similarity_go_to_the_lower_node(num_candidates):
+    """torch.topk leaves the order of equal similarities unspecified; the C step documents the
+    lower node index (here 1 and 2 hold the same feature and the same object)."""
+    for first, second in ((1, 2), (2, 1)):  # the tie wins by index, not by creation order
+        gb = GraphBuilder(1, 6, 10, 0.75, 0.8, image_dim=DI, object_dim=DO, backend="native",
+                          num_candidates=num_candidates)
+        o = torch.zeros(DO)
+        o[0] = 1.0
+        dets = (o[None, None], torch.zeros(1, 1, dtype=torch.long), torch.ones(1, 1),
+                torch.ones(1, 1, dtype=torch.bool))
+        gb.update(torch.eye(DI)[3][None], *dets)  # node 0, far from the others
+        state = gb.state.clone()
+        for slot in (first, second):
+            state.image_features[0, slot] = torch.eye(DI)[0]
+            state.image_mask[0, slot] = True
+            state.image_created[0, slot] = state.image_last_visit[0, slot] = slot
+            state.node_objects[0, slot, 0] = 0
+        gb.state = state
+        assert gb.update(torch.eye(DI)[0][None], *dets).tolist() == [GraphEvent.LOCALIZED]
+        assert gb.state.current_node.tolist() == [1]
+
+
 def test_auto_uses_the_native_step_on_cpu_float32():
     """CI installs a C compiler: the default backend must be the native one there."""
     ok, why = native.available()
@@ -204,7 +227,7 @@ def test_a_state_with_out_of_range_ids_is_refused():
 def test_without_a_compiler_auto_warns_and_runs_the_torch_path(monkeypatch, tmp_path):
     monkeypatch.setenv("CC", "no-such-compiler-tsgm")
     monkeypatch.setenv("TSGM_NATIVE_CACHE", str(tmp_path))
-    native.library.cache_clear()
+    native.forget_library()
     try:
         ok, why = native.available()
         assert not ok and "no-such-compiler-tsgm" in why and "not on PATH" in why
@@ -218,34 +241,39 @@ def test_without_a_compiler_auto_warns_and_runs_the_torch_path(monkeypatch, tmp_
         with pytest.raises(RuntimeError, match="no C compiler"):
             GraphBuilder(1, image_dim=DI, object_dim=DO, backend="native").uses_native()
     finally:
-        native.library.cache_clear()
+        native.forget_library()
 
 
 def test_a_failing_compile_is_reported_with_the_compiler_output(monkeypatch, tmp_path):
     script = tmp_path / "badcc"
-    script.write_text("#!/bin/sh\necho 'bad-cc 1.0'\necho 'error: the compiler refused' >&2\n"
-                      "exit 1\n")
+    calls = tmp_path / "calls"
+    script.write_text(f"#!/bin/sh\necho x >> {calls}\necho 'bad-cc 1.0'\n"
+                      "echo 'error: the compiler refused' >&2\nexit 1\n")
     script.chmod(0o755)
     monkeypatch.setenv("CC", str(script))
     monkeypatch.setenv("TSGM_NATIVE_CACHE", str(tmp_path / "cache"))
-    native.library.cache_clear()
+    native.forget_library()
     try:
         with pytest.raises(native.NativeUnavailable, match="(?s)failed.*the compiler refused"):
             native.library()
         assert not list((tmp_path / "cache").iterdir()), "no partial library is left behind"
+        runs = len(calls.read_text().splitlines())  # --version, then the compile
+        with pytest.raises(native.NativeUnavailable, match="the compiler refused"):
+            native.library()  # the failure is remembered: nothing is run again
+        assert len(calls.read_text().splitlines()) == runs == 2
     finally:
-        native.library.cache_clear()
+        native.forget_library()
 
 
 def test_compiled_library_is_cached_on_disk(monkeypatch, tmp_path):
     monkeypatch.setenv("TSGM_NATIVE_CACHE", str(tmp_path))
-    native.library.cache_clear()
+    native.forget_library()
     try:
         native.library()
         (lib,) = tmp_path.glob("graph_step-*.so")
         mtime = lib.stat().st_mtime_ns
-        native.library.cache_clear()
+        native.forget_library()
         native.library()
         assert lib.stat().st_mtime_ns == mtime, "a second process reuses the compiled library"
     finally:
-        native.library.cache_clear()
+        native.forget_library()

@@ -29,7 +29,8 @@ from torch import Tensor
 if TYPE_CHECKING:
     from tsgm.memory.graph import GraphConfig, GraphState
 
-__all__ = ["NativeUnavailable", "available", "cache_dir", "library", "make_config", "step"]
+__all__ = ["NativeUnavailable", "available", "cache_dir", "forget_library", "library",
+           "make_config", "step"]
 
 ABI = 2  # TSGM_GRAPH_ABI of graph_step.c: the layout of the structs below
 SOURCE = Path(__file__).with_name("graph_step.c")
@@ -121,9 +122,31 @@ def _build(directory: Path, cc: str, name: str) -> Path:
     return target
 
 
-@functools.cache
 def library() -> ctypes.CDLL:
-    """The compiled C step (built on first use; cached on disk and in this process)."""
+    """The compiled C step (built on first use; cached on disk and in this process). A failure
+    is cached too: without a compiler, ``GraphBuilder(backend="auto")`` asks on every update,
+    and must not search PATH or recompile each time."""
+    lib = _load()
+    if isinstance(lib, NativeUnavailable):
+        raise NativeUnavailable(str(lib))
+    return lib
+
+
+def forget_library() -> None:
+    """Drop this process's cached library or failure (the next ``library()`` tries again, e.g.
+    after installing a compiler or changing ``$CC`` / ``$TSGM_NATIVE_CACHE``)."""
+    _load.cache_clear()
+
+
+@functools.cache
+def _load() -> ctypes.CDLL | NativeUnavailable:
+    try:
+        return _load_library()
+    except NativeUnavailable as err:
+        return err
+
+
+def _load_library() -> ctypes.CDLL:
     if not SOURCE.is_file():
         raise NativeUnavailable(f"{SOURCE} is missing from the installed package")
     cc, version = _compiler()
