@@ -81,15 +81,16 @@ typedef struct {
     float *det_s;        /* Kn */
     uint8_t *det_hit;    /* Kn: CO bookkeeping */
     int64_t *cand;       /* num_candidates */
-    float *cand_sim;     /* num_candidates */
+    double *cand_sim;    /* num_candidates */
     uint8_t *seen;       /* M: co_mode "memory" */
     int64_t *pool;       /* (1 + max_neighbor_nodes) * Kn */
     int64_t *nb;         /* max_neighbor_nodes */
+    double *nb_visit;    /* max_neighbor_nodes */
     int64_t *obj_id;     /* Kn: matched object or -1 */
     int64_t *oslot;      /* Kn */
     uint8_t *flags;      /* Kn: bit 0 matched, 1 winner, 2 replace, 3 new, 4 fits, 5 evict */
     int64_t *victims;    /* min(width, M) */
-    int64_t *vkey;       /* min(width, M) */
+    double *vkey;        /* min(width, M): minus the LRU keys */
     int64_t *key;        /* M */
     uint8_t *gone;       /* M */
 } Scratch;
@@ -97,6 +98,23 @@ typedef struct {
 enum { F_MATCHED = 1, F_WINNER = 2, F_REPLACE = 4, F_NEW = 8, F_FITS = 16, F_EVICT = 32 };
 
 int32_t tsgm_graph_abi(void) { return TSGM_GRAPH_ABI; }
+
+/* Offer (key, id) to the `cap` largest keys kept so far in keys / ids, largest first, *n of
+ * them. Among equal keys the one offered first stays first -- offered in slot order, that is
+ * the lowest index, as the torch step breaks ties. Keys here are float32 similarities and
+ * int64 step counts (exact in a double below 2^53). */
+static void keep_largest(double *keys, int64_t *ids, int64_t *n, int64_t cap, double key,
+                         int64_t id) {
+    if (*n == cap && key <= keys[cap - 1]) return;
+    int64_t j = *n < cap ? (*n)++ : cap - 1;
+    while (j > 0 && keys[j - 1] < key) {
+        keys[j] = keys[j - 1];
+        ids[j] = ids[j - 1];
+        j--;
+    }
+    keys[j] = key;
+    ids[j] = id;
+}
 
 static float dot(const float *a, const float *b, int64_t n) {
     /* eight partial sums: vectorisable without -ffast-math */
@@ -162,18 +180,8 @@ static int64_t evict_objects(const Config *c, State *s, int64_t b, int64_t nd, i
     /* the kk smallest keys, ascending (keys are unique below BIG) */
     const int64_t kk = width < M ? width : M;
     int64_t n_sel = 0;
-    for (int64_t o = 0; o < M; o++) {
-        const int64_t k = w->key[o];
-        if (n_sel == kk && k >= w->vkey[kk - 1]) continue;
-        int64_t j = n_sel < kk ? n_sel++ : kk - 1;
-        while (j > 0 && w->vkey[j - 1] > k) {
-            w->vkey[j] = w->vkey[j - 1];
-            w->victims[j] = w->victims[j - 1];
-            j--;
-        }
-        w->vkey[j] = k;
-        w->victims[j] = o;
-    }
+    for (int64_t o = 0; o < M; o++)  /* the largest negated keys */
+        keep_largest(w->vkey, w->victims, &n_sel, kk, -(double)w->key[o], o);
     int64_t n_evicted = 0;
     memset(w->gone, 0, (size_t)M);
     for (int64_t i = 0; i < nd; i++) {
@@ -181,7 +189,7 @@ static int64_t evict_objects(const Config *c, State *s, int64_t b, int64_t nd, i
         int64_t r = w->oslot[i] - M;  /* rank among this step's overflowing objects */
         if (r < 0) r = 0;
         if (r > kk - 1) r = kk - 1;
-        if (w->vkey[r] >= BIG) continue;
+        if (w->key[w->victims[r]] == BIG) continue;  /* nothing left to evict */
         w->oslot[i] = w->victims[r];
         w->flags[i] |= F_EVICT | F_FITS;
         w->gone[w->oslot[i]] = 1;
@@ -223,13 +231,7 @@ static void process_objects(const Config *c, State *s, int64_t b, int64_t last0,
             if (!row[n]) continue;
             degree++;
             if (visit[n] < 0) continue;  /* never visited: the torch path skips it as well */
-            if (n_pool_nodes == H && visit[n] <= visit[w->nb[H - 1]]) continue;
-            int64_t j = n_pool_nodes < H ? n_pool_nodes++ : H - 1;
-            while (j > 0 && visit[w->nb[j - 1]] < visit[n]) {
-                w->nb[j] = w->nb[j - 1];
-                j--;
-            }
-            w->nb[j] = n;
+            keep_largest(w->nb_visit, w->nb, &n_pool_nodes, H, (double)visit[n], n);
         }
         if (degree > H) st[STAT_TRUNC_NB] += 1;
         for (int64_t h = 0; h < n_pool_nodes; h++)
@@ -275,7 +277,8 @@ static void process_objects(const Config *c, State *s, int64_t b, int64_t last0,
             else any_overflow = 1;
         }
     }
-    if (c->replace_lru && any_overflow) st[STAT_EVICTED_OBJ] += evict_objects(c, s, b, nd, width, w);
+    if (c->replace_lru && any_overflow)
+        st[STAT_EVICTED_OBJ] += evict_objects(c, s, b, nd, width, w);
 
     /* writes (all reads above saw the memory as it was at the start of the step) */
     int64_t *new_row = s->node_objects + (b * N + slot) * Kn;
@@ -351,15 +354,7 @@ static void env_step(const Config *c, State *s, const Inputs *in, int64_t b, int
         const float x = sim[n];
         if (!(x >= c->tau_i)) continue;
         n_sim++;
-        if (C == nc && x <= w->cand_sim[nc - 1]) continue;
-        int64_t j = C < nc ? C++ : nc - 1;
-        while (j > 0 && w->cand_sim[j - 1] < x) {
-            w->cand_sim[j] = w->cand_sim[j - 1];
-            w->cand[j] = w->cand[j - 1];
-            j--;
-        }
-        w->cand_sim[j] = x;
-        w->cand[j] = n;
+        keep_largest(w->cand_sim, w->cand, &C, nc, x, n);
     }
     int has_loc = 0;
     int64_t loc_node = last0;
@@ -495,17 +490,18 @@ int32_t tsgm_graph_step(const Config *c, State *s, const Inputs *in, int64_t *ev
     const int64_t H = c->max_neighbor_nodes > 0 ? c->max_neighbor_nodes : 1;
     const int64_t kk = width < M ? width : M;
     Scratch w;
-    void *blocks[17];
-    size_t sizes[17] = {
+    enum { NUM_BLOCKS = 18 };
+    void *blocks[NUM_BLOCKS];
+    size_t sizes[NUM_BLOCKS] = {
         (size_t)(K > 0 ? K : 1) * sizeof(int64_t), (size_t)(Kn * Do) * sizeof(float),
         (size_t)Kn * sizeof(int64_t), (size_t)Kn * sizeof(float), (size_t)Kn,
-        (size_t)c->num_candidates * sizeof(int64_t), (size_t)c->num_candidates * sizeof(float),
+        (size_t)c->num_candidates * sizeof(int64_t), (size_t)c->num_candidates * sizeof(double),
         (size_t)M, (size_t)((1 + H) * Kn) * sizeof(int64_t), (size_t)H * sizeof(int64_t),
-        (size_t)Kn * sizeof(int64_t), (size_t)Kn * sizeof(int64_t), (size_t)Kn,
-        (size_t)kk * sizeof(int64_t), (size_t)kk * sizeof(int64_t), (size_t)M * sizeof(int64_t),
-        (size_t)M,
+        (size_t)H * sizeof(double), (size_t)Kn * sizeof(int64_t), (size_t)Kn * sizeof(int64_t),
+        (size_t)Kn, (size_t)kk * sizeof(int64_t), (size_t)kk * sizeof(double),
+        (size_t)M * sizeof(int64_t), (size_t)M,
     };
-    for (int i = 0; i < 17; i++) {
+    for (int i = 0; i < NUM_BLOCKS; i++) {
         blocks[i] = malloc(sizes[i] > 0 ? sizes[i] : 1);
         if (!blocks[i]) {
             for (int j = 0; j < i; j++) free(blocks[j]);
@@ -514,9 +510,9 @@ int32_t tsgm_graph_step(const Config *c, State *s, const Inputs *in, int64_t *ev
     }
     w.order = blocks[0]; w.det_f = blocks[1]; w.det_c = blocks[2]; w.det_s = blocks[3];
     w.det_hit = blocks[4]; w.cand = blocks[5]; w.cand_sim = blocks[6]; w.seen = blocks[7];
-    w.pool = blocks[8]; w.nb = blocks[9]; w.obj_id = blocks[10]; w.oslot = blocks[11];
-    w.flags = blocks[12]; w.victims = blocks[13]; w.vkey = blocks[14]; w.key = blocks[15];
-    w.gone = blocks[16];
+    w.pool = blocks[8]; w.nb = blocks[9]; w.nb_visit = blocks[10]; w.obj_id = blocks[11];
+    w.oslot = blocks[12]; w.flags = blocks[13]; w.victims = blocks[14]; w.vkey = blocks[15];
+    w.key = blocks[16]; w.gone = blocks[17];
     for (int64_t b = 0; b < B; b++) {
         if (in->active && !in->active[b]) {
             events[b] = EV_INACTIVE;
@@ -524,6 +520,6 @@ int32_t tsgm_graph_step(const Config *c, State *s, const Inputs *in, int64_t *ev
         }
         env_step(c, s, in, b, width, &w, &events[b]);
     }
-    for (int i = 0; i < 17; i++) free(blocks[i]);
+    for (int i = 0; i < NUM_BLOCKS; i++) free(blocks[i]);
     return 0;
 }
