@@ -30,7 +30,7 @@ import functools
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, get_args
 
 import torch
 import torch.nn.functional as F
@@ -44,7 +44,7 @@ CapacityPolicy = Literal["drop", "replace_lru"]
 FeatureUpdate = Literal["always", "other", "never"]
 CoMode = Literal["detections", "memory"]
 Backend = Literal["auto", "torch", "native"]
-BACKENDS = ("auto", "torch", "native")
+BACKENDS: tuple[str, ...] = get_args(Backend)
 
 
 class GraphEvent(enum.IntEnum):
