@@ -53,6 +53,7 @@ from torch import Tensor, nn
 from tsgm.config import CONF_DIR, plain_config, run_dir
 from tsgm.models.agent import AgentState, TSGMAgent
 from tsgm.rl.envs import make_vector_env
+from tsgm.rl.losses import normalize_advantages, ppo_loss
 from tsgm.rl.schema import FinetuneConfig  # noqa: F401  (registers finetune_schema)
 from tsgm.rl.storage import RolloutStorage, compute_gae
 from tsgm.sim.actions import Action
@@ -380,8 +381,6 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
                     o, _ = agent.forward_memory(sub, mem.select(lanes), start_state.select(lanes))
                     logp_all = F.log_softmax(o.logits.float(), -1)
                     newlogp = logp_all.gather(-1, actions[lanes][..., None]).squeeze(-1)
-                    entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
-                    newv = ac.value(o.features)
                     logratio = newlogp - old_logp[lanes]
                     ratio = logratio.exp()
                     with torch.no_grad():
@@ -392,21 +391,17 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
                             float(((ratio - 1).abs() > p.clip_coef).float().mean()))
                     mb_adv = adv_bt[lanes]
                     if p.norm_adv:
-                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                    pg_loss = torch.max(
-                        -mb_adv * ratio,
-                        -mb_adv * ratio.clamp(1 - p.clip_coef, 1 + p.clip_coef)).mean()
-                    ret = ret_bt[lanes]
-                    if p.clip_vloss:
-                        v_clipped = old_v[lanes] + (newv - old_v[lanes]).clamp(-p.clip_coef,
-                                                                                p.clip_coef)
-                        v_loss = 0.5 * torch.max((newv - ret) ** 2, (v_clipped - ret) ** 2).mean()
-                    else:
-                        v_loss = 0.5 * ((newv - ret) ** 2).mean()
+                        mb_adv = normalize_advantages(mb_adv)
                     aux_loss = (F.mse_loss(o.progress.float(), progress_t[lanes])
                                 + F.mse_loss(o.goal_sensor.float(), goal_t[lanes]))
-                    loss = (pg_loss - p.ent_coef * entropy + p.vf_coef * v_loss
-                            + p.aux_coef * aux_loss)
+                    terms = ppo_loss(ratio=ratio, advantages=mb_adv, log_probs=logp_all,
+                                     values=ac.value(o.features), old_values=old_v[lanes],
+                                     returns=ret_bt[lanes], aux=aux_loss,
+                                     clip_coef=p.clip_coef, clip_vloss=p.clip_vloss,
+                                     vf_coef=p.vf_coef, ent_coef=p.ent_coef,
+                                     aux_coef=p.aux_coef)
+                    loss, pg_loss, v_loss, entropy = (terms.loss, terms.policy, terms.value,
+                                                      terms.entropy)
                     if cfg.debug_nan_at_update is not None and update == cfg.debug_nan_at_update:
                         loss = loss * float("nan")
                     if not torch.isfinite(loss):

@@ -132,15 +132,22 @@ def agent_from_checkpoint(ckpt: Mapping[str, Any]) -> TSGMAgent:
 
 
 def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float) -> dict[str, Tensor]:
-    """``loss = NLL(a*) + aux_weight * (MSE(p^, p*) + MSE(s^, s*))``, masked to real steps."""
-    mask = batch["mask"].to(out.progress.dtype)
+    """``loss = NLL(a*) + aux_weight * (MSE(p^, p*) + MSE(s^, s*))``, each a mean over the real
+    steps (``batch["mask"]``): whatever the padded steps hold, outputs or targets, the loss is
+    that of the batch without them."""
+    real = batch["mask"].bool()
+    mask = real.to(out.progress.dtype)
     n = mask.sum().clamp(min=1.0)
-    action = F.cross_entropy(out.logits.flatten(0, 1).float(), batch["action"].flatten(),
-                             ignore_index=IGNORE_ACTION)
-    if not bool((batch["action"] != IGNORE_ACTION).any()):
+    target = batch["action"].masked_fill(~real, IGNORE_ACTION)
+    if bool((target != IGNORE_ACTION).any()):
+        action = F.cross_entropy(out.logits.flatten(0, 1).float(), target.flatten(),
+                                 ignore_index=IGNORE_ACTION)
+    else:
         action = out.logits.sum() * 0.0  # an all-padding batch: zero, still a graph node
-    progress = (((out.progress.float() - batch["progress"]) ** 2) * mask).sum() / n
-    goal = (((out.goal_sensor.float() - batch["goal_sensor"]) ** 2) * mask).sum() / n
+    # the error selected before squaring, not multiplied by the mask: junk in a padded step
+    # may be inf or nan (0 * nan is nan, in the loss and in its gradient)
+    progress = (torch.where(real, out.progress.float() - batch["progress"], 0.0) ** 2).sum() / n
+    goal = (torch.where(real, out.goal_sensor.float() - batch["goal_sensor"], 0.0) ** 2).sum() / n
     return {"loss": action + aux_weight * (progress + goal), "loss_action": action,
             "loss_progress": progress, "loss_goal_sensor": goal}
 

@@ -1,0 +1,213 @@
+"""The training objectives against numbers computed by hand: the PPO terms (clipped surrogate
+inside and outside the clip for both signs of the advantage, the value loss with and without
+clipping, the entropy bonus and how the terms combine), GAE over two envs with episode ends in
+the middle and at the last step, and the BC loss on a padded batch."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from tsgm.data.dataset import IGNORE_ACTION
+from tsgm.models.agent import AgentOutput
+from tsgm.rl.losses import (
+    categorical_entropy,
+    clipped_surrogate_loss,
+    normalize_advantages,
+    ppo_loss,
+    value_loss,
+)
+from tsgm.rl.storage import compute_gae
+from tsgm.train.bc import bc_losses
+
+CLIP = 0.2
+
+
+# ----------------------------------------------------------------------------- PPO terms
+
+
+@pytest.mark.parametrize("ratio, adv, expected", [
+    # A > 0: min(r A, clip(r) A) = [0.5, 1.0, 1.1, 1.2] (r = 1.5 is clipped to 1.2,
+    # r = 0.5 is not raised to 0.8: the pessimistic bound), mean 0.95
+    ([0.5, 1.0, 1.1, 1.5], [1.0, 1.0, 1.0, 1.0], -0.95),
+    # A < 0: [-0.8, -1.0, -1.1, -1.5] (r = 0.5 is clipped to 0.8), mean -1.1
+    ([0.5, 1.0, 1.1, 1.5], [-1.0, -1.0, -1.0, -1.0], 1.1),
+    # mixed: r A = [1.0, -4.5], clip(r) A = [1.6, -3.6], min [1.0, -4.5], mean -1.75
+    ([0.5, 1.5], [2.0, -3.0], 1.75),
+    # mixed, the other way: r A = [-1.0, 4.5], clip(r) A = [-1.6, 3.6], min [-1.6, 3.6]
+    ([0.5, 1.5], [-2.0, 3.0], -1.0),
+])
+def test_clipped_surrogate_by_hand(ratio, adv, expected):
+    loss = clipped_surrogate_loss(torch.tensor(ratio), torch.tensor(adv), CLIP)
+    assert float(loss) == pytest.approx(expected, abs=1e-6)
+
+
+def test_clipped_surrogate_gradient_stops_outside_the_clip_in_the_advantage_direction():
+    """A > 0: r = 1.5 is past 1 + eps, so its gradient is 0; r = 0.5 and 1.1 keep -A / N.
+    A < 0: r = 0.5 is past 1 - eps, its gradient is 0; the others keep -A / N."""
+    ratio = torch.tensor([0.5, 1.1, 1.5], requires_grad=True)
+    clipped_surrogate_loss(ratio, torch.ones(3), CLIP).backward()
+    assert ratio.grad.tolist() == pytest.approx([-1 / 3, -1 / 3, 0.0])
+    ratio.grad = None
+    clipped_surrogate_loss(ratio, -torch.ones(3), CLIP).backward()
+    assert ratio.grad.tolist() == pytest.approx([0.0, 1 / 3, 1 / 3])
+
+
+def test_value_loss_with_and_without_clipping_by_hand():
+    values = torch.tensor([1.0, 2.0, 2.0])
+    old = torch.tensor([0.5, 2.5, 3.0])
+    returns = torch.tensor([2.0, 1.0, 2.5])
+    # unclipped: squared errors 1, 1, 0.25 -> 0.5 * 2.25 / 3
+    assert float(value_loss(values, old, returns, None)) == pytest.approx(0.375)
+    # clipped values 0.7, 2.3, 2.8 -> errors 1.69, 1.69, 0.09; the max with the unclipped
+    # errors: 1.69, 1.69, 0.25 -> 0.5 * 3.63 / 3
+    assert float(value_loss(values, old, returns, CLIP)) == pytest.approx(0.605)
+
+
+def test_entropy_by_hand():
+    probs = torch.tensor([[0.25, 0.25, 0.25, 0.25], [0.7, 0.1, 0.1, 0.1]])
+    h_uniform = math.log(4)
+    h_peaked = -(0.7 * math.log(0.7) + 3 * 0.1 * math.log(0.1))  # 0.940448
+    assert float(categorical_entropy(probs.log())) == pytest.approx((h_uniform + h_peaked) / 2)
+
+
+def test_normalized_advantages_by_hand():
+    out = normalize_advantages(torch.tensor([1.0, 2.0, 3.0]))  # mean 2, sample std 1
+    assert out.tolist() == pytest.approx([-1.0, 0.0, 1.0], abs=1e-6)
+
+
+def test_ppo_loss_adds_the_entropy_as_a_bonus():
+    """L = L_clip + 0.5 L_V - 0.01 H + 0.1 L_aux with the hand values above."""
+    probs = torch.tensor([[0.25, 0.25, 0.25, 0.25], [0.7, 0.1, 0.1, 0.1]])
+    terms = ppo_loss(ratio=torch.tensor([0.5, 1.0, 1.1, 1.5]), advantages=torch.ones(4),
+                     log_probs=probs.log(), values=torch.tensor([1.0, 2.0, 2.0]),
+                     old_values=torch.tensor([0.5, 2.5, 3.0]),
+                     returns=torch.tensor([2.0, 1.0, 2.5]), aux=torch.tensor(0.3),
+                     clip_coef=CLIP, clip_vloss=True, vf_coef=0.5, ent_coef=0.01, aux_coef=0.1)
+    h = (math.log(4) - (0.7 * math.log(0.7) + 0.3 * math.log(0.1))) / 2  # 1.163371
+    assert float(terms.policy) == pytest.approx(-0.95)
+    assert float(terms.value) == pytest.approx(0.605)
+    assert float(terms.entropy) == pytest.approx(h)
+    assert float(terms.loss) == pytest.approx(-0.95 + 0.5 * 0.605 - 0.01 * h + 0.1 * 0.3)
+
+
+def _step(logits: torch.Tensor, adv: float, ent_coef: float) -> torch.Tensor:
+    """One SGD step of the PPO loss on a single state's logits (action 1 taken, ratio 1)."""
+    logits = logits.clone().requires_grad_(True)
+    logp = torch.log_softmax(logits, -1)
+    old = logp[1].detach()
+    ratio = (logp[1] - old).exp()[None]
+    terms = ppo_loss(ratio=ratio, advantages=torch.tensor([adv]), log_probs=logp[None],
+                     values=torch.zeros(1), old_values=torch.zeros(1), returns=torch.zeros(1),
+                     aux=torch.tensor(0.0), clip_coef=CLIP, clip_vloss=True, vf_coef=0.5,
+                     ent_coef=ent_coef, aux_coef=0.0)
+    terms.loss.backward()
+    return (logits - 0.5 * logits.grad).detach().softmax(-1)
+
+
+def test_a_ppo_step_follows_the_advantage_and_the_entropy_bonus():
+    logits = torch.tensor([0.5, 0.0, -0.5, 0.2])
+    before = logits.softmax(-1)
+    assert _step(logits, +1.0, 0.0)[1] > before[1]  # a good action becomes more likely
+    assert _step(logits, -1.0, 0.0)[1] < before[1]  # a bad one less
+    after = _step(logits, 0.0, 1.0)  # no advantage: the bonus alone flattens the policy
+    assert categorical_entropy(after.log()[None]) > categorical_entropy(before.log()[None])
+
+
+# ----------------------------------------------------------------------------- GAE
+
+
+def test_gae_two_envs_ends_in_the_middle_and_at_the_last_step():
+    """gamma 0.9, lambda 0.8. Env 0 ends after step 1; env 1 ends after the last step, so its
+    bootstrap value 5.0 is not used (time-limit truncations are terminal too: no bootstrap)."""
+    rewards = torch.tensor([[1.0, 0.5], [0.0, -1.0], [2.0, 3.0]])
+    values = torch.tensor([[0.5, 1.0], [0.2, 0.4], [0.1, -0.2]])
+    dones = torch.tensor([[False, False], [True, False], [False, True]])
+    next_value = torch.tensor([0.3, 5.0])
+    # env 0: d2 = 2 + .9 * .3 - .1 = 2.17; d1 = 0 - .2 (no bootstrap); d0 = 1 + .9 * .2 - .5
+    #        a = [0.68 + .72 * -0.2, -0.2, 2.17]
+    # env 1: d2 = 3 - (-.2) = 3.2 (no bootstrap); d1 = -1 + .9 * -.2 - .4 = -1.58;
+    #        a1 = -1.58 + .72 * 3.2 = 0.724; d0 = .5 + .9 * .4 - 1 = -0.14; a0 = -0.14 + .72 * a1
+    expected = torch.tensor([[0.536, 0.38128], [-0.2, 0.724], [2.17, 3.2]])
+    adv, ret = compute_gae(rewards, values, dones, next_value, 0.9, 0.8)
+    assert torch.allclose(adv, expected, atol=1e-5)
+    assert torch.allclose(ret, torch.tensor([[1.036, 1.38128], [0.0, 1.124], [2.27, 3.0]]),
+                          atol=1e-5)
+
+
+def test_gae_without_ends_bootstraps_the_last_value():
+    """One env, no end: a2 = r2 + g V_next - V2; lambda = 1 gives the discounted return."""
+    rewards = torch.tensor([[1.0], [1.0], [1.0]])
+    values = torch.zeros(3, 1)
+    adv, ret = compute_gae(rewards, values, torch.zeros(3, 1, dtype=torch.bool),
+                           torch.tensor([4.0]), 0.5, 1.0)
+    # returns: 1 + .5 * 4 = 3 at t = 2, 1 + .5 * 3 = 2.5 at t = 1, 1 + .5 * 2.5 at t = 0
+    assert ret[:, 0].tolist() == pytest.approx([2.25, 2.5, 3.0])
+
+
+# ----------------------------------------------------------------------------- BC loss
+
+
+def _outputs(logits, progress, goal) -> AgentOutput:
+    logits = torch.as_tensor(logits, dtype=torch.float32).requires_grad_(True)
+    progress = torch.as_tensor(progress, dtype=torch.float32).requires_grad_(True)
+    goal = torch.as_tensor(goal, dtype=torch.float32).requires_grad_(True)
+    return AgentOutput(logits, progress, goal, torch.zeros(*progress.shape, 1), None, None,
+                       None, None)
+
+
+def _padded_batch():
+    """Lane 0: 3 real steps; lane 1: 2 real steps and 1 padded step full of junk (a real
+    action id, huge outputs, inf / nan targets)."""
+    ln3 = math.log(3)
+    logits = [[[ln3, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]],
+              [[0, 0, 0, 0], [0, 0, 0, 0], [1e4, -1e4, 3e3, 0]]]
+    out = _outputs(logits, [[0.5, 0.5, 0.5], [0.2, 0.2, 1e3]], [[0.0, 0.0, 0.0], [0.0, 0.0, 9.0]])
+    batch = {"mask": torch.tensor([[True, True, True], [True, True, False]]),
+             "action": torch.tensor([[0, 1, 2], [3, 1, 2]]),
+             "progress": torch.tensor([[0.0, 0.5, 1.0], [0.2, 0.6, -7.0]]),
+             "goal_sensor": torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, float("nan")]])}
+    batch["progress"][1, 2] = float("inf")
+    return out, batch
+
+
+def test_bc_loss_by_hand_on_a_padded_batch():
+    out, batch = _padded_batch()
+    losses = bc_losses(out, batch, aux_weight=0.5)
+    # NLL: step (0, 0) has p(a*) = 3 / 6 -> ln 2; the other 4 real steps are uniform -> ln 4
+    action = (math.log(2) + 4 * math.log(4)) / 5
+    progress = (0.25 + 0 + 0.25 + 0 + 0.16) / 5  # errors .5, 0, .5 | 0, .4
+    goal = (0 + 0 + 1 + 0 + 1) / 5
+    assert losses["loss_action"].item() == pytest.approx(action)
+    assert losses["loss_progress"].item() == pytest.approx(progress)
+    assert losses["loss_goal_sensor"].item() == pytest.approx(goal)
+    assert losses["loss"].item() == pytest.approx(action + 0.5 * (progress + goal))
+    losses["loss"].backward()
+    for name, t in (("logits", out.logits), ("progress", out.progress),
+                    ("goal_sensor", out.goal_sensor)):
+        assert torch.isfinite(t.grad).all(), name
+        assert not t.grad[1, 2].any(), f"{name}: the padded step gets a gradient"
+
+
+def test_bc_loss_of_a_padded_batch_equals_the_trimmed_batch():
+    out, batch = _padded_batch()
+    padded = bc_losses(out, batch, aux_weight=0.5)
+    real = batch["mask"]  # the real steps of both lanes as one lane of 5
+    trimmed_out = _outputs(out.logits.detach()[real][None], out.progress.detach()[real][None],
+                           out.goal_sensor.detach()[real][None])
+    trimmed = {k: v[real][None] for k, v in batch.items()}
+    trimmed = bc_losses(trimmed_out, trimmed, aux_weight=0.5)
+    for key, value in padded.items():
+        assert value.item() == pytest.approx(trimmed[key].item(), rel=1e-6), key
+
+
+def test_bc_loss_of_an_all_padding_batch_is_zero_and_differentiable():
+    out, batch = _padded_batch()
+    batch["mask"][:] = False
+    batch["action"][:] = IGNORE_ACTION
+    losses = bc_losses(out, batch, aux_weight=0.5)
+    assert losses["loss"].item() == 0.0
+    losses["loss"].backward()
+    assert not out.logits.grad.any()
