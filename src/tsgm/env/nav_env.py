@@ -13,6 +13,9 @@ Two ways to get episodes:
   ``episodes_per_house`` resets (a new house costs an MJCF compile, ~0.1-0.3 s);
   ``difficulty=[...]`` draws the difficulty of each episode from the list.
 
+``houses=[House, ...]``: hand-built houses (:func:`tsgm.sim.house.build_house`), played
+wherever an episode or ``house_seed`` names their seed, instead of the generated house.
+
 Observations (Dict; no pose unless ``include_pose=True`` - TSGM uses none):
 ``rgb`` (H, W, 3) uint8 and ``depth`` (H, W) float32 metres of the current panorama,
 ``goal_rgb``/``goal_depth`` rendered at the goal pose, and detections for both
@@ -21,7 +24,9 @@ Observations (Dict; no pose unless ``include_pose=True`` - TSGM uses none):
 Reward (the paper's, used by PPO): geodesic progress ``d_{t-1} - d_t`` minus a small per-step
 slack, plus ``success_reward`` (10) on a successful stop. Success = STOP within
 ``success_distance`` (1 m, geodesic). SPL = S * l / max(p, l). Soft SPL (habitat) =
-(1 - d_T / d_0) * l / max(p, l). The episode ends on STOP, or is truncated after ``max_steps``.
+(1 - d_T / d_0) * l / max(p, l) (:mod:`tsgm.env.measures`; both 0 until the episode ends). The
+episode ends on STOP, or is truncated after ``max_steps`` (a STOP on the last allowed step
+ends it as a STOP).
 """
 
 from __future__ import annotations
@@ -47,8 +52,10 @@ from tsgm.env.episodes import (
     resolve_episode_file,
     sample_episodes,
 )
+from tsgm.env.measures import soft_spl, spl, stop_succeeds
 from tsgm.sim.actions import NUM_ACTIONS, Action, parse_action
 from tsgm.sim.catalog import NUM_COCO_CLASSES
+from tsgm.sim.house import House
 from tsgm.sim.mjcf import ZFAR, CameraRig
 from tsgm.sim.motion import ActuationNoise, apply_action
 from tsgm.sim.oracle import ShortestPathFollower
@@ -66,6 +73,7 @@ class ImageGoalNavEnv(gym.Env):
         split: str | None = "test",
         episodes: str | Path | EpisodeSet | None = None,
         house_seed: int | list[int] | None = None,
+        houses: list[House] | None = None,
         difficulty: str | list[str] = "medium",
         episodes_per_house: int = 1,
         episode_indices: list[int] | None = None,
@@ -96,6 +104,8 @@ class ImageGoalNavEnv(gym.Env):
         self.render_mode = render_mode
         self.rig = rig or CameraRig()
         self.sim = Simulator(self.rig, agent_radius=agent_radius)
+        for house in houses or ():
+            self.sim.add_house(house)
         self.detector = make_detector(
             detector, max_detections, min_detection_pixels, detector_noise
         )
@@ -280,7 +290,7 @@ class ImageGoalNavEnv(gym.Env):
         terminated = act == Action.STOP
         if terminated:
             self.stopped = True
-            self._success = self._distance <= self.success_distance
+            self._success = stop_succeeds(self._distance, self.success_distance)
             if self._success:
                 reward += self.success_reward
         truncated = not terminated and self.steps >= self.max_steps
@@ -303,7 +313,6 @@ class ImageGoalNavEnv(gym.Env):
         ep = self.episode
         l_opt = ep.geodesic_distance
         done = self.stopped or self.steps >= self.max_steps
-        eff = l_opt / max(self.path_length, l_opt)
         success = self._success
         return {
             "episode_id": ep.episode_id,
@@ -313,10 +322,10 @@ class ImageGoalNavEnv(gym.Env):
             "geodesic_distance": l_opt,
             "distance_to_goal": self._distance,
             "success": bool(success),
-            "spl": float(success) * eff if done else 0.0,
-            "soft_spl": max(0.0, 1.0 - self._distance / max(self._start_distance, 1e-9)) * eff
-            if done
-            else 0.0,
+            # SPL and soft SPL are the finished episode's: 0 until it ends
+            "spl": spl(success, l_opt, self.path_length) if done else 0.0,
+            "soft_spl": soft_spl(self._distance, self._start_distance, l_opt, self.path_length)
+            if done else 0.0,
             "collisions": self.collisions,
             "collided": self._collided,
             "path_length": self.path_length,

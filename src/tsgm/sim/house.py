@@ -659,6 +659,30 @@ def _furnish(
     return placer.objects
 
 
+def build_house(seed: int, rooms: list[Room], doors: list[Door] | None = None,
+                objects: list[ObjectInstance] | None = None, agent_radius: float = 0.18,
+                nav_resolution: float = 0.05) -> House:
+    """A hand-built house: ``rooms`` (their corners in metres from the origin) walled as the
+    generator walls them, cut open at ``doors``. ``seed`` is only its name: play it by passing
+    it to the env (``ImageGoalNavEnv(houses=[house], episodes=...)``), whose episodes refer to
+    it by that seed."""
+    doors = list(doors or [])
+    if not rooms:
+        raise ValueError("build_house: no rooms")
+    return House(
+        seed=int(seed),
+        generator_version=GENERATOR_VERSION,
+        width=max(r.x1 for r in rooms),
+        height=max(r.y1 for r in rooms),
+        rooms=tuple(rooms),
+        doors=tuple(doors),
+        walls=tuple(w for room in rooms for w in _room_walls(room, doors)),
+        objects=tuple(objects or ()),
+        nav_resolution=nav_resolution,
+        agent_radius=agent_radius,
+    )
+
+
 def _reachable(house: House) -> bool:
     labels = house.navgrid.component_at(np.asarray(house.door_anchors()))
     return bool(np.all(labels > 0) and len(set(labels.tolist())) == 1)

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from tsgm.env.measures import spl, stop_succeeds
 from tsgm.sim.actions import DEFAULT_FORWARD_STEP, DEFAULT_TURN_ANGLE, Action
 from tsgm.sim.motion import ActuationNoise, apply_action, forward_target, wrap_angle
 from tsgm.sim.navgrid import GeodesicField, NavGrid
@@ -298,10 +299,7 @@ class RolloutResult:
     @property
     def spl(self) -> float:
         """Success weighted by path length, ``S * l / max(p, l)`` (Anderson et al. 2018)."""
-        if not self.success:
-            return 0.0
-        longest = max(self.path_length, self.start_distance)
-        return 1.0 if longest <= 0 else self.start_distance / longest
+        return spl(self.success, self.start_distance, self.path_length)
 
 
 def rollout_oracle(
@@ -358,6 +356,6 @@ def rollout_oracle(
         stopped=stopped,
         start_distance=float(field.distance(positions[0])),
         final_distance=final_distance,
-        success=stopped and final_distance <= success_distance,
+        success=stopped and stop_succeeds(final_distance, success_distance),
         path_length=path_length,
     )

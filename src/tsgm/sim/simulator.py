@@ -30,13 +30,23 @@ class Simulator:
         self.agent_radius = agent_radius
         self.nav_resolution = nav_resolution
         self._houses: OrderedDict[int, House] = OrderedDict()
+        self._given: dict[int, House] = {}  # hand-built houses (add_house): never evicted
         self._cache_size = cache_size
         self._renderer: PanoramaRenderer | None = None  # created lazily (GL context)
         self.house: House | None = None
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
 
+    def add_house(self, house: House) -> None:
+        """Serve ``house`` for its seed instead of the generated house of that seed."""
+        if self.house is not None and self.house.seed == house.seed:
+            self.house = None  # the generated one is loaded: reload at the next load_house
+        self._houses.pop(house.seed, None)
+        self._given[house.seed] = house
+
     def get_house(self, seed: int) -> House:
+        if seed in self._given:
+            return self._given[seed]
         if seed in self._houses:
             self._houses.move_to_end(seed)
             return self._houses[seed]

@@ -1,0 +1,165 @@
+"""The env's episode measures in a hand-built house, with scripted actions, against values
+worked out by hand: success at 0.9 m and failure at 1.1 m, failure 0.6 m from the goal through
+a wall (Euclidean != geodesic), no STOP, truncation at ``max_steps``, a STOP on the last step,
+and a blocked move.
+
+The house: two 4 x 4 m rooms side by side (x 0-4 and 4-8 m), the shared wall (x 3.95-4.05 m)
+open only at a door at y 2.9-3.9 m; no objects. Room 0's centre area is open floor, so the
+geodesic distance between two points there is their straight distance (the field is exact
+within 1 m of the goal and sub-millimetre in open space beyond). Forward moves 0.25 m, turns
+10 degrees, the agent's radius is 0.18 m, the reward is progress - 0.01 a step, +10 on a
+successful STOP.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import pytest
+
+import tsgm.env  # noqa: F401  (registers the env)
+from tsgm.env.episodes import Episode, EpisodeSet
+from tsgm.env.measures import efficiency, soft_spl, spl, stop_succeeds
+from tsgm.sim.actions import Action
+from tsgm.sim.house import Door, Room, build_house
+
+SEED = 990_001  # the hand-built house's name; no generated house is involved
+F, L, R, S = Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT, Action.STOP
+GOAL = (3.0, 1.5)
+
+
+def two_rooms():
+    rooms = [Room(0, "living_room", 0.0, 0.0, 4.0, 4.0, "wood_light", "paint_cream"),
+             Room(1, "bedroom", 4.0, 0.0, 8.0, 4.0, "carpet_grey", "paint_white")]
+    return build_house(SEED, rooms, [Door((0, 1), (4.0, 3.4), False, 1.0)])
+
+
+def episode(start, heading, goal, shortest, name="ep"):
+    euclid = math.dist(start, goal)
+    return Episode(name, SEED, start, heading, goal, 0.0, shortest, euclid, "easy", "straight")
+
+
+def make_env(*episodes: Episode, max_steps: int = 500):
+    return gym.make("tsgm/ImageGoalNav-v0", houses=[two_rooms()], max_steps=max_steps,
+                    episodes=EpisodeSet("hand", "test", tuple(episodes)))
+
+
+def play(env, actions):
+    """Scripted actions from a fresh reset: (rewards, terminated, truncated) per step, and
+    the infos (reset's first)."""
+    _, info = env.reset(seed=0)
+    infos, rewards, ends = [info], [], []
+    for a in actions:
+        _, r, term, trunc, info = env.step(a)
+        infos.append(info)
+        rewards.append(r)
+        ends.append((term, trunc))
+    return rewards, ends, infos
+
+
+def test_the_measure_functions_by_hand():
+    assert stop_succeeds(1.0, 1.0) and not stop_succeeds(1.0001, 1.0)
+    assert efficiency(1.4, 1.5) == pytest.approx(1.4 / 1.5)
+    assert efficiency(1.4, 0.5) == 1.0 and efficiency(0.0, 0.0) == 1.0
+    assert spl(True, 1.4, 2.8) == pytest.approx(0.5) and spl(False, 1.4, 1.4) == 0.0
+    assert soft_spl(0.7, 1.4, 1.4, 2.8) == pytest.approx(0.5 * 0.5)
+    assert soft_spl(2.0, 1.4, 1.4, 0.5) == 0.0  # further than at the start: no progress
+
+
+def test_stop_at_0_9_m_after_a_detour_succeeds():
+    """Start 1.4 m from the goal facing it. Left 90 deg, 0.5 m out, about turn, 0.5 m back,
+    face the goal, 0.5 m on, STOP: p = 1.5 m, d_T = 0.9 m, 43 steps.
+    SPL = 1.4 / 1.5; soft SPL = (1 - 0.9 / 1.4) * 1.4 / 1.5 = 1 / 3."""
+    script = [L] * 9 + [F] * 2 + [R] * 18 + [F] * 2 + [L] * 9 + [F] * 2 + [S]
+    env = make_env(episode((1.6, 1.5), 0.0, GOAL, 1.4))
+    rewards, ends, infos = play(env, script)
+    first, last = infos[0], infos[-1]
+    assert first["distance_to_goal"] == pytest.approx(1.4, abs=1e-3)
+    assert ends[-1] == (True, False) and all(e == (False, False) for e in ends[:-1])
+    assert last["agent_position"] == pytest.approx((2.1, 1.5), abs=1e-9)
+    assert last["distance_to_goal"] == pytest.approx(0.9, abs=1e-3)
+    assert last["path_length"] == pytest.approx(1.5, abs=1e-9)
+    assert last["steps"] == 43 and last["collisions"] == 0
+    assert last["success"] is True
+    assert last["spl"] == pytest.approx(1.4 / 1.5, abs=1e-6)
+    assert last["soft_spl"] == pytest.approx(1 / 3, abs=1e-3)
+    assert all(i["spl"] == 0.0 and i["soft_spl"] == 0.0 for i in infos[:-1])  # until it ends
+    assert rewards[-1] == pytest.approx(10 - 0.01, abs=1e-6)  # STOP: no progress, the bonus
+    # the progress rewards telescope: d_0 - d_T - 0.01 * 43 + 10
+    assert sum(rewards) == pytest.approx(1.4 - 0.9 - 0.43 + 10, abs=1e-3)
+    env.close()
+
+
+def test_stop_at_1_1_m_fails():
+    """Start 1.6 m away, 0.5 m on, STOP at 1.1 m: no success, SPL 0,
+    soft SPL = (1 - 1.1 / 1.6) * 1.6 / max(0.5, 1.6) = 0.3125."""
+    env = make_env(episode((1.4, 1.5), 0.0, GOAL, 1.6))
+    rewards, ends, infos = play(env, [F, F, S])
+    last = infos[-1]
+    assert ends[-1] == (True, False)
+    assert last["distance_to_goal"] == pytest.approx(1.1, abs=1e-3)
+    assert last["success"] is False and last["spl"] == 0.0
+    assert last["soft_spl"] == pytest.approx(0.3125, abs=1e-3)
+    assert sum(rewards) == pytest.approx(0.5 - 0.03, abs=1e-3)  # no bonus
+    env.close()
+
+
+def test_stop_next_to_the_goal_through_a_wall_fails():
+    """0.6 m from the goal in straight line, the wall between: the path crosses the wall's
+    line x = 4 at y >= 3.08 (the door's lower jamb at 2.9 + the 0.18 m radius), so it is at
+    least 2 * sqrt(0.3^2 + 2.08^2) = 4.20 m (less the field's <= 1.3 % error)."""
+    env = make_env(episode((3.7, 1.0), 0.0, (4.3, 1.0), 4.2))
+    _, ends, infos = play(env, [S])
+    first, last = infos
+    assert math.dist(first["agent_position"], (4.3, 1.0)) == pytest.approx(0.6)
+    assert 4.20 * (1 - 0.013) <= first["distance_to_goal"] <= 4.6
+    assert ends == [(True, False)]
+    assert last["success"] is False and last["spl"] == 0.0 and last["soft_spl"] == 0.0
+    env.close()
+
+
+def test_reaching_the_goal_without_stop_is_no_success_and_truncates():
+    """max_steps 8: 6 moves (1.5 m) take the agent past the goal to 0.1 m beyond it, 2 turns.
+    Never terminated; truncated at step 8 with success False, SPL 0, soft SPL =
+    (1 - 0.1 / 1.4) * 1.4 / 1.5 = 1.3 / 1.5; a ninth step is refused."""
+    env = make_env(episode((1.6, 1.5), 0.0, GOAL, 1.4), max_steps=8)
+    _, ends, infos = play(env, [F] * 6 + [L, L])
+    assert ends == [(False, False)] * 7 + [(False, True)]
+    assert infos[5]["distance_to_goal"] == pytest.approx(0.15, abs=1e-3)  # at 0.15 m: no STOP
+    assert infos[5]["goal_sensor"] is True and infos[5]["success"] is False
+    last = infos[-1]
+    assert last["distance_to_goal"] == pytest.approx(0.1, abs=1e-3)
+    assert last["steps"] == 8 and last["success"] is False and last["spl"] == 0.0
+    assert last["soft_spl"] == pytest.approx(1.3 / 1.5, abs=1e-3)
+    with pytest.raises(RuntimeError, match="after the episode ended"):
+        env.step(S)
+    env.close()
+
+
+def test_stop_on_the_last_allowed_step_is_a_stop():
+    """max_steps 3: F, F, STOP at step 3 ends the episode as a STOP (terminated, not
+    truncated) and succeeds at 0.9 m; SPL 1 (p = 0.5 < l = 1.4), soft SPL 0.5 / 1.4."""
+    env = make_env(episode((1.6, 1.5), 0.0, GOAL, 1.4), max_steps=3)
+    _, ends, infos = play(env, [F, F, S])
+    assert ends == [(False, False), (False, False), (True, False)]
+    assert infos[-1]["success"] is True and infos[-1]["spl"] == pytest.approx(1.0)
+    assert infos[-1]["soft_spl"] == pytest.approx(0.5 / 1.4, abs=1e-3)
+    env.close()
+
+
+def test_a_blocked_move_adds_no_path_and_counts_a_collision():
+    """Facing the wall (x = 3.95) from x = 3.4: 3.65 is free (3.65 + 0.18 < 3.95), 3.90 is
+    not. The blocked move leaves the pose, adds 0 m, counts 1 collision and earns only the
+    slack; turning afterwards is no collision."""
+    env = make_env(episode((3.4, 1.5), 0.0, (1.0, 1.0), math.dist((3.4, 1.5), (1.0, 1.0))))
+    rewards, ends, infos = play(env, [F, F, L, S])
+    moved, blocked, turned, stopped = infos[1:]
+    assert not moved["collided"] and moved["agent_position"] == pytest.approx((3.65, 1.5))
+    assert blocked["collided"] and blocked["collisions"] == 1
+    assert blocked["agent_position"] == moved["agent_position"]
+    assert blocked["path_length"] == pytest.approx(0.25)
+    assert rewards[1] == pytest.approx(-0.01)
+    assert not turned["collided"] and turned["collisions"] == 1
+    assert stopped["path_length"] == pytest.approx(0.25) and stopped["steps"] == 4
+    env.close()
