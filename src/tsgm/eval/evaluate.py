@@ -376,22 +376,27 @@ def block_of(summary: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:
     return summary
 
 
-def tables(methods: Sequence[tuple[str, Cell]]) -> str:
-    """The paper's Table 1 and Table 2 (success / SPL), one row per method (per path type)."""
+def tables(methods: Sequence[tuple[str, Cell]], episodes: Sequence[Any] | None = None,
+           heading: str = "##") -> str:
+    """The paper's Table 1 and Table 2 (success / SPL), one row per method (per path type);
+    ``episodes``: a column of each method's episode count; ``heading``: the Markdown level."""
     cols = [*DIFFICULTIES, "overall"]
-    head = "| Method | " + " | ".join(f"{c.title()} Success | {c.title()} SPL" for c in cols)
-    sep = "| --- |" + " ---: | ---: |" * len(cols)
+    count = [""] * len(methods) if episodes is None else [f" {n} |" for n in episodes]
+    head = ("| Method |" + (" episodes |" if episodes is not None else "") + " "
+            + " | ".join(f"{c.title()} Success | {c.title()} SPL" for c in cols) + " |")
+    sep = "| --- |" + (" ---: |" if episodes is not None else "") + " ---: | ---: |" * len(cols)
 
     def cells(cell: Cell, prefix: tuple[str, ...]) -> str:
         return " | ".join(f"{cell((*prefix, c), 'success')} | {cell((*prefix, c), 'spl')}"
                           for c in cols)
 
-    t1 = [head + " |", sep, *(f"| {name} | {cells(cell, ())} |" for name, cell in methods)]
-    t2 = ["| Path type |" + head[1:] + " |", "| --- " + sep,
-          *(f"| {t} | {name} | {cells(cell, ('path_type', t))} |"
-            for t in PATH_TYPES for name, cell in methods)]
-    return ("## Table 1 (success / SPL, %)\n\n" + "\n".join(t1) + "\n\n"
-            "## Table 2 (straight / curved)\n\n" + "\n".join(t2) + "\n")
+    t1 = [head, sep, *(f"| {name} |{n} {cells(cell, ())} |"
+                       for (name, cell), n in zip(methods, count, strict=True))]
+    t2 = ["| Path type " + head, "| --- " + sep,
+          *(f"| {t} | {name} |{n} {cells(cell, ('path_type', t))} |"
+            for t in PATH_TYPES for (name, cell), n in zip(methods, count, strict=True))]
+    return (f"{heading} Table 1 (success / SPL, %)\n\n" + "\n".join(t1) + "\n\n"
+            f"{heading} Table 2 (straight / curved)\n\n" + "\n".join(t2) + "\n")
 
 
 def markdown_tables(summary: dict[str, Any], name: str) -> str:

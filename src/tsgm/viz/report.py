@@ -33,6 +33,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
 from tsgm.config import CONF_DIR, run_dir
+from tsgm.eval.evaluate import tables
 
 __all__ = ["Run", "ReportConfig", "build_report", "find_runs", "learning_curves", "main"]
 
@@ -167,27 +168,19 @@ def _pct(block: dict[str, Any] | None, key: str) -> str:
     return f"{100 * v:.1f}" + (f" ± {100 * std:.1f}" if std is not None else "")
 
 
+def _block(metrics: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any] | None:
+    for key in path:
+        metrics = metrics.get(key) if isinstance(metrics, dict) else None
+    return metrics
+
+
 def navigation_tables(runs: list[Run]) -> str:
-    head = "| Method | episodes | " + " | ".join(
-        f"{d.title()} Succ | {d.title()} SPL" for d in DIFFICULTIES) + " |"
-    sep = "| --- | ---: |" + " ---: | ---: |" * len(DIFFICULTIES)
-    rows = [f"| {r.name} | {r.metrics.get('episodes', '-')} | " + " | ".join(
-        f"{_pct(r.metrics.get(d), 'success')} | {_pct(r.metrics.get(d), 'spl')}"
-        for d in DIFFICULTIES) + " |" for r in runs]
-    t2_head = "| Method | Path | " + " | ".join(
-        f"{d.title()} Succ | {d.title()} SPL" for d in DIFFICULTIES) + " |"
-    t2_rows = []
-    for r in runs:
-        for t in ("straight", "curved"):
-            pt = r.metrics.get("path_type", {}).get(t, {})
-            t2_rows.append(f"| {r.name} | {t} | " + " | ".join(
-                f"{_pct(pt.get(d), 'success')} | {_pct(pt.get(d), 'spl')}" for d in DIFFICULTIES)
-                + " |")
+    """Table 1 / Table 2 (:func:`tsgm.eval.evaluate.tables`) with a row per evaluation run."""
+    methods = [(r.name, lambda path, m, r=r: _pct(_block(r.metrics, path), m)) for r in runs]
     sets = sorted({str(r.metrics.get("config", {}).get("episodes", "?")) for r in runs})
     return (f"Episode set(s): {', '.join(sets)}. Success within 1 m and SPL, %.\n\n"
-            "### Table 1\n\n" + "\n".join([head, sep, *rows]) + "\n\n### Table 2\n\n"
-            + "\n".join([t2_head, "| --- | --- |" + " ---: | ---: |" * len(DIFFICULTIES),
-                         *t2_rows]) + "\n")
+            + tables(methods, episodes=[r.metrics.get("episodes", "-") for r in runs],
+                     heading="###"))
 
 
 def localization_rows(runs: list[Run]) -> str | None:
