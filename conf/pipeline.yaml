@@ -13,6 +13,7 @@ encoders: pretrained        # pretrained | descriptors (training-free, no pretra
 thresholds: measured        # measured: tau_i / tau_o from the pretraining runs | paper: 0.75 / 0.8
 agents: [tsgm, vgm, rgbd_rl]
 finetune: [tsgm]
+checkpoint: last            # last | best: the training steps' checkpoint PPO and evaluation use
 eval_episodes: test_mini
 eval_per_difficulty: 3      # a balanced subset; null: the whole set
 eval_num_envs: 2

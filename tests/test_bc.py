@@ -144,11 +144,10 @@ def test_config_errors_name_the_key_before_anything_runs(tmp_path):
         run(train_cfg(tmp_path, "debug=smoke", f"data_dir={tmp_path / 'none'}"), tmp_path)
 
 
-def test_tsgm_train_smoke_runs_standalone(tmp_path):
-    """``tsgm-train debug=smoke`` from nothing: it collects its own two episodes."""
-    out = tmp_path / "smoke"
-    res = run_stage("train", ["debug=smoke", f"hydra.run.dir={out}"], tmp_path)
-    assert res.returncode == 0, res.stderr[-3000:]
+def test_tsgm_train_smoke_runs_standalone(smoke_train_run):
+    """``tsgm-train debug=smoke`` from nothing: it collects its own two episodes (the
+    session's shared smoke run, conftest.py)."""
+    out = smoke_train_run
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "completed" and m["steps"] == 12 and m["experiment"] == "tsgm"
     assert (out / "data" / "manifest.json").is_file()
@@ -167,3 +166,34 @@ def test_multirun_sweeps_and_groups_runs(tiny_data, tmp_path):
     groups = {r["run"]["group"] for r in runs}
     assert groups == {"train/model/mixer=none", "train/model/mixer=cross"}  # seeds share a group
     assert len({r["run"]["name"] for r in runs}) == 4 and all(r["run"]["multirun"] for r in runs)
+
+
+def test_validation_keeps_the_best_checkpoint(tiny_data, tmp_path):
+    """data.val_fraction=0.1 holds out one of the two episodes (hashes 0.0016 and 0.175);
+    validating every 2 steps, ``best.ckpt`` is the checkpoint at the lowest ``val/loss`` of
+    the CSV log, named in metrics.json, and an agent the evaluator loads. A resume never
+    picks it (it is not where the run stopped)."""
+    import csv
+
+    from tsgm.train.common import newest_checkpoint
+
+    out = tmp_path / "run"
+    m = run(train_cfg(out, "debug=smoke", f"data_dir={tiny_data}", "data.val_fraction=0.1",
+                      "trainer.val_check_interval=2", "trainer.max_steps=6"), out)
+    assert m["train_episodes"] == 1 and m["val_episodes"] == 1
+    with (out / "csv" / "metrics.csv").open() as f:
+        val = [(float(r["val/loss"]), int(r["step"])) for r in csv.DictReader(f)
+               if r.get("val/loss")]
+    assert len(val) >= 3  # steps 2, 4, 6
+    best_loss, best_step = min(val)
+    assert m["best_checkpoint"] == str(out / "checkpoints" / "best.ckpt")
+    assert m["best_val_loss"] == pytest.approx(best_loss, rel=1e-5)
+    best = torch.load(m["best_checkpoint"], weights_only=False)
+    # Lightning logs a validation inside fit at global step - 1 (the final validate() after
+    # fit, at global step 6, repeats the step-6 model's loss: the tie goes to the earlier row)
+    assert best["global_step"] == best_step + 1
+    assert bool(load_agent(m["best_checkpoint"]).graph_encoders.fitted)
+    assert newest_checkpoint(out / "checkpoints", ".ckpt").name != "best.ckpt"
+    smoke = run(train_cfg(tmp_path / "noval", "debug=smoke", f"data_dir={tiny_data}",
+                          "trainer.max_steps=2"), tmp_path / "noval")
+    assert smoke["best_checkpoint"] is None and smoke["best_val_loss"] is None

@@ -14,13 +14,10 @@ from PIL import Image
 from stages import run_stage
 
 
-@pytest.fixture(scope="module")
-def trained_ckpt(tmp_path_factory):
-    """A tiny TSGM checkpoint (tsgm-train debug=smoke, ~10 s)."""
-    tmp = tmp_path_factory.mktemp("train")
-    res = run_stage("train", ["debug=smoke", f"hydra.run.dir={tmp / 'train'}"], tmp)
-    assert res.returncode == 0, res.stderr[-3000:]
-    return tmp / "train" / "checkpoints" / "last.ckpt"
+@pytest.fixture
+def trained_ckpt(smoke_checkpoint):
+    """A tiny TSGM checkpoint: the session's shared ``tsgm-train debug=smoke`` run."""
+    return smoke_checkpoint
 
 
 def _cfg(**overrides):
@@ -59,60 +56,47 @@ def test_oracle_smoke_writes_tables_and_resumes(tmp_path):
 
 
 def test_random_is_the_lower_bound(tmp_path):
-    out = tmp_path / "r"
-    res = run_stage(
-        "evaluate",
-        [
-            "agent=random",
-            "episodes=test_mini",
-            "max_episodes=6",
-            "progress=false",
-            f"hydra.run.dir={out}",
-        ],
-        tmp_path,
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
-    m = json.loads((out / "metrics.json").read_text())
+    """Uniform random actions on 6 easy episodes (1.5-3 m): a STOP comes within about four
+    steps, long before the agent reaches 1 m of the goal, so nearly every episode fails."""
+    from tsgm.eval.evaluate import evaluate
+
+    m = evaluate(_cfg(agent="random", max_episodes=6), tmp_path)
+    assert m["episodes"] == 6
     assert m["overall"]["success"] <= 0.5 and m["overall"]["spl"] < 0.5
+    assert m["overall"]["steps"] < 20
 
 
 def test_checkpoint_agent_needs_a_checkpoint(tmp_path):
-    res = run_stage("evaluate", ["agent=checkpoint", f"hydra.run.dir={tmp_path / 'c'}"], tmp_path)
-    assert res.returncode != 0 and "needs ckpt_path" in res.stderr
-    res = run_stage(
-        "evaluate",
-        ["agent=checkpoint", "ckpt_path=/nope/last.ckpt", f"hydra.run.dir={tmp_path / 'd'}"],
-        tmp_path,
-    )
-    assert res.returncode != 0 and "no checkpoint at /nope/last.ckpt" in res.stderr
+    from tsgm.eval.evaluate import evaluate
+
+    with pytest.raises(ValueError, match="needs ckpt_path"):
+        evaluate(_cfg(agent="checkpoint"), tmp_path)
+    with pytest.raises(FileNotFoundError, match="no checkpoint at /nope/last.ckpt"):
+        evaluate(_cfg(agent="checkpoint", ckpt_path="/nope/last.ckpt"), tmp_path)
 
 
 def test_trained_checkpoint_runs_through_the_evaluator(tmp_path, trained_ckpt):
-    ckpt = trained_ckpt
+    """The argmax smoke agent on one episode, cut at max_steps=20: it never calls STOP (its
+    two training episodes have one STOP step each), so the episode is truncated at exactly 20
+    steps, unsuccessful, and every act after the first node is scored for localisation."""
+    from tsgm.eval.evaluate import evaluate
+
     out = tmp_path / "ev"
-    res = run_stage(
-        "evaluate",
-        [
-            "agent=checkpoint",
-            f"ckpt_path={ckpt}",
-            "max_episodes=1",
-            "progress=false",
-            f"hydra.run.dir={out}",
-        ],
-        tmp_path,
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["episodes"] == 1 and 1 <= m["overall"]["steps"] <= 500
+    out.mkdir()
+    m = evaluate(_cfg(agent="checkpoint", ckpt_path=str(trained_ckpt), max_episodes=1,
+                      max_steps=20, deterministic=True), out)
+    assert m["episodes"] == 1
+    (row,) = _rows(out)
+    assert row["stopped"] == "False" and int(row["steps"]) == 20, row
+    assert m["overall"]["steps"] == 20 and m["overall"]["success"] == 0.0
+    assert m["overall"]["spl"] == 0.0
     assert "| last.ckpt |" in (out / "results.md").read_text()
     # the paper's localisation measure: every act after the first node is scored
-    (row,) = _rows(out)
-    assert int(row["loc_steps"]) == int(row["steps"])
-    for key in ("loc_attention_correct", "loc_current_node_correct"):
-        assert 0 <= int(row[key]) <= int(row["loc_steps"])
+    assert int(row["loc_steps"]) == 20
     loc = m["localization"]
-    assert loc["steps"] == int(row["steps"])
-    assert loc["attention"]["overall"] == int(row["loc_attention_correct"]) / loc["steps"]
+    assert loc["steps"] == 20
+    assert loc["attention"]["overall"] == int(row["loc_attention_correct"]) / 20
+    assert loc["current_node"]["overall"] == int(row["loc_current_node_correct"]) / 20
     assert "## Localisation" in (out / "results.md").read_text()
 
 

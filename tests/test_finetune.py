@@ -16,7 +16,7 @@ from hydra.errors import ConfigCompositionException
 
 import tsgm.env  # noqa: F401  (registers the env)
 from stages import compose_stage, run_stage
-from tsgm.rl.ppo import NonFiniteLossError, finetune
+from tsgm.rl.ppo import NonFiniteLossError, finetune, window_success
 from tsgm.rl.storage import compute_gae
 from tsgm.train.bc import build_agent, load_agent
 
@@ -40,6 +40,13 @@ def test_two_updates_replay_exact_diagnostics_and_checkpoint(tmp_path):
             assert key in row and np.isfinite(row[key]), key
         assert 0 < row["entropy"] <= np.log(4) + 1e-6
     assert m["history"][1]["lr"] < m["history"][0]["lr"]  # linear annealing
+    # best.pt: a checkpoint every update here, so the first update of the highest success
+    success = [window_success([r]) for r in m["history"]]
+    assert any(s is not None for s in success), success  # the random policy STOPs early
+    best = max(s for s in success if s is not None)
+    assert m["best_success"] == best
+    assert m["best_checkpoint"] == str(out / "checkpoints" / "best.pt")
+    assert torch.load(m["best_checkpoint"], weights_only=True)["update"] == success.index(best) + 1
     csv = (out / "csv" / "metrics.csv").read_text()
     assert "ppo/approx_kl" in csv and "ppo/sps" in csv and "ppo/explained_variance" in csv
     # the checkpoint is an agent the evaluator loads; one env step with it
@@ -89,7 +96,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
         finetune(ft_cfg(out, "debug=smoke", "ppo.total_frames=48", "debug_nan_at_update=1"),
                  out)
     ckpts = sorted(p.name for p in (out / "checkpoints").glob("*.pt"))
-    assert ckpts == ["update_1.pt"]
+    assert ckpts == ["best.pt", "update_1.pt"]  # nothing after update 1 (best: update 1's)
     assert torch.load(out / "checkpoints" / "update_1.pt", weights_only=True)["update"] == 1
 
 
@@ -116,13 +123,9 @@ def test_a_corrupt_checkpoint_and_a_misspelt_key_are_refused(tmp_path):
         ft_cfg(out, "debug=smoke", "ppo.num_env=3")
 
 
-def test_finetune_from_a_bc_checkpoint_standalone(tmp_path):
-    bc = tmp_path / "bc"
-    res = run_stage("train", ["debug=smoke", "trainer.max_steps=4", f"hydra.run.dir={bc}"],
-                    tmp_path)
-    assert res.returncode == 0, res.stderr[-2000:]
+def test_finetune_from_a_bc_checkpoint_standalone(tmp_path, smoke_checkpoint):
     ft = tmp_path / "ft"
-    res = run_stage("finetune", ["debug=smoke", f"bc_checkpoint={bc}/checkpoints/last.ckpt",
+    res = run_stage("finetune", ["debug=smoke", f"bc_checkpoint={smoke_checkpoint}",
                                  f"hydra.run.dir={ft}"], tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     m = json.loads((ft / "metrics.json").read_text())
@@ -130,9 +133,15 @@ def test_finetune_from_a_bc_checkpoint_standalone(tmp_path):
     assert m["updates"] == 2 and m["sps"] > 0
     assert m["config"]["model"]["dim"] == 32
     # the BC agent's weights were the starting point: BC's model config, BC's fitted descriptor
-    bc_agent, ft_agent = load_agent(bc / "checkpoints" / "last.ckpt"), load_agent(
-        ft / "checkpoints" / "last.pt")
+    bc_agent, ft_agent = load_agent(smoke_checkpoint), load_agent(ft / "checkpoints" / "last.pt")
     assert torch.equal(bc_agent.graph_encoders.image.mean, ft_agent.graph_encoders.image.mean)
+
+
+def test_window_success_weights_updates_by_their_episodes():
+    rows = [{"episodes": 3, "episode_success": 1 / 3}, {"episodes": 0},
+            {"episodes": 1, "episode_success": 1.0}]
+    assert window_success(rows) == pytest.approx((1 + 1) / 4)  # 2 successes in 4 episodes
+    assert window_success([{"episodes": 0}]) is None and window_success([]) is None
 
 
 def test_gae_matches_a_hand_computation():

@@ -1,13 +1,99 @@
-"""``tsgm-pipeline``: the whole job at the smoke scale (collect -> BC -> PPO -> evaluate with the
-bounds -> report), resumed without redoing steps; bad settings named before anything runs."""
+"""``tsgm-pipeline``: how each step's arguments come from the steps before it (encoder
+checkpoints, thresholds and checkpoints read from stub ``metrics.json`` files, no stage run);
+bad settings named before anything runs; and (slow) the whole job at the smoke scale
+(collect -> BC -> PPO -> evaluate with the bounds -> report), resumed without redoing steps."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
-from stages import run_stage
+import pytest
+
+from stages import compose_stage, run_stage
+from tsgm.pipeline import data_and_encoder_steps, eval_steps, finetune_steps, train_steps
 
 
+def _stub(root: Path, step: str, **metrics) -> None:
+    (root / step).mkdir(parents=True, exist_ok=True)
+    (root / step / "metrics.json").write_text(json.dumps(metrics))
+
+
+def _args(steps) -> dict[str, list[str]]:
+    return {s.name: s.args for s in steps}
+
+
+@pytest.fixture
+def demo_root(tmp_path):
+    """A demo-preset pipeline root whose collection and pretraining steps "ran": their
+    metrics.json carry tau_i 0.61234 and tau_o 0.7; BC and PPO steps have last and best."""
+    root = tmp_path / "pipe"
+    _stub(root, "pretrain_image", tau_i=0.61234)
+    _stub(root, "pretrain_object", tau_o=0.7)
+    for step in ("train_tsgm", "train_vgm", "train_rgbd_rl", "finetune_tsgm"):
+        _stub(root, step, checkpoint=f"/ck/{step}/last", best_checkpoint=f"/ck/{step}/best")
+    return root
+
+
+def test_default_wiring_pretrained_encoders_and_measured_thresholds(demo_root):
+    cfg = compose_stage("pipeline", demo_root, "debug=demo")
+    assert (cfg.encoders, cfg.thresholds, cfg.checkpoint) == ("pretrained", "measured", "last")
+    first = data_and_encoder_steps(cfg, demo_root)
+    assert [s.name for s in first] == ["collect", "pretrain_object", "pretrain_image"]
+    assert all(s.args[0] == "debug=demo" for s in first)
+    train = _args(train_steps(cfg, demo_root))
+    assert list(train) == ["train_tsgm", "train_vgm", "train_rgbd_rl"]
+    assert train["train_vgm"] == [
+        "debug=demo", "experiment=vgm", f"data_dir={demo_root / 'data'}", "seed=0",
+        f"model.memory.image_checkpoint={demo_root / 'pretrain_image' / 'image_encoder.pt'}",
+        f"model.memory.object_checkpoint={demo_root / 'pretrain_object' / 'object_encoder.pt'}",
+        "model.memory.image_threshold=0.6123", "model.memory.object_threshold=0.7000"]
+    assert _args(finetune_steps(cfg, demo_root))["finetune_tsgm"][1] == \
+        "bc_checkpoint=/ck/train_tsgm/last"
+    evals = _args(eval_steps(cfg, demo_root))
+    assert list(evals) == ["eval_oracle", "eval_random", "eval_tsgm_bc", "eval_vgm_bc",
+                           "eval_rgbd_rl_bc", "eval_tsgm_ppo"]
+    assert "ckpt_path=/ck/finetune_tsgm/last" in evals["eval_tsgm_ppo"]
+    assert "ckpt_path=/ck/train_vgm/last" in evals["eval_vgm_bc"]
+    assert f"episodes={demo_root / 'eval_episodes.json'}" in evals["eval_oracle"]
+    assert not any(a.startswith("ckpt_path") for a in evals["eval_random"])
+
+
+def test_best_checkpoints_paper_thresholds_and_descriptors(demo_root):
+    cfg = compose_stage("pipeline", demo_root, "debug=demo", "checkpoint=best",
+                        "thresholds=paper")
+    train = _args(train_steps(cfg, demo_root))["train_tsgm"]
+    assert not any("threshold" in a for a in train)  # the model config's 0.75 / 0.8
+    assert any(a.startswith("model.memory.image_checkpoint=") for a in train)
+    assert _args(finetune_steps(cfg, demo_root))["finetune_tsgm"][1] == \
+        "bc_checkpoint=/ck/train_tsgm/best"
+    assert "ckpt_path=/ck/finetune_tsgm/best" in _args(eval_steps(cfg, demo_root))["eval_tsgm_ppo"]
+    cfg = compose_stage("pipeline", demo_root, "debug=demo", "encoders=descriptors")
+    assert [s.name for s in data_and_encoder_steps(cfg, demo_root)] == ["collect"]
+    assert not any("model.memory" in a for a in _args(train_steps(cfg, demo_root))["train_tsgm"])
+
+
+def test_wiring_errors_name_the_file_and_key(demo_root):
+    cfg = compose_stage("pipeline", demo_root, "debug=demo", "checkpoint=best")
+    _stub(demo_root, "train_vgm", checkpoint="/ck/train_vgm/last", best_checkpoint=None)
+    with pytest.raises(ValueError, match=r"checkpoint=best: .*train_vgm/metrics.json records no "
+                                         r"best_checkpoint \(BC keeps"):
+        eval_steps(cfg, demo_root)
+    _stub(demo_root, "pretrain_object", nmi=0.5)
+    with pytest.raises(ValueError, match=r"pretrain_object/metrics.json has no tau_o"):
+        train_steps(cfg, demo_root)
+    (demo_root / "pretrain_object" / "metrics.json").write_text("{torn")
+    with pytest.raises(ValueError, match=r"pretrain_object/metrics.json is not valid JSON"):
+        train_steps(cfg, demo_root)
+    with pytest.raises(FileNotFoundError, match=r"train_smt/metrics.json does not exist"):
+        finetune_steps(compose_stage("pipeline", demo_root, "debug=demo", "finetune=[smt]"),
+                       demo_root)
+    bad = compose_stage("pipeline", demo_root, "debug=demo", "checkpoint=newest")
+    with pytest.raises(ValueError, match="checkpoint='newest': choose 'last' or 'best'"):
+        data_and_encoder_steps(bad, demo_root)
+
+
+@pytest.mark.slow
 def test_smoke_pipeline_runs_reports_and_resumes(tmp_path):
     out = tmp_path / "pipe"
     res = run_stage("pipeline", ["debug=smoke", f"hydra.run.dir={out}"], tmp_path, timeout=600)

@@ -8,7 +8,9 @@ directory already holds ``metrics.json`` is skipped, so rerunning the same ``roo
 kill resumes where it stopped. ``stage_preset`` is the ``debug=`` preset every training stage
 runs with (``demo`` for ``make demo``, ``cpu`` for ``make reproduce``, ``gpu`` for the paper's
 scale). With pretrained encoders the graph thresholds tau_i / tau_o are the ones the
-pretraining stages measured on their encoders (``thresholds: measured``; ``paper``: 0.75 / 0.8).
+pretraining stages measured on their encoders (``thresholds: measured``; ``paper``: 0.75 / 0.8),
+read from their ``metrics.json``; PPO starts from, and evaluation plays, the ``checkpoint``
+(``last`` or ``best``) each training step's ``metrics.json`` names.
 ``<root>/pipeline.json`` records every step's command, status and wall time.
 """
 
@@ -28,7 +30,8 @@ from omegaconf import DictConfig
 
 from tsgm.config import CONF_DIR, run_dir
 
-__all__ = ["PipelineConfig", "Step", "agent_steps", "data_and_encoder_steps", "main"]
+__all__ = ["PipelineConfig", "Step", "checkpoint_of", "data_and_encoder_steps", "eval_steps",
+           "finetune_steps", "main", "train_steps"]
 
 
 @dataclass
@@ -40,6 +43,9 @@ class PipelineConfig:
     thresholds: str = "measured"  # measured (the pretraining stages' tau) | paper
     agents: list[str] = field(default_factory=lambda: ["tsgm", "vgm", "rgbd_rl"])
     finetune: list[str] = field(default_factory=lambda: ["tsgm"])  # BC agents PPO continues
+    #: which checkpoint of a training step PPO starts from and evaluation plays: last | best
+    #: (BC: lowest validation loss; PPO: highest rollout success between checkpoints)
+    checkpoint: str = "last"
     eval_episodes: str = "test_mini"
     eval_per_difficulty: int | None = 3  # a balanced subset of the set; null: all of it
     eval_num_envs: int = 2
@@ -65,71 +71,110 @@ class Step:
     args: list[str]
 
 
+def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
+    """Collection and the two pretraining stages. The later steps' arguments come from what
+    these wrote: :func:`train_steps`, :func:`finetune_steps`, :func:`eval_steps` are each
+    built once the steps before them ran."""
+    if cfg.encoders not in ("pretrained", "descriptors"):
+        raise ValueError(f"encoders={cfg.encoders!r}: choose 'pretrained' or 'descriptors'")
+    if cfg.thresholds not in ("measured", "paper"):
+        raise ValueError(f"thresholds={cfg.thresholds!r}: choose 'measured' or 'paper'")
+    if cfg.checkpoint not in ("last", "best"):
+        raise ValueError(f"checkpoint={cfg.checkpoint!r}: choose 'last' or 'best'")
+    unknown = [a for a in cfg.finetune if a not in cfg.agents]
+    if unknown:
+        raise ValueError(f"finetune={list(cfg.finetune)}: {unknown} not among agents="
+                         f"{list(cfg.agents)}")
+    p = f"debug={cfg.stage_preset}"
+    steps = [Step("collect", "collect", [p, f"out_dir={root / 'data'}", *_extra(cfg, "collect")])]
+    if cfg.encoders == "pretrained":
+        steps += [Step("pretrain_object", "pretrain_object",
+                       [p, f"seed={cfg.seed}", *_extra(cfg, "pretrain_object")]),
+                  Step("pretrain_image", "pretrain_image",
+                       [p, f"seed={cfg.seed}", *_extra(cfg, "pretrain_image")])]
+    return steps
+
+
+def stage_metrics(root: Path, step: str) -> dict[str, Any]:
+    """The ``metrics.json`` of the finished step ``step``; errors name the file."""
+    path = root / step / "metrics.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"pipeline: {path} does not exist (step {step} has not run)")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"pipeline: {path} is not valid JSON ({e})") from None
+
+
+def checkpoint_of(root: Path, step: str, which: str) -> str:
+    """The ``last`` (``metrics.json``'s ``checkpoint``) or ``best`` (``best_checkpoint``)
+    checkpoint the training step ``step`` recorded."""
+    key = {"last": "checkpoint", "best": "best_checkpoint"}[which]
+    path = stage_metrics(root, step).get(key)
+    if not path:
+        hint = (" (BC keeps a best checkpoint only with validation data, data.val_fraction > 0;"
+                " PPO once a rollout finished an episode)" if which == "best" else "")
+        raise ValueError(f"checkpoint={which}: {root / step / 'metrics.json'} records no "
+                         f"{key}{hint}")
+    return str(path)
+
+
 def _threshold_args(root: Path, cfg: DictConfig) -> list[str]:
     if cfg.encoders != "pretrained" or cfg.thresholds != "measured":
         return []
     out = []
     for stage, key, arg in (("pretrain_image", "tau_i", "image_threshold"),
                             ("pretrain_object", "tau_o", "object_threshold")):
-        m = json.loads((root / stage / "metrics.json").read_text())
+        m = stage_metrics(root, stage)
+        if key not in m:
+            raise ValueError(f"thresholds=measured: {root / stage / 'metrics.json'} has no "
+                             f"{key}")
         out.append(f"model.memory.{arg}={float(m[key]):.4f}")
     return out
 
 
-def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
-    """Collection and the two pretraining stages (the later steps' arguments need their
-    outputs: :func:`agent_steps` is called after these ran)."""
-    if cfg.encoders not in ("pretrained", "descriptors"):
-        raise ValueError(f"encoders={cfg.encoders!r}: choose 'pretrained' or 'descriptors'")
-    if cfg.thresholds not in ("measured", "paper"):
-        raise ValueError(f"thresholds={cfg.thresholds!r}: choose 'measured' or 'paper'")
-    unknown = [a for a in cfg.finetune if a not in cfg.agents]
-    if unknown:
-        raise ValueError(f"finetune={list(cfg.finetune)}: {unknown} not among agents="
-                         f"{list(cfg.agents)}")
-    p = f"debug={cfg.stage_preset}"
-    extra = {k: list(v) for k, v in (cfg.extra or {}).items()}
-    steps = [Step("collect", "collect",
-                                    [p, f"out_dir={root / 'data'}", *extra.get("collect", [])])]
-    if cfg.encoders == "pretrained":
-        steps += [Step("pretrain_object", "pretrain_object",
-                       [p, f"seed={cfg.seed}", *extra.get("pretrain_object", [])]),
-                  Step("pretrain_image", "pretrain_image",
-                       [p, f"seed={cfg.seed}", *extra.get("pretrain_image", [])])]
-    return steps
-
-
-def agent_steps(cfg: DictConfig, root: Path) -> list[Step]:
-    """BC of every agent, PPO of ``finetune``'s, evaluation of all of them and the bounds."""
-    p = f"debug={cfg.stage_preset}"
-    extra = {k: list(v) for k, v in (cfg.extra or {}).items()}
+def train_steps(cfg: DictConfig, root: Path) -> list[Step]:
+    """BC of every agent, on the collection, with the pretrained encoders and the thresholds
+    their stages measured (after :func:`data_and_encoder_steps` ran)."""
     enc: list[str] = []
     if cfg.encoders == "pretrained":
         enc = [f"model.memory.image_checkpoint={root / 'pretrain_image' / 'image_encoder.pt'}",
                f"model.memory.object_checkpoint={root / 'pretrain_object' / 'object_encoder.pt'}",
                *_threshold_args(root, cfg)]
-    steps = [Step(f"train_{a}", "train", [p, f"experiment={a}", f"data_dir={root / 'data'}",
-                                          f"seed={cfg.seed}", *enc, *extra.get("train", [])])
-             for a in cfg.agents]
-    steps += [Step(f"finetune_{a}", "finetune",
-                   [p, f"bc_checkpoint={root / f'train_{a}' / 'checkpoints' / 'last.ckpt'}",
-                    f"seed={cfg.seed}", *extra.get("finetune", [])]) for a in cfg.finetune]
+    return [Step(f"train_{a}", "train", [f"debug={cfg.stage_preset}", f"experiment={a}",
+                                         f"data_dir={root / 'data'}", f"seed={cfg.seed}", *enc,
+                                         *_extra(cfg, "train")])
+            for a in cfg.agents]
+
+
+def finetune_steps(cfg: DictConfig, root: Path) -> list[Step]:
+    """PPO of ``finetune``'s agents from their BC step's ``checkpoint`` (after BC ran)."""
+    return [Step(f"finetune_{a}", "finetune",
+                 [f"debug={cfg.stage_preset}",
+                  f"bc_checkpoint={checkpoint_of(root, f'train_{a}', cfg.checkpoint)}",
+                  f"seed={cfg.seed}", *_extra(cfg, "finetune")]) for a in cfg.finetune]
+
+
+def eval_steps(cfg: DictConfig, root: Path) -> list[Step]:
+    """Evaluation of the bounds and of every trained agent's ``checkpoint`` (after training)."""
     episodes = str(root / "eval_episodes.json") if cfg.eval_per_difficulty else cfg.eval_episodes
     common = [f"episodes={episodes}", f"num_envs={cfg.eval_num_envs}", "progress=false",
               f"deterministic={str(cfg.eval_deterministic).lower()}", f"seed={cfg.seed}",
-              *extra.get("evaluate", [])]
+              *_extra(cfg, "evaluate")]
     agents: list[tuple[str, list[str]]] = []
     if cfg.bounds:
         agents += [("oracle", ["agent=oracle"]), ("random", ["agent=random"])]
     figures = f"figures={cfg.eval_figures}"
-    agents += [(f"{a}_bc", ["agent=checkpoint", figures,
-                            f"ckpt_path={root / f'train_{a}' / 'checkpoints' / 'last.ckpt'}"])
-               for a in cfg.agents]
-    agents += [(f"{a}_ppo", ["agent=checkpoint", figures,
-                             f"ckpt_path={root / f'finetune_{a}' / 'checkpoints' / 'last.pt'}"])
-               for a in cfg.finetune]
-    steps += [Step(f"eval_{name}", "evaluate", [*args, *common]) for name, args in agents]
-    return steps
+    trained = [(f"{a}_bc", f"train_{a}") for a in cfg.agents]
+    trained += [(f"{a}_ppo", f"finetune_{a}") for a in cfg.finetune]
+    agents += [(name, ["agent=checkpoint", figures,
+                       f"ckpt_path={checkpoint_of(root, step, cfg.checkpoint)}"])
+               for name, step in trained]
+    return [Step(f"eval_{name}", "evaluate", [*args, *common]) for name, args in agents]
+
+
+def _extra(cfg: DictConfig, kind: str) -> list[str]:
+    return list((cfg.extra or {}).get(kind, []))
 
 
 def _eval_subset(cfg: DictConfig, root: Path) -> None:
@@ -182,9 +227,10 @@ def main(cfg: DictConfig) -> dict[str, Any]:
             records.append(run_step(step, root))
             save("running")
         _eval_subset(cfg, root)
-        for step in agent_steps(cfg, root):
-            records.append(run_step(step, root))
-            save("running")
+        for build in (train_steps, finetune_steps, eval_steps):
+            for step in build(cfg, root):
+                records.append(run_step(step, root))
+                save("running")
         records.append(run_step(Step("report", "report", [
             f"root={root}", f"title='tsgm pipeline, {cfg.stage_preset} preset'",
             *(cfg.extra or {}).get("report", [])]), root))

@@ -322,6 +322,7 @@ class ImageGoalNavEnv(gym.Env):
             "geodesic_distance": l_opt,
             "distance_to_goal": self._distance,
             "success": bool(success),
+            "stopped": bool(self.stopped),  # the episode ended on STOP (else: truncated)
             # SPL and soft SPL are the finished episode's: 0 until it ends
             "spl": spl(success, l_opt, self.path_length) if done else 0.0,
             "soft_spl": soft_spl(self._distance, self._start_distance, l_opt, self.path_length)

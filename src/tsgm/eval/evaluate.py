@@ -43,7 +43,8 @@ from tsgm.config import CONF_DIR, plain_config, run_dir
 from tsgm.eval.localization import LocalizationGraphConfig, summarize_agent_localization
 
 METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "steps", "collisions")
-ROW_KEYS = ("episode_id", "house_seed", "difficulty", "path_type", "geodesic_distance", *METRICS)
+ROW_KEYS = ("episode_id", "house_seed", "difficulty", "path_type", "geodesic_distance", *METRICS,
+            "stopped")
 DIFFICULTIES = ("easy", "medium", "hard")
 PATH_TYPES = ("straight", "curved")
 AGENTS = ("oracle", "random", "checkpoint")

@@ -24,8 +24,10 @@ part of BC checkpoints, so fine-tuning from BC starts it at zero-mean. Reward: t
 (geodesic progress, a per-step slack, +10 on success). Time-limit truncations are treated as
 terminal (no bootstrap), as in CleanRL.
 
-Checkpoints (``checkpoints/update_<n>.pt`` every ``checkpoint.every_n_updates`` and
-``last.pt``) hold the agent in the BC checkpoint's layout (``hyper_parameters`` +
+Checkpoints (``checkpoints/update_<n>.pt`` every ``checkpoint.every_n_updates``, ``last.pt``,
+and ``best.pt``: the one whose updates since the previous checkpoint had the highest rollout
+episode success, ``metrics.json``'s ``best_checkpoint``) hold the agent in the BC
+checkpoint's layout (``hyper_parameters`` +
 ``state_dict`` with ``agent.`` keys: ``tsgm-evaluate agent=checkpoint`` and
 :func:`tsgm.train.bc.load_agent` read them), the critic, the optimiser, the update count and
 the RNG states; ``ckpt_path=`` resumes after a kill from the newest one (the envs start new
@@ -263,6 +265,10 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
         start_update, global_step = int(ckpt["update"]), int(ckpt["global_step"])
         history = list(ckpt.get("history", []))
     resumed_rows = len(history)
+    # best.pt: the checkpoint whose updates since the previous one had the highest episode
+    # success in the rollouts (None until an update finishes an episode)
+    best_success = None if ckpt is None else ckpt.get("best_success")
+    saved_rows = resumed_rows
     ckpt_dir = out / cfg.checkpoint.dirname
     logger = hydra.utils.instantiate(cfg.logger) if cfg.get("logger") else None
     if logger is not None:
@@ -450,14 +456,25 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
             bar.update(1)
             bar.set_postfix(sps=f"{row['sps']:.0f}",
                             success=f"{row.get('episode_success', float('nan')):.2f}")
-            progress = {"update": update + 1, "global_step": global_step,
-                        "generator": generator.get_state(), "history": history}
             last_update = update + 1 == num_updates
             timed_out = (cfg.max_minutes is not None
                          and time.perf_counter() - t_start > 60 * cfg.max_minutes)
-            if (update + 1) % cfg.checkpoint.every_n_updates == 0 or last_update or timed_out:
+            saving = (update + 1) % cfg.checkpoint.every_n_updates == 0 or last_update or timed_out
+            better = False
+            if saving:
+                success = window_success(history[saved_rows:])
+                saved_rows = len(history)
+                better = success is not None and (best_success is None or success > best_success)
+                if better:
+                    best_success = success
+            progress = {"update": update + 1, "global_step": global_step,
+                        "generator": generator.get_state(), "history": history,
+                        "best_success": best_success}
+            if saving:
                 save_checkpoint(ckpt_dir / f"update_{update + 1}.pt", ac, model_cfg, optimizer,
                                 progress)
+                if better:
+                    save_checkpoint(ckpt_dir / "best.pt", ac, model_cfg, optimizer, progress)
                 _prune(ckpt_dir, cfg.checkpoint.keep)
             if timed_out and not last_update:
                 stop_reason = "max_minutes"
@@ -478,11 +495,22 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
         "sps": float(np.mean([r["sps"] for r in new_rows])) if new_rows else float("nan"),
         "seconds": elapsed, "descriptor_fit_frames": fitted,
         "checkpoint": str(ckpt_dir / "last.pt"),
+        "best_checkpoint": str(ckpt_dir / "best.pt") if best_success is not None else None,
+        "best_success": best_success,
         "history": history,
         "config": plain_config(cfg),
     })
     finish_logging(logger, {k: v for k, v in metrics.items() if k != "history"}, global_step)
     return metrics
+
+
+def window_success(rows: list[dict[str, Any]]) -> float | None:
+    """Rollout episode success over ``rows`` (updates), weighted by the episodes each
+    finished; None when they finished none."""
+    n = sum(r["episodes"] for r in rows if "episode_success" in r)
+    if not n:
+        return None
+    return sum(r["episode_success"] * r["episodes"] for r in rows if "episode_success" in r) / n
 
 
 def summarize_history(history: list[dict[str, Any]], fraction: float = 0.25) -> dict[str, Any]:

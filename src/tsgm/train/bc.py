@@ -11,8 +11,10 @@ window to the next (``continues``) and the gradient is truncated at window bound
 frozen encoders (no gradient) by the agent's own :meth:`~tsgm.models.agent.TSGMAgent.
 build_memory` - the code path PPO and evaluation use.
 
-Checkpoints (``<run dir>/checkpoints``): ``step<N>.ckpt`` every ``checkpoint.every_n_steps``
-and ``last.ckpt`` at the end. Each holds, besides weights, optimizer and loop state, the lanes'
+Checkpoints (``<run dir>/checkpoints``): ``step<N>.ckpt`` every ``checkpoint.every_n_steps``,
+``last.ckpt`` at the end and, with validation data, ``best.ckpt`` at the lowest validation
+loss (``metrics.json``: ``checkpoint``, ``best_checkpoint``). Each holds, besides weights,
+optimizer and loop state, the lanes'
 recurrent and graph states and the position in the epoch's batch order, so ``ckpt_path=...``
 continues a killed run *exactly* where the checkpoint was taken: same next batch, same carried
 state, same global step (tested: a resumed run reproduces the uninterrupted run's losses).
@@ -589,6 +591,11 @@ def build_trainer(cfg: DictConfig, out: Path, has_val: bool, identity: dict[str,
         every_n_train_steps=cfg.checkpoint.every_n_steps, save_top_k=cfg.checkpoint.save_top_k,
         auto_insert_metric_name=False, enable_version_counter=False, save_last=False,
     )]
+    if has_val:  # the lowest validation loss so far: checkpoints/best.ckpt
+        callbacks.append(L.callbacks.ModelCheckpoint(
+            dirpath=str(out / cfg.checkpoint.dirname), filename="best", monitor="val/loss",
+            mode="min", save_top_k=1, auto_insert_metric_name=False,
+            enable_version_counter=False, save_last=False))
     if logger is not None:
         callbacks.append(L.callbacks.LearningRateMonitor(logging_interval="step"))
     kwargs: dict[str, Any] = {"use_distributed_sampler": False}
@@ -597,6 +604,16 @@ def build_trainer(cfg: DictConfig, out: Path, has_val: bool, identity: dict[str,
     trainer = hydra.utils.instantiate(cfg.trainer, logger=logger or False, callbacks=callbacks,
                                       **kwargs)
     return trainer, logger
+
+
+def best_checkpoint(trainer: L.Trainer) -> dict[str, Any]:
+    """``best_checkpoint`` (the lowest validation loss seen during training) and its
+    ``best_val_loss``; both None without validation data."""
+    for cb in trainer.checkpoint_callbacks:
+        if cb.monitor == "val/loss" and cb.best_model_path:
+            return {"best_checkpoint": cb.best_model_path,
+                    "best_val_loss": float(cb.best_model_score)}
+    return {"best_checkpoint": None, "best_val_loss": None}
 
 
 def _quiet() -> None:
@@ -726,6 +743,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         "setup_seconds": setup_s,
         "train_seconds": train_s,
         "checkpoint": final_ckpt,
+        **best_checkpoint(trainer),
     }
     if trainer.is_global_zero:  # one metrics.json (DDP: rank 0's lanes and figures)
         write_metrics(out, metrics)

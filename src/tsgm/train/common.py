@@ -89,8 +89,10 @@ class NonFiniteLossError(RuntimeError):
 
 
 def newest_checkpoint(directory: Path, suffix: str) -> Path | None:
-    """The most recently written ``*<suffix>`` file of ``directory`` (None: none there)."""
-    ckpts = sorted(directory.glob(f"*{suffix}"), key=lambda c: c.stat().st_mtime)
+    """The most recently written ``*<suffix>`` file of ``directory`` (None: none there), not
+    counting ``best<suffix>``: a copy of an earlier state, not where a killed run was."""
+    ckpts = sorted((c for c in directory.glob(f"*{suffix}") if c.name != f"best{suffix}"),
+                   key=lambda c: c.stat().st_mtime)
     return ckpts[-1] if ckpts else None
 
 
