@@ -16,7 +16,7 @@ export MUJOCO_GL ?= egl
 # pip on these machines warns once per missing local index entry: keep the log readable
 PIP_FILTER := { grep -v '^WARNING: Location' || true; }
 
-.PHONY: demo reproduce explore test test-all lint system-deps install episodes bench graph clean
+.PHONY: demo reproduce explore test test-slow test-all lint system-deps install episodes bench graph clean
 
 system-deps:
 	@if ! dpkg -s $(APT_PACKAGES) >/dev/null 2>&1; then \
@@ -53,6 +53,9 @@ explore: install
 
 test: install
 	$(VENV)/bin/pytest -m "not slow" -q
+
+test-slow: install
+	$(VENV)/bin/pytest -m slow -q
 
 test-all: install
 	$(VENV)/bin/pytest -q

@@ -11,5 +11,7 @@ jobs:
           python-version: "3.11"
       - name: make test (installs EGL/Mesa, the venv and the package)
         run: sudo -E env "PATH=$PATH" make test
+      - name: make test-slow (the stage-level runs: PPO learning, the smoke pipeline)
+        run: sudo -E env "PATH=$PATH" make test-slow
       - name: ruff
         run: .venv/bin/ruff check src tests benchmarks
