@@ -42,9 +42,16 @@ def test_smoke_training_checkpoint_reload_and_env_step(tiny_data, tmp_path):
     assert m["status"] == "completed" and m["steps"] == 6 and m["train_episodes"] == 2
     assert m["descriptor_fit_frames"] == 32
     first, last = m["train_first"], m["train"]
-    assert 0 < last["loss"] < 10 and 0 <= last["action_accuracy"] <= 1
-    assert set(last["per_action_accuracy"]) == {"stop", "move_forward", "turn_left", "turn_right"}
-    assert first["mean_image_nodes"] >= 1 and m["samples_per_second"] > 0
+    aux = m["config"]["loss"]["aux_weight"]
+    for fig in (first, last):  # the logged figures hang together
+        assert fig["loss"] == pytest.approx(
+            fig["loss_action"] + aux * (fig["loss_progress"] + fig["loss_goal_sensor"]))
+        per, freq = fig["per_action_accuracy"], fig["action_frequency"]
+        assert set(per) == {"stop", "move_forward", "turn_left", "turn_right"}
+        assert fig["action_accuracy"] == pytest.approx(
+            sum(per[a] * freq[a] for a in per if per[a] is not None))
+        assert sum(freq.values()) == pytest.approx(1.0)
+    assert first["mean_image_nodes"] > 1  # 8-step oracle windows move: more than one node
     saved = json.loads((out / "metrics.json").read_text())
     assert saved["steps"] == 6 and saved["checkpoint"].endswith("last.ckpt")
     assert (out / "checkpoints" / "step000004.ckpt").is_file()
@@ -63,10 +70,15 @@ def test_smoke_training_checkpoint_reload_and_env_step(tiny_data, tmp_path):
 
     agent = load_agent(out / "checkpoints" / "last.ckpt")
     assert bool(agent.graph_encoders.fitted)  # the fitted descriptor travels in the checkpoint
+    saved = torch.load(out / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
+    for k, v in agent.state_dict().items():  # every weight is the trained one
+        assert torch.equal(v, saved[f"agent.{k}"]), k
     env = gym.make("tsgm/ImageGoalNav-v0", split="test_mini")
     obs, _ = env.reset(seed=0)
-    action, state, o = agent.act(obs)
-    assert action.shape == (1,) and 0 <= int(action) < 4
+    action, state, o = agent.act(obs, deterministic=True)
+    assert action.tolist() == o.logits[:, 0].argmax(-1).tolist()
+    _, _, again = load_agent(out / "checkpoints" / "last.ckpt").act(obs, deterministic=True)
+    assert torch.equal(o.logits, again.logits)  # a second load acts the same
     obs, _, term, trunc, info = env.step(int(action))
     if not (term or trunc):
         action, state, o = agent.act(obs, state)
@@ -122,7 +134,7 @@ def test_baselines_and_fast_dev_run(tiny_data, tmp_path, overrides):
     model = m["config"]["model"]
     if overrides == ["experiment=vgm"]:
         assert model["memory"]["objects"] is False and model["mixer"]["update_type"] == "none"
-        assert m["train"]["mean_object_nodes"] == 0 and m["train"]["mean_image_nodes"] >= 1
+        assert m["train"]["mean_object_nodes"] == 0 and m["train"]["mean_image_nodes"] > 1
     elif overrides == ["experiment=rgbd_rl"]:
         assert model["memory"]["type"] == "none" and "mean_image_nodes" not in m["train"]
     elif overrides == ["experiment=smt"]:  # every observation a memory entry, no graph network
@@ -184,7 +196,9 @@ def test_validation_keeps_the_best_checkpoint(tiny_data, tmp_path):
     with (out / "csv" / "metrics.csv").open() as f:
         val = [(float(r["val/loss"]), int(r["step"])) for r in csv.DictReader(f)
                if r.get("val/loss")]
-    assert len(val) >= 3  # steps 2, 4, 6
+    # inside fit at steps 2, 4, 6 (logged at 1, 3, 5), the final validate() at 6; an epoch end
+    # may add one
+    assert {1, 3, 5, 6} <= {step for _, step in val}
     best_loss, best_step = min(val)
     assert m["best_checkpoint"] == str(out / "checkpoints" / "best.ckpt")
     assert m["best_val_loss"] == pytest.approx(best_loss, rel=1e-5)

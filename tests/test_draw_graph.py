@@ -22,7 +22,10 @@ def test_draw_graph_writes_png_gif_and_metrics(tmp_path):
     assert m["oracle_success"] and m["steps"] > 5
     assert m["image_nodes"] >= 2 and m["object_nodes"] >= 1
     assert m["image_edges"] >= m["image_nodes"] - 1  # every new node links to the last one
-    assert 0.0 <= m["localization_accuracy"] <= 1.0
+    # along an oracle walk the current node is nearly always the closest one (measured 1.0
+    # here; docs/evaluation.md: 98.7-99.5 % on test_mini); a current node that lags or never
+    # moves scores far less with 8 nodes over 25 steps
+    assert m["localization_accuracy"] >= 0.9
     png = np.asarray(Image.open(out / "graph.png").convert("RGB")).astype(int)
     # blue image-node circles and pink object-node triangles are on the map
     blue = (

@@ -35,16 +35,13 @@ def test_observation_layout_and_no_pose_by_default(env):
     assert env.observation_space.contains(obs)
     assert obs["rgb"].shape == (64, 252, 3) and obs["goal_depth"].shape == (64, 252)
     assert "pose" not in obs
-    for key in (
-        "distance_to_goal",
-        "success",
-        "spl",
-        "collisions",
-        "agent_position",
-        "agent_heading",
-        "geodesic_distance",
-    ):
-        assert key in info
+    ep = env.unwrapped.episode  # nothing has happened yet: the episode's own figures
+    assert info["agent_position"] == pytest.approx(ep.start_position)
+    assert info["agent_heading"] == pytest.approx(ep.start_heading)
+    assert info["geodesic_distance"] == ep.geodesic_distance
+    assert info["success"] is False and info["stopped"] is False
+    assert info["spl"] == 0.0 and info["soft_spl"] == 0.0 and info["progress"] == 0.0
+    assert info["collisions"] == 0 and info["steps"] == 0 and info["path_length"] == 0.0
     assert info["distance_to_goal"] == pytest.approx(info["geodesic_distance"], abs=0.01)
     assert obs["det_mask"].sum() > 0 or obs["goal_det_mask"].sum() > 0
 

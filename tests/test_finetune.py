@@ -32,13 +32,17 @@ def test_two_updates_replay_exact_diagnostics_and_checkpoint(tmp_path):
     m = finetune(ft_cfg(out, "debug=smoke", "seed=1"), out)
     assert m["updates"] == 2 and m["frames"] == 2 * 2 * 8 and m["sps"] > 0
     assert m["source"] == "scratch" and m["descriptor_fit_frames"] == 16
+    p = m["config"]["ppo"]
     for row in m["history"]:
         # the update's replay of the stored rollout rebuilds the graphs the agent acted on
         assert row["replay_logprob_error"] < 1e-4
-        for key in ("approx_kl", "clipfrac", "explained_variance", "entropy", "value_loss",
-                    "pg_loss", "aux_loss", "sps", "lr"):
-            assert key in row and np.isfinite(row[key]), key
-        assert 0 < row["entropy"] <= np.log(4) + 1e-6
+        # the logged terms are minibatch means of the one loss that was minimised
+        assert row["loss"] == pytest.approx(
+            row["pg_loss"] + p["vf_coef"] * row["value_loss"] - p["ent_coef"] * row["entropy"]
+            + p["aux_coef"] * row["aux_loss"], rel=1e-5, abs=1e-7)
+        assert np.isfinite(row["explained_variance"]) and row["approx_kl"] >= 0
+        # a policy from scratch is near uniform over the 4 actions (a STOP bias aside)
+        assert 0.8 * np.log(4) < row["entropy"] <= np.log(4)
     assert m["history"][1]["lr"] < m["history"][0]["lr"]  # linear annealing
     # best.pt: a checkpoint every update here, so the first update of the highest success
     success = [window_success([r]) for r in m["history"]]
@@ -51,12 +55,16 @@ def test_two_updates_replay_exact_diagnostics_and_checkpoint(tmp_path):
     assert "ppo/approx_kl" in csv and "ppo/sps" in csv and "ppo/explained_variance" in csv
     # the checkpoint is an agent the evaluator loads; one env step with it
     agent = load_agent(out / "checkpoints" / "last.pt")
+    saved = torch.load(out / "checkpoints" / "last.pt", weights_only=True)["state_dict"]
+    for k, v in agent.state_dict().items():  # the fine-tuned weights, every one
+        assert torch.equal(v, saved[f"agent.{k}"]), k
     env = gym.make("tsgm/ImageGoalNav-v0", split="val_mini")
     obs, _ = env.reset(seed=0)
     action, state, _ = agent.act(obs)
     obs, *_ = env.step(int(action[0]))
-    action, state, _ = agent.act(obs, state)
-    assert 0 <= int(action[0]) < 4
+    action, state, o = agent.act(obs, state, deterministic=True)
+    assert action.tolist() == o.logits[:, 0].argmax(-1).tolist()
+    assert int(state.graph.step[0]) == 2  # the graph saw both steps
     env.close()
 
 

@@ -12,9 +12,12 @@ from stages import run_stage
 
 def _check(loc: dict, rows: int) -> None:
     for v in ("objects", "no_objects"):
-        assert 0.0 <= loc[v]["accuracy"] <= 1.0
+        # oracle walks: the current node is nearly always the closest (measured 1.0 for the
+        # stage, 0.89 for the return trips' descriptor fitted on 2 panoramas; docs/evaluation.md:
+        # 98.7-99.5 % on test_mini); a node that lags or never moves scores far less
+        assert loc[v]["accuracy"] >= 0.8
         assert loc[v]["steps"] > rows  # every step of every episode is scored
-        assert loc[v]["image_nodes"] >= 1
+        assert loc[v]["image_nodes"] > 1
     assert loc["objects"]["object_nodes"] > 0  # TSGM's graph has object nodes ...
     assert loc["no_objects"]["object_nodes"] == 0  # ... the image-only one none
 
@@ -73,4 +76,5 @@ def test_return_trip_revisits_places():
     loc = summarize_localization(rows)
     _check(loc, 2)
     assert loc["objects"]["relocalized"] > 0
-    assert 0.0 <= loc["objects"]["relocalized_accuracy"] <= 1.0
+    # coming back along the way out, a re-localisation picks the right node of the way out
+    assert loc["objects"]["relocalized_accuracy"] >= 0.5
