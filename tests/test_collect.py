@@ -101,7 +101,15 @@ def test_manifest_and_metrics(smoke):
         assert info.bytes == (out / name).stat().st_size
     assert metrics["episodes"] == 2 and metrics["shards_written"] == 2
     assert metrics["steps"] == sum(s.steps for s in m.shards.values())
-    assert metrics["steps_per_second"] > 0 and metrics["episodes_per_minute"] > 0
+    # the rates are the counts over the one wall-clock time the run reports
+    elapsed = metrics["elapsed_s"]
+    assert elapsed > 0
+    assert metrics["steps_per_second"] == pytest.approx(metrics["steps"] / elapsed)
+    assert metrics["episodes_per_minute"] == pytest.approx(60 * metrics["episodes"] / elapsed)
+    # one in-process worker: its busy time is part of the wall-clock time, so its rate is higher
+    assert metrics["workers"] == 1
+    assert metrics["steps_per_second_per_worker"] >= metrics["steps_per_second"]
+    assert metrics["mean_episode_steps"] == metrics["steps"] / 2
     assert metrics["oracle_success"] == 1.0 and metrics["collection_complete"]
     assert not list(out.glob("*.tmp"))
 

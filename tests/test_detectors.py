@@ -66,12 +66,31 @@ def test_seam_split_object_keeps_its_larger_part(test_house):
 
 
 def test_max_detections_and_padding(frames, test_house):
+    full_det = GroundTruthDetector(max_detections=64, min_pixels=1)
+    full_det.set_house(test_house)
+    fulls = [full_det(p.instance) for p in frames]
+    k = int(np.argmax([f.count for f in fulls]))
+    pano, full = frames[k], fulls[k]
+    assert 2 < full.count < 64  # truncation below has something to drop, and full is complete
     det = GroundTruthDetector(max_detections=2, min_pixels=1)
     det.set_house(test_house)
-    d = det(frames[0].instance)
-    assert d.boxes.shape == (2, 4) and d.count <= 2
-    pad = d.mask == 0
-    assert (d.categories[pad] == 0).all() and (d.instance_ids[pad] == -1).all()
+    d = det(pano.instance)
+    assert d.boxes.shape == (2, 4) and d.count == min(2, full.count)
+    # truncation keeps the head of the full detector's order (largest first) ...
+    for field in ("boxes", "categories", "scores", "instance_ids", "mask"):
+        np.testing.assert_array_equal(getattr(d, field), getattr(full, field)[:2], err_msg=field)
+    pixels = {int(i): int((pano.instance == i).sum()) for i in full.instance_ids[: full.count]}
+    kept = [pixels[int(i)] for i in d.instance_ids]
+    assert min(kept) >= max(pixels[int(i)] for i in full.instance_ids[2: full.count])
+    # ... and spare slots are padding: no box, category 0, score 0, id -1
+    roomy = GroundTruthDetector(max_detections=full.count + 3, min_pixels=1)
+    roomy.set_house(test_house)
+    r = roomy(pano.instance)
+    n = full.count
+    assert r.count == n and (r.mask[:n] == 1).all() and (r.mask[n:] == 0).all()
+    np.testing.assert_array_equal(r.instance_ids[:n], full.instance_ids[:n])
+    assert (r.boxes[n:] == 0).all() and (r.categories[n:] == 0).all()
+    assert (r.scores[n:] == 0).all() and (r.instance_ids[n:] == -1).all()
 
 
 def test_noisy_detector_is_seeded_and_noisy(frames, test_house):

@@ -27,12 +27,43 @@ def test_same_seed_gives_byte_identical_mjcf():
     assert house_to_mjcf(a) != house_to_mjcf(generate_house(1235))
 
 
-def test_floor_plan_sizes_and_room_counts(houses):
+def test_floor_plan_rooms_tile_the_house_and_doors_sit_in_shared_walls(houses):
+    eps = 1e-9
     for h in houses:
-        assert 6.0 <= h.width <= 14.0 and 6.0 <= h.height <= 12.0
-        assert 4 <= len(h.rooms) <= 9
-        area = sum(r.area for r in h.rooms)
-        assert area == pytest.approx(h.width * h.height)  # rooms tile the house
+        rooms = h.rooms
+        assert [r.index for r in rooms] == list(range(len(rooms)))
+        for r in rooms:  # inside the house rectangle, non-degenerate
+            assert -eps <= r.x0 < r.x1 <= h.width + eps and -eps <= r.y0 < r.y1 <= h.height + eps
+        for i, a in enumerate(rooms):  # no two rooms overlap (touching edges is fine)
+            for b in rooms[i + 1:]:
+                dx = min(a.x1, b.x1) - max(a.x0, b.x0)
+                dy = min(a.y1, b.y1) - max(a.y0, b.y0)
+                assert dx <= eps or dy <= eps, (h.seed, a, b)
+        # inside + disjoint + equal total area: the rooms tile the rectangle exactly
+        area = sum(r.area for r in rooms)
+        assert area == pytest.approx(h.width * h.height)
+        assert h.doors
+        for d in h.doors:
+            a, b = (rooms[k] for k in d.rooms)
+            assert a.index != b.index
+            cx, cy = d.center
+            if d.horizontal:  # a wall along x: one room's top is the other's bottom
+                assert cy == pytest.approx(a.y1) and cy == pytest.approx(b.y0) or (
+                    cy == pytest.approx(a.y0) and cy == pytest.approx(b.y1)), (h.seed, d)
+                lo, hi, c = max(a.x0, b.x0), min(a.x1, b.x1), cx
+            else:
+                assert cx == pytest.approx(a.x1) and cx == pytest.approx(b.x0) or (
+                    cx == pytest.approx(a.x0) and cx == pytest.approx(b.x1)), (h.seed, d)
+                lo, hi, c = max(a.y0, b.y0), min(a.y1, b.y1), cy
+            # the opening lies within the shared stretch of wall (generator: 0.2 m from its
+            # ends, the centre rounded to 1 cm)
+            assert lo + 0.2 - 0.006 <= c - d.width / 2 and c + d.width / 2 <= hi - 0.2 + 0.006, (
+                h.seed, d, lo, hi)
+    # the seeds actually spread over the generator's size range
+    widths, heights = [h.width for h in houses], [h.height for h in houses]
+    assert min(widths) < 8.0 and max(widths) > 12.0
+    assert min(heights) < 7.5 and max(heights) > 10.5
+    assert min(len(h.rooms) for h in houses) < max(len(h.rooms) for h in houses)
     assert max(len(h.rooms) for h in houses) >= 7
 
 

@@ -211,7 +211,22 @@ def test_memory_attention_masks_and_handles_empty_memory():
     out, w = att(q, mem, mask)
     assert out.shape == (3, 2, 8) and w.shape == (3, 2, 5) and torch.isfinite(out).all()
     assert (w[~mask[:, None, :].expand_as(w)] == 0).all()  # nothing attends to padding
-    assert (w.sum(-1) <= 1 + 1e-6).all() and (w[2] == 0).all()  # empty: only the null slot
+    assert (w[2] == 0).all()  # empty: only the null slot
+    # the weights by hand: per-head softmax over [null, memory] with padding masked, averaged
+    # over heads, the null column dropped (so each row falls short of 1 by the null's share)
+    d, nh = 8, 2
+    wq, wk, _ = att.attn.in_proj_weight.split(d)
+    bq, bk, _ = att.attn.in_proj_bias.split(d)
+    keys = torch.cat([att.null.expand(3, 1, d), mem], 1)
+    qh = (q @ wq.T + bq).view(3, 2, nh, d // nh).transpose(1, 2)
+    kh = (keys @ wk.T + bk).view(3, 6, nh, d // nh).transpose(1, 2)
+    logits = qh @ kh.transpose(-1, -2) / (d // nh) ** 0.5
+    valid = torch.cat([torch.ones(3, 1, dtype=torch.bool), mask], 1)
+    p = logits.masked_fill(~valid[:, None, None, :], float("-inf")).softmax(-1).mean(1)
+    with torch.no_grad():
+        assert torch.allclose(w, p[..., 1:], atol=1e-6)
+        assert torch.allclose(1 - w.sum(-1), p[..., 0], atol=1e-6)
+        assert (p[..., 0] > 0).all() and torch.allclose(p[2, :, 0], torch.ones(2))
     mem2 = mem.clone()
     mem2[0, 3:] = 99.0
     out2, _ = att(q, mem2, mask)
@@ -229,6 +244,7 @@ def test_policy_state_carry_and_resets(rnn):
     a, h = pol(x[:, :5], prev[:, :5], aux[:, :5], h)
     b, _ = pol(x[:, 5:], prev[:, 5:], aux[:, 5:], h)
     assert torch.allclose(torch.cat([a.logits, b.logits], 1), full.logits, atol=1e-5)
+    assert torch.allclose(torch.cat([a.progress, b.progress], 1), full.progress, atol=1e-5)
     # an episode start inside the sequence == a fresh run from there
     starts = torch.zeros(2, 8, dtype=torch.bool)
     starts[0, 4] = True
@@ -237,7 +253,17 @@ def test_policy_state_carry_and_resets(rnn):
     assert torch.allclose(mid.logits[0, 4:], fresh.logits[0], atol=1e-5)
     assert torch.allclose(mid.logits[1], full.logits[1], atol=1e-5)
     assert not torch.allclose(mid.logits[0, 4:], full.logits[0, 4:])
-    assert ((full.progress >= 0) & (full.progress <= 1)).all()
+    # the auxiliary heads read only the step's aux features, not the recurrent state: carrying
+    # and resets leave them unchanged, and a change of aux at one step moves only that step
+    for head in ("progress", "goal_sensor"):
+        assert torch.allclose(getattr(mid, head), getattr(full, head), atol=1e-6), head
+        assert torch.allclose(getattr(fresh, head)[0], getattr(full, head)[0, 4:], atol=1e-6)
+    aux2 = aux.clone()
+    aux2[0, 6] += 1.0
+    moved, _ = pol(x, prev, aux2, pol.initial_state(2))
+    changed = ~torch.isclose(moved.progress, full.progress, atol=1e-7)
+    assert changed[0, 6] and changed.sum() == 1
+    assert torch.equal(moved.logits, full.logits)
     assert full.goal_sensor.shape == (2, 8) and full.features.shape == (2, 8, 8)
 
 
@@ -248,9 +274,9 @@ def test_panorama_encoder_archs_and_heading_sensitivity():
         enc = PanoramaEncoder(arch=arch, out_dim=12, width=4, spatial_channels=2).eval()
         e = enc(rgb, depth)
         assert e.shape == (2, 12) and torch.isfinite(e).all()
-    # a turn in place (circular shift) changes the embedding: the policy needs the heading
-    shifted = enc(rgb.roll(63, dims=2), depth.roll(63, dims=2))
-    assert not torch.allclose(shifted, e, atol=1e-4)
+        # a turn in place (circular shift) changes the embedding: the policy needs the heading
+        shifted = enc(rgb.roll(63, dims=2), depth.roll(63, dims=2))
+        assert not torch.allclose(shifted, e, atol=1e-4), arch
 
 
 # ---------------------------------------------------------------------------- encoders
@@ -337,6 +363,7 @@ def test_windows_carry_rnn_and_graph_state():
     a, st = agent.forward_sequence(window(batch, 0, 6))
     b, _ = agent.forward_sequence(window(batch, 6, 10), st)
     assert torch.allclose(torch.cat([a.logits, b.logits], 1), full.logits, atol=1e-5)
+    assert torch.allclose(torch.cat([a.progress, b.progress], 1), full.progress, atol=1e-5)
     assert torch.equal(torch.cat([a.num_image_nodes, b.num_image_nodes], 1),
                        full.num_image_nodes)
     # continues=False starts the lanes afresh: the carried state is ignored

@@ -131,7 +131,13 @@ def test_follower_in_clutter_with_narrow_gaps() -> None:
     assert success >= 0.99
     assert np.mean([r.spl for r in results]) >= 0.97
     for r in results:
-        assert r.num_steps <= 500 and not r.collided.any() and reversals(r) == 0
+        assert r.stopped and r.final_distance <= 0.5  # stopped by the stop rule, in time
+        assert not r.collided.any() and reversals(r) == 0
+        # every step that moved was a full 0.25 m forward step (noise-free, nothing blocked)
+        n_forward = int((r.actions == Action.MOVE_FORWARD).sum())
+        assert r.path_length == pytest.approx(0.25 * n_forward, abs=1e-9)
+        # squeezes cost the escape search a little, never a detour: geodesic + 0.5 m at most
+        assert r.path_length <= r.start_distance + 0.5
 
 
 def test_stop_within_radius_and_straight_line_in_open_room() -> None:
@@ -215,7 +221,9 @@ def test_noisy_rollouts_are_reproducible_and_still_succeed() -> None:
         assert np.array_equal(a.actions, b.actions) and np.array_equal(a.positions, b.positions)
         results.append(a)
     assert np.mean([r.success for r in results]) >= 0.9
-    assert all(r.num_steps <= 500 for r in results)
+    for r in results:
+        # noise of 2 cm / 1 degree a step stays within the noise-free slack (see above)
+        assert r.stopped and r.path_length <= r.start_distance + 0.25
 
 
 def test_max_steps_and_field_grid_mismatch() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 
@@ -201,11 +202,21 @@ def test_pretrain_object_smoke_loss_falls_writes_metrics_and_checkpoint(tmp_path
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["train_loss_last"] < m["train_loss_first"]
-    assert 0 <= m["nmi"] <= 1 and 0 < m["purity"] <= 1 and -1 <= m["tau_o"] <= 1
-    for key in ("same_instance_similarity", "different_instance_similarity",
-                "different_instance_same_category_similarity", "at_paper_tau_o",
-                "tau_o_choice", "nmi_per_house", "purity_per_house", "init", "clustering"):
-        assert key in m, key
+    # the headline clustering figures are those of the configured method
+    headline = m["clustering"][m["cluster_method"]]
+    assert (m["nmi"], m["purity"], m["nmi_per_house"], m["purity_per_house"]) == (
+        headline["nmi"], headline["purity"], headline["nmi_per_house"],
+        headline["purity_per_house"])
+    # tau_o is the centre of the chosen interval, and it maximises balanced accuracy on the
+    # same pairs the paper's tau_o (conf: eval.paper_tau = 0.8) is scored on
+    choice, paper = m["tau_o_choice"], m["at_paper_tau_o"]
+    assert m["tau_o"] == choice["threshold"] == pytest.approx(sum(choice["interval"]) / 2)
+    assert choice["balanced_accuracy"] == pytest.approx((choice["tpr"] + choice["tnr"]) / 2)
+    assert paper["threshold"] == 0.8 and choice["balanced_accuracy"] >= paper["balanced_accuracy"]
+    # trained: views of one instance are more alike than views of two (wide margin here)
+    same, diff = m["same_instance_similarity"], m["different_instance_similarity"]
+    assert same["n"] > 0 and diff["n"] > same["n"] and same["mean"] > diff["mean"] + 0.1
+    assert m["different_instance_same_category_similarity"]["n"] <= diff["n"]
     assert m["eval_instances"] > 1 and m["steps"] == 15
     enc = load_object_encoder(out / "object_encoder.pt")
     assert enc.config["width"] == 16 and enc.checkpoint_meta["tau_o"] == pytest.approx(m["tau_o"])
@@ -219,15 +230,35 @@ def test_pretrain_image_smoke_loss_falls_writes_metrics_and_checkpoint(tmp_path,
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["train_loss_last"] < m["train_loss_first"]
-    assert 0 <= m["precision_at_1"] <= 1 and 0 < m["precision_at_1_chance"] < 1
-    for key in ("near_similarity", "far_similarity", "at_paper_tau_i", "tau_i",
-                "similarity_by_distance", "roc_auc", "init"):
-        assert key in m, key
-    assert m["near_similarity"]["n"] > 0 and m["far_similarity"]["n"] > 0
+    # retrieval well above a random neighbour; near pairs more alike than far ones
+    assert m["precision_at_1"] > m["precision_at_1_chance"] + 0.2
+    near, far = m["near_similarity"], m["far_similarity"]
+    assert near["n"] > 0 and far["n"] > 0 and near["mean"] > far["mean"]
+    assert m["roc_auc"] > 0.5
+    # tau_i: centre of the chosen interval, maximising balanced accuracy over the same pairs
+    # the paper's tau_i (conf: eval.paper_tau = 0.75) is scored on
+    choice, paper = m["tau_i_choice"], m["at_paper_tau_i"]
+    assert m["tau_i"] == choice["threshold"] == pytest.approx(sum(choice["interval"]) / 2)
+    assert choice["balanced_accuracy"] == pytest.approx((choice["tpr"] + choice["tnr"]) / 2)
+    assert paper["threshold"] == 0.75 and choice["balanced_accuracy"] >= paper["balanced_accuracy"]
     assert m["prototype_epochs"] == 2  # epochs 1 and 2 after one warm-up epoch
     enc = load_image_encoder(out / "image_encoder.pt")
     assert enc.use_depth and enc.embed_dim == 64
-    assert (out / "csv" / "metrics.csv").exists()  # the default logger
+    # the default logger: one row per training step, the loss trend read from those rows
+    with open(out / "csv" / "metrics.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["train/loss"]]
+    assert [int(r["step"]) for r in rows] == list(range(m["steps"]))
+    inst = [float(r["train/instance_loss"]) for r in rows]
+    loss = [float(r["train/loss"]) for r in rows]
+    assert all(np.isfinite(loss)) and all(np.isfinite(inst))
+    # fewer than 20 steps: the trend's first and last 10 % are one step each
+    assert (m["train_loss_first"], m["train_loss_last"]) == pytest.approx((inst[0], inst[-1]))
+    # loss = instance loss + proto loss (weight 1), the latter from the warm-up epoch's end on
+    with_proto = [r for r in rows if r["train/proto_loss"]]
+    assert {int(r["epoch"]) for r in with_proto} == {1, 2} and len(with_proto) < len(rows)
+    for r in rows:
+        proto = float(r["train/proto_loss"]) if r["train/proto_loss"] else 0.0
+        assert float(r["train/loss"]) == pytest.approx(float(r["train/instance_loss"]) + proto)
 
 
 def test_presets_logger_configs_and_typed_schemas_compose(monkeypatch):

@@ -98,9 +98,12 @@ def test_threshold_runs_of_equal_accuracy_take_the_widest_and_clip_to_cosine_ran
     choice = M.select_threshold([0.6, 0.99], [0.2])
     assert choice.interval == pytest.approx((0.2, 0.6)) and choice.threshold == pytest.approx(0.4)
     # all equal: BA 0.5 everywhere; the widest run is clipped to [-1, 1]
+    # by hand: t in (-inf, 0.5] accepts both (TPR 1, TNR 0), t in (0.5, inf) rejects both
+    # (TPR 0, TNR 1): one run over the whole line, clipped to (-1, 1], centre 0
     choice = M.select_threshold([0.5], [0.5])
     assert choice.balanced_accuracy == 0.5
-    assert -1.0 <= choice.interval[0] < choice.interval[1] <= 1.0
+    assert choice.interval == (-1.0, 1.0) and choice.threshold == 0.0
+    assert (choice.tpr, choice.tnr) == (1.0, 0.0)  # the rates of the run's first interval
     with pytest.raises(ValueError):
         M.select_threshold([], [0.1])
 
@@ -170,7 +173,10 @@ def test_supcon_without_positives_is_zero_and_differentiable():
     z = F.normalize(torch.randn(4, 3), dim=1).requires_grad_()
     loss = supcon_loss(z, torch.arange(4))
     loss.backward()
-    assert float(loss.detach()) == 0.0 and z.grad is not None
+    # no anchor has a positive: the loss is a constant 0 of z, so its gradient is exactly zero
+    assert float(loss.detach()) == 0.0
+    assert z.grad is not None and torch.isfinite(z.grad).all()
+    assert torch.equal(z.grad, torch.zeros_like(z))
 
 
 def test_info_nce_is_supcon_of_paired_views():

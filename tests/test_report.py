@@ -3,12 +3,15 @@ page with the paper's tables and learning curves; bad inputs named."""
 
 from __future__ import annotations
 
+import csv
 import json
 
+import numpy as np
 import pytest
+from PIL import Image
 
 from stages import run_stage
-from tsgm.viz.report import build_report, find_runs, load_run, read_csv_log
+from tsgm.viz.report import CURVES, build_report, find_runs, load_run, read_csv_log
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +37,20 @@ def test_report_gathers_tables_and_curves(runs, tmp_path):
     assert row.split("|")[2].strip() == "2"  # episodes
     assert "## PPO fine-tuning: `ppo`" in text and "frames/s" in text
     png = tmp_path / "out" / "figures" / "finetune_ppo_curves.png"
-    assert png.is_file() and png.stat().st_size > 1000
+    # one 3.6 x 2.8 in panel at 110 dpi per finetune curve that the CSV log has values for
+    with open(runs / "ppo" / "csv" / "metrics.csv", newline="") as f:
+        logged = {k for row in csv.DictReader(f) for k, v in row.items() if v}
+    panels = [k for k in CURVES["finetune"] if k in logged]
+    assert panels
+    img = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    assert img.shape == (round(2.8 * 110), round(3.6 * 110) * len(panels), 3)
+    assert img.std() > 10  # a real picture, not a blank
+    ink = (img < 200).any(-1)  # axes, text and curves on a white figure
+    assert 0.01 < ink.mean() < 0.5
+    # every panel has its curve drawn (matplotlib's first colour, C0 = #1f77b4)
+    curve = (np.abs(img - [31, 119, 180]).max(-1) < 40)
+    width = img.shape[1] // len(panels)
+    assert all(curve[:, i * width:(i + 1) * width].sum() > 50 for i in range(len(panels)))
     assert "figures/finetune_ppo_curves.png" in text
     series = read_csv_log(runs / "ppo" / "csv" / "metrics.csv")
     assert len(series["ppo/sps"][0]) == 2  # one point per update
