@@ -34,6 +34,10 @@ __all__ = ["PipelineConfig", "Step", "checkpoint_of", "data_and_encoder_steps", 
            "finetune_steps", "main", "train_steps"]
 
 
+#: ``checkpoint=`` -> the training stages' metrics.json key naming that checkpoint
+CHECKPOINT_KEYS = {"last": "checkpoint", "best": "best_checkpoint"}
+
+
 @dataclass
 class PipelineConfig:
     """Typed schema of conf/pipeline.yaml."""
@@ -79,7 +83,7 @@ def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
         raise ValueError(f"encoders={cfg.encoders!r}: choose 'pretrained' or 'descriptors'")
     if cfg.thresholds not in ("measured", "paper"):
         raise ValueError(f"thresholds={cfg.thresholds!r}: choose 'measured' or 'paper'")
-    if cfg.checkpoint not in ("last", "best"):
+    if cfg.checkpoint not in CHECKPOINT_KEYS:
         raise ValueError(f"checkpoint={cfg.checkpoint!r}: choose 'last' or 'best'")
     unknown = [a for a in cfg.finetune if a not in cfg.agents]
     if unknown:
@@ -109,7 +113,7 @@ def stage_metrics(root: Path, step: str) -> dict[str, Any]:
 def checkpoint_of(root: Path, step: str, which: str) -> str:
     """The ``last`` (``metrics.json``'s ``checkpoint``) or ``best`` (``best_checkpoint``)
     checkpoint the training step ``step`` recorded."""
-    key = {"last": "checkpoint", "best": "best_checkpoint"}[which]
+    key = CHECKPOINT_KEYS[which]
     path = stage_metrics(root, step).get(key)
     if not path:
         hint = (" (BC keeps a best checkpoint only with validation data, data.val_fraction > 0;"
@@ -233,7 +237,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
                 save("running")
         records.append(run_step(Step("report", "report", [
             f"root={root}", f"title='tsgm pipeline, {cfg.stage_preset} preset'",
-            *(cfg.extra or {}).get("report", [])]), root))
+            *_extra(cfg, "report")]), root))
     except Exception:
         save("failed")
         raise

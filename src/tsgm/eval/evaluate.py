@@ -371,9 +371,11 @@ def _pct(x: float) -> str:
 Cell = Callable[[tuple[str, ...], str], str]
 
 
-def block_of(summary: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:
+def block_of(summary: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any] | None:
+    """The block at ``path`` (e.g. ``("path_type", "curved", "hard")``); None where a run's
+    metrics lack it (the report reads metrics of every stage)."""
     for key in path:
-        summary = summary[key]
+        summary = summary.get(key) if isinstance(summary, dict) else None
     return summary
 
 

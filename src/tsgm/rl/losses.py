@@ -2,7 +2,7 @@
 
 Every function is a mean over the (lane, step) elements it is given; the loop in
 :mod:`tsgm.rl.ppo` calls :func:`ppo_loss` once per minibatch. They are separate functions so
-that each term is tested against hand-computed numbers (``tests/test_rl_losses.py``).
+that each term is tested against hand-computed numbers (``tests/test_objectives.py``).
 """
 
 from __future__ import annotations

@@ -406,24 +406,23 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
                                      clip_coef=p.clip_coef, clip_vloss=p.clip_vloss,
                                      vf_coef=p.vf_coef, ent_coef=p.ent_coef,
                                      aux_coef=p.aux_coef)
-                    loss, pg_loss, v_loss, entropy = (terms.loss, terms.policy, terms.value,
-                                                      terms.entropy)
+                    loss = terms.loss
                     if cfg.debug_nan_at_update is not None and update == cfg.debug_nan_at_update:
                         loss = loss * float("nan")
                     if not torch.isfinite(loss):
                         last = newest_checkpoint(ckpt_dir, ".pt") if ckpt_dir.is_dir() else None
                         raise NonFiniteLossError(
                             f"non-finite PPO loss at update {update} (frame {global_step}): "
-                            f"pg {pg_loss.item():.4g}, value {v_loss.item():.4g}, aux "
-                            f"{aux_loss.item():.4g}; stopped before the optimiser step. "
+                            f"pg {terms.policy.item():.4g}, value {terms.value.item():.4g}, "
+                            f"aux {terms.aux.item():.4g}; stopped before the optimiser step. "
                             f"Last good checkpoint: {last or 'none yet'}")
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     grad_norm = nn.utils.clip_grad_norm_(params, p.max_grad_norm)
                     optimizer.step()
-                    for key, val in (("loss", loss), ("pg_loss", pg_loss), ("value_loss", v_loss),
-                                     ("entropy", entropy), ("aux_loss", aux_loss),
-                                     ("grad_norm", grad_norm)):
+                    for key, val in (("loss", loss), ("pg_loss", terms.policy),
+                                     ("value_loss", terms.value), ("entropy", terms.entropy),
+                                     ("aux_loss", terms.aux), ("grad_norm", grad_norm)):
                         stats[key].append(float(val.detach()))
                 if p.target_kl is not None and stats["approx_kl"][-1] > p.target_kl:
                     break
@@ -504,13 +503,18 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
     return metrics
 
 
-def window_success(rows: list[dict[str, Any]]) -> float | None:
-    """Rollout episode success over ``rows`` (updates), weighted by the episodes each
-    finished; None when they finished none."""
-    n = sum(r["episodes"] for r in rows if "episode_success" in r)
-    if not n:
+def episode_mean(rows: list[dict[str, Any]], key: str) -> float | None:
+    """The rollouts' episode ``key`` (success, spl, ...) over ``rows`` (updates), weighted by
+    the episodes each finished; None when they finished none."""
+    done = [r for r in rows if f"episode_{key}" in r and r["episodes"]]
+    if not done:
         return None
-    return sum(r["episode_success"] * r["episodes"] for r in rows if "episode_success" in r) / n
+    return sum(r[f"episode_{key}"] * r["episodes"] for r in done) / sum(r["episodes"] for r in done)
+
+
+def window_success(rows: list[dict[str, Any]]) -> float | None:
+    """Rollout episode success over ``rows`` (what ``best.pt`` is chosen by)."""
+    return episode_mean(rows, "success")
 
 
 def summarize_history(history: list[dict[str, Any]], fraction: float = 0.25) -> dict[str, Any]:
@@ -521,10 +525,8 @@ def summarize_history(history: list[dict[str, Any]], fraction: float = 0.25) -> 
     n = max(1, int(math.ceil(len(history) * fraction)))
 
     def mean_over(rows: list[dict[str, Any]], key: str) -> float:
-        # weighted by episodes finished in each update
-        w = [r["episodes"] for r in rows if f"episode_{key}" in r]
-        x = [r[f"episode_{key}"] for r in rows if f"episode_{key}" in r]
-        return float(np.average(x, weights=w)) if w and sum(w) else float("nan")
+        mean = episode_mean(rows, key)
+        return float("nan") if mean is None else float(mean)
 
     last = history[-1]
     return {

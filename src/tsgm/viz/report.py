@@ -33,7 +33,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
 from tsgm.config import CONF_DIR, run_dir
-from tsgm.eval.evaluate import tables
+from tsgm.eval.evaluate import block_of, tables
 
 __all__ = ["Run", "ReportConfig", "build_report", "find_runs", "learning_curves", "main"]
 
@@ -168,15 +168,9 @@ def _pct(block: dict[str, Any] | None, key: str) -> str:
     return f"{100 * v:.1f}" + (f" ± {100 * std:.1f}" if std is not None else "")
 
 
-def _block(metrics: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any] | None:
-    for key in path:
-        metrics = metrics.get(key) if isinstance(metrics, dict) else None
-    return metrics
-
-
 def navigation_tables(runs: list[Run]) -> str:
     """Table 1 / Table 2 (:func:`tsgm.eval.evaluate.tables`) with a row per evaluation run."""
-    methods = [(r.name, lambda path, m, r=r: _pct(_block(r.metrics, path), m)) for r in runs]
+    methods = [(r.name, lambda path, m, r=r: _pct(block_of(r.metrics, path), m)) for r in runs]
     sets = sorted({str(r.metrics.get("config", {}).get("episodes", "?")) for r in runs})
     return (f"Episode set(s): {', '.join(sets)}. Success within 1 m and SPL, %.\n\n"
             + tables(methods, episodes=[r.metrics.get("episodes", "-") for r in runs],
