@@ -30,6 +30,7 @@ env:
   max_detections: 32
   min_detection_pixels: 12
   oracle_stop_radius: 0.5
+  sliding: true           # blocked forward steps slide along walls (false: stay put)
 storage:
   compression: gzip       # gzip | lzf | null (docs/data.md has the measurements)
   compression_level: 1

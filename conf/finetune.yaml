@@ -43,6 +43,8 @@ env:
   success_reward: 10.0
   slack_reward: -0.01
   detector: gt
+  sliding: true             # blocked forward steps slide along walls (false: stay put)
+  max_stuck_steps: null     # truncate an episode after N blocked steps in a row
   vector: async
 ppo:                        # habitat-baselines PPO defaults (src/tsgm/rl/schema.py)
   num_envs: 4

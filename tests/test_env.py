@@ -146,10 +146,17 @@ def test_collision_with_a_wall_is_reported_and_blocks():
     assert not info["collided"] and info["agent_position"][0] == pytest.approx(start[0] - 0.25)
     _, _, _, _, blocked = e.step(Action.MOVE_FORWARD)  # 0.35 -> 0.10 m: the disk would touch
     assert blocked["collided"] and blocked["collisions"] == 1
-    assert blocked["agent_position"] == info["agent_position"]  # blocked moves do not move
-    assert blocked["agent_position"][0] - face > 0.18  # never closer than the agent radius
+    # straight at the wall, the blocked move goes up to it (sliding keeps no component) ...
+    assert blocked["agent_position"][0] < info["agent_position"][0]
+    assert blocked["agent_position"][1] == pytest.approx(start[1], abs=1e-9)
+    # ... to within a 5 cm grid cell of the radius (navigable: cell centres > 0.18 m from
+    # every occupied cell centre)
+    assert 0.18 - 0.05 < blocked["agent_position"][0] - face < 0.18 + 0.05
+    again = e.step(Action.MOVE_FORWARD)[4]
+    assert again["collided"] and again["collisions"] == 2
+    assert again["agent_position"][0] == pytest.approx(blocked["agent_position"][0], abs=2e-4)
     _, _, _, _, turned = e.step(Action.TURN_LEFT)
-    assert not turned["collided"] and turned["collisions"] == 1
+    assert not turned["collided"] and turned["collisions"] == 2
     e.close()
 
 

@@ -40,9 +40,9 @@ def episode(start, heading, goal, shortest, name="ep"):
     return Episode(name, SEED, start, heading, goal, 0.0, shortest, euclid, "easy", "straight")
 
 
-def make_env(*episodes: Episode, max_steps: int = 500):
+def make_env(*episodes: Episode, max_steps: int = 500, **kwargs):
     return gym.make("tsgm/ImageGoalNav-v0", houses=[two_rooms()], max_steps=max_steps,
-                    episodes=EpisodeSet("hand", "test", tuple(episodes)))
+                    episodes=EpisodeSet("hand", "test", tuple(episodes)), **kwargs)
 
 
 def play(env, actions):
@@ -148,11 +148,12 @@ def test_stop_on_the_last_allowed_step_is_a_stop():
     env.close()
 
 
-def test_a_blocked_move_adds_no_path_and_counts_a_collision():
+def test_a_blocked_move_without_sliding_adds_no_path_and_counts_a_collision():
     """Facing the wall (x = 3.95) from x = 3.4: 3.65 is free (3.65 + 0.18 < 3.95), 3.90 is
-    not. The blocked move leaves the pose, adds 0 m, counts 1 collision and earns only the
-    slack; turning afterwards is no collision."""
-    env = make_env(episode((3.4, 1.5), 0.0, (1.0, 1.0), math.dist((3.4, 1.5), (1.0, 1.0))))
+    not. With ``sliding=False`` the blocked move leaves the pose, adds 0 m, counts 1 collision
+    and earns only the slack; turning afterwards is no collision."""
+    env = make_env(episode((3.4, 1.5), 0.0, (1.0, 1.0), math.dist((3.4, 1.5), (1.0, 1.0))),
+                   sliding=False)
     rewards, ends, infos = play(env, [F, F, L, S])
     moved, blocked, turned, stopped = infos[1:]
     assert not moved["collided"] and moved["agent_position"] == pytest.approx((3.65, 1.5))
@@ -163,3 +164,65 @@ def test_a_blocked_move_adds_no_path_and_counts_a_collision():
     assert not turned["collided"] and turned["collisions"] == 1
     assert stopped["path_length"] == pytest.approx(0.25) and stopped["steps"] == 4
     env.close()
+
+
+# With the 0.18 m radius, free space ends between x = 3.95 - 0.18 = 3.77 and 3.80 (the grid's
+# cell face; the exact one depends on how the wall is rasterised).
+FACE = (3.77, 3.80)
+
+
+def test_a_blocked_move_straight_at_the_wall_stops_at_it():
+    """The same walk with sliding: the blocked step goes up to the wall face and no further,
+    keeps y, and its path and reward are those of the distance it did move; the observation
+after it carries the collision bit."""
+    env = make_env(episode((3.4, 1.5), 0.0, (1.0, 1.0), math.dist((3.4, 1.5), (1.0, 1.0))))
+    rewards, _, infos = play(env, [F, F])
+    obs_seen = env.unwrapped._observe()["collided"]
+    moved, blocked = infos[1:]
+    x, y = blocked["agent_position"]
+    assert blocked["collided"] and blocked["collisions"] == 1 and obs_seen == 1
+    assert FACE[0] - 0.03 <= x <= FACE[1] and y == pytest.approx(1.5, abs=1e-9)
+    assert blocked["path_length"] == pytest.approx(0.25 + (x - 3.65), abs=1e-9)
+    # the reward is the geodesic progress of the distance moved (away from the goal: >= 9 cm)
+    progress = moved["distance_to_goal"] - blocked["distance_to_goal"]
+    assert rewards[1] == pytest.approx(progress - 0.01) and progress < -0.09
+    env.close()
+
+
+def test_a_step_at_30_degrees_into_the_wall_slides_along_it():
+    """From (3.70, 1.5) at 30 degrees the step would end at x = 3.92, inside the wall: x stops
+    at the face, and y gains the step's full tangential part, 0.25 sin 30 = 0.125 m."""
+    env = make_env(episode((3.70, 1.5), math.radians(30), (1.0, 1.0), 2.8))
+    obs, _ = env.reset(seed=0)
+    assert obs["collided"] == 0
+    obs, _, _, _, info = env.step(F)
+    x, y = info["agent_position"]
+    assert info["collided"] and obs["collided"] == 1
+    assert FACE[0] - 0.03 <= x <= FACE[1] and y == pytest.approx(1.625, abs=1e-9)
+    assert info["path_length"] == pytest.approx(math.hypot(x - 3.70, 0.125), abs=1e-9)
+    obs, _, _, _, info = env.step(L)  # a turn after it: no collision, the bit clears
+    assert not info["collided"] and obs["collided"] == 0
+    env.close()
+
+
+def test_an_episode_ends_after_max_stuck_steps_blocked_steps_in_a_row():
+    """max_stuck_steps 3 at the wall: blocked, turn, blocked, blocked ends it (the turn neither
+    counts nor resets), truncated and unsuccessful; a free step resets the run; without the
+    setting the same walk goes on."""
+    ep = episode((3.70, 1.5), 0.0, (1.0, 1.0), 2.75)
+    env = make_env(ep, max_stuck_steps=3)
+    _, ends, infos = play(env, [F, L, R, F, F])
+    assert ends == [(False, False)] * 4 + [(False, True)]
+    assert infos[-1]["stuck"] and not infos[-1]["success"] and infos[-1]["collisions"] == 3
+    with pytest.raises(RuntimeError, match="after the episode ended"):
+        env.step(F)
+    _, ends, infos = play(env, [F, F, R, R, R, R, R, R, R, R, R, F, F, L, L, L, L, L, L, L, L,
+                                L, F, F])
+    assert not any(t for _, t in ends) and not infos[-1]["stuck"]  # the free step reset it
+    env.close()
+    env = make_env(ep)
+    _, ends, infos = play(env, [F] * 6)
+    assert not any(t for _, t in ends) and infos[-1]["collisions"] == 6
+    env.close()
+    with pytest.raises(ValueError, match="max_stuck_steps"):
+        make_env(ep, max_stuck_steps=0)

@@ -187,6 +187,7 @@ def _rollout_batch(B: int, T: int, seed: int = 0):
         "det_scores": torch.rand(B, T, K, generator=g),
         "det_mask": torch.rand(B, T, K, generator=g) > 0.3,
         "prev_action": torch.randint(-1, 4, (B, T), generator=g),
+        "collided": torch.rand(B, T, generator=g) < 0.2,
         "mask": torch.ones(B, T, dtype=torch.bool),
         "episode_start": torch.zeros(B, T, dtype=torch.bool),
         "continues": torch.ones(B, dtype=torch.bool),

@@ -67,6 +67,7 @@ def synthetic_batch(B: int = 2, T: int = 10, seed: int = 0, places: int = 3) -> 
         "rgb": rgb, "depth": depth[seq], "det_boxes": boxes[seq], "det_categories": cats[seq],
         "det_scores": torch.rand(B, T, K, generator=g) * 0.5 + 0.5, "det_mask": det_mask,
         "action": action, "prev_action": prev, "progress": torch.rand(B, T, generator=g),
+        "collided": torch.rand(B, T, generator=g) < 0.2,
         "goal_sensor": (torch.rand(B, T, generator=g) < 0.3).float(),
         "mask": torch.ones(B, T, dtype=torch.bool),
         "episode_start": torch.zeros(B, T, dtype=torch.bool).index_fill_(1, torch.tensor([0]),
@@ -239,17 +240,18 @@ def test_policy_state_carry_and_resets(rnn):
     pol = RecurrentPolicy(6, 4, hidden_dim=8, rnn=rnn, action_embed_dim=3)
     x, aux = torch.randn(2, 8, 6), torch.randn(2, 8, 4)
     prev = torch.randint(-1, 4, (2, 8))
-    full, _ = pol(x, prev, aux, pol.initial_state(2))
+    bump = torch.rand(2, 8) < 0.3
+    full, _ = pol(x, prev, bump, aux, pol.initial_state(2))
     h = pol.initial_state(2)
-    a, h = pol(x[:, :5], prev[:, :5], aux[:, :5], h)
-    b, _ = pol(x[:, 5:], prev[:, 5:], aux[:, 5:], h)
+    a, h = pol(x[:, :5], prev[:, :5], bump[:, :5], aux[:, :5], h)
+    b, _ = pol(x[:, 5:], prev[:, 5:], bump[:, 5:], aux[:, 5:], h)
     assert torch.allclose(torch.cat([a.logits, b.logits], 1), full.logits, atol=1e-5)
     assert torch.allclose(torch.cat([a.progress, b.progress], 1), full.progress, atol=1e-5)
     # an episode start inside the sequence == a fresh run from there
     starts = torch.zeros(2, 8, dtype=torch.bool)
     starts[0, 4] = True
-    mid, _ = pol(x, prev, aux, pol.initial_state(2), starts)
-    fresh, _ = pol(x[:, 4:], prev[:, 4:], aux[:, 4:], pol.initial_state(2))
+    mid, _ = pol(x, prev, bump, aux, pol.initial_state(2), starts)
+    fresh, _ = pol(x[:, 4:], prev[:, 4:], bump[:, 4:], aux[:, 4:], pol.initial_state(2))
     assert torch.allclose(mid.logits[0, 4:], fresh.logits[0], atol=1e-5)
     assert torch.allclose(mid.logits[1], full.logits[1], atol=1e-5)
     assert not torch.allclose(mid.logits[0, 4:], full.logits[0, 4:])
@@ -260,11 +262,26 @@ def test_policy_state_carry_and_resets(rnn):
         assert torch.allclose(getattr(fresh, head)[0], getattr(full, head)[0, 4:], atol=1e-6)
     aux2 = aux.clone()
     aux2[0, 6] += 1.0
-    moved, _ = pol(x, prev, aux2, pol.initial_state(2))
+    moved, _ = pol(x, prev, bump, aux2, pol.initial_state(2))
     changed = ~torch.isclose(moved.progress, full.progress, atol=1e-7)
     assert changed[0, 6] and changed.sum() == 1
     assert torch.equal(moved.logits, full.logits)
     assert full.goal_sensor.shape == (2, 8) and full.features.shape == (2, 8, 8)
+
+
+def test_policy_reads_the_collision_bit_from_that_step_on():
+    """A collision at step 3 changes the action logits at step 3 and (through the recurrence)
+    after it, and nothing before it."""
+    torch.manual_seed(0)
+    pol = RecurrentPolicy(6, 4, hidden_dim=8, action_embed_dim=3)
+    x, aux, prev = torch.randn(1, 6, 6), torch.randn(1, 6, 4), torch.ones(1, 6, dtype=torch.long)
+    free = torch.zeros(1, 6, dtype=torch.bool)
+    hit = free.clone()
+    hit[0, 3] = True
+    a, _ = pol(x, prev, free, aux, pol.initial_state(1))
+    b, _ = pol(x, prev, hit, aux, pol.initial_state(1))
+    same = torch.isclose(a.logits, b.logits, atol=1e-7).all(-1)[0]
+    assert same.tolist() == [True, True, True, False, False, False]
 
 
 def test_panorama_encoder_archs_and_heading_sensitivity():

@@ -91,23 +91,80 @@ def test_stop_does_not_move() -> None:
     assert not res.collided
 
 
-def test_blocked_forward_stays_put_and_reports_collision() -> None:
+def test_blocked_forward_without_sliding_stays_put_and_reports_collision() -> None:
     grid = room_with_wall()
     # 0.2 m from the inflated wall face (x = 2.5 - 0.18 - ...): one step would cross it.
     start = np.array([2.15, 1.5])
     assert grid.is_navigable(start)
-    res = apply_action(grid, start, 0.0, actions.MOVE_FORWARD)
+    res = apply_action(grid, start, 0.0, actions.MOVE_FORWARD, sliding=False)
     assert res.collided
     assert np.array_equal(res.position, start)  # no sliding
     assert res.heading == 0.0
     # Grazing the wall at a shallow angle is blocked as a whole too (no sliding along it).
-    res = apply_action(grid, start, math.radians(20), actions.MOVE_FORWARD)
+    res = apply_action(grid, start, math.radians(20), actions.MOVE_FORWARD, sliding=False)
     assert res.collided and np.array_equal(res.position, start)
     # Facing away is fine; and the outer walls (space beyond the grid) block as well.
     assert not apply_action(grid, start, math.pi, actions.MOVE_FORWARD).collided
     assert apply_action(grid, (0.3, 1.5), math.pi, actions.MOVE_FORWARD).collided
     # A turn next to a wall never collides.
     assert not apply_action(grid, start, 0.0, actions.TURN_LEFT).collided
+
+
+# Navigable space of room_with_wall, by hand: a cell is navigable when its centre is more than
+# the 0.18 m radius from every occupied cell centre. The wall's first cell centre is x = 2.525,
+# so the last navigable column is centred at 2.325 and free space ends at x = 2.35; the grid's
+# occupied border ring (centres at y = 3.025) ends it at y = 2.85.
+FACE_X, TOP_Y = 2.35, 2.85
+TOL = 1e-4  # the contact bisection's tolerance
+
+
+def test_straight_into_a_wall_moves_up_to_it() -> None:
+    res = apply_action(grid := room_with_wall(), (2.15, 1.5), 0.0, actions.MOVE_FORWARD)
+    assert res.collided
+    assert FACE_X - TOL <= res.position[0] < FACE_X  # 0.2 m of the 0.25 m, then the wall
+    assert res.position[1] == pytest.approx(1.5, abs=1e-12)
+    assert grid.is_navigable(res.position)
+
+
+@pytest.mark.parametrize("degrees", [20.0, 45.0, -45.0, 70.0])
+def test_a_diagonal_step_into_a_wall_slides_along_it(degrees: float) -> None:
+    """The normal (x) part of the step stops at the wall; the tangential (y) part is kept in
+    full, so y moves by exactly 0.25 sin(angle)."""
+    grid = room_with_wall()
+    start = (2.30, 1.5)
+    h = math.radians(degrees)
+    res = apply_action(grid, start, h, actions.MOVE_FORWARD)
+    assert res.collided and res.heading == pytest.approx(h)
+    assert FACE_X - TOL <= res.position[0] < FACE_X
+    assert res.position[1] == pytest.approx(1.5 + 0.25 * math.sin(h), abs=1e-9)
+    assert grid.is_navigable(res.position)
+    assert grid.segment_is_free(start, res.position)
+
+
+def test_a_step_into_a_corner_ends_in_the_corner_and_the_next_one_stays() -> None:
+    """From (2.25, 2.70) at 45 degrees the wall (0.1 m of x away) is met before the top
+    (0.15 m of y away): contact at (2.35, 2.80); the y part of the rest (0.077 m) is cut at the
+    top after 0.05 m, so the step ends in the corner (2.35, 2.85)."""
+    grid = room_with_wall()
+    res = apply_action(grid, (2.25, 2.70), math.radians(45), actions.MOVE_FORWARD)
+    assert res.collided
+    assert FACE_X - TOL <= res.position[0] < FACE_X
+    assert TOP_Y - TOL <= res.position[1] < TOP_Y
+    again = apply_action(grid, res.position, math.radians(45), actions.MOVE_FORWARD)
+    assert again.collided and np.hypot(*(again.position - res.position)) < 2 * TOL
+
+
+def test_sliding_never_leaves_free_space_or_moves_farther_than_a_step() -> None:
+    grid = room_with_wall()
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        start = grid.sample_navigable(rng)
+        h = float(rng.uniform(-math.pi, math.pi))
+        res = apply_action(grid, start, h, actions.MOVE_FORWARD)
+        free = grid.segment_is_free(start, forward_target(start, h, 0.25))
+        assert res.collided == (not free)
+        assert grid.is_navigable(res.position) and grid.segment_is_free(start, res.position)
+        assert np.hypot(*(res.position - start)) <= 0.25 + 1e-12
 
 
 @pytest.mark.parametrize("bad", [4, -1, 1.5, 1.0, "forward", None, True, [1], np.float32(2)])

@@ -74,6 +74,7 @@ class CollectEnvConfig:
     max_detections: int = 32
     min_detection_pixels: int = 12
     oracle_stop_radius: float = 0.5
+    sliding: bool = True  # blocked forward steps slide along walls (tsgm.sim.motion)
 
 
 @dataclass

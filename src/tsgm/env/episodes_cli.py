@@ -4,6 +4,7 @@ tsgm-episodes generate --split test --per-difficulty 1007 --out data/episodes/te
 tsgm-episodes subset data/episodes/test.json --per-difficulty 10 --name test_mini
 tsgm-episodes inspect test_mini
 tsgm-episodes generate-all      # the committed sets under data/episodes/
+tsgm-episodes check test        # geodesics re-derived, and the oracle run on every episode
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import json
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 from tsgm.env.episodes import (
     EPISODES_DIR,
@@ -58,6 +61,11 @@ def main(argv: list[str] | None = None) -> int:
     i = sub.add_parser("inspect", help="counts per difficulty / path type / house")
     i.add_argument("source")
     sub.add_parser("generate-all", help="regenerate the committed sets in data/episodes/")
+    c = sub.add_parser("check", help="re-derive every geodesic and run the oracle on every "
+                       "episode (no rendering)")
+    c.add_argument("source")
+    c.add_argument("--no-sliding", action="store_true", help="blocked moves stay put")
+    c.add_argument("--max-steps", type=int, default=500)
     args = p.parse_args(argv)
 
     if args.cmd == "generate":
@@ -78,7 +86,56 @@ def main(argv: list[str] | None = None) -> int:
             sub_set = load_episode_set(EPISODES_DIR / f"{source}.json").subset(n, name)
             sub_set.save(EPISODES_DIR / f"{name}.json")
             print(f"{name}: {len(sub_set)} episodes")
+    elif args.cmd == "check":
+        report = check_episode_set(args.source, sliding=not args.no_sliding,
+                                   max_steps=args.max_steps)
+        print(json.dumps(report, indent=2))
+        return 0 if report["geodesic_mismatches"] == 0 else 1
     return 0
+
+
+def check_episode_set(source: str, sliding: bool = True, max_steps: int = 500,
+                      tolerance: float = 1e-3) -> dict:
+    """Every episode of a set against the code as it is now: start and goal navigable, the
+    stored geodesic distance equal to a fresh field's (to ``tolerance`` m), and the oracle's
+    rollout under the chosen motion (success, SPL, collisions; no rendering)."""
+    from tsgm.env.episodes import check_episode_in_house
+    from tsgm.sim.oracle import rollout_oracle
+
+    eps = load_episode_set(resolve_episode_file(source))
+    t0 = time.perf_counter()
+    houses: dict = {}
+    mismatches: list[str] = []
+    success, spl, collisions, steps = [], [], [], []
+    by_difficulty: dict[str, list[float]] = {}
+    for e in eps:
+        house = houses.get(e.house_seed) or houses.setdefault(e.house_seed,
+                                                               generate_house(e.house_seed))
+        check_episode_in_house(e, house)
+        field = house.navgrid.geodesic_field(np.asarray(e.goal_position))
+        d = float(field.distance(np.asarray(e.start_position)))
+        if abs(d - e.geodesic_distance) > tolerance:
+            mismatches.append(f"{e.episode_id}: stored {e.geodesic_distance:.4f}, now {d:.4f}")
+        res = rollout_oracle(house.navgrid, field, e.start_position, e.start_heading,
+                             max_steps=max_steps, sliding=sliding)
+        success.append(res.success)
+        spl.append(res.spl)
+        collisions.append(int(res.collided.sum()))
+        steps.append(res.num_steps)
+        by_difficulty.setdefault(e.difficulty, []).append(res.spl)
+    return {
+        "set": eps.name,
+        "episodes": len(eps),
+        "sliding": sliding,
+        "geodesic_mismatches": len(mismatches),
+        "first_mismatches": mismatches[:5],
+        "oracle_success": float(np.mean(success)),
+        "oracle_spl": float(np.mean(spl)),
+        "oracle_spl_by_difficulty": {k: float(np.mean(v)) for k, v in by_difficulty.items()},
+        "oracle_collisions": int(np.sum(collisions)),
+        "mean_steps": float(np.mean(steps)),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
 
 
 if __name__ == "__main__":

@@ -18,8 +18,15 @@ wherever an episode or ``house_seed`` names their seed, instead of the generated
 
 Observations (Dict; no pose unless ``include_pose=True`` - TSGM uses none):
 ``rgb`` (H, W, 3) uint8 and ``depth`` (H, W) float32 metres of the current panorama,
-``goal_rgb``/``goal_depth`` rendered at the goal pose, and detections for both
-(``det_*`` / ``goal_det_*``, see :mod:`tsgm.env.detectors`).
+``goal_rgb``/``goal_depth`` rendered at the goal pose, detections for both
+(``det_*`` / ``goal_det_*``, see :mod:`tsgm.env.detectors`), and ``collided`` () int8: 1 when
+the move that led to this observation was blocked (habitat's collision sensor; 0 after reset).
+
+Motion (:mod:`tsgm.sim.motion`): a blocked forward step slides along the obstacle
+(``sliding=True``, habitat-sim's behaviour) or, with ``sliding=False``, does not move.
+``max_stuck_steps=N`` truncates the episode after N consecutive blocked forward steps (turns
+in between neither count nor reset the run; a free forward step resets it); ``None`` (the
+default, and the fixed evaluation sets') never does. ``info["stuck"]`` says it happened.
 
 Reward (the paper's, used by PPO): geodesic progress ``d_{t-1} - d_t`` minus a small per-step
 slack, plus ``success_reward`` (10) on a successful stop. Success = STOP within
@@ -92,6 +99,8 @@ class ImageGoalNavEnv(gym.Env):
         actuation_noise: ActuationNoise | dict | None = None,
         oracle_stop_radius: float = 0.5,
         agent_radius: float = 0.18,
+        sliding: bool = True,
+        max_stuck_steps: int | None = None,
         render_mode: str | None = None,
     ) -> None:
         super().__init__()
@@ -118,6 +127,11 @@ class ImageGoalNavEnv(gym.Env):
         self.turn_angle = math.radians(turn_angle_deg)
         self.actuation_noise = actuation_noise
         self.oracle_stop_radius = float(oracle_stop_radius)
+        self.sliding = bool(sliding)
+        if max_stuck_steps is not None and (isinstance(max_stuck_steps, bool)
+                                            or int(max_stuck_steps) < 1):
+            raise ValueError(f"max_stuck_steps must be None or >= 1, got {max_stuck_steps!r}")
+        self.max_stuck_steps = None if max_stuck_steps is None else int(max_stuck_steps)
 
         # --- where the episodes come from ---
         self.episode_set: EpisodeSet | None = None
@@ -181,6 +195,7 @@ class ImageGoalNavEnv(gym.Env):
             obs[f"{prefix}det_scores"] = spaces.Box(0.0, 1.0, (k,), np.float32)
             obs[f"{prefix}det_instance_ids"] = spaces.Box(-1, MAX_INSTANCE_ID, (k,), np.int64)
             obs[f"{prefix}det_mask"] = spaces.Box(0, 1, (k,), np.int8)
+        obs["collided"] = spaces.Box(0, 1, (), np.int8)
         if include_pose:
             obs["pose"] = spaces.Box(-np.inf, np.inf, (3,), np.float32)
         self.observation_space = spaces.Dict(obs)
@@ -250,6 +265,8 @@ class ImageGoalNavEnv(gym.Env):
         self.collisions = 0
         self.path_length = 0.0
         self.stopped = False
+        self.stuck = False
+        self._stuck_run = 0
         self._collided = False
         self._start_distance = float(self._field.distance(self.position))
         self._distance = self._start_distance
@@ -260,7 +277,7 @@ class ImageGoalNavEnv(gym.Env):
     def step(self, action):
         if self.episode is None:
             raise RuntimeError("step() before reset()")
-        if self.stopped or self.steps >= self.max_steps:
+        if self.stopped or self.stuck or self.steps >= self.max_steps:
             raise RuntimeError("step() after the episode ended; call reset()")
         try:
             act = parse_action(action)
@@ -279,11 +296,16 @@ class ImageGoalNavEnv(gym.Env):
             turn_angle=self.turn_angle,
             rng=self.np_random,
             noise=self.actuation_noise,
+            sliding=self.sliding,
         )
         self.path_length += float(np.hypot(*(result.position - self.position)))
         self.position, self.heading = result.position, result.heading
         self._collided = result.collided
         self.collisions += int(result.collided)
+        if result.collided:
+            self._stuck_run += 1
+        elif act == Action.MOVE_FORWARD:
+            self._stuck_run = 0
         self.steps += 1
         self._distance = float(self._field.distance(self.position))
         reward = (prev - self._distance) + self.slack_reward
@@ -293,7 +315,9 @@ class ImageGoalNavEnv(gym.Env):
             self._success = stop_succeeds(self._distance, self.success_distance)
             if self._success:
                 reward += self.success_reward
-        truncated = not terminated and self.steps >= self.max_steps
+        self.stuck = (not terminated and self.max_stuck_steps is not None
+                      and self._stuck_run >= self.max_stuck_steps)
+        truncated = not terminated and (self.steps >= self.max_steps or self.stuck)
         obs = self._observe()
         return obs, float(reward), bool(terminated), bool(truncated), self._info()
 
@@ -303,7 +327,8 @@ class ImageGoalNavEnv(gym.Env):
         det = self.detector(pano.instance, rng=self.np_random)
         # fresh arrays every call: callers may keep (and modify) what they were given
         goal = {k: v.copy() for k, v in self._goal_obs.items()}
-        obs = {"rgb": pano.rgb, "depth": pano.depth, **_det_obs(det, "det_"), **goal}
+        obs = {"rgb": pano.rgb, "depth": pano.depth, **_det_obs(det, "det_"), **goal,
+               "collided": np.array(self._collided, dtype=np.int8)}
         if self.include_pose:
             obs["pose"] = np.array([*self.position, self.heading], dtype=np.float32)
         self._last_rgb = pano.rgb
@@ -312,7 +337,7 @@ class ImageGoalNavEnv(gym.Env):
     def _info(self) -> dict[str, Any]:
         ep = self.episode
         l_opt = ep.geodesic_distance
-        done = self.stopped or self.steps >= self.max_steps
+        done = self.stopped or self.stuck or self.steps >= self.max_steps
         success = self._success
         return {
             "episode_id": ep.episode_id,
@@ -323,6 +348,7 @@ class ImageGoalNavEnv(gym.Env):
             "distance_to_goal": self._distance,
             "success": bool(success),
             "stopped": bool(self.stopped),  # the episode ended on STOP (else: truncated)
+            "stuck": bool(self.stuck),  # truncated after max_stuck_steps blocked steps
             # SPL and soft SPL are the finished episode's: 0 until it ends
             "spl": spl(success, l_opt, self.path_length) if done else 0.0,
             "soft_spl": soft_spl(self._distance, self._start_distance, l_opt, self.path_length)

@@ -87,7 +87,8 @@ BUILDER_KEYS = (
     "neighbor_hops", "max_neighbor_nodes", "connect_matched_objects",
     "relocalize_updates_current", "capacity_policy", "relocalize_feature_update", "backend",
 )
-STEP_OBS_KEYS = ("rgb", "depth", "det_boxes", "det_categories", "det_scores", "det_mask")
+STEP_OBS_KEYS = ("rgb", "depth", "det_boxes", "det_categories", "det_scores", "det_mask",
+                 "collided")
 #: frozen features a batch may carry precomputed (GraphEncoders.encode_batch, e.g. in workers)
 FEATURE_KEYS = ("graph_image_features", "graph_object_features", "graph_goal_features")
 GOAL_OBS_KEYS = ("goal_rgb", "goal_depth")
@@ -803,7 +804,8 @@ class TSGMAgent(nn.Module):
                 parts += [co[:, 0], co[:, 1]]
         feats = torch.cat([*parts, x_t, g], -1).view(B, T, -1)
         aux = torch.cat([x_t, g], -1).view(B, T, -1)
-        out, rnn = self.policy(feats, batch["prev_action"], aux, state.rnn, mem.starts)
+        out, rnn = self.policy(feats, batch["prev_action"], batch["collided"], aux, state.rnn,
+                               mem.starts)
         new_state = AgentState(rnn, state.graph, state.prev_action,
                                goal.detach() if use_goal_cache else None)
         return (

@@ -3,8 +3,11 @@
 ``h_a^t = G(h_c^t, h_g^t, h_a^{t-1}, a_{t-1})`` with G a GRU or an LSTM (``rnn``): the input at
 step t is the agent's feature vector (memory-conditioned current and goal features and the
 observation embeddings, assembled by :class:`tsgm.models.agent.TSGMAgent`) concatenated with an
-embedding of the previous action. ``a_t ~ Categorical(W h_a^t + b)`` over the 4 actions
-(0 stop, 1 forward, 2 left, 3 right).
+embedding of the previous action and the collision bit (1 when the move that led to this
+observation was blocked: the env's ``collided`` observation, the dataset's ``collided`` step
+field). Without that bit a policy cannot tell a blocked forward from a free one when the view
+barely changes, and a cloned policy repeats it. ``a_t ~ Categorical(W h_a^t + b)`` over the
+4 actions (0 stop, 1 forward, 2 left, 3 right).
 
 The previous action is ``-1`` at an episode's first step (the data contract of
 ``tsgm.data.dataset``): the embedding table has 5 rows, indexed by ``prev_action + 1``.
@@ -63,10 +66,11 @@ class RecurrentPolicy(nn.Module):
         action_embed_dim: size of the previous-action embedding.
         num_actions: action count (4).
 
-    ``forward(features (B, T, F), prev_action (B, T) long, aux_features (B, T, A), state,
-    starts (B, T) bool or None) -> (PolicyOutput, state)``: ``state`` is zeroed for a lane at
-    every step where ``starts`` is True (episode boundaries inside a sequence, e.g. PPO
-    rollouts); at ``starts[:, 0]`` it is the caller's initial state that is zeroed.
+    ``forward(features (B, T, F), prev_action (B, T) long, collided (B, T) bool, aux_features
+    (B, T, A), state, starts (B, T) bool or None) -> (PolicyOutput, state)``: ``state`` is
+    zeroed for a lane at every step where ``starts`` is True (episode boundaries inside a
+    sequence, e.g. PPO rollouts); at ``starts[:, 0]`` it is the caller's initial state that is
+    zeroed.
     """
 
     def __init__(
@@ -85,7 +89,7 @@ class RecurrentPolicy(nn.Module):
         self.rnn_type, self.hidden_dim, self.num_layers = rnn, hidden_dim, num_layers
         self.action_embed = nn.Embedding(num_actions + 1, action_embed_dim)  # index = a + 1
         self.input = nn.Sequential(
-            nn.Linear(input_dim + action_embed_dim, hidden_dim), nn.ReLU(inplace=True)
+            nn.Linear(input_dim + action_embed_dim + 1, hidden_dim), nn.ReLU(inplace=True)
         )
         cls = nn.GRU if rnn == "gru" else nn.LSTM
         self.rnn = cls(hidden_dim, hidden_dim, num_layers, batch_first=True)
@@ -109,6 +113,7 @@ class RecurrentPolicy(nn.Module):
         self,
         features: Tensor,
         prev_action: Tensor,
+        collided: Tensor,
         aux_features: Tensor,
         state: RNNState,
         starts: Tensor | None = None,
@@ -116,7 +121,8 @@ class RecurrentPolicy(nn.Module):
         B, T = features.shape[:2]
         a = self.action_embed((prev_action.long() + 1).clamp(0, self.action_embed.num_embeddings
                                                              - 1))
-        x = self.input(torch.cat([features, a.to(features.dtype)], -1))
+        bump = collided.to(features.dtype)[..., None]
+        x = self.input(torch.cat([features, a.to(features.dtype), bump], -1))
         if starts is not None:
             state = mask_state(state, ~starts[:, 0])
         if starts is None or not bool(starts[:, 1:].any()):

@@ -37,6 +37,8 @@ class FinetuneEnvConfig:
     success_reward: float = 10.0  # the paper's +10
     slack_reward: float = -0.01  # per step
     detector: str = "gt"  # gt | noisy
+    sliding: bool = True  # blocked forward steps slide along the obstacle (habitat-sim)
+    max_stuck_steps: int | None = None  # truncate after this many blocked steps in a row
     vector: str = "async"  # async: one spawned process per env; sync: all in this process
 
 

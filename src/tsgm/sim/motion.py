@@ -1,11 +1,14 @@
 """Agent kinematics on a :class:`~tsgm.sim.navgrid.NavGrid`: the four discrete actions.
 
 * ``MOVE_FORWARD`` moves ``forward_step`` metres along the heading. The move is checked as a
-  whole: if the segment from the current position to the target is not free
-  (:meth:`NavGrid.segment_is_free`), the agent **stays where it is** and ``collided`` is
-  ``True``. There is no sliding along walls (habitat's default slides); a blocked step is a
-  wasted step, which keeps the dynamics simple, deterministic and easy to reason about for the
-  oracle and for reward shaping.
+  whole with the exact grid test (:meth:`NavGrid.segment_is_free`). A blocked move sets
+  ``collided`` and, by default (``sliding=True``, as habitat-sim), **slides along the
+  obstacle**: the agent moves up to the contact point (the farthest free point of the move),
+  then keeps whichever axis component of the remaining move stays free, as far as it stays
+  free. Navigable space is a grid, so every obstacle face is axis-aligned and this is the
+  tangential component of the move: a diagonal step into a wall slides along it, a step
+  straight into a wall or into a corner stops at the contact point. ``sliding=False`` is the
+  old rule: a blocked step leaves the agent where it was.
 * ``TURN_LEFT`` / ``TURN_RIGHT`` rotate by ``+turn_angle`` / ``-turn_angle`` in place and never
   collide. ``STOP`` does nothing (ending the episode is the environment's job).
 * Optional actuation noise (:class:`ActuationNoise`, off by default) perturbs the forward
@@ -26,7 +29,9 @@ from numpy.typing import ArrayLike, NDArray
 from tsgm.sim.actions import DEFAULT_FORWARD_STEP, DEFAULT_TURN_ANGLE, Action, parse_action
 from tsgm.sim.navgrid import NavGrid
 
-__all__ = ["ActuationNoise", "MotionResult", "apply_action", "forward_target", "wrap_angle"]
+__all__ = [
+    "ActuationNoise", "MotionResult", "apply_action", "forward_target", "slide", "wrap_angle"
+]
 
 
 def wrap_angle(angle: float) -> float:
@@ -92,6 +97,7 @@ def apply_action(
     turn_angle: float = DEFAULT_TURN_ANGLE,
     rng: np.random.Generator | None = None,
     noise: ActuationNoise | None = None,
+    sliding: bool = True,
 ) -> MotionResult:
     """Apply one discrete action to the pose ``(position, heading)``.
 
@@ -105,6 +111,8 @@ def apply_action(
         turn_angle: radians per turn.
         rng: generator for the noise; required when ``noise`` is active.
         noise: optional :class:`ActuationNoise`.
+        sliding: a blocked forward move slides along the obstacle (module docstring);
+            ``False``: it does not move at all.
 
     Returns:
         :class:`MotionResult` with a fresh position array.
@@ -127,11 +135,54 @@ def apply_action(
             delta += float(rng.normal(0.0, turn_std))
         return MotionResult(pos, wrap_angle(heading + delta), False)
 
-    # MOVE_FORWARD: the whole segment must be navigable, otherwise the agent does not move.
+    # MOVE_FORWARD: the whole segment must be navigable, otherwise it is a collision.
     dist = forward_step
     if forward_std > 0 and rng is not None:
         dist = max(0.0, dist + float(rng.normal(0.0, forward_std)))
     target = forward_target(pos, heading, dist)
     if navgrid.segment_is_free(pos, target):
         return MotionResult(target, wrap_angle(heading), False)
-    return MotionResult(pos, wrap_angle(heading), True)
+    if not sliding:
+        return MotionResult(pos, wrap_angle(heading), True)
+    return MotionResult(slide(navgrid, pos, target), wrap_angle(heading), True)
+
+
+_CONTACT_TOLERANCE = 1e-4  # metres: how close to an obstacle the bisection gets
+
+
+def _free_reach(navgrid: NavGrid, start: NDArray[np.float64], move: NDArray[np.float64]
+                ) -> NDArray[np.float64]:
+    """The farthest point of ``start -> start + move`` reached before it leaves free space.
+
+    A prefix of a free segment is free, so freedom is monotone in the fraction travelled and
+    bisection finds the contact point (to ``_CONTACT_TOLERANCE``, never beyond it)."""
+    length = float(np.hypot(*move))
+    if length == 0.0:
+        return start.copy()
+    if navgrid.segment_is_free(start, start + move):
+        return start + move
+    lo, hi = 0.0, 1.0  # free at lo, blocked at hi
+    while (hi - lo) * length > _CONTACT_TOLERANCE:
+        mid = 0.5 * (lo + hi)
+        if navgrid.segment_is_free(start, start + mid * move):
+            lo = mid
+        else:
+            hi = mid
+    return start + lo * move
+
+
+def slide(navgrid: NavGrid, position: ArrayLike, target: ArrayLike) -> NDArray[np.float64]:
+    """Where a blocked move ``position -> target`` ends when it slides (module docstring).
+
+    The move goes to the contact point; of the rest, the x-only and the y-only component are
+    each followed as far as they stay free, and the longer of the two is kept (the one along
+    the obstacle face; the other is the blocked, normal one)."""
+    pos = np.asarray(position, dtype=np.float64).reshape(2)
+    contact = _free_reach(navgrid, pos, np.asarray(target, dtype=np.float64) - pos)
+    rest = np.asarray(target, dtype=np.float64) - contact
+    best = contact
+    for component in (np.array([rest[0], 0.0]), np.array([0.0, rest[1]])):
+        end = _free_reach(navgrid, contact, component)
+        if np.hypot(*(end - contact)) > np.hypot(*(best - contact)):
+            best = end
+    return best

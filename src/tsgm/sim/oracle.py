@@ -27,7 +27,8 @@ flip-flop; ties are broken toward the fewest turns, which keeps that choice stab
 actuation noise (inexact turns) can break the lattice argument, so the follower also remembers
 its last turn and never reverses it at the same position -- it moves forward when that is free
 and gets closer, and otherwise keeps turning the same way. All forward steps are checked with
-the simulator's exact segment test, so without noise the oracle never collides.
+the simulator's exact segment test, so without noise the oracle never collides; for the same
+reason its actions do not depend on whether blocked moves slide (:mod:`tsgm.sim.motion`).
 """
 
 from __future__ import annotations
@@ -317,12 +318,15 @@ def rollout_oracle(
     search_budget: int = 3000,
     noise: ActuationNoise | None = None,
     rng: np.random.Generator | None = None,
+    sliding: bool = True,
 ) -> RolloutResult:
     """Run :class:`ShortestPathFollower` with :func:`~tsgm.sim.motion.apply_action`.
 
     The episode ends at the first ``STOP`` or after ``max_steps`` actions. ``success`` is the
     task's criterion: the agent called ``STOP`` with geodesic distance ``<= success_distance``
-    (1 m in the paper). ``path_length`` sums the distances actually moved.
+    (1 m in the paper). ``path_length`` sums the distances actually moved. ``sliding`` is the
+    motion rule (:func:`~tsgm.sim.motion.apply_action`); the follower itself only plans free
+    moves, so it matters only when actuation noise makes a planned move collide.
     """
     follower = ShortestPathFollower(
         navgrid, field, forward_step, turn_angle, stop_radius, lookahead, search_budget
@@ -337,7 +341,8 @@ def rollout_oracle(
     path_length = 0.0
     for _ in range(int(max_steps)):
         act = follower.next_action(pos, heading)
-        res = apply_action(navgrid, pos, heading, act, forward_step, turn_angle, rng, noise)
+        res = apply_action(navgrid, pos, heading, act, forward_step, turn_angle, rng, noise,
+                           sliding)
         path_length += float(np.linalg.norm(res.position - pos))
         pos, heading = res.position, res.heading
         actions.append(act)
