@@ -19,6 +19,15 @@ episodes_per_house: 200
 episodes_per_shard: 50    # one shard (HDF5 file) per (house, chunk of episodes)
 difficulty_mix: [easy, medium, hard]   # cycled over episode index, rotated by house
 seed: 0
+stop_examples: 0          # K STOP-labelled steps added at each episode's end (turns in place,
+                          # forward steps that stay within the oracle's stop radius)
+rollout:                  # who drives; the oracle labels every visited state either way
+  policy: oracle          # oracle | dart (noise injection) | dagger (a checkpoint drives)
+  noise: 0.25             # dart: chance a step executes a random other move
+  checkpoint: null        # dagger: the tsgm-train / tsgm-finetune checkpoint rolled out
+  beta: 0.0               # dagger: chance a step executes the oracle's action instead
+  deterministic: false    # dagger: the agent's argmax instead of a sample
+  round: 0                # recorded in the manifest
 workers: 2                # spawned processes, each with its own env; <= 1: in-process
 num_jobs: 1
 job_index: 0

@@ -22,6 +22,7 @@ defaults:
 seed: 0
 num_threads: null           # torch intra-op threads; null = torch's default (1 on a busy box)
 data_dir: data/trajectories/paper   # a tsgm-collect output; null: collect the tiny smoke data
+extra_data_dirs: []         # more collections trained on with it (DART data, DAgger rounds)
 ckpt_path: null             # resume: a checkpoint, or a directory (its newest .ckpt)
 debug_nan_at_step: null     # test hook: NaN loss at this global step
 final_fraction: 0.1         # metrics.json train figures over the last 10 % of steps
@@ -32,7 +33,7 @@ data:
   encode_in_workers: false  # run the frozen graph encoders in the workers' collate (CPU)
   cache_features: false     # compute the frozen features once into <data_dir>/features/<hash>/
                             # and read them (then encode_in_workers is not needed)
-  val_fraction: 0.05        # episodes held out (stable hash) for validation
+  val_fraction: 0.05        # houses held out whole (stable hash) for validation
   verify: size              # shard check on opening: none | size | sha256
   successful_only: true
 model:

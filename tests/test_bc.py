@@ -12,9 +12,11 @@ import gymnasium as gym
 import pytest
 import torch
 from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
 
 import tsgm.env  # noqa: F401  (registers the env)
 from stages import compose_stage, run_stage
+from tsgm.config import CONF_DIR
 from tsgm.data.dataset import EpisodeLaneBatchSampler, TrajectoryDataset
 from tsgm.train.bc import NonFiniteLossError, load_agent, make_tiny_data, run
 
@@ -180,19 +182,34 @@ def test_multirun_sweeps_and_groups_runs(tiny_data, tmp_path):
     assert len({r["run"]["name"] for r in runs}) == 4 and all(r["run"]["multirun"] for r in runs)
 
 
-def test_validation_keeps_the_best_checkpoint(tiny_data, tmp_path):
-    """data.val_fraction=0.1 holds out one of the two episodes (hashes 0.0016 and 0.175);
-    validating every 2 steps, ``best.ckpt`` is the checkpoint at the lowest ``val/loss`` of
-    the CSV log, named in metrics.json, and an agent the evaluator loads. A resume never
+@pytest.fixture(scope="module")
+def two_house_data(tmp_path_factory) -> Path:
+    """One easy episode in each of houses 1000 and 1001 (the smoke preset over two houses)."""
+    from tsgm.data.collect import CollectConfig, run_collection
+
+    out = tmp_path_factory.mktemp("bc2") / "data"
+    preset = OmegaConf.load(Path(CONF_DIR) / "preset" / "collect" / "smoke.yaml")
+    run_collection(OmegaConf.merge(OmegaConf.structured(CollectConfig), preset, {
+        "out_dir": str(out), "progress": False, "houses": [1000, 1001],
+        "episodes_per_house": 1}))
+    return out
+
+
+def test_validation_keeps_the_best_checkpoint(two_house_data, tmp_path):
+    """data.val_fraction=0.1 holds out one of the two houses, whole (at least one house is
+    held out when the fraction is > 0); validating every 2 steps, ``best.ckpt`` is the
+    checkpoint at the lowest ``val/loss`` of the CSV log, named in metrics.json, and an agent the evaluator loads. A resume never
     picks it (it is not where the run stopped)."""
     import csv
 
     from tsgm.train.common import newest_checkpoint
 
     out = tmp_path / "run"
-    m = run(train_cfg(out, "debug=smoke", f"data_dir={tiny_data}", "data.val_fraction=0.1",
-                      "trainer.val_check_interval=2", "trainer.max_steps=6"), out)
+    m = run(train_cfg(out, "debug=smoke", f"data_dir={two_house_data}",
+                      "data.val_fraction=0.1", "trainer.val_check_interval=2",
+                      "trainer.max_steps=6"), out)
     assert m["train_episodes"] == 1 and m["val_episodes"] == 1
+    assert len(m["val_houses"]) == 1 and m["val_houses"][0] in (1000, 1001)
     with (out / "csv" / "metrics.csv").open() as f:
         val = [(float(r["val/loss"]), int(r["step"])) for r in csv.DictReader(f)
                if r.get("val/loss")]
@@ -208,6 +225,6 @@ def test_validation_keeps_the_best_checkpoint(tiny_data, tmp_path):
     assert best["global_step"] == best_step + 1
     assert bool(load_agent(m["best_checkpoint"]).graph_encoders.fitted)
     assert newest_checkpoint(out / "checkpoints", ".ckpt").name != "best.ckpt"
-    smoke = run(train_cfg(tmp_path / "noval", "debug=smoke", f"data_dir={tiny_data}",
+    smoke = run(train_cfg(tmp_path / "noval", "debug=smoke", f"data_dir={two_house_data}",
                           "trainer.max_steps=2"), tmp_path / "noval")
     assert smoke["best_checkpoint"] is None and smoke["best_val_loss"] is None

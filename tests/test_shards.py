@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import h5py
 import numpy as np
@@ -19,9 +20,11 @@ from tsgm.data.dataset import (
     EpisodeLaneBatchSampler,
     TrajectoryDataModule,
     TrajectoryDataset,
+    held_out_houses,
 )
 from tsgm.data.shards import (
     Manifest,
+    ManifestError,
     ShardError,
     ShardReader,
     ShardWriter,
@@ -43,6 +46,11 @@ def fake_episode(rng: np.random.Generator, length: int, index: int, house: int =
     """Synthetic, self-consistent step and episode records of the shard schema."""
     h, w, k = DIMS["H"], DIMS["W"], DIMS["K"]
     d = np.linspace(3.0, 0.4, length)
+    action = np.r_[rng.integers(1, 4, length - 1), 0]
+    # a DART-like driver: some steps executed another move than the label
+    flip = rng.random(length) < 0.3
+    flip[-1] = False
+    executed = np.where(flip, 1 + action % 3, action)
     steps = {
         "rgb": rng.integers(0, 256, (length, h, w, 3), dtype=np.uint8),
         "depth": rng.uniform(0.1, 39.0, (length, h, w)).astype(np.float32),
@@ -51,7 +59,9 @@ def fake_episode(rng: np.random.Generator, length: int, index: int, house: int =
         "det_scores": np.ones((length, k), np.float32),
         "det_instance_ids": rng.integers(-1, 500, (length, k)),
         "det_mask": rng.integers(0, 2, (length, k)).astype(np.int8),
-        "action": np.r_[rng.integers(1, 4, length - 1), 0],
+        "action": action,
+        "executed": executed,
+        "off_path": flip,
         "distance_to_goal": d,
         "progress": np.clip(1 - d / d[0], 0, 1),
         "goal_sensor": d < 1.0,
@@ -83,24 +93,30 @@ def fake_episode(rng: np.random.Generator, length: int, index: int, house: int =
         "truncated": False,
         "spl": 1.0,
         "path_length": 3.1,
+        "collisions": 0,
+        "off_path_steps": int(flip.sum()),
+        "stop_examples": 0,
     }
     return steps, meta
 
 
-def write_collection(root, lengths_per_shard, house=7, storage=None):
-    """A collection directory with one shard per entry of ``lengths_per_shard``."""
+def write_collection(root, lengths_per_shard, house=7, storage=None, config=None):
+    """A collection directory with one shard per entry of ``lengths_per_shard``; ``house``: one
+    house seed, or one per shard."""
     rng = np.random.default_rng(0)
     storage = storage or StorageConfig()
     root.mkdir(parents=True, exist_ok=True)
-    names = [shard_name(house, 10 * i) for i in range(len(lengths_per_shard))]
-    manifest = Manifest(name="synthetic", config={"k": 1}, plan=names)
+    houses = house if isinstance(house, list) else [house] * len(lengths_per_shard)
+    names = [shard_name(houses[i], 10 * i) for i in range(len(lengths_per_shard))]
+    manifest = Manifest(name="synthetic", config=config or {"k": 1}, plan=names)
     records = {}
     for i, lengths in enumerate(lengths_per_shard):
         with ShardWriter(
-            root / names[i], house_seed=house, episode_start=10 * i, dims=DIMS, storage=storage
+            root / names[i], house_seed=houses[i], episode_start=10 * i, dims=DIMS,
+            storage=storage
         ) as wr:
             for j, n in enumerate(lengths):
-                steps, meta = fake_episode(rng, n, 10 * i + j, house)
+                steps, meta = fake_episode(rng, n, 10 * i + j, houses[i])
                 records[(names[i], j)] = (steps, meta)
                 wr.add_episode(steps, meta)
             manifest.shards[names[i]] = wr.finish()
@@ -255,8 +271,9 @@ def test_windows_masks_and_continuation_flags(collection):
             assert (item["step"][valid:] == -1).all()
             np.testing.assert_array_equal(item["rgb"][:valid], steps["rgb"][4 * w : 4 * w + valid])
             actions += item["action"][:valid].tolist()
-            # prev_action: the previous step's action, across the window boundary too
-            expect_prev = [-1, *steps["action"][:-1]][4 * w : 4 * w + valid]
+            # prev_action: the action executed at the previous step (not its label), across
+            # the window boundary too
+            expect_prev = [-1, *steps["executed"][:-1]][4 * w : 4 * w + valid]
             assert item["prev_action"][:valid].tolist() == list(expect_prev)
         assert actions == steps["action"].tolist() and actions[-1] == 0
     pad = ds[PAD_INDEX]
@@ -297,15 +314,27 @@ def test_lane_sampler_carries_episodes_lane_by_lane(collection):
     assert eps[0].isdisjoint(eps[1]) and eps[0] | eps[1] == set(range(6))
 
 
-def test_datamodule_split_and_worker_processes(tmp_path):
-    write_collection(tmp_path / "c", [[5, 8, 6, 7], [9, 3, 4, 5]])
+def test_datamodule_holds_out_whole_houses_and_worker_processes(tmp_path):
+    houses = [7, 8, 9, 10, 11]
+    write_collection(tmp_path / "c", [[5, 8], [9, 3], [4, 5], [6, 7], [3, 3]], house=houses)
     dm = TrajectoryDataModule(
         tmp_path / "c", seq_len=4, batch_size=3, val_fraction=0.4, num_workers=2
     )
     dm.setup("fit")
-    train = {int(k) for k in dm.train_set.episode_row + 10 * dm.train_set.episode_shard}
-    val = {int(k) for k in dm.val_set.episode_row + 10 * dm.val_set.episode_shard}
-    assert train and val and train.isdisjoint(val) and len(train | val) == 8
+    # 0.4 of 5 houses: 2 held out whole, the same 2 whatever the order they are listed in
+    assert len(dm.val_houses) == 2 and set(dm.val_houses) < set(houses)
+    assert held_out_houses(houses[::-1], 0.4) == dm.val_houses
+    assert held_out_houses(houses, 0.1) == held_out_houses(houses, 0.1)[:1]  # at least one
+    train_houses = {int(r.attrs["house_seed"]) for r in dm.train_set.readers
+                    if any(dm.train_set.episode_shard == dm.train_set.readers.index(r))}
+    val_eps = {(int(s), int(r)) for s, r in zip(dm.val_set.episode_shard,
+                                                 dm.val_set.episode_row, strict=True)}
+    train_eps = {(int(s), int(r)) for s, r in zip(dm.train_set.episode_shard,
+                                                   dm.train_set.episode_row, strict=True)}
+    assert train_houses.isdisjoint(dm.val_houses)
+    assert len(val_eps) == 4 and len(train_eps) == 6 and val_eps.isdisjoint(train_eps)
+    with pytest.raises(ValueError, match="val_fraction=0.5 holds out 1 of the collection's 1"):
+        held_out_houses([7], 0.5)
     n = 0
     for batch in dm.train_dataloader():  # two worker processes, each opens its own handles
         n += int(batch["mask"].sum())
@@ -317,11 +346,12 @@ def test_datamodule_split_and_worker_processes(tmp_path):
 
 
 def test_keys_subset_and_unknown_key(collection):
-    root, _, _ = collection
+    root, names, records = collection
     ds = TrajectoryDataset(root, seq_len=4, keys=["action", "progress"], goal_keys=[])
     item = ds[1]
     assert "rgb" not in item and "goal_rgb" not in item and item["progress"].shape == (4,)
-    assert item["prev_action"][0] == ds[0]["action"][3]
+    steps, _ = records[(names[0], 0)]
+    assert item["prev_action"][0] == steps["executed"][3]
     with pytest.raises(ValueError, match="rbg"):
         TrajectoryDataset(root, keys=["rbg"])
 
@@ -341,3 +371,48 @@ def test_manifest_lock_merges_and_rejects_foreign_files(tmp_path, collection):
         read_manifest(other)
     with pytest.raises(ValueError, match="no manifest"):
         read_manifest(tmp_path / "nowhere")
+
+
+def test_an_aggregate_of_collections_reads_them_all_and_refuses_mixed_env_versions(tmp_path):
+    env = {"detector": "gt", "sliding": True, "max_detections": 3}
+    oracle = {"env": env, "rollout": {"policy": "oracle"}}
+    dart = {"env": env, "rollout": {"policy": "dart", "noise": 0.25}}
+    write_collection(tmp_path / "a", [[5, 8]], house=7, config=oracle)
+    write_collection(tmp_path / "b", [[6]], house=8, config=dart)
+    for root in ("a", "b"):
+        m = read_manifest(tmp_path / root)
+        m.versions = {"generator_version": 3, "motion_version": 2}
+        write_manifest(tmp_path / root, m)
+    ds = TrajectoryDataset([tmp_path / "a", tmp_path / "b"], seq_len=4)
+    assert ds.num_episodes == 3 and ds.num_steps == 19 and len(ds.readers) == 2
+    assert ds[len(ds) - 1]["house_seed"] == 8  # the second collection's episode comes last
+    # another motion version, or another env option, in one of them: named, file and field
+    m = read_manifest(tmp_path / "b")
+    m.versions["motion_version"] = 1
+    write_manifest(tmp_path / "b", m)
+    with pytest.raises(ManifestError, match=r"b/manifest.json: versions.motion_version is 1, "
+                                            r"but .*a/manifest.json has 2"):
+        TrajectoryDataset([tmp_path / "a", tmp_path / "b"], seq_len=4)
+    m.versions["motion_version"] = 2
+    m.config["env"] = {**env, "sliding": False}
+    write_manifest(tmp_path / "b", m)
+    with pytest.raises(ManifestError, match=r"b/manifest.json: config.env.sliding is False"):
+        TrajectoryDataset([tmp_path / "a", tmp_path / "b"], seq_len=4)
+
+
+def test_successful_only_drops_failed_oracle_episodes_but_keeps_failed_driven_ones(tmp_path):
+    """A failed episode's labels are still the oracle's: only where the oracle drove does a
+    failure mean something went wrong with them."""
+    for name, policy in (("oracle", "oracle"), ("dagger", "dagger")):
+        names, _ = write_collection(tmp_path / name, [[5, 8]], house=7,
+                                    config={"env": {}, "rollout": {"policy": policy}})
+        with h5py.File(tmp_path / name / names[0], "r+") as f:
+            f["episodes/success"][0] = 0
+        m = read_manifest(tmp_path / name)
+        info = m.shards[names[0]]
+        m.shards[names[0]] = replace(info, sha256=sha256_file(tmp_path / name / names[0]),
+                                     bytes=(tmp_path / name / names[0]).stat().st_size)
+        write_manifest(tmp_path / name, m)
+    with pytest.warns(UserWarning, match="left out 1 unsuccessful oracle episodes"):
+        assert TrajectoryDataset(tmp_path / "oracle", seq_len=4).num_episodes == 1
+    assert TrajectoryDataset(tmp_path / "dagger", seq_len=4).num_episodes == 2

@@ -1,4 +1,4 @@
-"""``tsgm-collect``: oracle (shortest-path follower) episodes in the training houses, as shards.
+"""``tsgm-collect``: oracle-labelled episodes in the training houses, as shards.
 
 The paper's behaviour-cloning data (Appendix A): 200 episodes per house in the 72 training
 houses, 14,400 episodes. Every episode is a pure function of ``(seed, house, episode index)``:
@@ -12,9 +12,26 @@ houses, 14,400 episodes. Every episode is a pure function of ``(seed, house, epi
   The seed actually used is stored, so ``env.reset(seed=reset_seed, options={"difficulty": d})``
   in a fresh env replays the episode exactly.
 
-Each step stores the observation the oracle acted from and the action (obs_t, a_t), the final
-STOP step included, with geodesic distance, progress p*, goal sensor s* and the pose at obs_t.
-Layout and guarantees: :mod:`tsgm.data.shards` and ``docs/data.md``.
+Who drives (``rollout.policy``); the shortest-path oracle labels every visited state either way:
+
+- ``oracle``: the oracle's own actions are executed (the paper's data);
+- ``dart``: noise injection (Laskey et al. 2017): each step executes, with probability
+  ``rollout.noise``, a random other move (forward, left, right) instead of the oracle's, so the
+  data holds states off the oracle's path and the oracle's way back from them;
+- ``dagger``: a DAgger round (Ross et al. 2011): the agent of ``rollout.checkpoint`` drives
+  (with its own graph memory and recurrent state), and each step executes the oracle's action
+  instead with probability ``rollout.beta``; its previous action is what was executed.
+
+``stop_examples: K`` adds K STOP-labelled steps at each episode's end: the first K times the
+oracle says STOP, a turn in place (or a forward step that stays within the oracle's stop radius)
+is executed instead, so the data holds K + 1 STOP states around the goal rather than one.
+
+Each step stores the observation the label was given at and the label (obs_t, a*_t), the action
+executed from it, the final STOP step included, with geodesic distance, progress p*, goal sensor
+s*, the pose at obs_t, and whether that pose is off the oracle's own path from the episode's
+start (a pose it never takes, to half a step and half a turn). The driver's randomness is seeded
+from the episode's triple, so a rerun writes the same shards. Layout and guarantees:
+:mod:`tsgm.data.shards` and ``docs/data.md``.
 
 Parallelism: shards are independent tasks run by ``workers`` spawned processes (spawn: forking
 after a GL context hangs, and each worker builds its own env), and/or by Hydra multirun over
@@ -25,6 +42,9 @@ lists whose file verifies (``verify``: size or sha256) and recollects the rest.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import math
 import multiprocessing as mp
 import queue as queue_mod
 import time
@@ -56,9 +76,20 @@ from tsgm.data.shards import (
     utc_now,
     write_manifest,
 )
+from tsgm.sim.actions import (
+    ACTION_NAMES,
+    MOVE_FORWARD,
+    NUM_ACTIONS,
+    STOP,
+    TURN_LEFT,
+    TURN_RIGHT,
+)
 
 DET_KEYS = ("det_boxes", "det_categories", "det_scores", "det_instance_ids", "det_mask")
 MAX_SAMPLING_ATTEMPTS = 8
+POLICIES = ("oracle", "dart", "dagger")
+OFF_PATH_DISTANCE = 0.125  # metres: half a forward step
+OFF_PATH_HEADING = math.radians(5.0)  # half a turn
 
 
 # ----------------------------------------------------------------------------------------------
@@ -75,6 +106,18 @@ class CollectEnvConfig:
     min_detection_pixels: int = 12
     oracle_stop_radius: float = 0.5
     sliding: bool = True  # blocked forward steps slide along walls (tsgm.sim.motion)
+
+
+@dataclass
+class CollectRolloutConfig:
+    """Who drives the episodes; the oracle labels every visited state either way."""
+
+    policy: str = "oracle"  # oracle | dart | dagger
+    noise: float = 0.25  # dart: chance a step executes a random other move
+    checkpoint: str | None = None  # dagger: the tsgm-train / tsgm-finetune checkpoint
+    beta: float = 0.0  # dagger: chance a step executes the oracle's action instead
+    deterministic: bool = False  # dagger: the agent's argmax instead of a sample
+    round: int = 0  # the DAgger round (recorded in the manifest)
 
 
 @dataclass
@@ -105,6 +148,8 @@ class CollectConfig:
     job_index: int = 0
     verify: str = "sha256"  # how a rerun checks completed shards: size | sha256
     progress: bool = True
+    stop_examples: int = 0  # K STOP-labelled steps added at each episode's end
+    rollout: CollectRolloutConfig = field(default_factory=CollectRolloutConfig)
     env: CollectEnvConfig = field(default_factory=CollectEnvConfig)
     storage: CollectStorageConfig = field(default_factory=CollectStorageConfig)
     debug: Any = None
@@ -161,6 +206,8 @@ def data_config(cfg: Any) -> dict[str, Any]:
     if cfg.episodes_per_house < 1 or cfg.episodes_per_shard < 1:
         raise ValueError("episodes_per_house and episodes_per_shard must be >= 1")
     storage = StorageConfig(**_plain(cfg.storage))  # validates
+    if cfg.stop_examples < 0:
+        raise ValueError(f"stop_examples must be >= 0, got {cfg.stop_examples}")
     return {
         "split": str(cfg.split),
         "houses": resolve_houses(cfg),
@@ -168,9 +215,42 @@ def data_config(cfg: Any) -> dict[str, Any]:
         "episodes_per_shard": int(cfg.episodes_per_shard),
         "difficulty_mix": mix,
         "seed": int(cfg.seed),
+        "stop_examples": int(cfg.stop_examples),
+        "rollout": rollout_config(cfg.rollout),
         "env": _plain(cfg.env),
         "storage": asdict(storage),
     }
+
+
+def rollout_config(rollout: Any) -> dict[str, Any]:
+    """The ``rollout`` node, checked, as recorded in the manifest: a DAgger checkpoint becomes
+    an absolute path with its sha256, so a rerun against a changed file is refused."""
+    r = _plain(rollout)
+    policy = r["policy"]
+    if policy not in POLICIES:
+        raise ValueError(f"rollout.policy={policy!r}: choose one of {list(POLICIES)}")
+    for key in ("noise", "beta"):
+        if not 0.0 <= float(r[key]) <= 1.0:
+            raise ValueError(f"rollout.{key}={r[key]!r} must be in [0, 1]")
+    if r["round"] < 0:
+        raise ValueError(f"rollout.round must be >= 0, got {r['round']}")
+    out = {"policy": policy, "round": int(r["round"])}
+    if policy == "dart":
+        out["noise"] = float(r["noise"])
+    if policy != "dagger":
+        if r["checkpoint"] is not None:
+            raise ValueError(f"rollout.checkpoint={r['checkpoint']!r} is read only by "
+                             "rollout.policy=dagger")
+        return out
+    if r["checkpoint"] is None:
+        raise ValueError("rollout.policy=dagger needs rollout.checkpoint (a tsgm-train or "
+                         "tsgm-finetune checkpoint to roll out)")
+    path = Path(r["checkpoint"]).expanduser().resolve()
+    if not path.is_file():
+        raise FileNotFoundError(f"rollout.checkpoint: no checkpoint at {path}")
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    return {**out, "checkpoint": str(path), "checkpoint_sha256": digest,
+            "beta": float(r["beta"]), "deterministic": bool(r["deterministic"])}
 
 
 def make_plan(data_cfg: dict[str, Any]) -> list[ShardTask]:
@@ -216,14 +296,153 @@ def make_env(env_cfg: dict[str, Any], house_seed: int, difficulty: str = "easy")
     return gym.make(ENV_ID, house_seed=house_seed, difficulty=difficulty, **env_cfg)
 
 
-def collect_episode(
-    env, seed: int, house_seed: int, index: int, difficulty: str
-) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Run the oracle for episode ``index`` of the env's house; returns (steps, episode meta).
+class OracleDriver:
+    """Executes the oracle's labels (the paper's data)."""
 
-    ``steps`` holds (obs_t, a_t) pairs - the observation the action was taken from - for
-    every step up to and including the final STOP (or the last step before truncation)."""
+    def start(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+
+    def choose(self, obs: dict[str, np.ndarray], label: int) -> int:
+        return label
+
+    def record(self, executed: int) -> None:
+        """The action that was finally executed (after a stop example overrode the choice)."""
+
+
+class DartDriver(OracleDriver):
+    """DART noise: with probability ``noise`` a random move other than the label."""
+
+    def __init__(self, noise: float) -> None:
+        self.noise = float(noise)
+
+    def choose(self, obs: dict[str, np.ndarray], label: int) -> int:
+        if self.rng.random() >= self.noise:
+            return label
+        moves = [a for a in (MOVE_FORWARD, TURN_LEFT, TURN_RIGHT) if a != label]
+        return int(moves[int(self.rng.integers(len(moves)))])
+
+
+class AgentDriver(OracleDriver):
+    """A DAgger round: the checkpoint's agent drives; with probability ``beta`` a step
+    executes the oracle's label instead. The agent acts at every step (its graph memory and
+    recurrent state see every observation) and its previous action is the executed one."""
+
+    def __init__(self, checkpoint: str, beta: float, deterministic: bool) -> None:
+        import torch
+
+        from tsgm.train.bc import load_agent
+
+        torch.set_num_threads(1)  # one env per worker process: no intra-op oversubscription
+        self.agent = load_agent(checkpoint)
+        self.beta = float(beta)
+        self.deterministic = bool(deterministic)
+
+    def start(self, rng: np.random.Generator) -> None:
+        import torch
+
+        super().start(rng)
+        self.state = None
+        self.generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+
+    def choose(self, obs: dict[str, np.ndarray], label: int) -> int:
+        action, self.state, _ = self.agent.act(obs, self.state, self.deterministic,
+                                               generator=self.generator)
+        return label if self.rng.random() < self.beta else int(action[0])
+
+    def record(self, executed: int) -> None:
+        self.state.prev_action = self.state.prev_action.new_tensor([executed])
+
+
+def make_driver(rollout: dict[str, Any]) -> OracleDriver:
+    """The driver of a recorded ``rollout`` config (:func:`rollout_config`)."""
+    if rollout["policy"] == "dart":
+        return DartDriver(rollout["noise"])
+    if rollout["policy"] == "dagger":
+        return AgentDriver(rollout["checkpoint"], rollout["beta"], rollout["deterministic"])
+    return OracleDriver()
+
+
+def check_checkpoint(rollout: dict[str, Any], env_cfg: dict[str, Any]) -> None:
+    """Fail before any shard is written if a DAgger checkpoint cannot drive this env: it must
+    load (:func:`tsgm.train.bc.load_agent` names the file and what is wrong) and act on one
+    observation of the collection env."""
+    if rollout["policy"] != "dagger":
+        return
+    from tsgm.sim.splits import split_seeds
+    from tsgm.train.bc import CheckpointError
+
+    try:
+        driver = make_driver(rollout)
+    except CheckpointError as e:
+        raise CheckpointError(f"rollout.checkpoint: {e}") from None
+    env = make_env(env_cfg, split_seeds("train")[0])
+    try:
+        obs, _ = env.reset(seed=0)
+        driver.start(np.random.default_rng(0))
+        try:
+            driver.record(driver.choose(obs, int(env.unwrapped.oracle_action())))
+        except Exception as e:
+            raise ValueError(
+                f"rollout.checkpoint {rollout['checkpoint']}: its agent cannot act on this "
+                f"collection's observations ({type(e).__name__}: {e})"
+            ) from e
+    finally:
+        env.close()
+
+
+def stop_example_move(env: Any, rng: np.random.Generator) -> int:
+    """A move for a stop example: a turn in place, or a forward step if it is free and ends
+    within the oracle's stop radius (the state after it is still a STOP state)."""
+    from tsgm.sim.motion import forward_target
+
     u = env.unwrapped
+    moves = [TURN_LEFT, TURN_RIGHT]
+    target = forward_target(u.position, u.heading, u.forward_step)
+    grid = u.sim.house.navgrid
+    if (grid.segment_is_free(u.position, target)
+            and float(u.goal_field.distance(target)) <= u.oracle_stop_radius):
+        moves.append(MOVE_FORWARD)
+    return int(moves[int(rng.integers(len(moves)))])
+
+
+def oracle_path(env: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (positions (n, 2), headings (n,)) of the oracle's own rollout from the episode's
+    start, under the env's motion."""
+    from tsgm.sim.oracle import rollout_oracle
+
+    u = env.unwrapped
+    ep = u.episode
+    ref = rollout_oracle(u.sim.house.navgrid, u.goal_field, ep.start_position, ep.start_heading,
+                         max_steps=u.max_steps, forward_step=u.forward_step,
+                         turn_angle=u.turn_angle, stop_radius=u.oracle_stop_radius,
+                         success_distance=u.success_distance, sliding=u.sliding)
+    return ref.positions, ref.headings
+
+
+def off_path(position: Any, heading: float, path: tuple[np.ndarray, np.ndarray]) -> bool:
+    """No pose of ``path`` is within half a step and half a turn of this one."""
+    positions, headings = path
+    near = np.hypot(*(positions - np.asarray(position)).T) <= OFF_PATH_DISTANCE
+    turn = np.abs((headings - heading + math.pi) % (2 * math.pi) - math.pi) <= OFF_PATH_HEADING
+    return not bool((near & turn).any())
+
+
+def driver_rng(seed: int, house_seed: int, index: int) -> np.random.Generator:
+    """The driver's generator for one episode (its own stream, apart from the env's)."""
+    return np.random.default_rng(np.random.SeedSequence([seed, house_seed, index, 1]))
+
+
+def collect_episode(
+    env, seed: int, house_seed: int, index: int, difficulty: str,
+    driver: OracleDriver | None = None, stop_examples: int = 0,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Run episode ``index`` of the env's house with ``driver`` (default: the oracle), the
+    oracle labelling every step; returns (steps, episode meta).
+
+    ``steps`` holds (obs_t, a*_t, executed_t) for every step up to and including the final STOP
+    (or the last step before truncation)."""
+    u = env.unwrapped
+    driver = driver or OracleDriver()
     last: Exception | None = None
     for attempt in range(MAX_SAMPLING_ATTEMPTS):
         reset_seed = episode_seed(seed, house_seed, index, attempt)
@@ -239,22 +458,33 @@ def collect_episode(
             f"house {house_seed}: no {difficulty} episode from {MAX_SAMPLING_ATTEMPTS} seeds "
             f"for episode {index} ({last})"
         )
+    rng = driver_rng(seed, house_seed, index)
+    driver.start(rng)
+    path = oracle_path(env)
     rows: dict[str, list[Any]] = {k: [] for k in STEP_FIELDS if k not in ("episode", "t")}
+    extra_stops = 0
     done = False
     while not done:
-        action = u.oracle_action()
+        label = u.oracle_action()
+        executed = driver.choose(obs, label)
+        if label == STOP and extra_stops < stop_examples:
+            executed = stop_example_move(env, rng)
+            extra_stops += 1
+        driver.record(executed)
         rows["rgb"].append(obs["rgb"])
         rows["depth"].append(obs["depth"])
         for k in DET_KEYS:
             rows[k].append(obs[k])
-        rows["action"].append(action)
+        rows["action"].append(label)
+        rows["executed"].append(executed)
+        rows["off_path"].append(off_path(info["agent_position"], info["agent_heading"], path))
         rows["distance_to_goal"].append(info["distance_to_goal"])
         rows["progress"].append(info["progress"])
         rows["goal_sensor"].append(info["goal_sensor"])
         rows["collided"].append(info["collided"])
         rows["position"].append(info["agent_position"])
         rows["heading"].append(info["agent_heading"])
-        obs, _, terminated, truncated, info = env.step(action)
+        obs, _, terminated, truncated, info = env.step(executed)
         done = terminated or truncated
     ep = u.episode
     steps = {k: np.stack([np.asarray(v) for v in vals]) for k, vals in rows.items()}
@@ -276,32 +506,46 @@ def collect_episode(
         "truncated": bool(truncated),
         "spl": info["spl"],
         "path_length": info["path_length"],
+        "collisions": info["collisions"],
+        "off_path_steps": int(steps["off_path"].sum()),
+        "stop_examples": extra_stops,
         **{k: obs[k] for k in ("goal_rgb", "goal_depth") + tuple(f"goal_{d}" for d in DET_KEYS)},
     }
     return steps, meta
+
+
+def episode_stats(steps: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
+    """What the collection's metrics sum over episodes (labels, executed actions, off-path
+    steps, collisions, successes)."""
+    return {
+        "steps": len(steps["action"]),
+        "success": bool(meta["success"]),
+        "difficulty": meta["difficulty"],
+        "labels": np.bincount(steps["action"], minlength=NUM_ACTIONS).tolist(),
+        "executed": np.bincount(steps["executed"], minlength=NUM_ACTIONS).tolist(),
+        "off_path": int(meta["off_path_steps"]),
+        "collisions": int(meta["collisions"]),
+        "stop_examples": int(meta["stop_examples"]),
+    }
 
 
 def collect_shard(
     task: ShardTask,
     data_cfg: dict[str, Any],
     out_dir: str | Path,
-    on_episode: Callable[[int, bool, str], None] | None = None,
+    on_episode: Callable[[dict[str, Any]], None] | None = None,
+    driver: OracleDriver | None = None,
 ) -> ShardInfo:
-    """Collect one shard's episodes and write it (``<name>.tmp``, then atomic rename)."""
-    from tsgm import sim
-    from tsgm.sim.navgrid import GEODESIC_VERSION
-
+    """Collect one shard's episodes and write it (``<name>.tmp``, then atomic rename).
+    ``driver``: made from the config when not given (a worker reuses its agent)."""
     out_dir = Path(out_dir)
     mix = data_cfg["difficulty_mix"]
+    driver = driver or make_driver(data_cfg["rollout"])
     env = make_env(data_cfg["env"], task.house_seed, mix[0])
     try:
         u = env.unwrapped
         dims = {"H": u.rig.height, "W": u.rig.pano_width, "K": u.detector.max_detections}
-        attrs = {
-            "generator_version": sim.GENERATOR_VERSION,
-            "geodesic_version": GEODESIC_VERSION,
-            "config": data_cfg,
-        }
+        attrs = {**collection_versions(), "config": data_cfg}
         with ShardWriter(
             out_dir / task.name,
             house_seed=task.house_seed,
@@ -314,20 +558,34 @@ def collect_shard(
                 difficulty = episode_difficulty(mix, task.house_seed, index)
                 try:
                     steps, meta = collect_episode(
-                        env, data_cfg["seed"], task.house_seed, index, difficulty
+                        env, data_cfg["seed"], task.house_seed, index, difficulty, driver,
+                        data_cfg["stop_examples"],
                     )
                 except Exception as e:
                     raise RuntimeError(f"{task.name}: episode {index} ({difficulty}): {e}") from e
                 writer.add_episode(steps, meta)
                 if on_episode is not None:
-                    on_episode(len(steps["action"]), bool(meta["success"]), difficulty)
+                    on_episode(episode_stats(steps, meta))
             return writer.finish()
     finally:
         env.close()
 
 
+def collection_versions() -> dict[str, int]:
+    """The code versions a collection records (shard attributes and manifest): data made by
+    different ones is not comparable, and cannot be resumed or mixed."""
+    from tsgm import sim
+    from tsgm.data.shards import FORMAT_VERSION
+    from tsgm.sim.motion import MOTION_VERSION
+    from tsgm.sim.navgrid import GEODESIC_VERSION
+
+    return {"generator_version": sim.GENERATOR_VERSION, "geodesic_version": GEODESIC_VERSION,
+            "motion_version": MOTION_VERSION, "format_version": FORMAT_VERSION}
+
+
 # --- worker processes (spawned) ---
 _PROGRESS: Any = None
+_DRIVERS: dict[str, OracleDriver] = {}  # one per rollout config in each worker (agent loaded once)
 
 
 def _init_worker(progress_queue: Any) -> None:
@@ -338,11 +596,11 @@ def _init_worker(progress_queue: Any) -> None:
 def _worker_collect(
     task: ShardTask, data_cfg: dict[str, Any], out_dir: str
 ) -> tuple[ShardInfo, float]:
-    def report(steps: int, success: bool, difficulty: str) -> None:
-        _PROGRESS.put((steps, success, difficulty))
-
     t0 = time.perf_counter()
-    info = collect_shard(task, data_cfg, out_dir, report)
+    key = json.dumps(data_cfg["rollout"], sort_keys=True)
+    if key not in _DRIVERS:
+        _DRIVERS[key] = make_driver(data_cfg["rollout"])
+    info = collect_shard(task, data_cfg, out_dir, _PROGRESS.put, _DRIVERS[key])
     return info, time.perf_counter() - t0
 
 
@@ -370,8 +628,6 @@ def run_collection(cfg: Any, metrics_dir: str | Path | None = None) -> dict[str,
     Returns the metrics (also written as ``metrics.json`` into ``metrics_dir`` if given)."""
     from tqdm import tqdm
 
-    from tsgm import sim
-    from tsgm.sim.navgrid import GEODESIC_VERSION
     from tsgm.utils import write_metrics
 
     if cfg.verify not in VERIFY_MODES[1:]:
@@ -382,7 +638,9 @@ def run_collection(cfg: Any, metrics_dir: str | Path | None = None) -> dict[str,
     plan = make_plan(data_cfg)
     mine = plan[cfg.job_index :: cfg.num_jobs]
     out = Path(cfg.out_dir).expanduser().resolve()
-    versions = {"generator_version": sim.GENERATOR_VERSION, "geodesic_version": GEODESIC_VERSION}
+    versions = collection_versions()
+    # a DAgger checkpoint that cannot drive fails here, before the directory is touched
+    check_checkpoint(data_cfg["rollout"], data_cfg["env"])
 
     with locked_manifest(out) as manifest:
         if manifest is None:
@@ -430,14 +688,20 @@ def run_collection(cfg: Any, metrics_dir: str | Path | None = None) -> dict[str,
     difficulties: Counter[str] = Counter()
     n_eps = sum(t.episodes for t in todo)
     bar = tqdm(total=n_eps, unit="ep", disable=not cfg.progress or not todo, dynamic_ncols=True)
-    counters = {"steps": 0, "episodes": 0, "successes": 0}
+    counters = {"steps": 0, "episodes": 0, "successes": 0, "off_path": 0, "collisions": 0,
+                "stop_examples": 0}
+    labels, executed = np.zeros(NUM_ACTIONS, np.int64), np.zeros(NUM_ACTIONS, np.int64)
     t0 = time.perf_counter()
 
-    def on_episode(steps: int, success: bool, difficulty: str) -> None:
-        counters["steps"] += steps
+    def on_episode(stats: dict[str, Any]) -> None:
+        counters["steps"] += stats["steps"]
         counters["episodes"] += 1
-        counters["successes"] += int(success)
-        difficulties[difficulty] += 1
+        counters["successes"] += int(stats["success"])
+        for k in ("off_path", "collisions", "stop_examples"):
+            counters[k] += stats[k]
+        labels[:] += stats["labels"]
+        executed[:] += stats["executed"]
+        difficulties[stats["difficulty"]] += 1
         bar.update(1)
         bar.set_postfix(steps_s=f"{counters['steps'] / (time.perf_counter() - t0):.0f}")
 
@@ -484,7 +748,16 @@ def run_collection(cfg: Any, metrics_dir: str | Path | None = None) -> dict[str,
         "episodes": sum(s.episodes for s in written),
         "steps": steps,
         "successes": sum(s.successes for s in written),
+        # success of the executed episodes (the oracle's own with rollout.policy=oracle)
         "oracle_success": sum(s.successes for s in written) / max(1, counters["episodes"]),
+        "rollout": data_cfg["rollout"],
+        "stop_examples_per_episode": data_cfg["stop_examples"],
+        # the data-source table of docs/data.md, over this run's episodes
+        "label_distribution": _shares(labels),
+        "executed_distribution": _shares(executed),
+        "off_path_share": counters["off_path"] / max(1, counters["steps"]),
+        "collisions_per_episode": counters["collisions"] / max(1, counters["episodes"]),
+        "stop_labels_per_episode": int(labels[STOP]) / max(1, counters["episodes"]),
         "episodes_by_difficulty": dict(difficulties),
         "mean_episode_steps": steps / max(1, sum(s.episodes for s in written)),
         "bytes_written": nbytes,
@@ -517,12 +790,17 @@ def run_collection(cfg: Any, metrics_dir: str | Path | None = None) -> dict[str,
     return metrics
 
 
+def _shares(counts: np.ndarray) -> dict[str, float]:
+    total = max(1, int(counts.sum()))
+    return {name: int(c) / total for name, c in zip(ACTION_NAMES, counts, strict=True)}
+
+
 def _run_pool(
     todo: list[ShardTask],
     data_cfg: dict[str, Any],
     out: Path,
     workers: int,
-    on_episode: Callable[[int, bool, str], None],
+    on_episode: Callable[[dict[str, Any]], None],
     on_shard: Callable[[ShardInfo, float], None],
 ) -> None:
     """Run shard tasks on ``workers`` spawned processes, relaying per-episode progress."""
@@ -532,7 +810,7 @@ def _run_pool(
     def drain(timeout: float) -> None:
         try:
             while True:
-                on_episode(*progress.get(timeout=timeout))
+                on_episode(progress.get(timeout=timeout))
         except queue_mod.Empty:
             pass
 

@@ -1,4 +1,7 @@
-"""Behaviour-cloning data: fixed-length windows of oracle episodes for truncated BPTT.
+"""Behaviour-cloning data: fixed-length windows of oracle-labelled episodes for truncated BPTT.
+
+The data may span several collection directories (an aggregate: oracle data, DART data, DAgger
+rounds), if :func:`tsgm.data.shards.check_mixable` accepts them together.
 
 An episode of L steps is cut into ``ceil(L / T)`` consecutive, non-overlapping windows of
 ``T = seq_len`` steps; the last one is padded. Item contract (``docs/data.md`` is the reference
@@ -14,9 +17,15 @@ det_categories            (T, K)           int64    COCO id, 0 = none
 det_scores                (T, K)           float32
 det_instance_ids          (T, K)           int64    -1 = none
 det_mask                  (T, K)           bool     a real detection
-action                    (T,)             int64    oracle action a*_t; -100 in padding
-prev_action               (T,)             int64    a*_{t-1}; -1 at the episode's first step
-                                                    and in padding (shift by 1 for an embedding)
+action                    (T,)             int64    oracle action a*_t (the label); -100 in
+                                                    padding
+prev_action               (T,)             int64    the action executed at t-1 (a*_{t-1} for
+                                                    oracle data; the driver's under DART or
+                                                    DAgger, as the agent sees its own when it
+                                                    acts); -1 at the episode's first step and in
+                                                    padding (shift by 1 for an embedding)
+executed / off_path       (T,)             int64 /  the action executed from step t / its pose
+                                           bool     is off the oracle's own path
 progress                  (T,)             float32  p*_t
 goal_sensor               (T,)             float32  s*_t in {0, 1}
 distance_to_goal          (T,)             float32  geodesic metres
@@ -65,7 +74,7 @@ from tsgm.data.shards import (
     PATH_TYPES,
     STEP_FIELDS,
     ShardReader,
-    open_shards,
+    open_collections,
 )
 
 PAD_INDEX = -1
@@ -85,6 +94,8 @@ _ITEM_DTYPES: dict[str, type] = {
     "det_instance_ids": np.int64,
     "det_mask": np.bool_,
     "action": np.int64,
+    "executed": np.int64,
+    "off_path": np.bool_,
     "distance_to_goal": np.float32,
     "progress": np.float32,
     "goal_sensor": np.float32,
@@ -96,22 +107,25 @@ _PAD_VALUE = {"action": IGNORE_ACTION, "det_instance_ids": -1}
 
 
 class TrajectoryDataset(Dataset):
-    """Windows of ``seq_len`` steps over the shards of a collection directory.
+    """Windows of ``seq_len`` steps over the shards of one or more collection directories.
 
     ``keys`` / ``goal_keys`` restrict what is read (e.g. only ``rgb``/``depth`` for a
     descriptor fit); ``verify`` ("none" | "size" | "sha256") and ``on_error`` ("raise" | "skip") are
     passed to :func:`tsgm.data.shards.open_shards`. ``successful_only`` drops the (rare)
-    episodes where the oracle did not succeed. ``episode_filter`` is called once per episode
+    episodes where the oracle drove and did not succeed (under DART or DAgger an episode that
+    fails still carries the oracle's labels, which are what is learnt, so it is kept).
+    ``episode_filter`` is called once per episode
     with its metadata (``house_seed``, ``episode_index``, ``difficulty``, ``path_type``,
     ``success``, ``length``) and keeps the episode if it returns True. ``features_dir``: a
     ``features/<encoder hash>`` directory of :func:`tsgm.data.features.cache_features`; its
     frozen features are joined into the items (``graph_image_features``,
     ``graph_object_features``, ``graph_goal_features``), every shard's file checked against
-    the shard when opening (a mismatch raises FeatureError naming the file)."""
+    the shard when opening (a mismatch raises FeatureError naming the file). With several
+    ``root`` directories, ``features_dir`` is a list with one directory per root."""
 
     def __init__(
         self,
-        root: str | Path,
+        root: str | Path | Sequence[str | Path],
         seq_len: int = 32,
         *,
         keys: Sequence[str] | None = None,
@@ -120,11 +134,12 @@ class TrajectoryDataset(Dataset):
         on_error: str = "raise",
         successful_only: bool = True,
         episode_filter: Callable[[dict[str, Any]], bool] | None = None,
-        features_dir: str | Path | None = None,
+        features_dir: str | Path | Sequence[str | Path] | None = None,
     ) -> None:
         if seq_len < 1:
             raise ValueError(f"seq_len must be >= 1, got {seq_len}")
-        self.root = Path(root)
+        self.roots = _paths(root)
+        self.root = self.roots[0]
         self.seq_len = int(seq_len)
         self.keys = tuple(STEP_KEYS if keys is None else keys)
         self.goal_keys = tuple(GOAL_KEYS if goal_keys is None else goal_keys)
@@ -134,18 +149,30 @@ class TrajectoryDataset(Dataset):
         for k in self.goal_keys:
             if k not in GOAL_KEYS:
                 raise ValueError(f"unknown goal key {k!r}; choose among {list(GOAL_KEYS)}")
-        self.manifest, self.readers, self.bad_shards = open_shards(root, verify, on_error)
+        self.manifests, per_root, self.bad_shards = open_collections(self.roots, verify,
+                                                                     on_error)
+        self.manifest = self.manifests[0]
+        self.readers = [r for readers in per_root for r in readers]
+        driven = [m.config.get("rollout", {}).get("policy", "oracle") for m in self.manifests]
+        oracle_driven = [d == "oracle" for d, readers in zip(driven, per_root, strict=True)
+                         for _ in readers]
         if not self.readers:
-            raise ValueError(f"{self.root}: no usable shards")
+            raise ValueError(f"{', '.join(map(str, self.roots))}: no usable shards")
         dims = {tuple(sorted(r.dims.items())) for r in self.readers}
         if len(dims) != 1:
             raise ValueError(f"{self.root}: shards disagree on panorama/detection sizes {dims}")
         self.dims = dict(self.readers[0].dims)
-        self.features_dir = None if features_dir is None else Path(features_dir)
+        self.features_dirs = None if features_dir is None else _paths(features_dir)
+        self.features_dir = None if self.features_dirs is None else self.features_dirs[0]
         self.feature_readers: list[FeatureReader] | None = None
         self.feature_dims: dict[str, int] = {}  # Di, Do of the cached features
-        if self.features_dir is not None:
-            self.feature_readers = open_features(self.features_dir, self.readers)
+        if self.features_dirs is not None:
+            if len(self.features_dirs) != len(self.roots):
+                raise ValueError(f"features_dir: {len(self.features_dirs)} directories for "
+                                 f"{len(self.roots)} collections (one per collection)")
+            self.feature_readers = [
+                f for fd, readers in zip(self.features_dirs, per_root, strict=True)
+                for f in open_features(fd, readers)]
             first = self.feature_readers[0]
             self.feature_dims = {"Di": first.image_dim, "Do": first.object_dim}
 
@@ -163,7 +190,7 @@ class TrajectoryDataset(Dataset):
                     "success": bool(e["success"][row]),
                     "length": int(e["length"][row]),
                 }
-                if successful_only and not meta["success"]:
+                if successful_only and oracle_driven[s] and not meta["success"]:
                     dropped += 1
                     continue
                 if episode_filter is not None and not episode_filter(meta):
@@ -218,13 +245,13 @@ class TrajectoryDataset(Dataset):
         t_len = self.seq_len
         # one extra leading row gives prev_action without a second read
         lead = 1 if start > 0 else 0
-        keys = list(self.keys) if "action" in self.keys else [*self.keys, "action"]
+        keys = list(self.keys) if "executed" in self.keys else [*self.keys, "executed"]
         data = reader.read_steps(row, start - lead, start + n, keys)
-        actions = data["action"].astype(np.int64)
+        executed = data["executed"].astype(np.int64)
         prev = np.full(t_len, -1, np.int64)
-        prev[1:n] = actions[lead : lead + n - 1]
+        prev[1:n] = executed[lead : lead + n - 1]
         if lead:
-            prev[0] = actions[0]
+            prev[0] = executed[0]
         out: dict[str, torch.Tensor] = {}
         for k in self.keys:
             arr = data[k][lead:]
@@ -393,10 +420,37 @@ def collate_windows(items: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch
     return {k: torch.from_numpy(np.stack([it[k].numpy() for it in items])) for k in items[0]}
 
 
-def _val_hash(house_seed: int, episode_index: int) -> float:
-    """A stable number in [0, 1) per episode, for a deterministic train/val split."""
-    (v,) = np.random.SeedSequence([house_seed, episode_index, 0x7A1]).generate_state(1)
+def _paths(value: str | Path | Sequence[str | Path]) -> list[Path]:
+    if isinstance(value, (str, Path)):
+        return [Path(value)]
+    paths = [Path(v) for v in value]
+    if not paths:
+        raise ValueError("no collection directories given")
+    return paths
+
+
+def _house_hash(house_seed: int) -> float:
+    """A stable number in [0, 1) per house, for a deterministic train/val split."""
+    (v,) = np.random.SeedSequence([house_seed, 0x7A1]).generate_state(1)
     return float(v) / 2**32
+
+
+def held_out_houses(houses: Sequence[int], fraction: float) -> list[int]:
+    """The validation houses: ``round(fraction * len(houses))`` of them (at least one when
+    ``fraction > 0``), the ones with the lowest stable hash, so the choice does not depend on
+    the order or on which other houses are there. Validating on whole held-out houses, as the
+    test set is made of unseen houses, measures generalisation to new houses rather than to new
+    episodes of seen ones."""
+    houses = sorted(set(int(h) for h in houses))
+    if fraction <= 0:
+        return []
+    n = max(1, round(fraction * len(houses)))
+    if n >= len(houses):
+        raise ValueError(
+            f"val_fraction={fraction} holds out {n} of the collection's {len(houses)} "
+            f"house(s), leaving none to train on: collect more houses or set val_fraction=0"
+        )
+    return sorted(sorted(houses, key=_house_hash)[:n])
 
 
 try:  # a LightningDataModule when lightning is installed (it is a dependency)
@@ -408,17 +462,18 @@ except ImportError:  # pragma: no cover
 
 
 class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
-    """Train/val loaders over one collection directory.
+    """Train/val loaders over one or more collection directories (an aggregate).
 
-    ``val_fraction`` of the episodes (a stable hash of house and episode index) go to
-    validation. ``carry_state=True`` uses :class:`EpisodeLaneBatchSampler` (stateful truncated
-    BPTT; with DDP pass ``use_distributed_sampler=False`` to the Trainer - the sampler shards
-    by rank itself); ``False`` shuffles windows independently. ``features_dir``: cached frozen
-    features joined into the items of both sets (see :class:`TrajectoryDataset`)."""
+    ``val_fraction`` of the collections' houses (:func:`held_out_houses`) go to validation,
+    whole: no episode of a validation house is trained on. ``carry_state=True`` uses
+    :class:`EpisodeLaneBatchSampler` (stateful truncated BPTT; with DDP pass
+    ``use_distributed_sampler=False`` to the Trainer - the sampler shards by rank itself);
+    ``False`` shuffles windows independently. ``features_dir``: cached frozen features joined
+    into the items of both sets (see :class:`TrajectoryDataset`)."""
 
     def __init__(
         self,
-        root: str | Path,
+        root: str | Path | Sequence[str | Path],
         seq_len: int = 32,
         batch_size: int = 8,
         num_workers: int = 0,
@@ -429,12 +484,13 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
         keys: Sequence[str] | None = None,
         successful_only: bool = True,
         pin_memory: bool = False,
-        features_dir: str | Path | None = None,
+        features_dir: str | Path | Sequence[str | Path] | None = None,
     ) -> None:
         super().__init__()
         if not 0.0 <= val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
-        self.root = Path(root)
+        self.roots = _paths(root)
+        self.root = self.roots[0]
         self.seq_len = seq_len
         self.batch_size = batch_size
         self.num_workers = num_workers
@@ -452,20 +508,25 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
     def setup(self, stage: str | None = None) -> None:
         if self.train_set is not None:
             return
-        frac = self.val_fraction
+        from tsgm.data.shards import read_manifest
+
+        houses = [info.house_seed for r in self.roots
+                  for info in read_manifest(r).shards.values()]
+        self.val_houses = held_out_houses(houses, self.val_fraction)
+        held = set(self.val_houses)
         kw = dict(seq_len=self.seq_len, keys=self.keys, successful_only=self.successful_only,
                   features_dir=self.features_dir)
         self.train_set = TrajectoryDataset(
-            self.root,
+            self.roots,
             verify=self.verify,
-            episode_filter=lambda m: _val_hash(m["house_seed"], m["episode_index"]) >= frac,
+            episode_filter=lambda m: m["house_seed"] not in held,
             **kw,
         )
-        if frac > 0:
+        if held:
             self.val_set = TrajectoryDataset(
-                self.root,
+                self.roots,
                 verify="none",  # verified a moment ago
-                episode_filter=lambda m: _val_hash(m["house_seed"], m["episode_index"]) < frac,
+                episode_filter=lambda m: m["house_seed"] in held,
                 **kw,
             )
 

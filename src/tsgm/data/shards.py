@@ -1,8 +1,12 @@
-"""Trajectory shards: chunked, compressed HDF5 files of oracle episodes plus a JSON manifest.
+"""Trajectory shards: chunked, compressed HDF5 files of oracle-labelled episodes plus a JSON
+manifest.
 
 One shard holds a run of consecutive episodes of one house (``shard-h<house>-e<first>.h5``).
 Steps of all its episodes are concatenated along one axis so that a window of T steps is one
-contiguous slice (a few chunks) per dataset. Layout (``FORMAT_VERSION`` 1; H, W = panorama
+contiguous slice (a few chunks) per dataset. Every step's ``action`` is the oracle's label; what
+was executed from it (``executed``) is the oracle's action too for oracle data, and differs where
+a DART or DAgger driver (:mod:`tsgm.data.collect`) or a stop example took another one. Layout
+(``FORMAT_VERSION`` 2; H, W = panorama
 height/width, K = max detections, N = steps in the shard, E = episodes in the shard)::
 
     /steps/rgb               (N, H, W, 3) uint8      chunks (chunk_steps, H, W, 3)
@@ -12,7 +16,11 @@ height/width, K = max detections, N = steps in the shard, E = episodes in the sh
     /steps/det_scores        (N, K)       float32
     /steps/det_instance_ids  (N, K)       int32      -1 = none
     /steps/det_mask          (N, K)       uint8      1 = a real detection
-    /steps/action            (N,)         int8       oracle action taken from this observation
+    /steps/action            (N,)         int8       the oracle's action from this observation
+    /steps/executed          (N,)         int8       the action executed from it (the next
+                                                     step's previous action)
+    /steps/off_path          (N,)         uint8      this pose is not on the oracle's own path
+                                                     from the episode's start
     /steps/distance_to_goal  (N,)         float32    geodesic metres, at this observation
     /steps/progress          (N,)         float32    p* = clip(1 - d / d_start, 0, 1)
     /steps/goal_sensor       (N,)         uint8      s* = d < success distance (1 m)
@@ -30,7 +38,8 @@ height/width, K = max detections, N = steps in the shard, E = episodes in the sh
               goal_heading, geodesic_distance, euclidean_distance   float64 as in the spec
     /episodes/difficulty, path_type      (E,) int8 codes into DIFFICULTY_LABELS / PATH_TYPES
     /episodes/episode_id                 (E,) utf-8 string
-    /episodes/success, truncated (uint8), spl, path_length (float32)
+    /episodes/success, truncated (uint8), spl, path_length (float32)  of the executed episode
+    /episodes/collisions, off_path_steps, stop_examples   (E,) int32
 
 Big per-step arrays are chunked by ``chunk_steps`` whole frames, small ones by
 ``SMALL_CHUNK_STEPS`` rows; every dataset is compressed with the shard's compression and carries
@@ -58,7 +67,7 @@ import fcntl
 import hashlib
 import json
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -67,7 +76,7 @@ import h5py
 import numpy as np
 
 FORMAT_NAME = "tsgm-trajectories"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: executed, off_path, collisions, off_path_steps, stop_examples
 MANIFEST_NAME = "manifest.json"
 TMP_SUFFIX = ".tmp"
 SMALL_CHUNK_STEPS = 256
@@ -85,6 +94,8 @@ STEP_FIELDS: dict[str, tuple[str, tuple[Any, ...], bool]] = {
     "det_instance_ids": ("int32", ("K",), False),
     "det_mask": ("uint8", ("K",), False),
     "action": ("int8", (), False),
+    "executed": ("int8", (), False),
+    "off_path": ("uint8", (), False),
     "distance_to_goal": ("float32", (), False),
     "progress": ("float32", (), False),
     "goal_sensor": ("uint8", (), False),
@@ -117,6 +128,9 @@ EPISODE_FIELDS: dict[str, tuple[str, tuple[Any, ...], bool]] = {
     "truncated": ("uint8", (), False),
     "spl": ("float32", (), False),
     "path_length": ("float32", (), False),
+    "collisions": ("int32", (), False),
+    "off_path_steps": ("int32", (), False),
+    "stop_examples": ("int32", (), False),
 }
 
 
@@ -593,7 +607,8 @@ class ShardReader(LazyHDF5Reader):
         if f.attrs.get("format") != FORMAT_NAME:
             raise bad(f"not a {FORMAT_NAME} file (format attribute {f.attrs.get('format')!r})")
         if int(f.attrs.get("format_version", -1)) != FORMAT_VERSION:
-            raise bad(f"format_version {f.attrs.get('format_version')!r} != {FORMAT_VERSION}")
+            raise bad(f"format_version {f.attrs.get('format_version')!r} != {FORMAT_VERSION} "
+                      "(written by an older tsgm-collect: collect the data again)")
         for k in ("H", "W", "K", "steps", "episodes", "depth_dtype"):
             if k not in f.attrs:
                 raise bad(f"attribute {k!r} missing (the writer never finished)")
@@ -695,6 +710,46 @@ def open_shards(
             stacklevel=2,
         )
     return manifest, readers, bad
+
+
+def check_mixable(roots: Sequence[str | Path], manifests: Sequence[Manifest]) -> None:
+    """Raise a ManifestError unless collections can be trained on together: the same code
+    versions (generator, geodesics, motion) and the same env options (detector, motion rule,
+    detection sizes). Who drove the episodes (oracle, DART, a DAgger round), the houses and the
+    seeds may differ: that is what an aggregate is."""
+    first_root, first = Path(roots[0]), manifests[0]
+    for root, m in zip(roots[1:], manifests[1:], strict=True):
+        fields = [(f"versions.{k}", first.versions.get(k), m.versions.get(k))
+                  for k in sorted(set(first.versions) | set(m.versions))]
+        env0, env = first.config.get("env", {}), m.config.get("env", {})
+        fields += [(f"config.env.{k}", env0.get(k), env.get(k))
+                   for k in sorted(set(env0) | set(env))]
+        for name, want, got in fields:
+            if want != got:
+                raise ManifestError(
+                    f"{manifest_path(root)}: {name} is {got!r}, but "
+                    f"{manifest_path(first_root)} has {want!r}: collections made with different "
+                    "env versions or options cannot be trained on together (collect them again "
+                    "with the same code and env options)"
+                )
+
+
+def open_collections(
+    roots: Sequence[str | Path], verify: str = "size", on_error: str = "raise"
+) -> tuple[list[Manifest], list[list[ShardReader]], dict[str, str]]:
+    """:func:`open_shards` for each collection directory of an aggregate, after
+    :func:`check_mixable`; returns the manifests, each one's readers, and every bad shard."""
+    if not roots:
+        raise ValueError("no collection directories given")
+    manifests = [read_manifest(r) for r in roots]
+    check_mixable(roots, manifests)
+    out_m, out_r, bad = [], [], {}
+    for root in roots:
+        m, readers, b = open_shards(root, verify, on_error)
+        out_m.append(m)
+        out_r.append(readers)
+        bad.update(b)
+    return out_m, out_r, bad
 
 
 def validate_directory(root: str | Path, verify: str = "sha256") -> dict[str, str]:

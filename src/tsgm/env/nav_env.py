@@ -378,6 +378,14 @@ class ImageGoalNavEnv(gym.Env):
             cache.popitem(last=False)
         return field
 
+    @property
+    def goal_field(self):
+        """The geodesic field to the current episode's goal (:class:`~tsgm.sim.navgrid.
+        GeodesicField`), e.g. for labelling or planning around the oracle."""
+        if self.episode is None:
+            raise RuntimeError("goal_field before reset()")
+        return self._field
+
     def oracle_action(self) -> int:
         """The shortest-path follower's next action from the current pose."""
         if self.episode is None:

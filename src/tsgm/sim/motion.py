@@ -29,7 +29,12 @@ from numpy.typing import ArrayLike, NDArray
 from tsgm.sim.actions import DEFAULT_FORWARD_STEP, DEFAULT_TURN_ANGLE, Action, parse_action
 from tsgm.sim.navgrid import NavGrid
 
+MOTION_VERSION = 2
+"""Bumped when the motion rule changes what a step does (recorded with collected data); 2: blocked
+forward steps slide."""
+
 __all__ = [
+    "MOTION_VERSION",
     "ActuationNoise", "MotionResult", "apply_action", "forward_target", "slide", "wrap_angle"
 ]
 

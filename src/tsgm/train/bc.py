@@ -86,6 +86,7 @@ __all__ = [
     "BCDataModule",
     "BCModule",
     "NonFiniteLossError",
+    "CheckpointError",
     "agent_from_checkpoint",
     "bc_losses",
     "build_agent",
@@ -113,20 +114,47 @@ def build_agent(model: DictConfig | dict[str, Any],
     return hydra.utils.instantiate(kw, _convert_="all")
 
 
+class CheckpointError(ValueError):
+    """A file that is not a usable agent checkpoint; the message names the file and field."""
+
+
 def load_agent(path: str | Path, map_location: str | torch.device = "cpu") -> TSGMAgent:
     """The agent of a ``tsgm-train`` checkpoint, in eval mode (no data, no Lightning needed;
     the frozen encoders' weights and the fitted descriptor are inside the checkpoint)."""
-    ckpt = torch.load(Path(path), map_location=map_location, weights_only=True)
-    return agent_from_checkpoint(ckpt).to(map_location).eval()
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no checkpoint there")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # torch raises pickle, zip and runtime errors for a bad file
+        raise CheckpointError(f"{path}: not a readable torch checkpoint "
+                              f"({type(e).__name__}: {e})") from None
+    return agent_from_checkpoint(ckpt, path).to(map_location).eval()
 
 
-def agent_from_checkpoint(ckpt: Mapping[str, Any]) -> TSGMAgent:
+def agent_from_checkpoint(ckpt: Mapping[str, Any], source: str | Path = "checkpoint"
+                          ) -> TSGMAgent:
     """The agent of a loaded ``tsgm-train`` / ``tsgm-finetune`` checkpoint dict: its recorded
-    model config and frozen-encoder architecture, its ``agent.*`` weights."""
+    model config and frozen-encoder architecture, its ``agent.*`` weights. ``source`` names
+    the file in errors."""
+    missing = [k for k in ("hyper_parameters", "state_dict")
+               if not isinstance(ckpt, Mapping) or k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{source}: not a tsgm-train / tsgm-finetune checkpoint "
+                              f"(no {' or '.join(missing)} field)")
     hp = ckpt["hyper_parameters"]
+    if "model" not in hp:
+        raise CheckpointError(f"{source}: hyper_parameters.model missing (no model config)")
     agent = build_agent(hp["model"], hp.get("graph_encoder_arch"))
-    agent.load_state_dict({k[len("agent."):]: v for k, v in ckpt["state_dict"].items()
-                           if k.startswith("agent.")})
+    try:
+        agent.load_state_dict({k[len("agent."):]: v for k, v in ckpt["state_dict"].items()
+                               if k.startswith("agent.")})
+    except RuntimeError as e:
+        detail = str(e).strip().splitlines()
+        raise CheckpointError(
+            f"{source}: state_dict does not fit the model that hyper_parameters.model describes "
+            f"(written by another code version?): {' '.join(d.strip() for d in detail[:3])}"
+        ) from None
     return agent
 
 
@@ -278,7 +306,7 @@ class BCDataModule(TrajectoryDataModule):
     """:class:`TrajectoryDataModule` whose loaders are lane loaders with an optional encoding
     collate, the training one resumable mid-epoch."""
 
-    def __init__(self, root: str | Path, progress: LaneProgress,
+    def __init__(self, root: str | Path | list[Path], progress: LaneProgress,
                  collate: Any = collate_windows, **kwargs: Any) -> None:
         super().__init__(root, carry_state=True, **kwargs)
         self.progress = progress
@@ -644,13 +672,14 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     out = Path(out)
     identity = run_identity(cfg)
 
-    if cfg.data_dir is None:
-        root = make_tiny_data(out / "data")
-    else:
-        root = Path(cfg.data_dir).expanduser()
-        if not (root / "manifest.json").is_file():
+    root = (make_tiny_data(out / "data") if cfg.data_dir is None
+            else Path(cfg.data_dir).expanduser())
+    roots = [root, *(Path(p).expanduser() for p in cfg.extra_data_dirs)]
+    for name, r in zip(["data_dir", *(f"extra_data_dirs[{i}]" for i in range(len(roots) - 1))],
+                       roots, strict=True):
+        if not (r / "manifest.json").is_file():
             raise FileNotFoundError(
-                f"data_dir={cfg.data_dir}: no trajectory collection there (no manifest.json); "
+                f"{name}={r}: no trajectory collection there (no manifest.json); "
                 f"make one with tsgm-collect (e.g. `tsgm-collect debug=cpu` writes "
                 f"data/trajectories/small), or pass data_dir=null for the tiny smoke data"
             )
@@ -670,16 +699,16 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     feature_s = 0.0
     if cfg.data.cache_features and agent.graph_encoders is not None:
         t1 = time.perf_counter()  # once per encoders: a rerun or a resume only checks the files
-        features = cache_features(root, agent.graph_encoders, chunk=agent.encode_chunk,
-                                  progress=True, device=_feature_device(cfg),
-                                  verify=cfg.data.verify)
+        features = [cache_features(r, agent.graph_encoders, chunk=agent.encode_chunk,
+                                   progress=True, device=_feature_device(cfg),
+                                   verify=cfg.data.verify) for r in roots]
         feature_s = time.perf_counter() - t1
     collate: Any = collate_windows
     if cfg.data.encode_in_workers and agent.graph_encoders is not None and features is None:
         collate = EncodingCollate(copy.deepcopy(agent.graph_encoders).cpu())
     progress = LaneProgress()
     d = cfg.data
-    data = BCDataModule(root, progress, collate=collate, seq_len=d.seq_len,
+    data = BCDataModule(roots, progress, collate=collate, seq_len=d.seq_len,
                         batch_size=d.batch_size, num_workers=d.num_workers,
                         val_fraction=d.val_fraction, seed=cfg.seed, verify=d.verify,
                         successful_only=d.successful_only, features_dir=features)
@@ -697,11 +726,14 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     base: dict[str, Any] = {
         "experiment": identity.get("choices", {}).get("experiment"),
         "run": {k: v for k, v in identity.items() if k != "choices"},
-        "data_dir": str(root), "train_episodes": data.train_set.num_episodes,
+        "data_dir": str(root), "data_dirs": [str(r) for r in roots],
+        "train_episodes": data.train_set.num_episodes,
         "train_steps": data.train_set.num_steps,
         "val_episodes": 0 if data.val_set is None else data.val_set.num_episodes,
+        "val_houses": data.val_houses,
         "resumed_from": ckpt_path, "descriptor_fit_frames": fitted,
-        "features_dir": None if features is None else str(features),
+        "features_dir": None if features is None else str(features[0]),
+        "features_dirs": None if features is None else [str(f) for f in features],
         "feature_cache_seconds": feature_s,
         "trainable_parameters": sum(p.numel() for p in agent.parameters() if p.requires_grad),
         "config": plain_config(cfg),

@@ -170,7 +170,7 @@ class DataConfig:
     num_workers: int = 0
     encode_in_workers: bool = False  # frozen graph encoders in the loader's collate (workers)
     cache_features: bool = False  # frozen features cached beside the shards (features/<hash>/)
-    val_fraction: float = 0.05
+    val_fraction: float = 0.05  # of the houses, held out whole
     verify: str = "size"  # none | size | sha256 (the shards' check when opening)
     successful_only: bool = True
 
@@ -206,6 +206,9 @@ class TrainConfig:
     seed: int = 0
     num_threads: int | None = None  # torch intra-op threads; null = torch's default
     data_dir: str | None = "data/trajectories/paper"  # a tsgm-collect output; null: tiny data
+    #: more tsgm-collect outputs trained on together with data_dir (the aggregate of DART data
+    #: and DAgger rounds); they must share the env version and options
+    extra_data_dirs: list[str] = field(default_factory=list)
     ckpt_path: str | None = None  # resume: a .ckpt file, or a directory (its newest .ckpt)
     debug_nan_at_step: int | None = None  # test hook: the loss at this global step is NaN
     final_fraction: float = 0.1  # metrics.json's train figures: over the last 10 % of steps
