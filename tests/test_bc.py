@@ -196,10 +196,10 @@ def two_house_data(tmp_path_factory) -> Path:
 
 
 def test_validation_keeps_the_best_checkpoint(two_house_data, tmp_path):
-    """data.val_fraction=0.1 holds out one of the two houses, whole (at least one house is
-    held out when the fraction is > 0); validating every 2 steps, ``best.ckpt`` is the
-    checkpoint at the lowest ``val/loss`` of the CSV log, named in metrics.json, and an agent the evaluator loads. A resume never
-    picks it (it is not where the run stopped)."""
+    """data.val_fraction=0.1 holds out one of the two houses, whole (at least one house is held
+    out when the fraction is > 0); validating every 2 steps, ``best.ckpt`` is the checkpoint at
+    the lowest ``val/loss`` of the CSV log, named in metrics.json, and an agent the evaluator
+    loads. A resume never picks it (it is not where the run stopped)."""
     import csv
 
     from tsgm.train.common import newest_checkpoint
