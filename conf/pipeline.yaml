@@ -14,6 +14,9 @@ thresholds: measured        # measured: tau_i / tau_o from the pretraining runs 
 agents: [tsgm, vgm, rgbd_rl]
 finetune: [tsgm]
 checkpoint: last            # last | best: the training steps' checkpoint PPO and evaluation use
+il_rounds: 0                # DAgger rounds after BC: roll out, label with the oracle, retrain
+il_beta: 0.5                # round r executes the oracle's action with probability il_beta^r
+il_max_steps: 200           # episode cap of the DAgger collections
 eval_episodes: test_mini
 eval_per_difficulty: 3      # a balanced subset; null: the whole set
 eval_num_envs: 2

@@ -36,6 +36,9 @@ data:
   val_fraction: 0.05        # houses held out whole (stable hash) for validation
   verify: size              # shard check on opening: none | size | sha256
   successful_only: true
+  augment:                  # training windows only; needs cache_features=false (live features)
+    mirror: 0.0             # probability an episode is mirrored left-right (turns swapped)
+    goal_roll: false        # a random horizontal roll of the goal panorama (goal heading)
 model:
   _target_: tsgm.models.agent.TSGMAgent
   dim: 128                  # d: node states, queries, embeddings

@@ -228,3 +228,25 @@ def test_validation_keeps_the_best_checkpoint(two_house_data, tmp_path):
     smoke = run(train_cfg(tmp_path / "noval", "debug=smoke", f"data_dir={two_house_data}",
                           "trainer.max_steps=2"), tmp_path / "noval")
     assert smoke["best_checkpoint"] is None and smoke["best_val_loss"] is None
+
+
+def test_training_on_an_aggregate_of_collections(tiny_data, two_house_data, tmp_path):
+    """data_dir plus extra_data_dirs: every episode of both collections is trained on (2 + 2);
+    a directory that is not a collection is named with its setting."""
+    out = tmp_path / "agg"
+    m = run(train_cfg(out, "debug=smoke", f"data_dir={tiny_data}",
+                      f"extra_data_dirs=[{two_house_data}]", "trainer.max_steps=2"), out)
+    assert m["train_episodes"] == 4 and m["data_dirs"] == [str(tiny_data), str(two_house_data)]
+    with pytest.raises(FileNotFoundError, match=r"extra_data_dirs\[0\]=.*nowhere: no trajectory"):
+        run(train_cfg(tmp_path / "bad", "debug=smoke", f"data_dir={tiny_data}",
+                      f"extra_data_dirs=[{tmp_path / 'nowhere'}]"), tmp_path / "bad")
+
+
+def test_augmented_training_runs_live_and_refuses_cached_features(tiny_data, tmp_path):
+    out = tmp_path / "aug"
+    m = run(train_cfg(out, "debug=smoke", f"data_dir={tiny_data}", "data.augment.mirror=0.5",
+                      "data.augment.goal_roll=true", "trainer.max_steps=3"), out)
+    assert m["steps"] == 3 and m["features_dir"] is None
+    with pytest.raises(ValueError, match="data.augment is on but data.cache_features=true"):
+        run(train_cfg(tmp_path / "c", "debug=smoke", f"data_dir={tiny_data}",
+                      "data.augment.mirror=0.5", "data.cache_features=true"), tmp_path / "c")

@@ -11,7 +11,13 @@ from pathlib import Path
 import pytest
 
 from stages import compose_stage, run_stage
-from tsgm.pipeline import data_and_encoder_steps, eval_steps, finetune_steps, train_steps
+from tsgm.pipeline import (
+    dagger_steps,
+    data_and_encoder_steps,
+    eval_steps,
+    finetune_steps,
+    train_steps,
+)
 
 
 def _stub(root: Path, step: str, **metrics) -> None:
@@ -71,6 +77,34 @@ def test_best_checkpoints_paper_thresholds_and_descriptors(demo_root):
     cfg = compose_stage("pipeline", demo_root, "debug=demo", "encoders=descriptors")
     assert [s.name for s in data_and_encoder_steps(cfg, demo_root)] == ["collect"]
     assert not any("model.memory" in a for a in _args(train_steps(cfg, demo_root))["train_tsgm"])
+
+
+def test_dagger_rounds_roll_out_the_previous_round_and_train_on_the_aggregate(demo_root):
+    """il_rounds=2, il_beta=0.5: round r rolls out round r-1's checkpoint with beta 0.5^r and
+    trains on the oracle data plus rounds 1..r; PPO and evaluation take round 2's."""
+    cfg = compose_stage("pipeline", demo_root, "debug=demo", "agents=[tsgm]", "il_rounds=2")
+    r1 = _args(dagger_steps(cfg, demo_root, 1))
+    assert list(r1) == ["collect_tsgm_r1", "train_tsgm_r1"]
+    assert r1["collect_tsgm_r1"][:8] == [
+        "debug=demo", f"out_dir={demo_root / 'data_tsgm_r1'}", "name=data_tsgm_r1",
+        "rollout.policy=dagger", "rollout.checkpoint=/ck/train_tsgm/last", "rollout.beta=0.5",
+        "rollout.round=1", "env.max_steps=200"]
+    assert f"extra_data_dirs=['{demo_root / 'data_tsgm_r1'}']" in r1["train_tsgm_r1"]
+    assert f"data_dir={demo_root / 'data'}" in r1["train_tsgm_r1"]
+    _stub(demo_root, "train_tsgm_r1", checkpoint="/ck/r1/last")
+    r2 = _args(dagger_steps(cfg, demo_root, 2))
+    assert "rollout.checkpoint=/ck/r1/last" in r2["collect_tsgm_r2"]
+    assert "rollout.beta=0.25" in r2["collect_tsgm_r2"]
+    assert (f"extra_data_dirs=['{demo_root / 'data_tsgm_r1'}','{demo_root / 'data_tsgm_r2'}']"
+            in r2["train_tsgm_r2"])
+    with pytest.raises(FileNotFoundError, match="train_tsgm_r2/metrics.json does not exist"):
+        finetune_steps(cfg, demo_root)
+    _stub(demo_root, "train_tsgm_r2", checkpoint="/ck/r2/last")
+    assert _args(finetune_steps(cfg, demo_root))["finetune_tsgm"][1] == "bc_checkpoint=/ck/r2/last"
+    assert "ckpt_path=/ck/r2/last" in _args(eval_steps(cfg, demo_root))["eval_tsgm_bc"]
+    bad = compose_stage("pipeline", demo_root, "debug=demo", "il_beta=1.5")
+    with pytest.raises(ValueError, match="il_beta=1.5"):
+        data_and_encoder_steps(bad, demo_root)
 
 
 def test_wiring_errors_name_the_file_and_key(demo_root):

@@ -15,12 +15,17 @@ import torch
 from torch.utils.data import DataLoader
 
 from tsgm.data.dataset import (
+    AUG_SHIFT,
     IGNORE_ACTION,
     PAD_INDEX,
+    Augment,
     EpisodeLaneBatchSampler,
     TrajectoryDataModule,
     TrajectoryDataset,
+    augmented_index,
     held_out_houses,
+    mirror_boxes,
+    roll_boxes,
 )
 from tsgm.data.shards import (
     Manifest,
@@ -416,3 +421,83 @@ def test_successful_only_drops_failed_oracle_episodes_but_keeps_failed_driven_on
     with pytest.warns(UserWarning, match="left out 1 unsuccessful oracle episodes"):
         assert TrajectoryDataset(tmp_path / "oracle", seq_len=4).num_episodes == 1
     assert TrajectoryDataset(tmp_path / "dagger", seq_len=4).num_episodes == 2
+
+
+def test_mirror_swaps_left_and_right_and_nothing_else(collection):
+    """Under the mirror code every panorama and depth map is flipped along its width, every
+    real box is x -> W - x, TURN_LEFT (2) and TURN_RIGHT (3) trade places in the action, the
+    previous action and the executed one, and every other field is untouched."""
+    root, _, _ = collection
+    ds = TrajectoryDataset(root, seq_len=4)
+    width = DIMS["W"]
+    for window in range(len(ds)):
+        plain, mirrored = ds[window], ds[augmented_index(window, 1)]
+        assert set(plain) == set(mirrored)
+        for key in plain:
+            a, b = plain[key].numpy(), mirrored[key].numpy()
+            if key in ("rgb", "depth"):
+                np.testing.assert_array_equal(b, a[:, :, ::-1])
+            elif key in ("goal_rgb", "goal_depth"):
+                np.testing.assert_array_equal(b, a[:, ::-1])
+            elif key.endswith("det_boxes"):
+                m = plain[key.replace("boxes", "mask")].numpy().astype(bool)
+                np.testing.assert_allclose(b[..., 0][m], width - a[..., 2][m])
+                np.testing.assert_allclose(b[..., 2][m], width - a[..., 0][m])
+                np.testing.assert_array_equal(b[..., [1, 3]], a[..., [1, 3]])
+                np.testing.assert_array_equal(b[~m], a[~m])
+            elif key in ("action", "prev_action", "executed"):
+                swap = {2: 3, 3: 2}
+                assert b.tolist() == [swap.get(int(x), int(x)) for x in a], key
+            else:
+                np.testing.assert_array_equal(b, a, err_msg=key)
+    # the box rule by hand: a 2-column box at x 1..3 of 12 columns is at 9..11 in the mirror
+    boxes = np.array([[1.0, 0.0, 3.0, 4.0], [0.0, 0.0, 0.0, 0.0]], np.float32)
+    got = mirror_boxes(boxes, np.array([1, 0]), 12)
+    np.testing.assert_array_equal(got, [[9.0, 0.0, 11.0, 4.0], [0.0, 0.0, 0.0, 0.0]])
+
+
+def test_goal_roll_rolls_the_goal_and_keeps_every_label(collection):
+    root, _, _ = collection
+    ds = TrajectoryDataset(root, seq_len=4)
+    plain, rolled = ds[2], ds[augmented_index(2, 5 << 1)]  # 5 columns
+    np.testing.assert_array_equal(rolled["goal_rgb"], np.roll(plain["goal_rgb"], 5, axis=1))
+    np.testing.assert_array_equal(rolled["goal_depth"], np.roll(plain["goal_depth"], 5, axis=1))
+    for key in plain:
+        if not key.startswith("goal_"):
+            assert torch.equal(plain[key], rolled[key]), key
+    # boxes by hand (100 columns): shifted, wrapped past the seam, or cut at it keeping the
+    # larger part (ties to the left part)
+    boxes = np.array([[60, 0, 70, 5], [90, 0, 98, 5], [80, 0, 90, 5], [2, 0, 6, 5]], np.float32)
+    mask = np.array([1, 1, 1, 0])
+    np.testing.assert_array_equal(roll_boxes(boxes[:1], mask[:1], 50, 100), [[10, 0, 20, 5]])
+    np.testing.assert_array_equal(roll_boxes(boxes, mask, 5, 100),
+                                  [[65, 0, 75, 5], [95, 0, 100, 5], [85, 0, 95, 5], [2, 0, 6, 5]])
+    np.testing.assert_array_equal(roll_boxes(boxes[1:2], mask[1:2], 7, 100), [[0, 0, 5, 5]])
+    np.testing.assert_array_equal(roll_boxes(boxes[2:3], mask[2:3], 15, 100), [[95, 0, 100, 5]])
+
+
+def test_the_sampler_gives_each_episode_one_augmentation_per_epoch(collection):
+    root, _, _ = collection
+    ds = TrajectoryDataset(root, seq_len=4)
+    sampler = EpisodeLaneBatchSampler(ds, 2, seed=3, augment=Augment(mirror=0.5, goal_roll=True))
+
+    def codes() -> dict[int, set[int]]:
+        out: dict[int, set[int]] = {}
+        for batch in sampler:
+            for i in batch:
+                if i != PAD_INDEX:
+                    window = i & ((1 << AUG_SHIFT) - 1)
+                    out.setdefault(int(ds.window_episode[window]), set()).add(i >> AUG_SHIFT)
+        return out
+
+    first = codes()
+    assert sorted(first) == list(range(6)) and all(len(c) == 1 for c in first.values())
+    assert all(0 <= (c >> 1) < DIMS["W"] for (c,) in first.values())
+    sampler.set_epoch(1)
+    assert codes() != first
+    sampler.set_epoch(0)
+    assert codes() == first  # a pure function of (seed, epoch, episode): resumable
+    plain = EpisodeLaneBatchSampler(ds, 2, seed=3, augment=Augment())
+    assert max(i for b in plain for i in b) < len(ds)  # no augmentation: plain indices
+    with pytest.raises(ValueError, match=r"augment.mirror=1.5"):
+        Augment(mirror=1.5)

@@ -11,6 +11,12 @@ scale). With pretrained encoders the graph thresholds tau_i / tau_o are the ones
 pretraining stages measured on their encoders (``thresholds: measured``; ``paper``: 0.75 / 0.8),
 read from their ``metrics.json``; PPO starts from, and evaluation plays, the ``checkpoint``
 (``last`` or ``best``) each training step's ``metrics.json`` names.
+
+``il_rounds: N`` adds N DAgger rounds after each agent's BC (Ross et al. 2011): round r rolls
+out the previous round's checkpoint in the training houses (``collect_<agent>_r<r>``, each
+step executing the oracle's action with probability ``il_beta ** r``, the oracle labelling
+every state) and trains again on the aggregate of the oracle data and every round so far
+(``train_<agent>_r<r>``). PPO and evaluation use the last round's checkpoint.
 ``<root>/pipeline.json`` records every step's command, status and wall time.
 """
 
@@ -30,8 +36,8 @@ from omegaconf import DictConfig
 
 from tsgm.config import CONF_DIR, run_dir
 
-__all__ = ["PipelineConfig", "Step", "checkpoint_of", "data_and_encoder_steps", "eval_steps",
-           "finetune_steps", "main", "train_steps"]
+__all__ = ["PipelineConfig", "Step", "checkpoint_of", "dagger_steps", "data_and_encoder_steps",
+           "eval_steps", "finetune_steps", "main", "train_step", "train_steps"]
 
 
 #: ``checkpoint=`` -> the training stages' metrics.json key naming that checkpoint
@@ -50,6 +56,11 @@ class PipelineConfig:
     #: which checkpoint of a training step PPO starts from and evaluation plays: last | best
     #: (BC: lowest validation loss; PPO: highest rollout success between checkpoints)
     checkpoint: str = "last"
+    #: DAgger rounds after BC (0: imitation of the oracle's data only); round r mixes in the
+    #: oracle with probability il_beta ** r and its episodes end after il_max_steps
+    il_rounds: int = 0
+    il_beta: float = 0.5
+    il_max_steps: int = 200
     eval_episodes: str = "test_mini"
     eval_per_difficulty: int | None = 3  # a balanced subset of the set; null: all of it
     eval_num_envs: int = 2
@@ -85,6 +96,10 @@ def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
         raise ValueError(f"thresholds={cfg.thresholds!r}: choose 'measured' or 'paper'")
     if cfg.checkpoint not in CHECKPOINT_KEYS:
         raise ValueError(f"checkpoint={cfg.checkpoint!r}: choose 'last' or 'best'")
+    if cfg.il_rounds < 0 or not 0.0 <= cfg.il_beta <= 1.0 or cfg.il_max_steps < 1:
+        raise ValueError(f"il_rounds={cfg.il_rounds}, il_beta={cfg.il_beta}, il_max_steps="
+                         f"{cfg.il_max_steps}: need il_rounds >= 0, 0 <= il_beta <= 1 and "
+                         "il_max_steps >= 1")
     unknown = [a for a in cfg.finetune if a not in cfg.agents]
     if unknown:
         raise ValueError(f"finetune={list(cfg.finetune)}: {unknown} not among agents="
@@ -137,25 +152,57 @@ def _threshold_args(root: Path, cfg: DictConfig) -> list[str]:
     return out
 
 
-def train_steps(cfg: DictConfig, root: Path) -> list[Step]:
+def train_steps(cfg: DictConfig, root: Path, il_round: int = 0) -> list[Step]:
     """BC of every agent, on the collection, with the pretrained encoders and the thresholds
-    their stages measured (after :func:`data_and_encoder_steps` ran)."""
+    their stages measured (after :func:`data_and_encoder_steps` ran); ``il_round`` r > 0: on the
+    aggregate of the collection and the agent's DAgger rounds 1..r (after :func:`dagger_steps`
+    of round r ran)."""
     enc: list[str] = []
     if cfg.encoders == "pretrained":
         enc = [f"model.memory.image_checkpoint={root / 'pretrain_image' / 'image_encoder.pt'}",
                f"model.memory.object_checkpoint={root / 'pretrain_object' / 'object_encoder.pt'}",
                *_threshold_args(root, cfg)]
-    return [Step(f"train_{a}", "train", [f"debug={cfg.stage_preset}", f"experiment={a}",
-                                         f"data_dir={root / 'data'}", f"seed={cfg.seed}", *enc,
-                                         *_extra(cfg, "train")])
-            for a in cfg.agents]
+    steps = []
+    for a in cfg.agents:
+        rounds = [str(root / dagger_data(a, r)) for r in range(1, il_round + 1)]
+        aggregate = [f"extra_data_dirs=[{','.join(repr(d) for d in rounds)}]"] if rounds else []
+        steps.append(Step(train_step(a, il_round), "train", [
+            f"debug={cfg.stage_preset}", f"experiment={a}", f"data_dir={root / 'data'}",
+            *aggregate, f"seed={cfg.seed}", *enc, *_extra(cfg, "train")]))
+    return steps
+
+
+def train_step(agent: str, il_round: int) -> str:
+    """The run directory of an agent's BC step of DAgger round ``il_round`` (0: oracle data)."""
+    return f"train_{agent}" if il_round == 0 else f"train_{agent}_r{il_round}"
+
+
+def dagger_data(agent: str, il_round: int) -> str:
+    """The collection directory (under the root) of an agent's DAgger round."""
+    return f"data_{agent}_r{il_round}"
+
+
+def dagger_steps(cfg: DictConfig, root: Path, il_round: int) -> list[Step]:
+    """DAgger round ``il_round`` >= 1 of every agent: its previous round's ``checkpoint`` drives
+    in the training houses, mixed with the oracle at ``il_beta ** il_round``, and the oracle labels
+    every state (after that previous round's training ran); then BC on the aggregate."""
+    beta = float(cfg.il_beta) ** il_round
+    collects = [Step(f"collect_{a}_r{il_round}", "collect", [
+        f"debug={cfg.stage_preset}", f"out_dir={root / dagger_data(a, il_round)}",
+        f"name={dagger_data(a, il_round)}", "rollout.policy=dagger",
+        f"rollout.checkpoint={checkpoint_of(root, train_step(a, il_round - 1), cfg.checkpoint)}",
+        f"rollout.beta={beta:.6g}", f"rollout.round={il_round}",
+        f"env.max_steps={cfg.il_max_steps}", f"seed={cfg.seed + il_round}",
+        *_extra(cfg, "collect")]) for a in cfg.agents]
+    return collects + train_steps(cfg, root, il_round)
 
 
 def finetune_steps(cfg: DictConfig, root: Path) -> list[Step]:
     """PPO of ``finetune``'s agents from their BC step's ``checkpoint`` (after BC ran)."""
+    last = int(cfg.il_rounds)
     return [Step(f"finetune_{a}", "finetune",
                  [f"debug={cfg.stage_preset}",
-                  f"bc_checkpoint={checkpoint_of(root, f'train_{a}', cfg.checkpoint)}",
+                  f"bc_checkpoint={checkpoint_of(root, train_step(a, last), cfg.checkpoint)}",
                   f"seed={cfg.seed}", *_extra(cfg, "finetune")]) for a in cfg.finetune]
 
 
@@ -169,7 +216,7 @@ def eval_steps(cfg: DictConfig, root: Path) -> list[Step]:
     if cfg.bounds:
         agents += [("oracle", ["agent=oracle"]), ("random", ["agent=random"])]
     figures = f"figures={cfg.eval_figures}"
-    trained = [(f"{a}_bc", f"train_{a}") for a in cfg.agents]
+    trained = [(f"{a}_bc", train_step(a, int(cfg.il_rounds))) for a in cfg.agents]
     trained += [(f"{a}_ppo", f"finetune_{a}") for a in cfg.finetune]
     agents += [(name, ["agent=checkpoint", figures,
                        f"ckpt_path={checkpoint_of(root, step, cfg.checkpoint)}"])
@@ -231,8 +278,10 @@ def main(cfg: DictConfig) -> dict[str, Any]:
             records.append(run_step(step, root))
             save("running")
         _eval_subset(cfg, root)
-        for build in (train_steps, finetune_steps, eval_steps):
-            for step in build(cfg, root):
+        builds = [train_steps]
+        builds += [lambda c, r, k=k: dagger_steps(c, r, k) for k in range(1, cfg.il_rounds + 1)]
+        for build in (*builds, finetune_steps, eval_steps):
+            for step in build(cfg, root):  # built once the steps before it ran
                 records.append(run_step(step, root))
                 save("running")
         records.append(run_step(Step("report", "report", [

@@ -49,6 +49,16 @@ graph_object_features     (T, K, Do)       float32  features (:mod:`tsgm.data.fe
 graph_goal_features       (Di,)            float32  in padding; batched: ``FEATURE_KEYS`` shapes
 ========================  ===============  =======  =============================================
 
+Augmentation (:class:`Augment`, the training loader's sampler draws it per episode and epoch, so
+every window of an episode gets the same one): ``goal_roll`` rolls the goal panorama (and its
+boxes) horizontally by a random number of columns, a random goal heading, labels unchanged;
+``mirror`` (a probability) mirrors the episode left-right: every panorama, depth map and box of
+its observations and its goal, with TURN_LEFT and TURN_RIGHT swapped in ``action``,
+``prev_action`` and ``executed``. A panorama's column x looks at heading + pi - 2 pi x / W, so a
+horizontal flip (x -> W - x) is exactly the mirror image of the world about the agent's forward
+axis. The pose fields stay those of the real episode (they are for evaluation only). The code
+travels in the dataset index (``window | code << 32``, :func:`augmented_index`).
+
 Carrying the RNN state across windows needs batches in which lane i of batch b+1 holds the next
 window of lane i's episode in batch b: :class:`EpisodeLaneBatchSampler` builds exactly those
 (and pads idle lanes with :data:`PAD_INDEX`, an all-masked item). With a plain shuffled loader
@@ -60,6 +70,7 @@ from __future__ import annotations
 import collections
 import warnings
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -77,6 +88,8 @@ from tsgm.data.shards import (
     open_collections,
 )
 
+AUG_SHIFT = 32
+"""Dataset indices carry an augmentation code above this bit (see :func:`augmented_index`)."""
 PAD_INDEX = -1
 """Dataset index of a padding item (every step masked, ``continues`` False)."""
 IGNORE_ACTION = -100
@@ -104,6 +117,72 @@ _ITEM_DTYPES: dict[str, type] = {
     "heading": np.float32,
 }
 _PAD_VALUE = {"action": IGNORE_ACTION, "det_instance_ids": -1}
+
+
+@dataclass(frozen=True)
+class Augment:
+    """Training-time augmentation: ``mirror``, the probability an episode is mirrored in an
+    epoch; ``goal_roll``, a random horizontal roll of the goal panorama."""
+
+    mirror: float = 0.0
+    goal_roll: bool = False
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.mirror <= 1.0:
+            raise ValueError(f"augment.mirror={self.mirror!r} must be a probability in [0, 1]")
+
+    @property
+    def active(self) -> bool:
+        return self.mirror > 0 or self.goal_roll
+
+    def code(self, seed: int, epoch: int, episode: int, width: int) -> int:
+        """The augmentation of one episode in one epoch: bit 0 mirror, bits 1.. the goal roll
+        in columns (0 .. width - 1); a pure function of its arguments (resumable)."""
+        rng = np.random.default_rng([seed, epoch, episode, 0xA06])
+        mirror = bool(rng.random() < self.mirror)
+        roll = int(rng.integers(width)) if self.goal_roll else 0
+        return int(mirror) | (roll << 1)
+
+
+def augmented_index(window: int, code: int) -> int:
+    """The dataset index of ``window`` under augmentation ``code`` (:meth:`Augment.code`)."""
+    return window | (code << AUG_SHIFT) if code else window
+
+
+_TURN_SWAP = np.array([0, 1, 3, 2])  # action id -> its mirror image
+
+
+def _mirror_actions(a: np.ndarray) -> np.ndarray:
+    """TURN_LEFT <-> TURN_RIGHT; STOP, forward, -1 (none) and the ignore index unchanged."""
+    valid = (a >= 0) & (a < len(_TURN_SWAP))
+    return np.where(valid, _TURN_SWAP[np.clip(a, 0, len(_TURN_SWAP) - 1)], a)
+
+
+def mirror_boxes(boxes: np.ndarray, mask: np.ndarray, width: int) -> np.ndarray:
+    """Boxes ``[x0, y0, x1, y1]`` of a horizontally flipped panorama of ``width`` columns:
+    x -> width - x (so x0 and x1 trade places); padding slots (``mask`` 0) stay as they are."""
+    out = boxes.copy()
+    m = mask.astype(bool)
+    out[..., 0] = np.where(m, width - boxes[..., 2], boxes[..., 0])
+    out[..., 2] = np.where(m, width - boxes[..., 0], boxes[..., 2])
+    return out
+
+
+def roll_boxes(boxes: np.ndarray, mask: np.ndarray, shift: int, width: int) -> np.ndarray:
+    """Boxes of a panorama rolled right by ``shift`` columns (``np.roll`` along the width): a
+    box that the roll splits at the seam keeps its larger part."""
+    out = boxes.copy()
+    m = mask.astype(bool)
+    x0, x1 = boxes[..., 0] + shift, boxes[..., 2] + shift
+    wrap = x0 >= width
+    x0, x1 = np.where(wrap, x0 - width, x0), np.where(wrap, x1 - width, x1)
+    split = x1 > width
+    left_bigger = (width - x0) >= (x1 - width)
+    nx0 = np.where(split & ~left_bigger, 0.0, x0)
+    nx1 = np.where(split, np.where(left_bigger, float(width), x1 - width), x1)
+    out[..., 0] = np.where(m, nx0, boxes[..., 0])
+    out[..., 2] = np.where(m, nx1, boxes[..., 2])
+    return out
 
 
 class TrajectoryDataset(Dataset):
@@ -233,6 +312,8 @@ class TrajectoryDataset(Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         if index == PAD_INDEX:
             return self.pad_item()
+        code = index >> AUG_SHIFT if index > 0 else 0
+        index &= (1 << AUG_SHIFT) - 1
         if not 0 <= index < len(self):
             raise IndexError(f"window {index} out of range ({len(self)} windows)")
         ep = int(self.window_episode[index])
@@ -277,6 +358,11 @@ class TrajectoryDataset(Dataset):
                 out[k] = torch.from_numpy(buf)
             for k, arr in feats.read_goal(row).items():
                 out[k] = torch.from_numpy(np.asarray(arr, np.float32))
+        if code:
+            if self.feature_readers is not None:
+                raise ValueError("augmentation needs frames encoded live: the cached frozen "
+                                 "features are of the frames as stored (features_dir)")
+            self._augment(out, code)
         e = reader.episodes
         out["length"] = torch.tensor(n)
         out["window_index"] = torch.tensor(w)
@@ -288,6 +374,31 @@ class TrajectoryDataset(Dataset):
         out["path_type"] = torch.tensor(int(e["path_type"][row]))
         out["geodesic_distance"] = torch.tensor(float(e["geodesic_distance"][row]))
         return out
+
+    def _augment(self, out: dict[str, torch.Tensor], code: int) -> None:
+        """Apply augmentation ``code`` (:meth:`Augment.code`) to an item, in place."""
+        width = self.dims["W"]
+        roll = code >> 1
+        if roll:  # the goal seen from another heading: labels unchanged
+            for k in ("goal_rgb", "goal_depth"):
+                if k in out:
+                    out[k] = torch.from_numpy(np.roll(out[k].numpy(), roll, axis=1))
+            if "goal_det_boxes" in out and "goal_det_mask" in out:
+                out["goal_det_boxes"] = torch.from_numpy(roll_boxes(
+                    out["goal_det_boxes"].numpy(), out["goal_det_mask"].numpy(), roll, width))
+        if code & 1:  # the mirror image of the episode
+            for prefix, axis in (("", 2), ("goal_", 1)):  # (T, H, W, ...) / (H, W, ...)
+                for k in ("rgb", "depth"):
+                    if prefix + k in out:
+                        out[prefix + k] = torch.from_numpy(
+                            np.ascontiguousarray(np.flip(out[prefix + k].numpy(), axis)))
+                boxes, mask = prefix + "det_boxes", prefix + "det_mask"
+                if boxes in out and mask in out:
+                    out[boxes] = torch.from_numpy(mirror_boxes(
+                        out[boxes].numpy(), out[mask].numpy(), width))
+            for k in ("action", "prev_action", "executed"):
+                if k in out:
+                    out[k] = torch.from_numpy(_mirror_actions(out[k].numpy()))
 
     def pad_item(self) -> dict[str, torch.Tensor]:
         """An all-padding item (idle lane): zeros, ``mask`` all False, ``continues`` False."""
@@ -353,7 +464,8 @@ class EpisodeLaneBatchSampler(Sampler[list[int]]):
     ``(seed, epoch)``: call :meth:`set_epoch` at each epoch start (Lightning 2.6 does not call
     it on a batch sampler; tsgm-train does). For DDP, rank r of
     ``world_size`` plays episodes r, r + world_size, ... of the epoch's order, and every rank
-    gets the same number of batches (the short ones padded), so collectives stay in step."""
+    gets the same number of batches (the short ones padded), so collectives stay in step.
+    ``augment``: each episode's augmentation for the epoch, carried in its windows' indices."""
 
     def __init__(
         self,
@@ -364,6 +476,7 @@ class EpisodeLaneBatchSampler(Sampler[list[int]]):
         seed: int = 0,
         rank: int = 0,
         world_size: int = 1,
+        augment: Augment | None = None,
     ) -> None:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -375,6 +488,7 @@ class EpisodeLaneBatchSampler(Sampler[list[int]]):
         self.seed = int(seed)
         self.rank = int(rank)
         self.world_size = int(world_size)
+        self.augment = augment if augment is not None and augment.active else None
         self.epoch = 0
         self._cache: tuple[int, list[list[int]]] | None = None
 
@@ -391,7 +505,15 @@ class EpisodeLaneBatchSampler(Sampler[list[int]]):
                     lane.extend(self.dataset.episode_windows(todo.popleft()))
             if not any(lanes):
                 return batches
-            batches.append([lane.popleft() if lane else PAD_INDEX for lane in lanes])
+            batches.append([self._with_code(lane.popleft()) if lane else PAD_INDEX
+                            for lane in lanes])
+
+    def _with_code(self, window: int) -> int:
+        if self.augment is None:
+            return window
+        episode = int(self.dataset.window_episode[window])
+        code = self.augment.code(self.seed, self.epoch, episode, self.dataset.dims["W"])
+        return augmented_index(window, code)
 
     def batches(self) -> list[list[int]]:
         """This rank's batches for the current epoch."""
@@ -562,7 +684,9 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
 
 
 __all__ = [
+    "AUG_SHIFT",
     "GOAL_KEYS",
+    "Augment",
     "IGNORE_ACTION",
     "PAD_INDEX",
     "STEP_KEYS",

@@ -64,6 +64,7 @@ from torch.utils.data import DataLoader
 from tsgm.config import CONF_DIR, plain_config, run_dir
 from tsgm.data.dataset import (
     IGNORE_ACTION,
+    Augment,
     EpisodeLaneBatchSampler,
     TrajectoryDataModule,
     TrajectoryDataset,
@@ -307,10 +308,12 @@ class BCDataModule(TrajectoryDataModule):
     collate, the training one resumable mid-epoch."""
 
     def __init__(self, root: str | Path | list[Path], progress: LaneProgress,
-                 collate: Any = collate_windows, **kwargs: Any) -> None:
+                 collate: Any = collate_windows, augment: Augment | None = None,
+                 **kwargs: Any) -> None:
         super().__init__(root, carry_state=True, **kwargs)
         self.progress = progress
         self.collate = collate
+        self.augment = augment
 
     def _rank_world(self) -> tuple[int, int]:
         trainer = getattr(self, "trainer", None)
@@ -320,7 +323,8 @@ class BCDataModule(TrajectoryDataModule):
         self.setup()
         rank, world = self._rank_world()
         sampler = ResumableLaneSampler(self.train_set, self.batch_size, shuffle=True,
-                                       seed=self.seed, rank=rank, world_size=world)
+                                       seed=self.seed, rank=rank, world_size=world,
+                                       augment=self.augment)
         return ResumableDataLoader(
             self.train_set, batch_sampler=sampler, collate_fn=self.collate,
             num_workers=self.num_workers, pin_memory=self.pin_memory,
@@ -695,6 +699,12 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
                 {k[len(prefix):]: v for k, v in saved.items() if k.startswith(prefix)})
     else:
         fitted = fit_graph_encoders(agent, root, cfg.model.memory.fit_frames, cfg.seed)
+    augment = Augment(**OmegaConf.to_container(cfg.data.augment, resolve=True))
+    if augment.active and cfg.data.cache_features and agent.graph_encoders is not None:
+        raise ValueError(
+            "data.augment is on but data.cache_features=true: the cached frozen features are of "
+            "the frames as stored, so augmented frames need them computed live (set "
+            "data.cache_features=false, optionally data.encode_in_workers=true)")
     features = None
     feature_s = 0.0
     if cfg.data.cache_features and agent.graph_encoders is not None:
@@ -708,7 +718,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         collate = EncodingCollate(copy.deepcopy(agent.graph_encoders).cpu())
     progress = LaneProgress()
     d = cfg.data
-    data = BCDataModule(roots, progress, collate=collate, seq_len=d.seq_len,
+    data = BCDataModule(roots, progress, collate=collate, augment=augment, seq_len=d.seq_len,
                         batch_size=d.batch_size, num_workers=d.num_workers,
                         val_fraction=d.val_fraction, seed=cfg.seed, verify=d.verify,
                         successful_only=d.successful_only, features_dir=features)

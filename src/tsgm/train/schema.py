@@ -162,6 +162,14 @@ class ModelConfig:
 
 
 @dataclass
+class AugmentConfig:
+    """Training-time augmentation (tsgm.data.dataset.Augment); needs live frozen features."""
+
+    mirror: float = 0.0  # probability an episode is mirrored left-right in an epoch
+    goal_roll: bool = False  # a random horizontal roll of the goal panorama
+
+
+@dataclass
 class DataConfig:
     """BC windows (tsgm.data.dataset): T = ``seq_len``, B = ``batch_size`` lanes."""
 
@@ -173,6 +181,7 @@ class DataConfig:
     val_fraction: float = 0.05  # of the houses, held out whole
     verify: str = "size"  # none | size | sha256 (the shards' check when opening)
     successful_only: bool = True
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
 @dataclass
