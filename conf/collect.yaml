@@ -2,7 +2,9 @@
 # HDF5 shards + manifest.json for behaviour cloning (docs/data.md). Defaults = the paper's
 # scale (Appendix A): 200 episodes x 72 training houses = 14,400 episodes, difficulties in
 # equal thirds (debug=gpu: the same with 16 workers). Smaller: debug=smoke (2 tiny episodes),
-# debug=cpu (24 houses x 25 episodes, the 2-core CPU set).
+# debug=cpu (72 houses x 13 episodes, the 2-core CPU set). Who drives: rollout.policy=oracle |
+# dart | dagger (docs/data.md); stop examples and multi-goal episodes: stop_examples,
+# goals_per_episode.
 # Multirun over shard ranges: tsgm-collect -m num_jobs=4 job_index=0,1,2,3
 defaults:
   - collect_schema
@@ -19,8 +21,9 @@ episodes_per_house: 200
 episodes_per_shard: 50    # one shard (HDF5 file) per (house, chunk of episodes)
 difficulty_mix: [easy, medium, hard]   # cycled over episode index, rotated by house
 seed: 0
-stop_examples: 0          # K STOP-labelled steps added at each episode's end (turns in place,
+stop_examples: 0          # K STOP-labelled steps added at each goal's end (turns in place,
                           # forward steps that stay within the oracle's stop radius)
+goals_per_episode: 1      # goals chained in one episode (the memory kept), as the reference's 5
 rollout:                  # who drives; the oracle labels every visited state either way
   policy: oracle          # oracle | dart (noise injection) | dagger (a checkpoint drives)
   noise: 0.25             # dart: chance a step executes a random other move

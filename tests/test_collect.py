@@ -278,15 +278,21 @@ def test_presets_compose():
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
             return compose("collect", overrides=[f"debug={debug}"])
 
-    cpu = cfg("cpu")
-    assert (cpu.name, cpu.num_houses, cpu.episodes_per_house) == ("small", 24, 25)
+    def difficulty_counts(preset) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for t in make_plan(data_config(preset)):
+            for i in range(t.episode_start, t.episode_start + t.episodes):
+                d = episode_difficulty(preset.difficulty_mix, t.house_seed, i)
+                counts[d] = counts.get(d, 0) + 1
+        return counts
+
+    cpu, demo = cfg("cpu"), cfg("demo")
+    assert (cpu.name, cpu.episodes_per_house) == ("small", 13)
     assert cpu.out_dir == "data/trajectories/small"
-    counts = {}
-    for t in make_plan(data_config(cpu)):
-        for i in range(t.episode_start, t.episode_start + t.episodes):
-            d = episode_difficulty(cpu.difficulty_mix, t.house_seed, i)
-            counts[d] = counts.get(d, 0) + 1
-    assert counts == {"easy": 200, "medium": 200, "hard": 200}
+    # every collection preset draws from all 72 training houses (72 x 13 / 3 = 312 each)
+    assert data_config(cpu)["houses"] == data_config(demo)["houses"] == list(range(1000, 1072))
+    assert difficulty_counts(cpu) == {"easy": 312, "medium": 312, "hard": 312}
+    assert difficulty_counts(demo) == {"easy": 48, "medium": 48, "hard": 48}
     for paper in (cfg("gpu"), cfg("none")):  # the defaults are the paper's scale
         data = data_config(paper)
         assert len(data["houses"]) == 72 and data["episodes_per_house"] == 200

@@ -84,6 +84,8 @@ def fake_episode(rng: np.random.Generator, length: int, index: int, house: int =
         "goal_det_mask": np.zeros(k, np.int8),
         "episode_id": f"h{house}-e{index:04d}",
         "episode_index": index,
+        "goal_index": 0,
+        "chained": False,
         "reset_seed": 2**63 + index,  # needs the full uint64 range
         "house_seed": house,
         "start_position": (1.0, 2.0),

@@ -1,8 +1,11 @@
 # @package _global_
-# the 2-core CPU set (debug=cpu): 24 training houses x 25 episodes = 600 episodes (200 per
-# difficulty), 22k steps, 130 MB; 2-5 min with 2 workers on 2 cores (docs/data.md).
+# the 2-core CPU set (debug=cpu): all 72 training houses x 13 episodes = 936 episodes (312 per
+# difficulty), ~35k steps. Sized so that collection plus the one-off feature caching of BC fits
+# about 15 minutes on 2 cores, from rates measured on this machine (docs/data.md): collection
+# 154 steps/s with 2 workers (3.8 min), caching with the ResNet18 encoders ~52 steps/s
+# (11 min). Validation holds out whole houses (tsgm-train data.val_fraction: 4 of the 72).
 name: small
-num_houses: 24
-episodes_per_house: 25
-episodes_per_shard: 25
+num_houses: null
+episodes_per_house: 13
+episodes_per_shard: 13
 workers: 2

@@ -1,8 +1,8 @@
 # @package _global_
-# the demo pipeline's set (make demo): 8 training houses x 12 episodes = 96 episodes (32 per
-# difficulty), ~3.5k steps, about a minute with 2 workers
+# the demo pipeline's set (make demo): all 72 training houses x 2 episodes = 144 episodes (48
+# per difficulty), ~5.3k steps, about 35 s with 2 workers
 name: demo
-num_houses: 8
-episodes_per_house: 12
-episodes_per_shard: 12
+num_houses: null
+episodes_per_house: 2
+episodes_per_shard: 2
 workers: 2

@@ -1,6 +1,6 @@
 # @package _global_
 # make reproduce: the largest scale that fits in about two hours on 2 cores. Every stage at its
-# cpu preset (600 episodes of 24 houses; ResNet18 encoders; d = 64 agents), with time caps
+# cpu preset (936 episodes of the 72 houses; ResNet18 encoders; d = 64 agents), with time caps
 # cut to fit: encoders 12 min each, BC 15 min per agent (four agents: tsgm, vgm, rgbd_rl,
 # smt) after its one-off feature caching (~10 min per encoder set with the ResNet18
 # encoders), PPO 10 min for TSGM; the whole test_mini set (30 episodes) per agent. Measured

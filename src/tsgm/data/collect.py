@@ -148,7 +148,8 @@ class CollectConfig:
     job_index: int = 0
     verify: str = "sha256"  # how a rerun checks completed shards: size | sha256
     progress: bool = True
-    stop_examples: int = 0  # K STOP-labelled steps added at each episode's end
+    stop_examples: int = 0  # K STOP-labelled steps added at each goal segment's end
+    goals_per_episode: int = 1  # goals chained in one episode, the memory kept
     rollout: CollectRolloutConfig = field(default_factory=CollectRolloutConfig)
     env: CollectEnvConfig = field(default_factory=CollectEnvConfig)
     storage: CollectStorageConfig = field(default_factory=CollectStorageConfig)
@@ -208,6 +209,8 @@ def data_config(cfg: Any) -> dict[str, Any]:
     storage = StorageConfig(**_plain(cfg.storage))  # validates
     if cfg.stop_examples < 0:
         raise ValueError(f"stop_examples must be >= 0, got {cfg.stop_examples}")
+    if cfg.goals_per_episode < 1:
+        raise ValueError(f"goals_per_episode must be >= 1, got {cfg.goals_per_episode}")
     return {
         "split": str(cfg.split),
         "houses": resolve_houses(cfg),
@@ -216,6 +219,7 @@ def data_config(cfg: Any) -> dict[str, Any]:
         "difficulty_mix": mix,
         "seed": int(cfg.seed),
         "stop_examples": int(cfg.stop_examples),
+        "goals_per_episode": int(cfg.goals_per_episode),
         "rollout": rollout_config(cfg.rollout),
         "env": _plain(cfg.env),
         "storage": asdict(storage),
@@ -308,6 +312,9 @@ class OracleDriver:
     def record(self, executed: int) -> None:
         """The action that was finally executed (after a stop example overrode the choice)."""
 
+    def new_goal(self) -> None:
+        """A new goal segment begins; the episode (and any memory) goes on."""
+
 
 class DartDriver(OracleDriver):
     """DART noise: with probability ``noise`` a random move other than the label."""
@@ -351,6 +358,9 @@ class AgentDriver(OracleDriver):
 
     def record(self, executed: int) -> None:
         self.state.prev_action = self.state.prev_action.new_tensor([executed])
+
+    def new_goal(self) -> None:
+        self.state.goal = None  # act re-encodes the goal; graph and recurrent state go on
 
 
 def make_driver(rollout: dict[str, Any]) -> OracleDriver:
@@ -432,38 +442,35 @@ def driver_rng(seed: int, house_seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, house_seed, index, 1]))
 
 
-def collect_episode(
-    env, seed: int, house_seed: int, index: int, difficulty: str,
-    driver: OracleDriver | None = None, stop_examples: int = 0,
-) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Run episode ``index`` of the env's house with ``driver`` (default: the oracle), the
-    oracle labelling every step; returns (steps, episode meta).
-
-    ``steps`` holds (obs_t, a*_t, executed_t) for every step up to and including the final STOP
-    (or the last step before truncation)."""
-    u = env.unwrapped
-    driver = driver or OracleDriver()
+def _reset(env: Any, seed: int, house_seed: int, index: int, difficulty: str
+           ) -> tuple[dict[str, np.ndarray], dict[str, Any], int]:
+    """Reset to episode ``index``'s sampled start and goal; returns (obs, info, reset seed)."""
     last: Exception | None = None
     for attempt in range(MAX_SAMPLING_ATTEMPTS):
         reset_seed = episode_seed(seed, house_seed, index, attempt)
         try:
             obs, info = env.reset(seed=reset_seed, options={"difficulty": difficulty})
-            break
+            return obs, info, reset_seed
         except RuntimeError as e:  # sample_episodes gave up for this seed: derive another
             if "could not sample" not in str(e):
                 raise
             last = e
-    else:
-        raise RuntimeError(
-            f"house {house_seed}: no {difficulty} episode from {MAX_SAMPLING_ATTEMPTS} seeds "
-            f"for episode {index} ({last})"
-        )
-    rng = driver_rng(seed, house_seed, index)
-    driver.start(rng)
+    raise RuntimeError(
+        f"house {house_seed}: no {difficulty} episode from {MAX_SAMPLING_ATTEMPTS} seeds "
+        f"for episode {index} ({last})"
+    )
+
+
+def _run_segment(env: Any, obs: dict[str, np.ndarray], info: dict[str, Any],
+                 driver: OracleDriver, rng: np.random.Generator, stop_examples: int
+                 ) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, Any], bool, int]:
+    """Drive one goal segment to its end; returns (steps, last obs, last info, whether it
+    ended on a successful STOP, stop examples taken)."""
+    u = env.unwrapped
     path = oracle_path(env)
     rows: dict[str, list[Any]] = {k: [] for k in STEP_FIELDS if k not in ("episode", "t")}
     extra_stops = 0
-    done = False
+    done = terminated = False
     while not done:
         label = u.oracle_action()
         executed = driver.choose(obs, label)
@@ -486,46 +493,91 @@ def collect_episode(
         rows["heading"].append(info["agent_heading"])
         obs, _, terminated, truncated, info = env.step(executed)
         done = terminated or truncated
-    ep = u.episode
     steps = {k: np.stack([np.asarray(v) for v in vals]) for k, vals in rows.items()}
-    meta = {
-        # stored ids are ours: the env numbers every sampled episode 0
-        "episode_id": f"h{house_seed}-e{index:04d}",
-        "episode_index": index,
-        "reset_seed": reset_seed,
-        "house_seed": ep.house_seed,
-        "start_position": ep.start_position,
-        "start_heading": ep.start_heading,
-        "goal_position": ep.goal_position,
-        "goal_heading": ep.goal_heading,
-        "geodesic_distance": ep.geodesic_distance,
-        "euclidean_distance": ep.euclidean_distance,
-        "difficulty": ep.difficulty,
-        "path_type": ep.path_type,
-        "success": info["success"],
-        "truncated": bool(truncated),
-        "spl": info["spl"],
-        "path_length": info["path_length"],
-        "collisions": info["collisions"],
-        "off_path_steps": int(steps["off_path"].sum()),
-        "stop_examples": extra_stops,
-        **{k: obs[k] for k in ("goal_rgb", "goal_depth") + tuple(f"goal_{d}" for d in DET_KEYS)},
-    }
-    return steps, meta
+    return steps, obs, info, bool(terminated and info["success"]), extra_stops
 
 
-def episode_stats(steps: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
+def collect_episode(
+    env, seed: int, house_seed: int, index: int, difficulty: str,
+    driver: OracleDriver | None = None, stop_examples: int = 0, goals: int = 1,
+) -> list[tuple[dict[str, np.ndarray], dict[str, Any]]]:
+    """Run episode ``index`` of the env's house with ``driver`` (default: the oracle), the
+    oracle labelling every step; returns its goal segments as (steps, meta) pairs.
+
+    ``steps`` holds (obs_t, a*_t, executed_t) for every step up to and including a segment's
+    final STOP (or the last step before truncation). With ``goals`` > 1, a segment that ends
+    on a successful STOP is followed by a new goal of the same difficulty from where the agent
+    stands (:func:`tsgm.env.episodes.next_goal`), the driver's memory kept, up to ``goals``
+    segments; each segment's meta has its own goal, ``goal_index`` and ``chained`` (it
+    continues the previous segment's episode)."""
+    from tsgm.env.episodes import next_goal
+
+    u = env.unwrapped
+    driver = driver or OracleDriver()
+    obs, info, reset_seed = _reset(env, seed, house_seed, index, difficulty)
+    rng = driver_rng(seed, house_seed, index)
+    driver.start(rng)
+    segments = []
+    for k in range(goals):
+        if k:  # the next goal, from here; the episode (and the driver's memory) goes on
+            ep = next_goal(u.sim.house, u.position, u.heading, difficulty, rng,
+                           f"h{house_seed}-e{index:04d}-g{k}")
+            obs, info = env.reset(options={"episode": ep})
+            driver.new_goal()
+        steps, obs, info, reached, extra_stops = _run_segment(env, obs, info, driver, rng,
+                                                              stop_examples)
+        ep = u.episode
+        meta = {
+            # stored ids are ours: the env numbers every sampled episode 0
+            "episode_id": f"h{house_seed}-e{index:04d}" + (f"-g{k}" if k else ""),
+            "episode_index": index,
+            "goal_index": k,
+            "chained": k > 0,
+            "reset_seed": reset_seed,
+            "house_seed": ep.house_seed,
+            "start_position": ep.start_position,
+            "start_heading": ep.start_heading,
+            "goal_position": ep.goal_position,
+            "goal_heading": ep.goal_heading,
+            "geodesic_distance": ep.geodesic_distance,
+            "euclidean_distance": ep.euclidean_distance,
+            "difficulty": ep.difficulty,
+            "path_type": ep.path_type,
+            "success": info["success"],
+            "truncated": not u.stopped,
+            "spl": info["spl"],
+            "path_length": info["path_length"],
+            "collisions": info["collisions"],
+            "off_path_steps": int(steps["off_path"].sum()),
+            "stop_examples": extra_stops,
+            **{key: obs[key] for key in ("goal_rgb", "goal_depth")
+               + tuple(f"goal_{d}" for d in DET_KEYS)},
+        }
+        segments.append((steps, meta))
+        if not reached:
+            break
+    return segments
+
+
+def episode_stats(segments: list[tuple[dict[str, np.ndarray], dict[str, Any]]]
+                  ) -> dict[str, Any]:
     """What the collection's metrics sum over episodes (labels, executed actions, off-path
-    steps, collisions, successes)."""
+    steps, collisions, goal segments, successes: an episode succeeds when its last segment
+    does)."""
+    steps = [s for s, _ in segments]
+    metas = [m for _, m in segments]
+    labels = np.concatenate([s["action"] for s in steps])
+    executed = np.concatenate([s["executed"] for s in steps])
     return {
-        "steps": len(steps["action"]),
-        "success": bool(meta["success"]),
-        "difficulty": meta["difficulty"],
-        "labels": np.bincount(steps["action"], minlength=NUM_ACTIONS).tolist(),
-        "executed": np.bincount(steps["executed"], minlength=NUM_ACTIONS).tolist(),
-        "off_path": int(meta["off_path_steps"]),
-        "collisions": int(meta["collisions"]),
-        "stop_examples": int(meta["stop_examples"]),
+        "steps": len(labels),
+        "success": bool(metas[-1]["success"]),
+        "difficulty": metas[0]["difficulty"],
+        "segments": len(segments),
+        "labels": np.bincount(labels, minlength=NUM_ACTIONS).tolist(),
+        "executed": np.bincount(executed, minlength=NUM_ACTIONS).tolist(),
+        "off_path": sum(int(m["off_path_steps"]) for m in metas),
+        "collisions": sum(int(m["collisions"]) for m in metas),
+        "stop_examples": sum(int(m["stop_examples"]) for m in metas),
     }
 
 
@@ -557,15 +609,16 @@ def collect_shard(
             for index in range(task.episode_start, task.episode_start + task.episodes):
                 difficulty = episode_difficulty(mix, task.house_seed, index)
                 try:
-                    steps, meta = collect_episode(
+                    segments = collect_episode(
                         env, data_cfg["seed"], task.house_seed, index, difficulty, driver,
-                        data_cfg["stop_examples"],
+                        data_cfg["stop_examples"], data_cfg["goals_per_episode"],
                     )
                 except Exception as e:
                     raise RuntimeError(f"{task.name}: episode {index} ({difficulty}): {e}") from e
-                writer.add_episode(steps, meta)
+                for steps, meta in segments:
+                    writer.add_episode(steps, meta)
                 if on_episode is not None:
-                    on_episode(episode_stats(steps, meta))
+                    on_episode(episode_stats(segments))
             return writer.finish()
     finally:
         env.close()
@@ -689,7 +742,7 @@ def run_collection(cfg: Any, metrics_dir: str | Path | None = None) -> dict[str,
     n_eps = sum(t.episodes for t in todo)
     bar = tqdm(total=n_eps, unit="ep", disable=not cfg.progress or not todo, dynamic_ncols=True)
     counters = {"steps": 0, "episodes": 0, "successes": 0, "off_path": 0, "collisions": 0,
-                "stop_examples": 0}
+                "stop_examples": 0, "segments": 0}
     labels, executed = np.zeros(NUM_ACTIONS, np.int64), np.zeros(NUM_ACTIONS, np.int64)
     t0 = time.perf_counter()
 
@@ -697,7 +750,7 @@ def run_collection(cfg: Any, metrics_dir: str | Path | None = None) -> dict[str,
         counters["steps"] += stats["steps"]
         counters["episodes"] += 1
         counters["successes"] += int(stats["success"])
-        for k in ("off_path", "collisions", "stop_examples"):
+        for k in ("off_path", "collisions", "stop_examples", "segments"):
             counters[k] += stats[k]
         labels[:] += stats["labels"]
         executed[:] += stats["executed"]
@@ -745,11 +798,13 @@ def run_collection(cfg: Any, metrics_dir: str | Path | None = None) -> dict[str,
         "shards_skipped": len(skipped),
         "shards_recollected": sorted(redo),
         "temporary_files_removed": len(stale),
-        "episodes": sum(s.episodes for s in written),
+        "episodes": counters["episodes"],
+        "goal_segments": sum(s.episodes for s in written),  # /episodes rows
         "steps": steps,
-        "successes": sum(s.successes for s in written),
-        # success of the executed episodes (the oracle's own with rollout.policy=oracle)
-        "oracle_success": sum(s.successes for s in written) / max(1, counters["episodes"]),
+        "successes": counters["successes"],
+        # success of the executed episodes (the oracle's own with rollout.policy=oracle; with
+        # several goals, an episode succeeds when it reached every one)
+        "oracle_success": counters["successes"] / max(1, counters["episodes"]),
         "rollout": data_cfg["rollout"],
         "stop_examples_per_episode": data_cfg["stop_examples"],
         # the data-source table of docs/data.md, over this run's episodes
@@ -757,14 +812,15 @@ def run_collection(cfg: Any, metrics_dir: str | Path | None = None) -> dict[str,
         "executed_distribution": _shares(executed),
         "off_path_share": counters["off_path"] / max(1, counters["steps"]),
         "collisions_per_episode": counters["collisions"] / max(1, counters["episodes"]),
+        "goal_segments_per_episode": counters["segments"] / max(1, counters["episodes"]),
         "stop_labels_per_episode": int(labels[STOP]) / max(1, counters["episodes"]),
         "episodes_by_difficulty": dict(difficulties),
-        "mean_episode_steps": steps / max(1, sum(s.episodes for s in written)),
+        "mean_episode_steps": steps / max(1, counters["episodes"]),
         "bytes_written": nbytes,
         "mb_per_1000_steps": nbytes / max(1, steps) * 1000 / 1e6,
         "elapsed_s": elapsed,
         "steps_per_second": steps / elapsed if steps else 0.0,
-        "episodes_per_minute": 60 * sum(s.episodes for s in written) / elapsed if steps else 0.0,
+        "episodes_per_minute": 60 * counters["episodes"] / elapsed if steps else 0.0,
         # per worker, without process start-up: the rate one more worker would add
         "steps_per_second_per_worker": steps / busy[0] if steps else 0.0,
         "collection_complete": complete,

@@ -255,28 +255,40 @@ class TrajectoryDataset(Dataset):
             first = self.feature_readers[0]
             self.feature_dims = {"Di": first.image_dim, "Do": first.object_dim}
 
-        # episode table (kept episodes only) and the window index
-        ep_shard, ep_row, ep_len = [], [], []
+        # episode table (kept goal segments only), the chains of segments that share one
+        # memory (multi-goal episodes; one segment each otherwise) and the window index
+        ep_shard, ep_row, ep_len, ep_chained, chains = [], [], [], [], []
         dropped = 0
         for s, r in enumerate(self.readers):
             e = r.episodes
+            broken = True  # the chain's previous segment was not kept: the rest is not either
             for row in range(r.num_episodes):
                 meta = {
                     "house_seed": int(e["house_seed"][row]),
                     "episode_index": int(e["episode_index"][row]),
+                    "goal_index": int(e["goal_index"][row]),
+                    "chained": bool(e["chained"][row]),
                     "difficulty": DIFFICULTY_LABELS[int(e["difficulty"][row])],
                     "path_type": PATH_TYPES[int(e["path_type"][row])],
                     "success": bool(e["success"][row]),
                     "length": int(e["length"][row]),
                 }
+                if meta["chained"] and broken:
+                    continue
+                broken = True
                 if successful_only and oracle_driven[s] and not meta["success"]:
                     dropped += 1
                     continue
                 if episode_filter is not None and not episode_filter(meta):
                     continue
+                broken = False
+                if not meta["chained"]:
+                    chains.append([])
+                chains[-1].append(len(ep_len))
                 ep_shard.append(s)
                 ep_row.append(row)
                 ep_len.append(meta["length"])
+                ep_chained.append(meta["chained"])
         if dropped:
             warnings.warn(
                 f"{self.root}: left out {dropped} unsuccessful oracle episodes", stacklevel=2
@@ -284,6 +296,9 @@ class TrajectoryDataset(Dataset):
         self.episode_shard = np.asarray(ep_shard, np.int64)
         self.episode_row = np.asarray(ep_row, np.int64)
         self.episode_length = np.asarray(ep_len, np.int64)
+        self.episode_chained = np.asarray(ep_chained, bool)
+        #: the goal segments of each episode, in order (one each without multi-goal data)
+        self.chains: list[list[int]] = chains
         n_win = -(-self.episode_length // self.seq_len)  # ceil
         self.window_episode = np.repeat(np.arange(len(ep_len)), n_win)
         first = np.cumsum(n_win) - n_win
@@ -343,9 +358,12 @@ class TrajectoryDataset(Dataset):
         mask = np.arange(t_len) < n
         out["mask"] = torch.from_numpy(mask)
         out["step"] = torch.from_numpy(np.where(mask, start + np.arange(t_len), -1))
+        chained = bool(self.episode_chained[ep]) and start == 0
+        if chained:  # a new goal after a STOP: the memory goes on, the last action was STOP
+            out["prev_action"][0] = 0
         out["episode_start"] = torch.zeros(t_len, dtype=torch.bool)
-        out["episode_start"][0] = start == 0
-        out["continues"] = torch.tensor(start > 0)
+        out["episode_start"][0] = start == 0 and not chained
+        out["continues"] = torch.tensor(start > 0 or chained)
         goal = reader.read_goal(row, list(self.goal_keys))
         for k, v in goal.items():
             out[k] = torch.from_numpy(np.asarray(v, dtype=_ITEM_DTYPES[k[len("goal_") :]]))
@@ -457,7 +475,8 @@ class TrajectoryDataset(Dataset):
 class EpisodeLaneBatchSampler(Sampler[list[int]]):
     """Batches for truncated BPTT with the recurrent state carried across windows.
 
-    Each of the ``batch_size`` lanes plays episodes one after another, one window per batch:
+    Each of the ``batch_size`` lanes plays episodes one after another, one window per batch (a
+    multi-goal episode: all its goal segments, in order, in one lane):
     lane i of batch b+1 is the next window of lane i's episode in batch b (``continues`` True),
     or the first window of its next episode (``continues`` False: reset that lane's state).
     Lanes with nothing left get :data:`PAD_INDEX`. Episode order is shuffled per epoch from
@@ -495,31 +514,31 @@ class EpisodeLaneBatchSampler(Sampler[list[int]]):
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
-    def _lanes(self, episodes: np.ndarray) -> list[list[int]]:
-        todo = collections.deque(int(e) for e in episodes)
+    def _lanes(self, chains: np.ndarray) -> list[list[int]]:
+        todo = collections.deque(int(c) for c in chains)
         lanes: list[collections.deque[int]] = [collections.deque() for _ in range(self.batch_size)]
         batches: list[list[int]] = []
         while True:
             for lane in lanes:
                 if not lane and todo:
-                    lane.extend(self.dataset.episode_windows(todo.popleft()))
+                    c = todo.popleft()
+                    lane.extend(self._with_code(w, c) for e in self.dataset.chains[c]
+                                for w in self.dataset.episode_windows(e))
             if not any(lanes):
                 return batches
-            batches.append([self._with_code(lane.popleft()) if lane else PAD_INDEX
-                            for lane in lanes])
+            batches.append([lane.popleft() if lane else PAD_INDEX for lane in lanes])
 
-    def _with_code(self, window: int) -> int:
+    def _with_code(self, window: int, chain: int) -> int:
         if self.augment is None:
             return window
-        episode = int(self.dataset.window_episode[window])
-        code = self.augment.code(self.seed, self.epoch, episode, self.dataset.dims["W"])
+        code = self.augment.code(self.seed, self.epoch, chain, self.dataset.dims["W"])
         return augmented_index(window, code)
 
     def batches(self) -> list[list[int]]:
         """This rank's batches for the current epoch."""
         if self._cache is not None and self._cache[0] == self.epoch:
             return self._cache[1]
-        order = np.arange(self.dataset.num_episodes)
+        order = np.arange(len(self.dataset.chains))
         if self.shuffle:
             order = np.random.default_rng([self.seed, self.epoch]).permutation(order)
         per_rank = [self._lanes(order[r :: self.world_size]) for r in range(self.world_size)]

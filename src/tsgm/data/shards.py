@@ -1,7 +1,9 @@
 """Trajectory shards: chunked, compressed HDF5 files of oracle-labelled episodes plus a JSON
 manifest.
 
-One shard holds a run of consecutive episodes of one house (``shard-h<house>-e<first>.h5``).
+One shard holds a run of consecutive episodes of one house (``shard-h<house>-e<first>.h5``);
+an ``/episodes`` row is one goal segment, and an episode of several goals
+(``goals_per_episode``) is a run of rows whose later ones are ``chained``.
 Steps of all its episodes are concatenated along one axis so that a window of T steps is one
 contiguous slice (a few chunks) per dataset. Every step's ``action`` is the oracle's label; what
 was executed from it (``executed``) is the oracle's action too for oracle data, and differs where
@@ -33,6 +35,9 @@ height/width, K = max detections, N = steps in the shard, E = episodes in the sh
     /episodes/length         (E,)         int32      its number of steps (final STOP included)
     /episodes/goal_rgb, goal_depth, goal_det_*   (E, ...) as the step fields
     /episodes/episode_index  (E,)   int32   index of the episode within its house (0..P-1)
+    /episodes/goal_index     (E,)   int32   the goal segment's place in its episode (0, 1, ...)
+    /episodes/chained        (E,)   uint8   1: this row continues the previous row's episode
+                                            with a new goal, the memory kept (multi-goal)
     /episodes/reset_seed     (E,)   uint64  seed passed to env.reset (replays the episode)
     /episodes/house_seed, start_position (E,2), start_heading, goal_position (E,2),
               goal_heading, geodesic_distance, euclidean_distance   float64 as in the spec
@@ -113,6 +118,8 @@ EPISODE_FIELDS: dict[str, tuple[str, tuple[Any, ...], bool]] = {
     "offset": ("int64", (), False),
     "length": ("int32", (), False),
     "episode_index": ("int32", (), False),
+    "goal_index": ("int32", (), False),
+    "chained": ("uint8", (), False),
     "reset_seed": ("uint64", (), False),
     "house_seed": ("int64", (), False),
     "start_position": ("float64", (2,), False),

@@ -176,6 +176,49 @@ def sample_episodes(
     return episodes
 
 
+def next_goal(
+    house: House,
+    position: Sequence[float],
+    heading: float,
+    difficulty: str,
+    rng: np.random.Generator,
+    episode_id: str,
+    max_tries: int = 50,
+) -> Episode:
+    """A new goal for an agent standing at ``(position, heading)``: the episode that starts
+    there and ends at a goal of ``difficulty`` drawn uniformly from the free cells in its
+    distance band (multi-goal episodes: the next goal segment). Raises RuntimeError when the
+    band holds no free cell reachable from here."""
+    if difficulty not in DIFFICULTIES:
+        raise ValueError(f"unknown difficulty {difficulty!r}; choose one of {list(DIFFICULTIES)}")
+    lo, hi = DIFFICULTIES[difficulty]
+    grid = house.navgrid
+    start = np.asarray(position, dtype=np.float64).reshape(2)
+    from_here = grid.geodesic_field(start)
+    band = house.free_space & (from_here.distances >= lo + 0.05) & (
+        from_here.distances < hi - 0.05)
+    cells = np.flatnonzero(band)
+    rows, cols = grid.shape
+    for _ in range(max_tries if cells.size else 0):
+        r, c = divmod(int(rng.choice(cells)), cols)
+        goal = np.round(grid.origin + (np.array([c, r]) + 0.5) * grid.resolution, 3)
+        if not grid.is_navigable(goal):
+            continue
+        geo = _r(grid.geodesic_field(goal).distance(start))  # as the env measures it
+        if not math.isfinite(geo) or difficulty_of(geo) != difficulty:
+            continue
+        goal_heading = _r(rng.uniform(-math.pi, math.pi))
+        euc = _r(np.hypot(*(goal - start)))
+        return Episode(
+            episode_id=episode_id, house_seed=int(house.seed),
+            start_position=(float(start[0]), float(start[1])), start_heading=float(heading),
+            goal_position=(float(goal[0]), float(goal[1])), goal_heading=goal_heading,
+            geodesic_distance=geo, euclidean_distance=euc, difficulty=difficulty,
+            path_type=path_type_of(geo, euc, float(heading), goal_heading))
+    raise RuntimeError(f"house {house.seed}: could not sample a next {difficulty} goal from "
+                       f"{tuple(start)}")
+
+
 def area_quotas(areas: Sequence[float], total: int) -> list[int]:
     """Split ``total`` over houses in proportion to area (largest remainder, sums exactly)."""
     a = np.asarray(areas, dtype=float)

@@ -13,6 +13,9 @@ Two ways to get episodes:
   ``episodes_per_house`` resets (a new house costs an MJCF compile, ~0.1-0.3 s);
   ``difficulty=[...]`` draws the difficulty of each episode from the list.
 
+Either way, ``reset(options={"episode": Episode})`` plays the given episode (the next goal of a
+multi-goal collection starts where the agent stopped, :func:`tsgm.env.episodes.next_goal`).
+
 ``houses=[House, ...]``: hand-built houses (:func:`tsgm.sim.house.build_house`), played
 wherever an episode or ``house_seed`` names their seed, instead of the generated house.
 
@@ -208,6 +211,11 @@ class ImageGoalNavEnv(gym.Env):
     # ------------------------------------------------------------------------------------
     def _next_episode(self, seed: int | None, options: dict | None) -> Episode:
         options = options or {}
+        if "episode" in options:  # a given episode (e.g. the next goal of a multi-goal run)
+            ep = options["episode"]
+            if not isinstance(ep, Episode):
+                raise ValueError(f"options['episode'] must be an Episode, got {type(ep)}")
+            return ep
         if self.episode_set is not None:
             if "episode_index" in options:
                 idx = options["episode_index"]
