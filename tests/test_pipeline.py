@@ -135,15 +135,22 @@ def test_smoke_pipeline_runs_reports_and_resumes(tmp_path):
     record = json.loads((out / "pipeline.json").read_text())
     assert record["status"] == "completed"
     steps = [s["step"] for s in record["steps"]]
-    assert steps == ["collect", "train_tsgm", "finetune_tsgm", "eval_oracle", "eval_random",
-                     "eval_tsgm_bc", "eval_tsgm_ppo", "report"]
+    assert steps == ["collect", "train_tsgm", "collect_tsgm_r1", "train_tsgm_r1",
+                     "finetune_tsgm", "eval_oracle", "eval_random", "eval_tsgm_bc",
+                     "eval_tsgm_ppo", "report"]
     report = (out / "report" / "report.md").read_text()
     oracle = next(line for line in report.splitlines() if line.startswith("| eval_oracle |"))
     assert oracle.split("|")[-3].strip() == "100.0"  # the upper bound: overall success
     assert "## PPO fine-tuning: `finetune_tsgm`" in report
-    # the PPO run started from the BC checkpoint of the same pipeline
+    # the DAgger round rolled out the first BC run and trained on both collections; PPO
+    # started from that round's checkpoint
+    r1 = json.loads((out / "collect_tsgm_r1" / "metrics.json").read_text())
+    assert r1["rollout"]["checkpoint"] == str(out / "train_tsgm" / "checkpoints" / "last.ckpt")
+    assert r1["rollout"]["round"] == 1 and r1["rollout"]["beta"] == 0.5
+    bc1 = json.loads((out / "train_tsgm_r1" / "metrics.json").read_text())
+    assert bc1["data_dirs"] == [str(out / "data"), str(out / "data_tsgm_r1")]
     ft = json.loads((out / "finetune_tsgm" / "metrics.json").read_text())
-    assert ft["source"] == str(out / "train_tsgm" / "checkpoints" / "last.ckpt")
+    assert ft["source"] == str(out / "train_tsgm_r1" / "checkpoints" / "last.ckpt")
     # a rerun of the same directory skips every finished step
     res = run_stage("pipeline", ["debug=smoke", f"hydra.run.dir={out}"], tmp_path, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]

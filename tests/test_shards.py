@@ -401,6 +401,9 @@ def test_an_aggregate_of_collections_reads_them_all_and_refuses_mixed_env_versio
                                             r"but .*a/manifest.json has 2"):
         TrajectoryDataset([tmp_path / "a", tmp_path / "b"], seq_len=4)
     m.versions["motion_version"] = 2
+    m.config["env"] = {**env, "max_steps": 60}  # a step cap changes no observation or label
+    write_manifest(tmp_path / "b", m)
+    assert TrajectoryDataset([tmp_path / "a", tmp_path / "b"], seq_len=4).num_episodes == 3
     m.config["env"] = {**env, "sliding": False}
     write_manifest(tmp_path / "b", m)
     with pytest.raises(ManifestError, match=r"b/manifest.json: config.env.sliding is False"):

@@ -719,18 +719,23 @@ def open_shards(
     return manifest, readers, bad
 
 
+MIXABLE_ENV_KEYS = frozenset({"max_steps"})
+"""Env options collections may differ in and still be trained on together."""
+
+
 def check_mixable(roots: Sequence[str | Path], manifests: Sequence[Manifest]) -> None:
     """Raise a ManifestError unless collections can be trained on together: the same code
     versions (generator, geodesics, motion) and the same env options (detector, motion rule,
-    detection sizes). Who drove the episodes (oracle, DART, a DAgger round), the houses and the
-    seeds may differ: that is what an aggregate is."""
+    detection sizes, oracle stop radius). Who drove the episodes (oracle, DART, a DAgger round),
+    the houses, the seeds and the episode step cap (``env.max_steps``: it ends episodes, it
+    changes no observation or label) may differ: that is what an aggregate is."""
     first_root, first = Path(roots[0]), manifests[0]
     for root, m in zip(roots[1:], manifests[1:], strict=True):
         fields = [(f"versions.{k}", first.versions.get(k), m.versions.get(k))
                   for k in sorted(set(first.versions) | set(m.versions))]
         env0, env = first.config.get("env", {}), m.config.get("env", {})
         fields += [(f"config.env.{k}", env0.get(k), env.get(k))
-                   for k in sorted(set(env0) | set(env))]
+                   for k in sorted(set(env0) | set(env)) if k not in MIXABLE_ENV_KEYS]
         for name, want, got in fields:
             if want != got:
                 raise ManifestError(
