@@ -11,6 +11,8 @@ ckpt_path: null            # agent=checkpoint: a tsgm-train checkpoint (.ckpt)
 episodes: test_mini        # a committed set (test, test_mini, val, val_mini) or a file
 max_episodes: null         # the first n episodes of the set
 max_steps: 500             # an episode is truncated after this many actions (the paper: 500)
+sliding: true              # blocked forward steps slide along walls, as habitat (false: stay put)
+max_stuck_steps: null      # end an episode after N blocked steps in a row (habitat's 50); off
 deterministic: true        # checkpoint agent: argmax actions (false: sample)
 detector: gt               # gt | noisy (the paper tests with a real detector)
 device: cpu                # checkpoint agent: where it runs (cpu | cuda)

@@ -59,6 +59,8 @@ class EvaluateConfig:
     episodes: str = "test_mini"
     max_episodes: int | None = None
     max_steps: int = 500
+    sliding: bool = True  # blocked forward steps slide along walls (false: they stay put)
+    max_stuck_steps: int | None = None  # end an episode after N blocked steps in a row
     deterministic: bool = True
     detector: str = "gt"
     device: str = "cpu"
@@ -484,7 +486,8 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
     agent = make_agent(cfg, num_envs)
     figures = _Figures(cfg, episode_set, todo[:cfg.figures], out) if cfg.figures else None
     env_kwargs = {"episodes": cfg.episodes, "detector": cfg.detector,
-                  "max_steps": cfg.max_steps}
+                  "max_steps": cfg.max_steps, "sliding": cfg.sliding,
+                  "max_stuck_steps": cfg.max_stuck_steps}
     from tqdm import tqdm
 
     t0 = time.perf_counter()
