@@ -101,6 +101,8 @@ def test_dart_shards_hold_states_off_the_oracle_path(dart):
         total += len(s["action"])
         deviations += int((s["executed"] != s["action"]).sum())
         assert int(e["off_path_steps"][row]) == int(s["off_path"].sum())
+        # a STOP label is never perturbed: one STOP state per episode, and it is executed
+        assert (s["action"] == Action.STOP).sum() == 1 and s["executed"][-1] == Action.STOP
     assert off > 0 and deviations > 0
     # noise 0.5: about half the steps deviate (3 episodes: a wide margin)
     assert 0.25 < deviations / total < 0.75

@@ -199,21 +199,26 @@ def test_a_step_at_30_degrees_into_the_wall_slides_along_it():
     x, y = info["agent_position"]
     assert info["collided"] and obs["collided"] == 1
     assert FACE[0] - 0.03 <= x <= FACE[1] and y == pytest.approx(1.625, abs=1e-9)
-    assert info["path_length"] == pytest.approx(math.hypot(x - 3.70, 0.125), abs=1e-9)
+    # the path travelled: up the 30 degree line to the wall, then along it to y = 1.625
+    to_wall = (x - 3.70) / math.cos(math.radians(30))
+    along = 1.625 - (1.5 + (x - 3.70) * math.tan(math.radians(30)))
+    assert info["path_length"] == pytest.approx(to_wall + along, abs=1e-3)
+    assert info["path_length"] > math.hypot(x - 3.70, 0.125)
     obs, _, _, _, info = env.step(L)  # a turn after it: no collision, the bit clears
     assert not info["collided"] and obs["collided"] == 0
     env.close()
 
 
 def test_an_episode_ends_after_max_stuck_steps_blocked_steps_in_a_row():
-    """max_stuck_steps 3 at the wall: blocked, turn, blocked, blocked ends it (the turn neither
-    counts nor resets), truncated and unsuccessful; a free step resets the run; without the
-    setting the same walk goes on."""
+    """max_stuck_steps 3, facing the wall from 3.70 m: the first blocked step still moves up to
+    the wall (not stuck); then stuck, turn, turn back, stuck, stuck ends it (the turns neither
+    count nor reset), truncated and unsuccessful; a step that moves resets the run; without
+    the setting the same walk goes on."""
     ep = episode((3.70, 1.5), 0.0, (1.0, 1.0), 2.75)
     env = make_env(ep, max_stuck_steps=3)
-    _, ends, infos = play(env, [F, L, R, F, F])
-    assert ends == [(False, False)] * 4 + [(False, True)]
-    assert infos[-1]["stuck"] and not infos[-1]["success"] and infos[-1]["collisions"] == 3
+    _, ends, infos = play(env, [F, F, L, R, F, F])
+    assert ends == [(False, False)] * 5 + [(False, True)]
+    assert infos[-1]["stuck"] and not infos[-1]["success"] and infos[-1]["collisions"] == 4
     with pytest.raises(RuntimeError, match="after the episode ended"):
         env.step(F)
     _, ends, infos = play(env, [F, F, R, R, R, R, R, R, R, R, R, F, F, L, L, L, L, L, L, L, L,

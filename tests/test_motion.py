@@ -120,7 +120,7 @@ TOL = 1e-4  # the contact bisection's tolerance
 
 def test_straight_into_a_wall_moves_up_to_it() -> None:
     res = apply_action(grid := room_with_wall(), (2.15, 1.5), 0.0, actions.MOVE_FORWARD)
-    assert res.collided
+    assert res.collided and res.distance == pytest.approx(0.2, abs=TOL)
     assert FACE_X - TOL <= res.position[0] < FACE_X  # 0.2 m of the 0.25 m, then the wall
     assert res.position[1] == pytest.approx(1.5, abs=1e-12)
     assert grid.is_navigable(res.position)
@@ -139,6 +139,10 @@ def test_a_diagonal_step_into_a_wall_slides_along_it(degrees: float) -> None:
     assert res.position[1] == pytest.approx(1.5 + 0.25 * math.sin(h), abs=1e-9)
     assert grid.is_navigable(res.position)
     assert grid.segment_is_free(start, res.position)
+    # travelled: 0.05 / cos(h) to the wall, then the rest of the step's tangential part
+    to_wall = (FACE_X - start[0]) / math.cos(h)
+    assert res.distance == pytest.approx(to_wall + (0.25 - to_wall) * abs(math.sin(h)),
+                                         abs=2 * TOL)
 
 
 def test_a_step_into_a_corner_ends_in_the_corner_and_the_next_one_stays() -> None:
@@ -164,7 +168,7 @@ def test_sliding_never_leaves_free_space_or_moves_farther_than_a_step() -> None:
         free = grid.segment_is_free(start, forward_target(start, h, 0.25))
         assert res.collided == (not free)
         assert grid.is_navigable(res.position) and grid.segment_is_free(start, res.position)
-        assert np.hypot(*(res.position - start)) <= 0.25 + 1e-12
+        assert np.hypot(*(res.position - start)) <= res.distance + 1e-12 <= 0.25 + 2e-12
 
 
 @pytest.mark.parametrize("bad", [4, -1, 1.5, 1.0, "forward", None, True, [1], np.float32(2)])

@@ -151,3 +151,21 @@ def test_bc_trains_on_multi_goal_data(three_goals, tmp_path):
                         "trainer.max_steps=3")
     m = run(cfg, out)
     assert m["train_episodes"] == 6 and m["steps"] == 3
+
+
+def test_an_episode_ends_where_no_next_goal_can_be_drawn(monkeypatch):
+    """A position from which no goal of the band is reachable ends the episode after the
+    goals so far, instead of failing the shard."""
+    import tsgm.env.episodes as episodes
+    from tsgm.data.collect import collect_episode
+
+    def unreachable(house, position, *args, **kwargs):
+        raise RuntimeError(f"house {house.seed}: could not sample a next easy goal")
+
+    monkeypatch.setattr(episodes, "next_goal", unreachable)
+    env = make_env({"max_steps": 500}, 1000)
+    try:
+        segments = collect_episode(env, 0, 1000, 0, "easy", goals=3)
+    finally:
+        env.close()
+    assert len(segments) == 1 and segments[0][1]["success"]

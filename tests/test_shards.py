@@ -498,6 +498,11 @@ def test_the_sampler_gives_each_episode_one_augmentation_per_epoch(collection):
     first = codes()
     assert sorted(first) == list(range(6)) and all(len(c) == 1 for c in first.values())
     assert all(0 <= (c >> 1) < DIMS["W"] for (c,) in first.values())
+    # rolls by whole views only: a 252-column panorama of 12 views rolls by multiples of 21
+    rolls = {Augment(goal_roll=True).code(3, 0, e, 252) >> 1 for e in range(40)}
+    assert rolls <= set(range(0, 252, 21)) and len(rolls) > 5
+    with pytest.raises(ValueError, match="not a whole number of 12 views"):
+        Augment(goal_roll=True).code(0, 0, 0, 250)
     sampler.set_epoch(1)
     assert codes() != first
     sampler.set_epoch(0)

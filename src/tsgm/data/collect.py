@@ -22,8 +22,8 @@ Who drives (``rollout.policy``); the shortest-path oracle labels every visited s
   (with its own graph memory and recurrent state), and each step executes the oracle's action
   instead with probability ``rollout.beta``; its previous action is what was executed.
 
-``stop_examples: K`` adds K STOP-labelled steps at each episode's end: the first K times the
-oracle says STOP, a turn in place (or a forward step that stays within the oracle's stop radius)
+``stop_examples: K`` adds K STOP-labelled steps at each goal segment's end: the first K times
+the oracle says STOP, a turn in place (or a forward step that stays within the oracle's stop radius)
 is executed instead, so the data holds K + 1 STOP states around the goal rather than one.
 
 Each step stores the observation the label was given at and the label (obs_t, a*_t), the action
@@ -317,13 +317,14 @@ class OracleDriver:
 
 
 class DartDriver(OracleDriver):
-    """DART noise: with probability ``noise`` a random move other than the label."""
+    """DART noise: with probability ``noise`` a random move other than the label. A STOP label
+    is never perturbed (the states around the goal are what ``stop_examples`` adds)."""
 
     def __init__(self, noise: float) -> None:
         self.noise = float(noise)
 
     def choose(self, obs: dict[str, np.ndarray], label: int) -> int:
-        if self.rng.random() >= self.noise:
+        if label == STOP or self.rng.random() >= self.noise:
             return label
         moves = [a for a in (MOVE_FORWARD, TURN_LEFT, TURN_RIGHT) if a != label]
         return int(moves[int(self.rng.integers(len(moves)))])
@@ -520,8 +521,11 @@ def collect_episode(
     segments = []
     for k in range(goals):
         if k:  # the next goal, from here; the episode (and the driver's memory) goes on
-            ep = next_goal(u.sim.house, u.position, u.heading, difficulty, rng,
-                           f"h{house_seed}-e{index:04d}-g{k}")
+            try:
+                ep = next_goal(u.sim.house, u.position, u.heading, difficulty, rng,
+                               f"h{house_seed}-e{index:04d}-g{k}")
+            except RuntimeError:  # no goal of the band reachable from here: the episode ends
+                break
             obs, info = env.reset(options={"episode": ep})
             driver.new_goal()
         steps, obs, info, reached, extra_stops = _run_segment(env, obs, info, driver, rng,
@@ -838,7 +842,8 @@ def run_collection(cfg: Any, metrics_dir: str | Path | None = None) -> dict[str,
         )
     print(
         f"{out}: {totals.get('shards', 0)}/{totals.get('planned_shards', 0)} shards, "
-        f"{totals.get('episodes', 0)} episodes, {totals.get('steps', 0)} steps"
+        f"{totals.get('episodes', 0)} goal segments (= episodes with goals_per_episode=1), "
+        f"{totals.get('steps', 0)} steps"
         + ("" if complete else " (incomplete: rerun to finish)")
     )
     if metrics_dir is not None:

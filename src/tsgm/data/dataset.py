@@ -51,13 +51,16 @@ graph_goal_features       (Di,)            float32  in padding; batched: ``FEATU
 
 Augmentation (:class:`Augment`, the training loader's sampler draws it per episode and epoch, so
 every window of an episode gets the same one): ``goal_roll`` rolls the goal panorama (and its
-boxes) horizontally by a random number of columns, a random goal heading, labels unchanged;
-``mirror`` (a probability) mirrors the episode left-right: every panorama, depth map and box of
-its observations and its goal, with TURN_LEFT and TURN_RIGHT swapped in ``action``,
-``prev_action`` and ``executed``. A panorama's column x looks at heading + pi - 2 pi x / W, so a
-horizontal flip (x -> W - x) is exactly the mirror image of the world about the agent's forward
-axis. The pose fields stay those of the real episode (they are for evaluation only). The code
-travels in the dataset index (``window | code << 32``, :func:`augmented_index`).
+boxes) horizontally by a random whole number of views, the goal seen from another of the 12
+headings 30 degrees apart (a roll by part of a view would cut the pinhole views and their
+z-depth where the renderer never does), labels unchanged; ``mirror`` (a probability) mirrors
+the episode left-right: every panorama, depth map and box of its observations and its goal,
+with TURN_LEFT and TURN_RIGHT swapped in ``action``, ``prev_action`` and ``executed``. View k
+of a panorama looks at heading + pi - (k + 1/2) 2 pi / V, so the mirror (angle -> -angle) sends
+view k to view V - 1 - k, each pinhole view is symmetric about its axis, and a horizontal flip
+of the whole panorama is exactly the mirror image of the world about the agent's forward axis.
+The pose fields stay those of the real episode (they are for evaluation only). The code travels
+in the dataset index (``window | code << 32``, :func:`augmented_index`).
 
 Carrying the RNN state across windows needs batches in which lane i of batch b+1 holds the next
 window of lane i's episode in batch b: :class:`EpisodeLaneBatchSampler` builds exactly those
@@ -87,6 +90,7 @@ from tsgm.data.shards import (
     ShardReader,
     open_collections,
 )
+from tsgm.sim.mjcf import CameraRig
 
 AUG_SHIFT = 32
 """Dataset indices carry an augmentation code above this bit (see :func:`augmented_index`)."""
@@ -122,10 +126,12 @@ _PAD_VALUE = {"action": IGNORE_ACTION, "det_instance_ids": -1}
 @dataclass(frozen=True)
 class Augment:
     """Training-time augmentation: ``mirror``, the probability an episode is mirrored in an
-    epoch; ``goal_roll``, a random horizontal roll of the goal panorama."""
+    epoch; ``goal_roll``, a random roll of the goal panorama by whole views (``views`` of
+    them: the camera rig's)."""
 
     mirror: float = 0.0
     goal_roll: bool = False
+    views: int = CameraRig.num_views
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.mirror <= 1.0:
@@ -137,10 +143,14 @@ class Augment:
 
     def code(self, seed: int, epoch: int, episode: int, width: int) -> int:
         """The augmentation of one episode in one epoch: bit 0 mirror, bits 1.. the goal roll
-        in columns (0 .. width - 1); a pure function of its arguments (resumable)."""
+        in columns (a multiple of the view width ``width / views``); a pure function of its
+        arguments (resumable)."""
+        if width % self.views:
+            raise ValueError(f"panorama width {width} is not a whole number of {self.views} "
+                             "views (Augment.views: the camera rig's num_views)")
         rng = np.random.default_rng([seed, epoch, episode, 0xA06])
         mirror = bool(rng.random() < self.mirror)
-        roll = int(rng.integers(width)) if self.goal_roll else 0
+        roll = int(rng.integers(self.views)) * (width // self.views) if self.goal_roll else 0
         return int(mirror) | (roll << 1)
 
 
@@ -576,6 +586,14 @@ def _house_hash(house_seed: int) -> float:
     return float(v) / 2**32
 
 
+def validation_houses(roots: Sequence[str | Path], fraction: float) -> list[int]:
+    """:func:`held_out_houses` over every house the collections ``roots`` hold."""
+    from tsgm.data.shards import read_manifest
+
+    houses = [info.house_seed for r in roots for info in read_manifest(r).shards.values()]
+    return held_out_houses(houses, fraction)
+
+
 def held_out_houses(houses: Sequence[int], fraction: float) -> list[int]:
     """The validation houses: ``round(fraction * len(houses))`` of them (at least one when
     ``fraction > 0``), the ones with the lowest stable hash, so the choice does not depend on
@@ -649,11 +667,7 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
     def setup(self, stage: str | None = None) -> None:
         if self.train_set is not None:
             return
-        from tsgm.data.shards import read_manifest
-
-        houses = [info.house_seed for r in self.roots
-                  for info in read_manifest(r).shards.values()]
-        self.val_houses = held_out_houses(houses, self.val_fraction)
+        self.val_houses = validation_houses(self.roots, self.val_fraction)
         held = set(self.val_houses)
         kw = dict(seq_len=self.seq_len, keys=self.keys, successful_only=self.successful_only,
                   features_dir=self.features_dir)
@@ -713,4 +727,6 @@ __all__ = [
     "TrajectoryDataModule",
     "TrajectoryDataset",
     "collate_windows",
+    "held_out_houses",
+    "validation_houses",
 ]

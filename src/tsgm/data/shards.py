@@ -22,7 +22,7 @@ height/width, K = max detections, N = steps in the shard, E = episodes in the sh
     /steps/executed          (N,)         int8       the action executed from it (the next
                                                      step's previous action)
     /steps/off_path          (N,)         uint8      this pose is not on the oracle's own path
-                                                     from the episode's start
+                                                     from the goal segment's start
     /steps/distance_to_goal  (N,)         float32    geodesic metres, at this observation
     /steps/progress          (N,)         float32    p* = clip(1 - d / d_start, 0, 1)
     /steps/goal_sensor       (N,)         uint8      s* = d < success distance (1 m)
@@ -38,7 +38,10 @@ height/width, K = max detections, N = steps in the shard, E = episodes in the sh
     /episodes/goal_index     (E,)   int32   the goal segment's place in its episode (0, 1, ...)
     /episodes/chained        (E,)   uint8   1: this row continues the previous row's episode
                                             with a new goal, the memory kept (multi-goal)
-    /episodes/reset_seed     (E,)   uint64  seed passed to env.reset (replays the episode)
+    /episodes/reset_seed     (E,)   uint64  seed passed to env.reset (replays the episode's
+                                            first segment; a chained row carries its episode's
+                                            seed and replays with reset(options={"episode":
+                                            <the row's spec>}) after the rows before it)
     /episodes/house_seed, start_position (E,2), start_heading, goal_position (E,2),
               goal_heading, geodesic_distance, euclidean_distance   float64 as in the spec
     /episodes/difficulty, path_type      (E,) int8 codes into DIFFICULTY_LABELS / PATH_TYPES

@@ -90,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
         report = check_episode_set(args.source, sliding=not args.no_sliding,
                                    max_steps=args.max_steps)
         print(json.dumps(report, indent=2))
-        return 0 if report["geodesic_mismatches"] == 0 else 1
+        ok = report["geodesic_mismatches"] == 0 and report["oracle_success"] == 1.0
+        return 0 if ok else 1
     return 0
 
 

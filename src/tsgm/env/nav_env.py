@@ -27,9 +27,12 @@ the move that led to this observation was blocked (habitat's collision sensor; 0
 
 Motion (:mod:`tsgm.sim.motion`): a blocked forward step slides along the obstacle
 (``sliding=True``, habitat-sim's behaviour) or, with ``sliding=False``, does not move.
-``max_stuck_steps=N`` truncates the episode after N consecutive blocked forward steps (turns
-in between neither count nor reset the run; a free forward step resets it); ``None`` (the
-default, and the fixed evaluation sets') never does. ``info["stuck"]`` says it happened.
+``max_stuck_steps=N`` truncates the episode after N consecutive stuck steps: blocked forward
+steps that move less than ``STUCK_DISTANCE`` (1 cm; a slide along a wall that gets somewhere is
+not stuck). Turns in between neither count nor reset the run; a forward step that moves resets
+it. ``None`` (the default, and the fixed evaluation sets') never ends an episode so.
+``info["stuck"]`` says it happened. ``path_length`` adds what a step travelled (a slide: to the
+wall, then along it).
 
 Reward (the paper's, used by PPO): geodesic progress ``d_{t-1} - d_t`` minus a small per-step
 slack, plus ``success_reward`` (10) on a successful stop. Success = STOP within
@@ -73,6 +76,8 @@ from tsgm.sim.simulator import Simulator
 from tsgm.sim.splits import SPLITS
 
 MAX_INSTANCE_ID = 10_000
+STUCK_DISTANCE = 0.01
+"""Metres: a blocked forward step that moves less than this is a stuck step."""
 
 
 class ImageGoalNavEnv(gym.Env):
@@ -306,13 +311,14 @@ class ImageGoalNavEnv(gym.Env):
             noise=self.actuation_noise,
             sliding=self.sliding,
         )
-        self.path_length += float(np.hypot(*(result.position - self.position)))
+        moved = float(np.hypot(*(result.position - self.position)))
+        self.path_length += result.distance  # a slide: to the wall, then along it
         self.position, self.heading = result.position, result.heading
         self._collided = result.collided
         self.collisions += int(result.collided)
-        if result.collided:
+        if result.collided and moved < STUCK_DISTANCE:
             self._stuck_run += 1
-        elif act == Action.MOVE_FORWARD:
+        elif act == Action.MOVE_FORWARD:  # a free step, or a slide that got somewhere
             self._stuck_run = 0
         self.steps += 1
         self._distance = float(self._field.distance(self.position))

@@ -86,11 +86,13 @@ class ActuationNoise:
 
 @dataclass(frozen=True)
 class MotionResult:
-    """Outcome of one action: the new pose and whether a forward move was blocked."""
+    """Outcome of one action: the new pose, whether a forward move was blocked, and the
+    distance travelled (a slide: to the contact point, then along the obstacle)."""
 
     position: NDArray[np.float64]
     heading: float
     collided: bool
+    distance: float = 0.0
 
 
 def apply_action(
@@ -132,13 +134,13 @@ def apply_action(
         raise ValueError("actuation noise needs an explicit numpy Generator (rng) to be seeded")
 
     if act == Action.STOP:
-        return MotionResult(pos, wrap_angle(heading), False)
+        return MotionResult(pos, wrap_angle(heading), False, 0.0)
 
     if act in (Action.TURN_LEFT, Action.TURN_RIGHT):
         delta = turn_angle if act == Action.TURN_LEFT else -turn_angle
         if turn_std > 0 and rng is not None:
             delta += float(rng.normal(0.0, turn_std))
-        return MotionResult(pos, wrap_angle(heading + delta), False)
+        return MotionResult(pos, wrap_angle(heading + delta), False, 0.0)
 
     # MOVE_FORWARD: the whole segment must be navigable, otherwise it is a collision.
     dist = forward_step
@@ -146,10 +148,12 @@ def apply_action(
         dist = max(0.0, dist + float(rng.normal(0.0, forward_std)))
     target = forward_target(pos, heading, dist)
     if navgrid.segment_is_free(pos, target):
-        return MotionResult(target, wrap_angle(heading), False)
+        return MotionResult(target, wrap_angle(heading), False, dist)
     if not sliding:
-        return MotionResult(pos, wrap_angle(heading), True)
-    return MotionResult(slide(navgrid, pos, target), wrap_angle(heading), True)
+        return MotionResult(pos, wrap_angle(heading), True, 0.0)
+    contact, end = slide(navgrid, pos, target)
+    travelled = float(np.hypot(*(contact - pos)) + np.hypot(*(end - contact)))
+    return MotionResult(end, wrap_angle(heading), True, travelled)
 
 
 _CONTACT_TOLERANCE = 1e-4  # metres: how close to an obstacle the bisection gets
@@ -176,8 +180,10 @@ def _free_reach(navgrid: NavGrid, start: NDArray[np.float64], move: NDArray[np.f
     return start + lo * move
 
 
-def slide(navgrid: NavGrid, position: ArrayLike, target: ArrayLike) -> NDArray[np.float64]:
-    """Where a blocked move ``position -> target`` ends when it slides (module docstring).
+def slide(navgrid: NavGrid, position: ArrayLike, target: ArrayLike
+          ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The contact point and the end point of a blocked move ``position -> target`` that
+    slides (module docstring).
 
     The move goes to the contact point; of the rest, the x-only and the y-only component are
     each followed as far as they stay free, and the longer of the two is kept (the one along
@@ -190,4 +196,4 @@ def slide(navgrid: NavGrid, position: ArrayLike, target: ArrayLike) -> NDArray[n
         end = _free_reach(navgrid, contact, component)
         if np.hypot(*(end - contact)) > np.hypot(*(best - contact)):
             best = end
-    return best
+    return contact, best

@@ -343,7 +343,7 @@ def rollout_oracle(
         act = follower.next_action(pos, heading)
         res = apply_action(navgrid, pos, heading, act, forward_step, turn_angle, rng, noise,
                            sliding)
-        path_length += float(np.linalg.norm(res.position - pos))
+        path_length += res.distance
         pos, heading = res.position, res.heading
         actions.append(act)
         collided.append(res.collided)

@@ -45,7 +45,7 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -69,6 +69,7 @@ from tsgm.data.dataset import (
     TrajectoryDataModule,
     TrajectoryDataset,
     collate_windows,
+    validation_houses,
 )
 from tsgm.data.features import cache_features
 from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
@@ -572,13 +573,17 @@ def make_tiny_data(out: Path) -> Path:
     return out
 
 
-def fit_graph_encoders(agent: TSGMAgent, root: Path, frames: int, seed: int) -> int:
+def fit_graph_encoders(agent: TSGMAgent, root: Path, frames: int, seed: int,
+                       held_out: Sequence[int] = ()) -> int:
     """Fit the panorama descriptor on ``frames`` panoramas drawn (seeded) from the training
-    shards; returns the number used (0 when the encoders need no fit)."""
+    shards, none from the validation houses ``held_out``; returns the number used (0 when the
+    encoders need no fit)."""
     ge = agent.graph_encoders
     if ge is None or not ge.needs_fit or bool(ge.fitted):
         return 0
-    ds = TrajectoryDataset(root, seq_len=1, keys=("rgb", "depth"), goal_keys=(), verify="none")
+    held = set(held_out)
+    ds = TrajectoryDataset(root, seq_len=1, keys=("rgb", "depth"), goal_keys=(), verify="none",
+                           episode_filter=lambda m: m["house_seed"] not in held)
     idx = np.random.default_rng(seed).permutation(len(ds))[:frames]
     items = [ds[int(i)] for i in np.sort(idx)]  # sorted: shard-sequential reads
     ge.fit(torch.cat([it["rgb"] for it in items]), torch.cat([it["depth"] for it in items]))
@@ -685,7 +690,8 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
             raise FileNotFoundError(
                 f"{name}={r}: no trajectory collection there (no manifest.json); "
                 f"make one with tsgm-collect (e.g. `tsgm-collect debug=cpu` writes "
-                f"data/trajectories/small), or pass data_dir=null for the tiny smoke data"
+                f"data/trajectories/small), or run debug=smoke (the tiny smoke data: "
+                f"data_dir=null, one house, data.val_fraction=0)"
             )
     ckpt_path = resolve_ckpt_path(cfg.ckpt_path)
     t0 = time.perf_counter()
@@ -698,7 +704,8 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
             agent.graph_encoders.load_state_dict(
                 {k[len(prefix):]: v for k, v in saved.items() if k.startswith(prefix)})
     else:
-        fitted = fit_graph_encoders(agent, root, cfg.model.memory.fit_frames, cfg.seed)
+        fitted = fit_graph_encoders(agent, root, cfg.model.memory.fit_frames, cfg.seed,
+                                    validation_houses(roots, cfg.data.val_fraction))
     augment = Augment(**OmegaConf.to_container(cfg.data.augment, resolve=True))
     if augment.active and cfg.data.cache_features and agent.graph_encoders is not None:
         raise ValueError(
