@@ -163,3 +163,42 @@ def test_wrong_gl_backend_gives_a_clear_error(tmp_path):
                          timeout=120)
     assert res.returncode != 0
     assert "Import tsgm before mujoco, or export MUJOCO_GL=egl" in res.stderr
+
+
+def test_a_freshly_loaded_house_renders_without_a_pose_and_culls_correctly(test_house):
+    """Simulator.render() right after load_house: the cameras sit at the model's initial pose
+    (not the all-zero frames of a fresh MjData, which gave zero view axes: a divide warning and
+    a culling test on nan); the culled image equals the unculled one, with no warning."""
+    import warnings
+
+    from tsgm.sim.simulator import Simulator
+
+    sim = Simulator()
+    sim.add_house(test_house)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the old path warned: invalid value in divide
+        sim.load_house(test_house.seed)
+        culled = sim.render()
+    full = PanoramaRenderer(cull=False)
+    full.load(sim.model)
+    sim.model.geom_group[:] = 0  # undo the culled renderer's grouping
+    reference = full.render(sim.data)
+    np.testing.assert_array_equal(culled.rgb, reference.rgb)
+    np.testing.assert_array_equal(culled.depth, reference.depth)
+    full.close()
+    sim.close()
+
+
+def test_interpreter_exit_with_a_live_renderer_prints_nothing(tmp_path):
+    """A renderer still alive at interpreter exit is freed silently (its __del__ used to look
+    up a module global that exit had already cleared, printing an AttributeError)."""
+    import subprocess
+    import sys
+
+    code = ("import gymnasium as gym, tsgm.env\n"
+            "e = gym.make('tsgm/ImageGoalNav-v0', split='test_mini')\n"
+            "e.reset(seed=0)\ne.step(1)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "Exception ignored" not in res.stderr and "Traceback" not in res.stderr

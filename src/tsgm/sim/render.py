@@ -12,7 +12,6 @@ installed (set ``TSGM_PREIMPORT_TORCH=0`` to skip in processes that never import
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
 import math
 import os
@@ -206,5 +205,9 @@ class PanoramaRenderer:
             self._gl = None
 
     def __del__(self) -> None:  # pragma: no cover - best effort at interpreter exit
-        with contextlib.suppress(Exception):
+        # no module globals here (contextlib, mujoco): at interpreter exit they may already be
+        # None, and the lookup itself would raise inside __del__
+        try:  # noqa: SIM105 - contextlib.suppress is exactly the lookup that fails here
             self.close()
+        except Exception:
+            pass

@@ -65,6 +65,10 @@ class Simulator:
         house = self.get_house(seed)
         self.model = mujoco.MjModel.from_xml_string(house_to_mjcf(house, self.rig))
         self.data = mujoco.MjData(self.model)
+        # camera poses of the model's initial agent pose, so render() is valid before any
+        # set_pose (a fresh MjData has all-zero camera frames: no view axis to cull with)
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
         if self._renderer is None:
             self._renderer = PanoramaRenderer(self.rig)
         self._renderer.load(self.model)
