@@ -12,7 +12,8 @@ warm-up steps; every step is timed in four parts:
 - ``graph``: the graph memory update from those features (``build_memory`` given them);
 - ``learned``: the learned part (embeddings, mixer, attention, policy: ``forward_memory``) and
   the action sample;
-- ``env``: ``envs.step`` (wall time: with ``async`` the B envs step in parallel processes).
+- ``env``: ``envs.step`` (wall time: with ``async`` the B envs step in parallel processes),
+  resets included (an episode that ends resets at the next step; houses are not recompiled).
 
 It prints ms per vector step and per env step, and the ratio the target is written in: the
 agent's own time (encoders + graph + learned) over the env's. The frozen encoders are the
@@ -60,7 +61,9 @@ def run(num_envs: int, steps: int, encoders: str, vector: str) -> dict[str, floa
     from tsgm.rl.envs import make_env  # registers the env in spawned processes too
     from tsgm.sim.splits import split_seeds
 
-    fns = [partial(make_env, house_seed=split_seeds("train"),
+    # many episodes per house: a reset then renders the goal and the start, but compiles no
+    # new house (the untrained agent's STOPs end episodes every few steps)
+    fns = [partial(make_env, house_seed=split_seeds("train"), episodes_per_house=10_000,
                    difficulty=["easy", "medium", "hard"]) for _ in range(num_envs)]
     envs = (gym.vector.AsyncVectorEnv(fns, context="spawn") if vector == "async"
             else gym.vector.SyncVectorEnv(fns))
@@ -96,11 +99,12 @@ def run(num_envs: int, steps: int, encoders: str, vector: str) -> dict[str, floa
             if t >= 2:  # warm-up: first graphs, first goal encodings, allocator
                 for k, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
                     parts[k] += dt
-        # env alone, the same envs and number of steps: random moves
+        # env alone, the same envs and number of steps: uniform random actions, STOP included
+        # (as often as the untrained agent's), so resets come about as often
         rng = np.random.default_rng(0)
         t0 = time.perf_counter()
         for _ in range(steps):
-            envs.step(rng.integers(1, 4, num_envs))
+            envs.step(rng.integers(0, 4, num_envs))
         env_only = time.perf_counter() - t0
     envs.close()
     ms = {k: 1000 * v / steps for k, v in parts.items()}
