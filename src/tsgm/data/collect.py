@@ -42,7 +42,6 @@ lists whose file verifies (``verify``: size or sha256) and recollects the rest.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import multiprocessing as mp
@@ -71,6 +70,7 @@ from tsgm.data.shards import (
     StorageConfig,
     check_file,
     locked_manifest,
+    sha256_file,
     shard_name,
     tmp_path,
     utc_now,
@@ -252,8 +252,7 @@ def rollout_config(rollout: Any) -> dict[str, Any]:
     path = Path(r["checkpoint"]).expanduser().resolve()
     if not path.is_file():
         raise FileNotFoundError(f"rollout.checkpoint: no checkpoint at {path}")
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    return {**out, "checkpoint": str(path), "checkpoint_sha256": digest,
+    return {**out, "checkpoint": str(path), "checkpoint_sha256": sha256_file(path),
             "beta": float(r["beta"]), "deterministic": bool(r["deterministic"])}
 
 

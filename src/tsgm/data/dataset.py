@@ -532,17 +532,18 @@ class EpisodeLaneBatchSampler(Sampler[list[int]]):
             for lane in lanes:
                 if not lane and todo:
                     c = todo.popleft()
-                    lane.extend(self._with_code(w, c) for e in self.dataset.chains[c]
+                    code = self._code(c)
+                    lane.extend(augmented_index(w, code) for e in self.dataset.chains[c]
                                 for w in self.dataset.episode_windows(e))
             if not any(lanes):
                 return batches
             batches.append([lane.popleft() if lane else PAD_INDEX for lane in lanes])
 
-    def _with_code(self, window: int, chain: int) -> int:
+    def _code(self, chain: int) -> int:
+        """The augmentation of one episode (chain) this epoch; 0: none."""
         if self.augment is None:
-            return window
-        code = self.augment.code(self.seed, self.epoch, chain, self.dataset.dims["W"])
-        return augmented_index(window, code)
+            return 0
+        return self.augment.code(self.seed, self.epoch, chain, self.dataset.dims["W"])
 
     def batches(self) -> list[list[int]]:
         """This rank's batches for the current epoch."""

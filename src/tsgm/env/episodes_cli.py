@@ -110,8 +110,9 @@ def check_episode_set(source: str, sliding: bool = True, max_steps: int = 500,
     success, spl, collisions, steps = [], [], [], []
     by_difficulty: dict[str, list[float]] = {}
     for e in eps:
-        house = houses.get(e.house_seed) or houses.setdefault(e.house_seed,
-                                                               generate_house(e.house_seed))
+        if e.house_seed not in houses:
+            houses[e.house_seed] = generate_house(e.house_seed)
+        house = houses[e.house_seed]
         check_episode_in_house(e, house)
         field = house.navgrid.geodesic_field(np.asarray(e.goal_position))
         d = float(field.distance(np.asarray(e.start_position)))

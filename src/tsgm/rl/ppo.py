@@ -59,7 +59,7 @@ from tsgm.rl.losses import normalize_advantages, ppo_loss
 from tsgm.rl.schema import FinetuneConfig  # noqa: F401  (registers finetune_schema)
 from tsgm.rl.storage import RolloutStorage, compute_gae
 from tsgm.sim.actions import Action
-from tsgm.train.bc import agent_from_checkpoint, build_agent
+from tsgm.train.bc import agent_from_checkpoint, build_agent, read_agent_checkpoint
 from tsgm.train.common import (
     NonFiniteLossError,
     finish_logging,
@@ -93,24 +93,13 @@ class ActorCritic(nn.Module):
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def _load(path: Path, what: str) -> dict[str, Any]:
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated / not a torch file
-        raise ValueError(f"{what}={path}: not a readable checkpoint ({e})") from None
-    if not isinstance(ckpt, dict) or "hyper_parameters" not in ckpt or "state_dict" not in ckpt:
-        raise ValueError(f"{what}={path}: not a tsgm-train / tsgm-finetune checkpoint "
-                         "(no hyper_parameters / state_dict)")
-    return ckpt
-
-
 def load_actor_critic(path: str | Path) -> tuple[ActorCritic, dict[str, Any], dict[str, Any]]:
     """``(actor_critic, model_config, checkpoint)`` of a ``tsgm-finetune`` checkpoint."""
-    ckpt = _load(Path(path), "ckpt_path")
+    ckpt = read_agent_checkpoint(path, f"ckpt_path={path}")
     if ckpt.get("kind") != CHECKPOINT_KIND:
         raise ValueError(f"ckpt_path={path}: a {ckpt.get('kind', 'tsgm-train')} checkpoint, not "
                          "a tsgm-finetune one (start from it with bc_checkpoint=...)")
-    ac = ActorCritic(agent_from_checkpoint(ckpt))
+    ac = ActorCritic(agent_from_checkpoint(ckpt, f"ckpt_path={path}"))
     ac.critic.load_state_dict(ckpt["critic"])
     return ac, ckpt["hyper_parameters"]["model"], ckpt
 
@@ -150,9 +139,10 @@ def build_actor_critic(cfg: DictConfig) -> tuple[ActorCritic, dict[str, Any], st
         path = Path(cfg.bc_checkpoint).expanduser()
         if not path.is_file():
             raise FileNotFoundError(f"bc_checkpoint={cfg.bc_checkpoint} does not exist")
-        ckpt = _load(path, "bc_checkpoint")
+        ckpt = read_agent_checkpoint(path, f"bc_checkpoint={path}")
         model_cfg = ckpt["hyper_parameters"]["model"]
-        return ActorCritic(agent_from_checkpoint(ckpt)), model_cfg, str(path)
+        return (ActorCritic(agent_from_checkpoint(ckpt, f"bc_checkpoint={path}")), model_cfg,
+                str(path))
     model_cfg = model_kwargs(cfg.model)
     ac = ActorCritic(build_agent(model_cfg))
     with torch.no_grad():

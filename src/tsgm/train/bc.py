@@ -73,6 +73,7 @@ from tsgm.data.dataset import (
 )
 from tsgm.data.features import cache_features
 from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
+from tsgm.models.encoders import CheckpointError  # one error type for unusable checkpoints
 from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS
 from tsgm.train.common import (
     NonFiniteLossError,
@@ -93,6 +94,7 @@ __all__ = [
     "bc_losses",
     "build_agent",
     "load_agent",
+    "read_agent_checkpoint",
     "main",
     "run",
 ]
@@ -116,34 +118,40 @@ def build_agent(model: DictConfig | dict[str, Any],
     return hydra.utils.instantiate(kw, _convert_="all")
 
 
-class CheckpointError(ValueError):
-    """A file that is not a usable agent checkpoint; the message names the file and field."""
-
-
-def load_agent(path: str | Path, map_location: str | torch.device = "cpu") -> TSGMAgent:
-    """The agent of a ``tsgm-train`` checkpoint, in eval mode (no data, no Lightning needed;
-    the frozen encoders' weights and the fitted descriptor are inside the checkpoint)."""
+def read_agent_checkpoint(path: str | Path, source: str | Path | None = None,
+                          map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """The dict of a ``tsgm-train`` / ``tsgm-finetune`` checkpoint file, checked: readable, with
+    ``hyper_parameters`` and ``state_dict``. ``source`` names it in errors (default: the path;
+    e.g. ``bc_checkpoint=<path>``)."""
     path = Path(path)
+    source = path if source is None else source
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no checkpoint there")
+        raise FileNotFoundError(f"{source}: no checkpoint there")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # torch raises pickle, zip and runtime errors for a bad file
-        raise CheckpointError(f"{path}: not a readable torch checkpoint "
+        raise CheckpointError(f"{source}: not a readable checkpoint "
                               f"({type(e).__name__}: {e})") from None
-    return agent_from_checkpoint(ckpt, path).to(map_location).eval()
-
-
-def agent_from_checkpoint(ckpt: Mapping[str, Any], source: str | Path = "checkpoint"
-                          ) -> TSGMAgent:
-    """The agent of a loaded ``tsgm-train`` / ``tsgm-finetune`` checkpoint dict: its recorded
-    model config and frozen-encoder architecture, its ``agent.*`` weights. ``source`` names
-    the file in errors."""
     missing = [k for k in ("hyper_parameters", "state_dict")
                if not isinstance(ckpt, Mapping) or k not in ckpt]
     if missing:
         raise CheckpointError(f"{source}: not a tsgm-train / tsgm-finetune checkpoint "
                               f"(no {' or '.join(missing)} field)")
+    return ckpt
+
+
+def load_agent(path: str | Path, map_location: str | torch.device = "cpu") -> TSGMAgent:
+    """The agent of a ``tsgm-train`` checkpoint, in eval mode (no data, no Lightning needed;
+    the frozen encoders' weights and the fitted descriptor are inside the checkpoint)."""
+    ckpt = read_agent_checkpoint(path, map_location=map_location)
+    return agent_from_checkpoint(ckpt, path).to(map_location).eval()
+
+
+def agent_from_checkpoint(ckpt: Mapping[str, Any], source: str | Path = "checkpoint"
+                          ) -> TSGMAgent:
+    """The agent of a checkpoint dict (:func:`read_agent_checkpoint`): its recorded model
+    config and frozen-encoder architecture, its ``agent.*`` weights. ``source`` names the file
+    in errors."""
     hp = ckpt["hyper_parameters"]
     if "model" not in hp:
         raise CheckpointError(f"{source}: hyper_parameters.model missing (no model config)")
