@@ -10,6 +10,7 @@ defaults:
 
 stage_preset: demo          # debug=<this> for collect, pretraining, BC and PPO
 encoders: pretrained        # pretrained | descriptors (training-free, no pretraining steps)
+backbone: shared            # shared: the image encoder trains on the object stage's frozen trunk (one pass per panorama) | separate
 thresholds: measured        # measured: tau_i / tau_o from the pretraining runs | paper: 0.75 / 0.8
 agents: [tsgm, vgm, rgbd_rl]
 finetune: [tsgm]

@@ -15,6 +15,7 @@ seed: 0
 num_threads: null           # torch intra-op threads; null = torch's default
 batch_size: 32              # panoramas a step (two views each)
 checkpoint: image_encoder.pt
+backbone_checkpoint: null   # tsgm-pretrain-object model.arch=shared's object_encoder.pt: train the image branch on its frozen trunk (one backbone pass for both features); null: a separate ResNet18
 model:
   embed_dim: 512
   width: 64                 # ResNet18 width (64 = the standard network)
@@ -22,6 +23,7 @@ model:
   hidden_dim: 512
   use_depth: true           # RGB-D input; false = RGB only
   max_depth: 10.0           # m -> 1.0 in the depth channel
+  image_stage: true         # shared backbone only: one more ResNet stage (layer4's role) before pooling
 data:
   cache_dir: data/cache     # relative to the launch directory; git-ignored
   rebuild: false

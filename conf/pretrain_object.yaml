@@ -16,6 +16,7 @@ places_per_batch: 8         # a batch = whole places (all their views): ~32 pano
 temperature: 0.1            # SupCon temperature
 checkpoint: object_encoder.pt
 model:
+  arch: shared              # shared: one trunk for the object and (later) image features; object: ObjectEncoder
   embed_dim: 32             # D of the visual feature F^o (L2-normalised)
   width: 64                 # ResNet18 width (64 = the standard network)
   norm: group               # group | batch (encoders.py explains the choice)
@@ -25,6 +26,9 @@ model:
   num_categories: 91        # COCO ids incl. 0 = background
   category_hidden: 32
   category_dim: 32
+  use_depth: true           # shared only: RGB-D input (depth / max_depth as a 4th channel)
+  max_depth: 10.0
+  input_scale: 1.0          # shared only: resize the panorama by this factor before the trunk
 data:
   cache_dir: data/cache     # relative to the launch directory; git-ignored
   rebuild: false            # true: rebuild the cache files even if they exist

@@ -199,9 +199,28 @@ def smoke_agent(root, *overrides):
     return agent.eval()
 
 
-@pytest.mark.parametrize("experiment", ["tsgm", "vgm"])
-def test_build_memory_and_logits_from_cached_features_equal_live(tiny_data, experiment):
-    agent = smoke_agent(tiny_data, f"experiment={experiment}")
+@pytest.fixture(scope="module")
+def shared_checkpoint(tmp_path_factory):
+    """An (untrained) shared-backbone encoder checkpoint: one trunk pass for both features."""
+    from tsgm.models.encoders import SharedEncoder, save_encoder
+
+    torch.manual_seed(5)
+    enc = SharedEncoder(width=8, object_hidden=16, object_dim=8, image_dim=16, image_hidden=16)
+    return save_encoder(enc, tmp_path_factory.mktemp("shared") / "shared.pt")
+
+
+@pytest.mark.parametrize("experiment", ["tsgm", "vgm", "shared"])
+def test_build_memory_and_logits_from_cached_features_equal_live(tiny_data, experiment,
+                                                                 shared_checkpoint):
+    overrides = [f"experiment={experiment}"]
+    if experiment == "shared":  # TSGM on a shared backbone; untrained features are all alike,
+        # so thresholds near 1 make the graphs grow
+        overrides = ["experiment=tsgm", f"model.memory.image_checkpoint={shared_checkpoint}",
+                     "model.memory.image_threshold=0.9999",
+                     "model.memory.object_threshold=0.9999"]
+    agent = smoke_agent(tiny_data, *overrides)
+    if experiment == "shared":
+        assert agent.graph_encoders.shared is not None
     out = cache_features(tiny_data, agent.graph_encoders, progress=False)
     live = TrajectoryDataset(tiny_data, seq_len=8, verify="none")
     cached = TrajectoryDataset(tiny_data, seq_len=8, verify="none", features_dir=out)
@@ -216,17 +235,25 @@ def test_build_memory_and_logits_from_cached_features_equal_live(tiny_data, expe
             s_cached = agent.initial_state(3) if s_cached is None else s_cached
             ml, mc = agent.build_memory(bl, s_live), agent.build_memory(bc, s_cached)
             for key in ("events", "num_image_nodes", "num_object_nodes", "source", "lane",
-                        "step", "image_features", "goal_features"):
+                        "step"):  # the graphs: identical
                 assert torch.equal(getattr(ml, key), getattr(mc, key)), key
-            assert torch.equal(ml.view.image_features, mc.view.image_features)
             assert torch.equal(ml.view.A_im, mc.view.A_im)
-            if experiment == "tsgm":
-                assert torch.equal(ml.view.object_features, mc.view.object_features)
+            pairs = [(ml.image_features, mc.image_features),
+                     (ml.goal_features, mc.goal_features),
+                     (ml.view.image_features, mc.view.image_features)]
+            if experiment != "vgm":
                 assert torch.equal(ml.view.node_objects, mc.view.node_objects)
+                pairs.append((ml.view.object_features, mc.view.object_features))
             ol, s_live = agent.forward_memory(bl, ml, s_live)
             oc, s_cached = agent.forward_memory(bc, mc, s_cached)
-            assert torch.equal(ol.logits, oc.logits)
-            assert torch.equal(ol.progress, oc.progress)
+            pairs += [(ol.logits, oc.logits), (ol.progress, oc.progress)]
+            for a, c in pairs:
+                # descriptors: bit-equal; a conv backbone's float sums depend on the batch
+                # size (the cache encodes 32 frames a call, the live path the window's)
+                if experiment == "shared":
+                    assert torch.allclose(a, c, atol=1e-5)
+                else:
+                    assert torch.equal(a, c)
             nodes = max(nodes, int(ml.num_image_nodes.max()))
     assert nodes >= 2  # the graphs grew: the comparison saw real graph building
 

@@ -47,6 +47,17 @@ def test_default_wiring_pretrained_encoders_and_measured_thresholds(demo_root):
     first = data_and_encoder_steps(cfg, demo_root)
     assert [s.name for s in first] == ["collect", "pretrain_object", "pretrain_image"]
     assert all(s.args[0] == "debug=demo" for s in first)
+    # one shared backbone: the image stage trains its branch on the object stage's trunk
+    obj, img = _args(first[1:])["pretrain_object"], _args(first[1:])["pretrain_image"]
+    assert "model.arch=shared" in obj
+    assert f"backbone_checkpoint={demo_root / 'pretrain_object' / 'object_encoder.pt'}" in img
+    sep = _args(data_and_encoder_steps(compose_stage("pipeline", demo_root, "debug=demo",
+                                                     "backbone=separate"), demo_root)[1:])
+    assert "model.arch=object" in sep["pretrain_object"]
+    assert not any(a.startswith("backbone_checkpoint") for a in sep["pretrain_image"])
+    with pytest.raises(ValueError, match="backbone='both'"):
+        data_and_encoder_steps(compose_stage("pipeline", demo_root, "debug=demo",
+                                             "backbone=both"), demo_root)
     train = _args(train_steps(cfg, demo_root))
     assert list(train) == ["train_tsgm", "train_vgm", "train_rgbd_rl"]
     assert train["train_vgm"] == [

@@ -18,6 +18,7 @@ from tsgm.models.encoders import (
     graph_encoders_from_checkpoints,
     load_image_encoder,
     load_object_encoder,
+    load_shared_encoder,
     prepare_panorama,
     save_encoder,
 )
@@ -218,8 +219,10 @@ def test_pretrain_object_smoke_loss_falls_writes_metrics_and_checkpoint(tmp_path
     assert same["n"] > 0 and diff["n"] > same["n"] and same["mean"] > diff["mean"] + 0.1
     assert m["different_instance_same_category_similarity"]["n"] <= diff["n"]
     assert m["eval_instances"] > 1 and m["steps"] == 15
-    enc = load_object_encoder(out / "object_encoder.pt")
+    # the default arch: a shared backbone's trunk and object head, RGB-D, no image branch yet
+    enc = load_shared_encoder(out / "object_encoder.pt")
     assert enc.config["width"] == 16 and enc.checkpoint_meta["tau_o"] == pytest.approx(m["tau_o"])
+    assert enc.use_depth and not enc.has_image_branch
     assert list((out / "wandb").glob("offline-run-*")), "wandb did not write an offline run"
 
 

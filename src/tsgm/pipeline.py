@@ -50,6 +50,9 @@ class PipelineConfig:
 
     stage_preset: str = "demo"  # debug=<this> for collect, pretraining, BC and PPO
     encoders: str = "pretrained"  # pretrained (both pretraining stages) | descriptors
+    #: pretrained encoders on one backbone (the image stage trains on the object stage's
+    #: frozen trunk: one pass per panorama) | separate (an ObjectEncoder and an ImageEncoder)
+    backbone: str = "shared"
     thresholds: str = "measured"  # measured (the pretraining stages' tau) | paper
     agents: list[str] = field(default_factory=lambda: ["tsgm", "vgm", "rgbd_rl"])
     finetune: list[str] = field(default_factory=lambda: ["tsgm"])  # BC agents PPO continues
@@ -94,6 +97,8 @@ def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
         raise ValueError(f"encoders={cfg.encoders!r}: choose 'pretrained' or 'descriptors'")
     if cfg.thresholds not in ("measured", "paper"):
         raise ValueError(f"thresholds={cfg.thresholds!r}: choose 'measured' or 'paper'")
+    if cfg.backbone not in ("shared", "separate"):
+        raise ValueError(f"backbone={cfg.backbone!r}: choose 'shared' or 'separate'")
     if cfg.checkpoint not in CHECKPOINT_KEYS:
         raise ValueError(f"checkpoint={cfg.checkpoint!r}: choose 'last' or 'best'")
     if cfg.il_rounds < 0 or not 0.0 <= cfg.il_beta <= 1.0 or cfg.il_max_steps < 1:
@@ -107,10 +112,15 @@ def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
     p = f"debug={cfg.stage_preset}"
     steps = [Step("collect", "collect", [p, f"out_dir={root / 'data'}", *_extra(cfg, "collect")])]
     if cfg.encoders == "pretrained":
+        if cfg.backbone == "shared":
+            arch = ["model.arch=shared"]
+            image = [f"backbone_checkpoint={root / 'pretrain_object' / 'object_encoder.pt'}"]
+        else:
+            arch, image = ["model.arch=object", "model.use_depth=false"], []
         steps += [Step("pretrain_object", "pretrain_object",
-                       [p, f"seed={cfg.seed}", *_extra(cfg, "pretrain_object")]),
+                       [p, f"seed={cfg.seed}", *arch, *_extra(cfg, "pretrain_object")]),
                   Step("pretrain_image", "pretrain_image",
-                       [p, f"seed={cfg.seed}", *_extra(cfg, "pretrain_image")])]
+                       [p, f"seed={cfg.seed}", *image, *_extra(cfg, "pretrain_image")])]
     return steps
 
 

@@ -7,3 +7,4 @@ finetune: [tsgm, vgm, rgbd_rl, smt]
 eval_episodes: test
 eval_per_difficulty: null
 eval_num_envs: 16
+backbone: separate          # the paper's two full ResNet18 encoders (the gpu stage presets)

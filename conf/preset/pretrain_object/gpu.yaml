@@ -3,6 +3,10 @@
 # detections), 128 panoramas a batch, 20k steps; evaluation on all 14 test houses, 25 places each.
 num_threads: null
 places_per_batch: 32
+model:                      # the separate full-width ResNet18 encoders (docs/pretraining.md)
+  arch: object
+  width: 64
+  use_depth: false
 data:
   places_per_house: 100
   views_per_place: 4

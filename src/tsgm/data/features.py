@@ -11,7 +11,7 @@ recomputing them every epoch. :func:`cache_features` writes, for every shard of 
     /padding/graph_goal_features    (Di,)       float32   of the all-zero goal of a padding item
 
 The features are computed by the live path's own functions,
-:meth:`GraphEncoders.encode_images` / :meth:`GraphEncoders.encode_objects`, on the same inputs
+:meth:`GraphEncoders.encode_frames` (one backbone pass for a shared encoder), on the same inputs
 (uint8 RGB, float32 depth and boxes, bool masks), so a graph built from cached features equals the
 graph built live (tested). ``Do`` is 1, all zeros, for encoders without an object encoder (as
 :meth:`GraphEncoders.encode_batch`); the padding goal feature is what the live path computes
@@ -332,10 +332,11 @@ def _write_file(path: Path, reader: ShardReader, encoders: GraphEncoders, digest
             for s in range(0, n, chunk):
                 e = min(n, s + chunk)
                 fr = {key: v.to(dev) for key, v in _frames(reader, s, e).items()}
-                img[s:e] = encoders.encode_images(fr["rgb"], fr["depth"]).float().cpu().numpy()
-                if encoders.obj is not None:
-                    obj[s:e] = encoders.encode_objects(fr["rgb"], fr["det_boxes"],
-                                                       fr["det_mask"]).float().cpu().numpy()
+                fi, fo = encoders.encode_frames(fr["rgb"], fr["depth"], fr["det_boxes"],
+                                                fr["det_mask"])
+                img[s:e] = fi.float().cpu().numpy()
+                if fo is not None:
+                    obj[s:e] = fo.float().cpu().numpy()
                 else:  # encode_batch's placeholder: one all-zero slot per detection
                     obj[s:e] = np.zeros((e - s, k, do), np.float32)
                 bar.update(e - s)

@@ -30,11 +30,13 @@ from torch import Tensor
 from torch.utils.data import Dataset, Sampler
 
 from tsgm.data.panoramas import (
+    DEPTH_SCALE,
     H5Source,
     append_rows,
     cache_path,
     ensure_cache,
     make_simulator,
+    new_panorama_datasets,
     resolve_houses,
     sample_places,
 )
@@ -48,7 +50,8 @@ __all__ = [
 ]
 
 LABEL_STRIDE = 10000  # label = house_seed * LABEL_STRIDE + instance_id
-_REQUIRED = ("rgb", "boxes", "categories", "instance_ids", "mask", "house", "place", "pose")
+_REQUIRED = ("rgb", "depth", "boxes", "categories", "instance_ids", "mask", "house", "place",
+             "pose")
 
 
 @dataclass
@@ -84,7 +87,7 @@ class ObjectDataConfig:
             "houses": resolve_houses(split, houses), "places_per_house": places,
             "views_per_place": views, "view_radius": self.view_radius,
             "max_detections": self.max_detections, "min_pixels": self.min_pixels,
-            "seed": self.seed, "stream": which,
+            "seed": self.seed, "stream": which, "depth": True,
         }
 
 
@@ -116,7 +119,9 @@ def build_object_views(
                         continue
                     if int(d.instance_ids.max()) >= LABEL_STRIDE:
                         raise ValueError(f"instance id {d.instance_ids.max()} >= {LABEL_STRIDE}")
-                    for k, v in (("rgb", pano.rgb), ("boxes", d.boxes),
+                    depth = np.round(np.clip(pano.depth * DEPTH_SCALE, 0, 65535))
+                    for k, v in (("rgb", pano.rgb), ("depth", depth.astype(np.uint16)),
+                                 ("boxes", d.boxes),
                                  ("categories", d.categories.astype(np.int16)),
                                  ("instance_ids", d.instance_ids.astype(np.int32)),
                                  ("mask", d.mask.astype(np.uint8)),
@@ -126,10 +131,7 @@ def build_object_views(
                 if rows["rgb"]:
                     for k, v in rows.items():
                         if k == "rgb" and "rgb" not in f:
-                            h, w = v[0].shape[:2]
-                            f.create_dataset("rgb", (0, h, w, 3), np.uint8,
-                                             maxshape=(None, h, w, 3), chunks=(1, h, w, 3),
-                                             compression="lzf")
+                            new_panorama_datasets(f, *v[0].shape[:2])
                         append_rows(f, k, np.stack(v))
                 if (hi + 1) % 10 == 0:
                     log(f"  object views: {hi + 1}/{len(params['houses'])} houses")
@@ -144,7 +146,8 @@ def build_object_views(
 class ObjectViews(Dataset):
     """Object-view panoramas: ``get_batch(indices)`` ->
 
-    ``rgb`` uint8 (B, H, W, 3), ``boxes`` float32 (B, K, 4), ``categories`` int64 (B, K),
+    ``rgb`` uint8 (B, H, W, 3), ``depth`` float32 metres (B, H, W), ``boxes`` float32
+    (B, K, 4), ``categories`` int64 (B, K),
     ``labels`` int64 (B, K) (house-unique instance labels, -1 where padded), ``mask`` bool
     (B, K), ``house`` int64 (B,). Small arrays live in memory, pixels are read lazily.
     """
@@ -184,6 +187,8 @@ class ObjectViews(Dataset):
         idx = np.asarray(index, dtype=np.int64)
         return {
             "rgb": torch.from_numpy(self.src.read("rgb", idx)),
+            "depth": torch.from_numpy(self.src.read("depth", idx).astype(np.float32)
+                                      / DEPTH_SCALE),
             "boxes": torch.from_numpy(self.boxes[idx]),
             "categories": torch.from_numpy(self.categories[idx]),
             "labels": torch.from_numpy(self.labels[idx]),

@@ -45,6 +45,7 @@ __all__ = [
     "CacheError",
     "H5Source",
     "append_rows",
+    "new_panorama_datasets",
     "make_simulator",
     "PanoramaDataConfig",
     "PlacePanoramas",
@@ -232,7 +233,7 @@ def sample_places(
     return out.reshape(-1, 4)
 
 
-def _new_panorama_datasets(f: h5py.File, h: int, w: int) -> None:
+def new_panorama_datasets(f: h5py.File, h: int, w: int) -> None:
     f.create_dataset("rgb", (0, h, w, 3), np.uint8, maxshape=(None, h, w, 3),
                      chunks=(1, h, w, 3), compression="lzf")
     f.create_dataset("depth", (0, h, w), np.uint16, maxshape=(None, h, w), chunks=(1, h, w),
@@ -329,7 +330,7 @@ def build_trajectory_panoramas(
                     panos = [sim.render_at(*res.positions[k], float(res.headings[k]))
                              for k in keep]
                     if "rgb" not in f:
-                        _new_panorama_datasets(f, *panos[0].rgb.shape[:2])
+                        new_panorama_datasets(f, *panos[0].rgb.shape[:2])
                     append_panoramas(f, panos)
                     append_rows(f, "house", np.full(len(keep), seed, np.int32))
                     append_rows(f, "traj", np.full(len(keep), traj, np.int32))
@@ -362,7 +363,7 @@ def build_place_panoramas(cfg: PanoramaDataConfig, log: Callable[[str], None] = 
                                       cfg.eval_views_per_place, cfg.eval_view_radius)
                 panos = [sim.render_at(x, y, h) for _, x, y, h in poses]
                 if "rgb" not in f:
-                    _new_panorama_datasets(f, *panos[0].rgb.shape[:2])
+                    new_panorama_datasets(f, *panos[0].rgb.shape[:2])
                 append_panoramas(f, panos)
                 append_rows(f, "house", np.full(len(poses), seed, np.int32))
                 append_rows(f, "place", poses[:, 0].astype(np.int32))

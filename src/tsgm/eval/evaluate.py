@@ -146,9 +146,12 @@ class CheckpointAgent:
             self.localization.start(list(lanes))
         if self.state is None or not len(lanes):  # the first act starts every lane afresh
             return
+        import torch
+
         mask = np.zeros(self.num_lanes, dtype=bool)
         mask[list(lanes)] = True
-        self.state = self.agent.reset_state(self.state, mask)
+        with torch.inference_mode():  # the state was made under inference mode (act)
+            self.state = self.agent.reset_state(self.state, mask)
 
     def act(self, obs: dict, oracle: OracleFn, positions: np.ndarray) -> np.ndarray:
         """``positions`` (B, 2): each lane's true position (NaN: an idle lane), for scoring
@@ -157,7 +160,7 @@ class CheckpointAgent:
 
         from tsgm.eval.localization import AgentLocalization
 
-        with torch.no_grad():
+        with torch.inference_mode():  # evaluation never trains: no autograd bookkeeping
             actions, self.state, self.out = self.agent.act(
                 obs, self.state, self.deterministic, generator=self.generator)
         graph, out = self.state.graph, self.out
@@ -186,10 +189,11 @@ class CheckpointAgent:
         def object_features(obs: dict) -> Any:
             return enc.encode_objects(torch.as_tensor(obs["rgb"])[None].to(dev),
                                       torch.as_tensor(obs["det_boxes"])[None].to(dev),
-                                      torch.as_tensor(obs["det_mask"])[None].bool().to(dev))
+                                      torch.as_tensor(obs["det_mask"])[None].bool().to(dev),
+                                      torch.as_tensor(obs["depth"])[None].float().to(dev))
 
         return (self.state.graph[lane:lane + 1], int(self.out.events[lane, 0]),
-                object_features if enc.obj is not None else None)
+                object_features if enc.has_objects else None)
 
 
 def make_agent(cfg: DictConfig, num_lanes: int = 1):

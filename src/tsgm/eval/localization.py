@@ -181,7 +181,7 @@ def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, s
                      ("rgb", "depth", "det_boxes", "det_categories", "det_scores", "det_mask")}
                 mask = t["det_mask"].bool()
                 img = image_fn(t["rgb"], t["depth"])
-                objf = object_fn(t["rgb"], t["det_boxes"], mask)
+                objf = object_fn(t["rgb"], t["det_boxes"], mask, depth=t["depth"])
                 pos = torch.tensor([info["agent_position"]], dtype=torch.float64)
                 for v in VARIANTS:
                     b = builders[v]
@@ -284,9 +284,10 @@ def localization_experiment(cfg: Any, out: Path) -> dict[str, Any]:
     g = cfg.graph
     if g.encoder not in ("descriptor", "checkpoint"):
         raise ValueError(f"graph.encoder={g.encoder!r}: choose 'descriptor' or 'checkpoint'")
-    if g.encoder == "checkpoint" and not (g.image_checkpoint and g.object_checkpoint):
-        raise ValueError("graph.encoder=checkpoint needs graph.image_checkpoint and "
-                         "graph.object_checkpoint")
+    if g.encoder == "checkpoint" and not g.image_checkpoint:
+        raise ValueError("graph.encoder=checkpoint needs graph.image_checkpoint (and "
+                         "graph.object_checkpoint unless the image checkpoint is a shared "
+                         "backbone)")
     t0 = time.perf_counter()
     image_fn, object_fn = _graph_encoders(SimpleNamespace(
         encoder=g.encoder, image_checkpoint=g.image_checkpoint,
@@ -297,7 +298,7 @@ def localization_experiment(cfg: Any, out: Path) -> dict[str, Any]:
     env = gym.make("tsgm/ImageGoalNav-v0", detector=cfg.detector, max_steps=cfg.max_steps,
                    episodes=with_return_trips(episode_set) if g.return_trip else episode_set)
     try:
-        with torch.no_grad():
+        with torch.inference_mode():
             rows = run_localization(env, image_fn, object_fn, indices, g, cfg.seed,
                                     cfg.progress, g.return_trip)
     finally:

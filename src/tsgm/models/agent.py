@@ -150,33 +150,76 @@ class BoxStatsDescriptor(nn.Module):
 
 class GraphEncoders(nn.Module):
     """The two frozen encoders of the graph builder, behind one calling convention:
-    ``encode_images(rgb uint8 (F, H, W, 3), depth (F, H, W)) -> (F, Di)`` and
-    ``encode_objects(rgb, boxes (F, K, 4), mask (F, K)) -> (F, K, Do)``, L2-normalised.
+    ``encode_frames(rgb uint8 (F, H, W, 3), depth (F, H, W), boxes (F, K, 4), mask (F, K))
+    -> (image features (F, Di), object features (F, K, Do))``, L2-normalised; and each half
+    alone, ``encode_images(rgb, depth)`` and ``encode_objects(rgb, boxes, mask, depth)``.
+
+    Two layouts: *separate* encoders (``image``: an ImageEncoder or the panorama descriptor;
+    ``obj``: an ObjectEncoder, the box-statistics descriptor or None), or one *shared*
+    backbone (``shared``: a :class:`~tsgm.models.encoders.SharedEncoder` with both heads, one
+    trunk pass for both features; ``objects`` says whether the object half is used).
 
     Build with :meth:`from_paths` (checkpoints, or the descriptors for a ``None`` path) or
     :meth:`from_arch` (the same architecture, untrained: for loading a saved agent, whose
     state_dict holds the weights). Always in eval mode, never trained, run without autocast in
     float32 (their similarities are compared against fixed thresholds)."""
 
-    def __init__(self, image: nn.Module, obj: nn.Module | None, arch: dict[str, Any]) -> None:
+    def __init__(self, image: nn.Module | None, obj: nn.Module | None, arch: dict[str, Any],
+                 shared: nn.Module | None = None, objects: bool = True) -> None:
         super().__init__()
+        if (shared is None) == (image is None):
+            raise ValueError("GraphEncoders: give either image (+ obj) or shared")
         self.image = image
         self.obj = obj
+        self.shared = shared
         self.arch = arch
-        self.image_dim = int(image.dim if isinstance(image, PanoramaDescriptor)
-                             else image.embed_dim)
-        self.object_dim = 0 if obj is None else int(getattr(obj, "embed_dim", 0) or obj.dim)
+        if shared is not None:
+            if not shared.has_image_branch:
+                raise ValueError("GraphEncoders: the shared encoder has no image branch")
+            self.image_dim = int(shared.image_dim)
+            self.object_dim = int(shared.object_dim) if objects else 0
+            self.has_objects = bool(objects)
+        else:
+            self.image_dim = int(image.dim if isinstance(image, PanoramaDescriptor)
+                                 else image.embed_dim)
+            self.object_dim = 0 if obj is None else int(getattr(obj, "embed_dim", 0) or obj.dim)
+            self.has_objects = obj is not None
         self.needs_fit = isinstance(image, PanoramaDescriptor)
         self.register_buffer("fitted", torch.tensor(not self.needs_fit))
         self.requires_grad_(False)
         self.eval()
 
+    @property
+    def device(self) -> torch.device:
+        return self.fitted.device
+
     @classmethod
     def from_paths(cls, image_checkpoint: str | None, object_checkpoint: str | None,
                    objects: bool = True) -> GraphEncoders:
-        """Checkpoint encoders where a path is given, descriptors otherwise."""
-        from tsgm.models.encoders import load_image_encoder, load_object_encoder
+        """Checkpoint encoders where a path is given, descriptors otherwise. A shared-backbone
+        ``image_checkpoint`` serves both halves (``object_checkpoint``: null, the same file or
+        the object-stage checkpoint it was built on; :func:`check_backbone_pair`)."""
+        from tsgm.models.encoders import (
+            CheckpointError,
+            check_backbone_pair,
+            checkpoint_kind,
+            load_image_encoder,
+            load_object_encoder,
+            load_shared_encoder,
+        )
 
+        if image_checkpoint and checkpoint_kind(image_checkpoint) == "shared":
+            if objects:
+                check_backbone_pair(image_checkpoint, object_checkpoint)
+            shared = load_shared_encoder(image_checkpoint)
+            if not shared.has_image_branch:
+                raise CheckpointError(
+                    f"{image_checkpoint}: a shared backbone without an image branch (the object "
+                    "stage's output): train the image branch with tsgm-pretrain-image "
+                    f"backbone_checkpoint={image_checkpoint} and pass its image_encoder.pt")
+            arch = {"shared": {"kind": "shared", "config": dict(shared.config),
+                               "path": str(image_checkpoint)}, "objects": bool(objects)}
+            return cls(None, None, arch, shared=shared, objects=objects)
         if image_checkpoint:
             image: nn.Module = load_image_encoder(image_checkpoint)
             arch_i = {"kind": "checkpoint", "config": dict(image.config),
@@ -187,6 +230,11 @@ class GraphEncoders(nn.Module):
         arch_o: dict[str, Any] | None = None
         if objects:
             if object_checkpoint:
+                if checkpoint_kind(object_checkpoint) == "shared":
+                    raise CheckpointError(
+                        f"object_checkpoint {object_checkpoint} holds a shared backbone but "
+                        f"image_checkpoint {image_checkpoint or 'null'} is not one: pass the "
+                        "image stage's shared image_encoder.pt as image_checkpoint")
                 obj = load_object_encoder(object_checkpoint)
                 arch_o = {"kind": "checkpoint", "config": dict(obj.config),
                           "path": str(object_checkpoint)}
@@ -197,8 +245,12 @@ class GraphEncoders(nn.Module):
     @classmethod
     def from_arch(cls, arch: Mapping[str, Any]) -> GraphEncoders:
         """Untrained encoders of a recorded architecture (``GraphEncoders.arch``)."""
-        from tsgm.models.encoders import ImageEncoder, ObjectEncoder
+        from tsgm.models.encoders import ImageEncoder, ObjectEncoder, SharedEncoder
 
+        if "shared" in arch:
+            a = arch["shared"]
+            return cls(None, None, {"shared": dict(a), "objects": bool(arch["objects"])},
+                       shared=SharedEncoder(**a["config"]), objects=bool(arch["objects"]))
         a_i, a_o = arch["image"], arch.get("object")
         image = (ImageEncoder(**a_i["config"]) if a_i["kind"] == "checkpoint"
                  else PanoramaDescriptor())
@@ -228,21 +280,44 @@ class GraphEncoders(nn.Module):
             )
 
     @torch.no_grad()
+    def encode_frames(self, rgb: Tensor, depth: Tensor, boxes: Tensor, mask: Tensor,
+                      images: bool = True) -> tuple[Tensor | None, Tensor | None]:
+        """Both features of F frames: ``(F, Di)`` (None when ``images`` is False) and
+        ``(F, K, Do)`` (None without an object encoder); a shared backbone runs once."""
+        self._check_fitted()
+        with torch.autocast(rgb.device.type, enabled=False):
+            if self.shared is not None:
+                x = self.shared.prepare(rgb, depth.float())
+                if not self.has_objects:
+                    return self.shared(x) if images else None, None
+                return self.shared.encode(x, boxes.float(), mask.bool(), images=images)
+            img = self.encode_images(rgb, depth) if images else None
+            if self.obj is None:
+                return img, None
+            if isinstance(self.obj, BoxStatsDescriptor):
+                return img, self.obj(rgb, boxes.float(), mask.bool())
+            return img, self.obj(self.obj.prepare(rgb), boxes.float(), mask.bool())
+
+    @torch.no_grad()
     def encode_images(self, rgb: Tensor, depth: Tensor) -> Tensor:
         self._check_fitted()
         with torch.autocast(rgb.device.type, enabled=False):
+            if self.shared is not None:
+                return self.shared(self.shared.prepare(rgb, depth.float()))
             if isinstance(self.image, PanoramaDescriptor):
                 return self.image(rgb, depth.float())
             return self.image(self.image.prepare(rgb, depth.float()))
 
     @torch.no_grad()
-    def encode_objects(self, rgb: Tensor, boxes: Tensor, mask: Tensor) -> Tensor:
-        if self.obj is None:
+    def encode_objects(self, rgb: Tensor, boxes: Tensor, mask: Tensor,
+                       depth: Tensor | None = None) -> Tensor:
+        """Object features alone (``depth`` is needed by a shared RGB-D backbone only)."""
+        if not self.has_objects:
             raise RuntimeError("this agent has no object encoder (objects=False)")
-        with torch.autocast(rgb.device.type, enabled=False):
-            if isinstance(self.obj, BoxStatsDescriptor):
-                return self.obj(rgb, boxes.float(), mask.bool())
-            return self.obj(self.obj.prepare(rgb), boxes.float(), mask.bool())
+        if self.shared is not None and self.shared.use_depth and depth is None:
+            raise ValueError("encode_objects: this shared backbone reads RGB-D, pass depth")
+        d = depth if depth is not None else torch.zeros(rgb.shape[:3], device=rgb.device)
+        return self.encode_frames(rgb, d, boxes, mask, images=False)[1]
 
     @torch.no_grad()
     def encode_batch(self, batch: Mapping[str, Tensor], goal: bool = True, chunk: int = 32
@@ -263,10 +338,11 @@ class GraphEncoders(nn.Module):
         boxes, dmask = batch["det_boxes"].flatten(0, 1), batch["det_mask"].flatten(0, 1)
         for c in idx.split(chunk):
             ci = c.to(rgb.device)
-            r = rgb[ci].to(dev)
-            img[c] = self.encode_images(r, depth[ci].to(dev)).float()
-            if self.obj is not None:
-                obj[c] = self.encode_objects(r, boxes[ci].to(dev), dmask[ci].to(dev)).float()
+            fi, fo = self.encode_frames(rgb[ci].to(dev), depth[ci].to(dev), boxes[ci].to(dev),
+                                        dmask[ci].to(dev))
+            img[c] = fi.float()
+            if fo is not None:
+                obj[c] = fo.float()
         out = {"graph_image_features": img.view(B, T, -1),
                "graph_object_features": obj.view(B, T, K, -1)}
         if goal:
@@ -587,7 +663,7 @@ class TSGMAgent(nn.Module):
                     GraphEncoders.from_arch(graph_encoder_arch) if graph_encoder_arch else
                     GraphEncoders.from_paths(memory.get("image_checkpoint"),
                                              memory.get("object_checkpoint"), self.use_objects))
-            if self.use_objects and graph_encoders.obj is None:
+            if self.use_objects and not graph_encoders.has_objects:
                 raise ValueError("memory.objects=True needs graph encoders with an object encoder")
             self.graph_encoders = graph_encoders
             self.image_node = nn.Sequential(nn.Linear(graph_encoders.image_dim, dim),
@@ -826,12 +902,13 @@ class TSGMAgent(nn.Module):
 
     forward = forward_sequence
 
-    @torch.no_grad()
+    @torch.inference_mode()  # outputs are only read or copied (PPO storage), never trained
     def frozen_features(self, obs: Mapping[str, Any]) -> dict[str, Tensor]:
         """The graph encoders' features of one step's observations (``obs`` as :meth:`act`
         takes them): ``graph_image_features`` (B, Di), ``graph_object_features`` (B, K, Do);
         empty without a graph memory. Passed along in ``obs``, ``act`` uses them instead of
-        encoding again, and a rollout that keeps them replays without encoding (PPO)."""
+        encoding again, and a rollout that keeps them replays without encoding (PPO). All
+        lanes of a vector env go through the encoders together (``encode_chunk`` a call)."""
         if not self.has_graph:
             return {}
         o = batch_observations(obs, self.device)

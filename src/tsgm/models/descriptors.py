@@ -61,9 +61,11 @@ class PanoramaDescriptor(nn.Module):
 class ObjectDescriptor(nn.Module):
     dim = 8
 
-    def forward(self, rgb: Tensor, boxes: Tensor, mask: Tensor) -> Tensor:
+    def forward(self, rgb: Tensor, boxes: Tensor, mask: Tensor,
+                depth: Tensor | None = None) -> Tensor:
         """rgb (B, H, W, 3) uint8, boxes (B, K, 4) px, mask (B, K) -> (B, K, 8) normalised
-        (zeros where ``mask`` is False)."""
+        (zeros where ``mask`` is False); ``depth`` is not read (the graph object encoders'
+        common signature)."""
         b, k = boxes.shape[:2]
         h = rgb.shape[1]
         out = torch.zeros(b, k, self.dim)

@@ -52,9 +52,13 @@ __all__ = [
     "ImageEncoder",
     "ObjectEncoder",
     "ResNet18Trunk",
+    "SharedEncoder",
     "graph_encoders_from_checkpoints",
     "load_image_encoder",
     "load_object_encoder",
+    "load_shared_encoder",
+    "check_backbone_pair",
+    "checkpoint_kind",
     "make_norm",
     "prepare_panorama",
     "read_checkpoint",
@@ -327,31 +331,12 @@ class ObjectEncoder(_Encoder):
 
     def forward(self, images: Tensor, boxes: Tensor, mask: Tensor | None = None) -> Tensor:
         """Visual features ``(B, K, embed_dim)`` of padded detections; zeros where masked."""
-        B, K = boxes.shape[:2]
-        valid = (
-            torch.ones(B, K, dtype=torch.bool, device=boxes.device)
-            if mask is None
-            else mask.to(torch.bool)
-        )
-        out = boxes.new_zeros(B, K, self.embed_dim, dtype=images.dtype)
-        b, k = valid.nonzero(as_tuple=True)
-        if b.numel() == 0:
-            return out
-        rois = torch.cat([b[:, None].to(boxes.dtype), boxes[b, k]], 1)
-        out[b, k] = self.embed_rois(images, rois).to(out.dtype)
-        return out
+        return _padded_objects(self.feature_map(images), boxes, mask, self.embed_dim,
+                               self.pool_rois)
 
     def embed_categories(self, categories: Tensor) -> Tensor:
         """Category embeddings ``(..., category_dim)`` of COCO ids ``(...)`` in [0, 90]."""
-        categories = categories.long()
-        if categories.numel() and (
-            int(categories.min()) < 0 or int(categories.max()) >= self.num_categories
-        ):
-            raise ValueError(
-                f"category ids must be in [0, {self.num_categories - 1}], got "
-                f"[{int(categories.min())}, {int(categories.max())}]"
-            )
-        return self.category_encoder(categories)
+        return _embed_categories(self.category_encoder, self.num_categories, categories)
 
     def node_state(
         self,
@@ -426,6 +411,201 @@ class ImageEncoder(_Encoder):
         return F.normalize(self.head(self.features(x)), dim=-1)
 
 
+class SharedEncoder(_Encoder):
+    """Both graph encoders on one trunk: one backbone pass per panorama (issue 15).
+
+    The trunk (stem + ``layer1`` .. ``layer3`` of a ResNet18 of the given ``width``, at
+    ``output_stride`` 8 by default, on RGB or RGB-D) gives one feature map. The object
+    features are ROI-aligned on it exactly as in :class:`ObjectEncoder` (``head``, an MLP to
+    ``object_dim``, L2 norm; ``category_encoder`` for the node state). The image feature reads
+    the same map: an optional extra ResNet stage (``image_stage``: two basic blocks, stride 2,
+    twice the channels, the role of ``layer4``), global average pooling and a two-layer head to
+    ``image_dim`` (L2 norm), as :class:`ImageEncoder`. ``image_dim=0`` builds the object part
+    alone (what ``tsgm-pretrain-object model.arch=shared`` trains; ``tsgm-pretrain-image
+    backbone_checkpoint=...`` then adds the image branch on the frozen trunk).
+
+    ``input_scale`` < 1 resizes the panorama (bilinear, antialiased) before the trunk; boxes
+    stay in the original pixels (``roi_align``'s ``spatial_scale`` absorbs the factor).
+
+    Shapes: ``encode(x (B, C, H, W), boxes (B, K, 4), mask (B, K)) -> (images (B, image_dim),
+    objects (B, K, object_dim))`` from one trunk pass; ``forward(x) -> (B, image_dim)``;
+    ``embed_rois(x, rois (R, 5)) -> (R, object_dim)``. ``x`` is :meth:`prepare`'s output:
+    RGB in [0, 1] (+ depth / ``max_depth``).
+    """
+
+    kind = "shared"
+
+    def __init__(
+        self,
+        width: int = 32,
+        norm: str = "group",
+        use_depth: bool = True,
+        max_depth: float = 10.0,
+        output_stride: int = 8,
+        input_scale: float = 1.0,
+        roi_size: int = 3,
+        object_dim: int = 32,
+        object_hidden: int = 512,
+        image_dim: int = 512,
+        image_hidden: int = 512,
+        image_stage: bool = True,
+        num_categories: int = NUM_COCO_CATEGORIES,
+        category_hidden: int = 32,
+        category_dim: int = 32,
+    ) -> None:
+        super().__init__()
+        self._remember(
+            width=width, norm=norm, use_depth=use_depth, max_depth=max_depth,
+            output_stride=output_stride, input_scale=input_scale, roi_size=roi_size,
+            object_dim=object_dim, object_hidden=object_hidden, image_dim=image_dim,
+            image_hidden=image_hidden, image_stage=image_stage, num_categories=num_categories,
+            category_hidden=category_hidden, category_dim=category_dim,
+        )
+        if output_stride not in (8, 16):
+            raise ValueError(f"output_stride must be 8 or 16, got {output_stride}")
+        if not 0.0 < input_scale <= 1.0:
+            raise ValueError(f"input_scale must be in (0, 1], got {input_scale}")
+        if image_dim < 0:
+            raise ValueError(f"image_dim must be >= 0 (0: no image branch), got {image_dim}")
+        self.use_depth = use_depth
+        self.max_depth = max_depth
+        self.in_channels = 4 if use_depth else 3
+        self.input_scale = float(input_scale)
+        self.roi_size = roi_size
+        self.embed_dim = object_dim  # the object feature's size (ObjectEncoder's name)
+        self.object_dim = object_dim
+        self.image_dim = image_dim
+        self.num_categories = num_categories
+        self.category_dim = category_dim
+        self.trunk = ResNet18Trunk(self.in_channels, width, norm, depth=3,
+                                   output_stride=output_stride)
+        c = self.trunk.out_channels
+        self.head = nn.Sequential(
+            nn.Linear(c * roi_size * roi_size, object_hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(object_hidden, object_dim),
+        )
+        self.category_encoder = nn.Sequential(
+            nn.Embedding(num_categories, category_hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(category_hidden, category_dim),
+        )
+        self.image_stage: nn.Module | None = None
+        self.image_head: nn.Module | None = None
+        if image_dim:
+            ci = c
+            if image_stage:
+                ci = 2 * c
+                self.image_stage = nn.Sequential(
+                    BasicBlock(c, ci, 2, 1, 1, norm), BasicBlock(ci, ci, 1, 1, 1, norm))
+                for m in self.image_stage.modules():
+                    if isinstance(m, nn.Conv2d):
+                        nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            self.image_head = nn.Sequential(
+                nn.Linear(ci, image_hidden), nn.ReLU(inplace=True),
+                nn.Linear(image_hidden, image_dim))
+
+    @property
+    def has_image_branch(self) -> bool:
+        return self.image_head is not None
+
+    @property
+    def node_dim(self) -> int:
+        return self.object_dim + self.category_dim
+
+    def backbone_config(self) -> dict[str, Any]:
+        """The arguments that determine the trunk and the object part (what a backbone
+        checkpoint must agree on with the image stage's config)."""
+        keys = ("width", "norm", "use_depth", "max_depth", "output_stride", "input_scale",
+                "roi_size", "object_dim", "object_hidden", "num_categories",
+                "category_hidden", "category_dim")
+        return {k: self.config[k] for k in keys}
+
+    def backbone_parameters(self) -> list[nn.Parameter]:
+        """Trunk, object head and category network: what the object stage trains."""
+        return [*self.trunk.parameters(), *self.head.parameters(),
+                *self.category_encoder.parameters()]
+
+    def prepare(self, rgb: np.ndarray | Tensor, depth: np.ndarray | Tensor | None = None
+                ) -> Tensor:
+        """Observations -> input on this encoder's device (depth required iff ``use_depth``)."""
+        if self.use_depth and depth is None:
+            raise ValueError("this SharedEncoder was built with use_depth=True: pass depth")
+        return prepare_panorama(
+            rgb, depth if self.use_depth else None, self.max_depth, device=self.device
+        )
+
+    def feature_map(self, x: Tensor) -> Tensor:
+        """The trunk's map ``(B, 4 * width, ~H s / stride, ~W s / stride)`` of prepared input."""
+        x = _normalise_input(x, self.in_channels)
+        if self.input_scale != 1.0:
+            x = F.interpolate(x, scale_factor=self.input_scale, mode="bilinear",
+                              align_corners=False, antialias=True)
+        return self.trunk(x)
+
+    def objects_from_map(self, fmap: Tensor, rois: Tensor) -> Tensor:
+        """Object embeddings ``(R, object_dim)`` of ``rois`` (R, 5) [b, x0, y0, x1, y1] in the
+        original pixels, on a precomputed map."""
+        pooled = roi_align(
+            fmap, rois.to(fmap.dtype), output_size=self.roi_size,
+            spatial_scale=self.input_scale / self.trunk.stride, sampling_ratio=2, aligned=True,
+        )
+        return F.normalize(self.head(pooled.flatten(1)), dim=-1)
+
+    def images_from_map(self, fmap: Tensor) -> Tensor:
+        """Image embeddings ``(B, image_dim)`` from a precomputed map."""
+        if self.image_head is None:
+            raise RuntimeError("this SharedEncoder has no image branch (image_dim=0): train "
+                               "one with tsgm-pretrain-image backbone_checkpoint=...")
+        if self.image_stage is not None:
+            fmap = self.image_stage(fmap)
+        return F.normalize(self.image_head(fmap.mean((2, 3))), dim=-1)
+
+    def embed_rois(self, x: Tensor, rois: Tensor) -> Tensor:
+        return self.objects_from_map(self.feature_map(x), rois)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.images_from_map(self.feature_map(x))
+
+    def encode(self, x: Tensor, boxes: Tensor, mask: Tensor | None = None,
+               images: bool = True) -> tuple[Tensor | None, Tensor]:
+        """One trunk pass: ``(image features (B, image_dim) or None, object features
+        (B, K, object_dim), zero rows where ``mask`` is false)``."""
+        fmap = self.feature_map(x)
+        img = self.images_from_map(fmap) if images else None
+        return img, _padded_objects(fmap, boxes, mask, self.object_dim, self.objects_from_map)
+
+    def embed_categories(self, categories: Tensor) -> Tensor:
+        return _embed_categories(self.category_encoder, self.num_categories, categories)
+
+
+def _padded_objects(fmap: Tensor, boxes: Tensor, mask: Tensor | None, dim: int, pool: Any
+                    ) -> Tensor:
+    """``pool(fmap, rois)`` of the valid (b, k) boxes, scattered into (B, K, dim) zeros."""
+    B, K = boxes.shape[:2]
+    valid = (torch.ones(B, K, dtype=torch.bool, device=boxes.device) if mask is None
+             else mask.to(torch.bool))
+    out = boxes.new_zeros(B, K, dim, dtype=fmap.dtype)
+    b, k = valid.nonzero(as_tuple=True)
+    if b.numel() == 0:
+        return out
+    rois = torch.cat([b[:, None].to(boxes.dtype), boxes[b, k]], 1)
+    out[b, k] = pool(fmap, rois).to(out.dtype)
+    return out
+
+
+def _embed_categories(net: nn.Module, num_categories: int, categories: Tensor) -> Tensor:
+    categories = categories.long()
+    if categories.numel() and (
+        int(categories.min()) < 0 or int(categories.max()) >= num_categories
+    ):
+        raise ValueError(
+            f"category ids must be in [0, {num_categories - 1}], got "
+            f"[{int(categories.min())}, {int(categories.max())}]"
+        )
+    return net(categories)
+
+
 # ---------------------------------------------------------------------------- checkpoints
 
 
@@ -433,7 +613,8 @@ class CheckpointError(ValueError):
     """A checkpoint file that cannot be used; the message names the file and the problem."""
 
 
-_KINDS: dict[str, type[_Encoder]] = {"object": ObjectEncoder, "image": ImageEncoder}
+_KINDS: dict[str, type[_Encoder]] = {"object": ObjectEncoder, "image": ImageEncoder,
+                                     "shared": SharedEncoder}
 
 
 def _primitive(value: Any, where: str) -> Any:
@@ -569,28 +750,78 @@ def load_image_encoder(
     return _load(path, "image", map_location, freeze)  # type: ignore[return-value]
 
 
+def load_shared_encoder(
+    path: str | Path, map_location: torch.device | str = "cpu", freeze: bool = True
+) -> SharedEncoder:
+    """Build a :class:`SharedEncoder` from a checkpoint (see :func:`load_object_encoder`)."""
+    return _load(path, "shared", map_location, freeze)  # type: ignore[return-value]
+
+
+def checkpoint_kind(path: str | Path) -> str:
+    """The ``kind`` a checkpoint holds ("object" | "image" | "shared"); errors name the file."""
+    return str(read_checkpoint(path)["kind"])
+
+
+def check_backbone_pair(image_checkpoint: str | Path, object_checkpoint: str | Path | None
+                        ) -> None:
+    """With a shared-backbone ``image_checkpoint`` (its own object head), the object
+    checkpoint must be absent, the same file, or the object-stage checkpoint the image stage
+    was built on (the sha256 its meta records); anything else raises :class:`CheckpointError`
+    naming both files."""
+    from tsgm.data.shards import sha256_file
+
+    if object_checkpoint is None or str(object_checkpoint) == "":
+        return
+    img, obj = Path(image_checkpoint), Path(object_checkpoint)
+    if not obj.is_file():
+        raise FileNotFoundError(f"object checkpoint {obj} does not exist")
+    if img.resolve() == obj.resolve():
+        return
+    meta = read_checkpoint(img, "shared")["meta"]
+    recorded = meta.get("backbone_sha256")
+    if recorded and sha256_file(obj) == recorded:
+        return
+    raise CheckpointError(
+        f"object checkpoint {obj} is not the backbone of the shared encoder {img} (which was "
+        f"built on {meta.get('backbone_checkpoint', 'an unrecorded file')}, sha256 "
+        f"{str(recorded)[:12]}...): with a shared-backbone image checkpoint pass the same file "
+        "as object_checkpoint, or null"
+    )
+
+
 def graph_encoders_from_checkpoints(
     image_checkpoint: str | Path,
-    object_checkpoint: str | Path,
+    object_checkpoint: str | Path | None,
     map_location: torch.device | str = "cpu",
 ) -> tuple[Any, Any]:
     """Frozen encoders as the graph builder's two callables, straight from observations:
 
     ``image_fn(rgb uint8 (B, H, W, 3), depth float (B, H, W) m) -> (B, Di)`` and
-    ``object_fn(rgb, boxes (B, K, 4) px, mask (B, K)) -> (B, K, Do)``, L2-normalised (zero
-    where masked), computed without gradients in float32 on the encoders' device.
+    ``object_fn(rgb, boxes (B, K, 4) px, mask (B, K), depth=None) -> (B, K, Do)``,
+    L2-normalised (zero where masked), computed without gradients in float32 on the encoders'
+    device (:class:`tsgm.models.agent.GraphEncoders`: a shared-backbone checkpoint serves
+    both, ``object_checkpoint`` then null or the same file; the object function needs
+    ``depth`` when that encoder reads RGB-D).
     """
-    image = load_image_encoder(image_checkpoint, map_location)
-    obj = load_object_encoder(object_checkpoint, map_location)
+    from tsgm.models.agent import GraphEncoders
 
-    @torch.no_grad()
+    ge = GraphEncoders.from_paths(str(image_checkpoint),
+                                  None if object_checkpoint is None else str(object_checkpoint))
+    ge.to(map_location)
+
     def image_fn(rgb: Tensor, depth: Tensor | None = None) -> Tensor:
-        return image(image.prepare(rgb, depth))
+        dev = ge.device
+        r = torch.as_tensor(rgb, device=dev)
+        d = None if depth is None else torch.as_tensor(depth, device=dev)
+        return ge.encode_images(r, d)
 
-    @torch.no_grad()
-    def object_fn(rgb: Tensor, boxes: Tensor, mask: Tensor | None = None) -> Tensor:
-        dev = obj.device
-        m = None if mask is None else torch.as_tensor(mask, device=dev).bool()
-        return obj(obj.prepare(rgb), torch.as_tensor(boxes, device=dev).float(), m)
+    def object_fn(rgb: Tensor, boxes: Tensor, mask: Tensor | None = None,
+                  depth: Tensor | None = None) -> Tensor:
+        dev = ge.device
+        b = torch.as_tensor(boxes, device=dev).float()
+        m = (torch.ones(b.shape[:2], dtype=torch.bool, device=dev) if mask is None
+             else torch.as_tensor(mask, device=dev).bool())
+        d = None if depth is None else torch.as_tensor(depth, device=dev)
+        return ge.encode_objects(torch.as_tensor(rgb, device=dev), b, m, d)
 
     return image_fn, object_fn

@@ -44,7 +44,8 @@ def _timer(trainer: L.Trainer) -> Any:
 def configure_adamw(module: L.LightningModule, cfg: Any) -> dict[str, Any]:
     """AdamW + warm-up/cosine LambdaLR over ``trainer.estimated_stepping_batches`` (and the
     ``max_time`` budget when ``cfg.time_aware``)."""
-    opt = torch.optim.AdamW(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    params = [p for p in module.parameters() if p.requires_grad]  # frozen parts stay out
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     total = max(1, int(module.trainer.estimated_stepping_batches))
     warm = max(0, min(int(cfg.warmup_steps), total - 1))
     timer = _timer(module.trainer) if cfg.time_aware else None

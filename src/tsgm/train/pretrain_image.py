@@ -23,6 +23,15 @@ training houses (:mod:`tsgm.data.panoramas`), without any label:
 Input is RGB-D by default (``model.use_depth``): depth is free in the simulator (the paper's
 agent has it too) and separates rooms that share a look. Output: 512-d, L2-normalised.
 
+**Network.** Without ``backbone_checkpoint``, the separate
+:class:`~tsgm.models.encoders.ImageEncoder` (a full ResNet18). With ``backbone_checkpoint`` (a
+``tsgm-pretrain-object model.arch=shared`` checkpoint), the image branch of a
+:class:`~tsgm.models.encoders.SharedEncoder` (``model.image_stage``: one more ResNet stage on
+the trunk's map, pooling, the two-layer head) is trained on that checkpoint's *frozen* trunk,
+whose object head is kept as is: the written checkpoint holds both, and the graph builder then
+gets both features from one trunk pass. The trunk settings in ``model`` (width, norm,
+use_depth, max_depth) must equal the backbone's; a mismatch stops with an error naming both.
+
 Evaluation on held-out houses (:class:`~tsgm.data.panoramas.PlacePanoramas`: random places,
 views within 0.75 m, random headings, exact geodesic distances): the cosine-similarity
 distributions of pairs closer than ``eval.near`` (1 m, geodesic) and farther than ``eval.far``
@@ -49,7 +58,14 @@ from torchvision.ops import roi_align
 
 from tsgm.config import CONF_DIR, plain_config, run_dir
 from tsgm.data.panoramas import PanoramaDataConfig, PlacePanoramas, TrajectoryPanoramas
-from tsgm.models.encoders import ImageEncoder, prepare_panorama, save_encoder
+from tsgm.models.encoders import (
+    CheckpointError,
+    ImageEncoder,
+    SharedEncoder,
+    load_shared_encoder,
+    prepare_panorama,
+    save_encoder,
+)
 from tsgm.train import metrics as M
 from tsgm.train.common import (
     OptimConfig,
@@ -94,6 +110,45 @@ class ImageModelConfig:
     hidden_dim: int = 512
     use_depth: bool = True
     max_depth: float = 10.0
+    image_stage: bool = True  # shared backbone only: one more ResNet stage before pooling
+
+
+#: model keys that describe the trunk: they must agree with a backbone checkpoint's
+BACKBONE_KEYS = ("width", "norm", "use_depth", "max_depth")
+
+
+def build_image_network(model: dict[str, Any], backbone_checkpoint: str | None
+                        ) -> tuple[ImageEncoder | SharedEncoder, dict[str, Any]]:
+    """The image network and what the checkpoint's meta should record about its backbone."""
+    m = dict(model)
+    image_stage = m.pop("image_stage", True)
+    if not backbone_checkpoint:
+        if not image_stage:
+            raise ValueError("model.image_stage=false applies to a shared backbone only "
+                             "(set backbone_checkpoint)")
+        return ImageEncoder(**m), {}
+    from tsgm.data.shards import sha256_file
+
+    backbone = load_shared_encoder(backbone_checkpoint)
+    have = backbone.config
+    wrong = [f"model.{k}={m[k]!r} vs {have[k]!r}" for k in BACKBONE_KEYS if m[k] != have[k]]
+    if wrong:
+        raise CheckpointError(
+            f"backbone_checkpoint {backbone_checkpoint} does not match the config: "
+            + ", ".join(wrong) + " (config vs checkpoint); set them to the checkpoint's values")
+    enc = SharedEncoder(**{**backbone.backbone_config(), "image_dim": m["embed_dim"],
+                           "image_hidden": m["hidden_dim"], "image_stage": image_stage})
+    missing, unexpected = enc.load_state_dict(backbone.state_dict(), strict=False)
+    if unexpected or any(not k.startswith(("image_stage.", "image_head.")) for k in missing):
+        raise CheckpointError(f"backbone_checkpoint {backbone_checkpoint}: weights do not fit "
+                              f"(missing {missing[:4]}, unexpected {unexpected[:4]})")
+    for prm in enc.backbone_parameters():
+        prm.requires_grad_(False)
+    meta = {"backbone_checkpoint": str(backbone_checkpoint),
+            "backbone_sha256": sha256_file(backbone_checkpoint),
+            **{f"object_{k}": v for k, v in backbone.checkpoint_meta.items()
+               if isinstance(v, (int, float, str))}}
+    return enc, meta
 
 
 @dataclass
@@ -135,6 +190,7 @@ class PretrainImageConfig:
     num_threads: int | None = None
     batch_size: int = 32
     checkpoint: str = "image_encoder.pt"
+    backbone_checkpoint: str | None = None  # a shared object-stage checkpoint: train on its trunk
     model: ImageModelConfig = field(default_factory=ImageModelConfig)
     data: PanoramaDataConfig = field(default_factory=PanoramaDataConfig)
     aug: ImageAugConfig = field(default_factory=ImageAugConfig)
@@ -197,14 +253,16 @@ class PCLImageModule(L.LightningModule):
     """Instance NT-Xent + ProtoNCE over a memory bank (our PCL relative, module docstring)."""
 
     def __init__(self, model: dict[str, Any], pcl: Any, optim: Any, aug: Any,
-                 dataset_size: int, seed: int = 0) -> None:
+                 dataset_size: int, seed: int = 0, backbone_checkpoint: str | None = None
+                 ) -> None:
         super().__init__()
-        self.encoder = ImageEncoder(**model)
+        self.encoder, self.backbone_meta = build_image_network(model, backbone_checkpoint)
+        self.frozen_trunk = isinstance(self.encoder, SharedEncoder)
         self.pcl = pcl
         self.optim_cfg = optim
         self.aug_cfg = aug
         self.seed = seed
-        d = self.encoder.embed_dim
+        d = self.encoder.image_dim if self.frozen_trunk else self.encoder.embed_dim
         self.register_buffer("bank", torch.zeros(dataset_size, d), persistent=False)
         self.register_buffer("bank_seen", torch.zeros(dataset_size, dtype=torch.bool),
                              persistent=False)
@@ -216,6 +274,20 @@ class PCLImageModule(L.LightningModule):
         enc = self.encoder
         depth = batch[f"depth{suffix}"] if enc.use_depth else None
         return prepare_panorama(batch[f"rgb{suffix}"], depth, enc.max_depth)
+
+    def train(self, mode: bool = True) -> PCLImageModule:
+        super().train(mode)
+        if self.frozen_trunk:  # the frozen backbone stays in inference mode (BatchNorm)
+            self.encoder.trunk.eval()
+        return self
+
+    def embed(self, x: Tensor) -> Tensor:
+        """Image embeddings of prepared input; a frozen trunk runs without autograd."""
+        if not self.frozen_trunk:
+            return self.encoder(x)
+        with torch.no_grad():
+            fmap = self.encoder.feature_map(x)
+        return self.encoder.images_from_map(fmap)
 
     def on_train_epoch_start(self) -> None:
         self.prototypes = []
@@ -244,7 +316,7 @@ class PCLImageModule(L.LightningModule):
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         x1 = augment_panoramas(self._input(batch, ""), self.aug_cfg)
         x2 = augment_panoramas(self._input(batch, "2"), self.aug_cfg)
-        z1, z2 = self.encoder(torch.cat([x1, x2])).chunk(2)
+        z1, z2 = self.embed(torch.cat([x1, x2])).chunk(2)
         index = batch["index"]
         inst = info_nce_loss(z1, z2, self.pcl.temperature)
         loss = inst
@@ -269,7 +341,7 @@ class PCLImageModule(L.LightningModule):
 
 
 @torch.no_grad()
-def embed_places(encoder: ImageEncoder, places: PlacePanoramas, batch_size: int = 64
+def embed_places(encoder: ImageEncoder | SharedEncoder, places: PlacePanoramas, batch_size: int = 64
                  ) -> np.ndarray:
     """L2-normalised features ``(N, embed_dim)`` of every held-out panorama."""
     was_training = encoder.training
@@ -283,7 +355,7 @@ def embed_places(encoder: ImageEncoder, places: PlacePanoramas, batch_size: int 
 
 
 def evaluate_image_encoder(
-    encoder: ImageEncoder,
+    encoder: ImageEncoder | SharedEncoder,
     places: PlacePanoramas,
     near: float = 1.0,
     far: float = 3.0,
@@ -359,7 +431,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
           f"{len(places)} panoramas in {len(places.houses)} houses")
 
     module = PCLImageModule(OmegaConf.to_container(cfg.model, resolve=True), cfg.pcl,
-                            cfg.optim, cfg.aug, len(train), cfg.seed)
+                            cfg.optim, cfg.aug, len(train), cfg.seed, cfg.backbone_checkpoint)
     ev = dict(near=cfg.eval.near, far=cfg.eval.far, paper_tau=cfg.eval.paper_tau,
               batch_size=cfg.eval.batch_size)
     init = evaluate_image_encoder(module.encoder, places, **ev) if cfg.eval.init_baseline \
@@ -402,7 +474,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         metrics["init"]["far_mean"] = init["far_similarity"].get("mean")
     meta = {"stage": "pretrain_image", **{k: metrics[k] for k in (
         "tau_i", "precision_at_1", "roc_auc") if k in metrics},
-        "eval_split": data_cfg.eval_split, "steps": metrics["steps"]}
+        "eval_split": data_cfg.eval_split, "steps": metrics["steps"], **module.backbone_meta}
     ckpt = save_encoder(encoder, out / cfg.checkpoint, meta)
     metrics["checkpoint"] = str(ckpt)
     metrics["config"] = plain_config(cfg)

@@ -1,9 +1,19 @@
 """``tsgm-pretrain-object``: the object encoder, trained with Supervised Contrastive learning.
 
-As in the paper's Appendix A/B: object features by ROI-align on a ResNet18 conv4 map
-(:class:`~tsgm.models.encoders.ObjectEncoder`), trained with SupCon (Khosla et al. 2020) on
+As in the paper's Appendix A/B: object features by ROI-align on a ResNet18 conv4 map, trained
+with SupCon (Khosla et al. 2020) on
 object *instance* labels from the training houses, each object seen from several viewpoints
-(:mod:`tsgm.data.object_crops`). Evaluated on held-out objects of the test houses:
+(:mod:`tsgm.data.object_crops`). ``model.arch`` picks the network:
+
+* ``shared`` (default): the trunk and object head of a
+  :class:`~tsgm.models.encoders.SharedEncoder` (RGB-D with ``model.use_depth``), so the graph's
+  image feature can later read the same feature map: ``tsgm-pretrain-image
+  backbone_checkpoint=<this object_encoder.pt>`` trains the image branch on the frozen trunk,
+  and the graph builder then runs one backbone pass per panorama;
+* ``object``: the separate :class:`~tsgm.models.encoders.ObjectEncoder` (RGB), beside its own
+  image encoder.
+
+Evaluated on held-out objects of the test houses:
 
 * ``nmi`` / ``purity`` of clustering all held-out detections into k = number of held-out
   instances (k-means on the unit vectors by default, ``eval.cluster_method``; ``clustering``
@@ -39,7 +49,7 @@ from torch import Tensor
 
 from tsgm.config import CONF_DIR, plain_config, run_dir
 from tsgm.data.object_crops import ObjectDataConfig, ObjectViews, PlaceBatchSampler
-from tsgm.models.encoders import ObjectEncoder, save_encoder
+from tsgm.models.encoders import ObjectEncoder, SharedEncoder, prepare_panorama, save_encoder
 from tsgm.train import metrics as M
 from tsgm.train.common import (  # noqa: F401  (OptimConfig re-exported for callers)
     OptimConfig,
@@ -59,6 +69,8 @@ __all__ = [
     "OptimConfig",
     "PretrainObjectConfig",
     "SupConObjectModule",
+    "build_object_network",
+    "object_input",
     "evaluate_object_encoder",
     "main",
     "run",
@@ -68,10 +80,16 @@ __all__ = [
 # ----------------------------------------------------------------- the object stage
 
 
+ARCHS = ("shared", "object")
+
+
 @dataclass
 class ObjectModelConfig:
-    """:class:`~tsgm.models.encoders.ObjectEncoder` constructor arguments."""
+    """The object network: ``arch`` (``shared``: a SharedEncoder's trunk and object head;
+    ``object``: an ObjectEncoder) and its constructor arguments. ``use_depth`` and
+    ``input_scale`` apply to ``shared`` only (ObjectEncoder reads RGB at full size)."""
 
+    arch: str = "shared"
     embed_dim: int = 32
     width: int = 64
     norm: str = "group"
@@ -81,6 +99,39 @@ class ObjectModelConfig:
     num_categories: int = 91
     category_hidden: int = 32
     category_dim: int = 32
+    use_depth: bool = True
+    max_depth: float = 10.0
+    input_scale: float = 1.0
+
+
+def build_object_network(model: dict[str, Any]) -> ObjectEncoder | SharedEncoder:
+    """The network ``model`` (an :class:`ObjectModelConfig` as a dict) describes."""
+    m = dict(model)
+    arch = m.pop("arch", "object")
+    if arch not in ARCHS:
+        raise ValueError(f"model.arch={arch!r}: choose one of {ARCHS}")
+    use_depth, max_depth = m.pop("use_depth", False), m.pop("max_depth", 10.0)
+    input_scale = m.pop("input_scale", 1.0)
+    if arch == "object":
+        if use_depth or input_scale != 1.0:
+            raise ValueError(f"model.arch=object (ObjectEncoder) reads RGB at full size: set "
+                             f"model.use_depth=false and model.input_scale=1.0 (got "
+                             f"{use_depth}, {input_scale}) or use model.arch=shared")
+        return ObjectEncoder(**m)
+    return SharedEncoder(
+        width=m["width"], norm=m["norm"], use_depth=use_depth, max_depth=max_depth,
+        output_stride=m["output_stride"], input_scale=input_scale, roi_size=m["roi_size"],
+        object_dim=m["embed_dim"], object_hidden=m["hidden_dim"], image_dim=0,
+        num_categories=m["num_categories"], category_hidden=m["category_hidden"],
+        category_dim=m["category_dim"])
+
+
+def object_input(encoder: ObjectEncoder | SharedEncoder, batch: dict[str, Tensor]) -> Tensor:
+    """The network's input for an ObjectViews batch, on its device: RGB in [0, 1] (+ depth)."""
+    dev = encoder.device
+    if isinstance(encoder, SharedEncoder) and encoder.use_depth:
+        return prepare_panorama(batch["rgb"].to(dev), batch["depth"].to(dev), encoder.max_depth)
+    return prepare_panorama(batch["rgb"].to(dev))
 
 
 @dataclass
@@ -124,13 +175,9 @@ class PretrainObjectConfig:
 ConfigStore.instance().store(name="pretrain_object_schema", node=PretrainObjectConfig)
 
 
-def _images(rgb: Tensor) -> Tensor:
-    """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [0, 1] (on the batch's device)."""
-    return rgb.permute(0, 3, 1, 2).float().div_(255.0)
-
-
 def augment_objects(images: Tensor, boxes: Tensor, cfg: Any) -> tuple[Tensor, Tensor]:
-    """Random horizontal flip (boxes mirrored), brightness/contrast, box-edge jitter."""
+    """Random horizontal flip (boxes mirrored), brightness/contrast, box-edge jitter. A depth
+    channel (``images`` with 4 channels) is flipped with the image, never recoloured."""
     B, _, _, W = images.shape
     dev = images.device
     boxes = boxes.clone()
@@ -140,12 +187,14 @@ def augment_objects(images: Tensor, boxes: Tensor, cfg: Any) -> tuple[Tensor, Te
         mirrored = torch.stack([W - boxes[..., 2], boxes[..., 1], W - boxes[..., 0],
                                 boxes[..., 3]], -1)
         boxes = torch.where(flip[:, None, None], mirrored, boxes)
+    rgb, extra = images[:, :3], images[:, 3:]
     if cfg.brightness > 0:
-        images = images * (1 + (torch.rand(B, 1, 1, 1, device=dev) * 2 - 1) * cfg.brightness)
+        rgb = rgb * (1 + (torch.rand(B, 1, 1, 1, device=dev) * 2 - 1) * cfg.brightness)
     if cfg.contrast > 0:
-        mean = images.mean((1, 2, 3), keepdim=True)
+        mean = rgb.mean((1, 2, 3), keepdim=True)
         c = 1 + (torch.rand(B, 1, 1, 1, device=dev) * 2 - 1) * cfg.contrast
-        images = (images - mean) * c + mean
+        rgb = (rgb - mean) * c + mean
+    images = torch.cat([rgb, extra], 1) if extra.shape[1] else rgb
     if cfg.box_jitter > 0:
         size = torch.stack([boxes[..., 2] - boxes[..., 0], boxes[..., 3] - boxes[..., 1]], -1)
         boxes = boxes + torch.randn_like(boxes) * cfg.box_jitter * size.repeat(1, 1, 2)
@@ -168,14 +217,15 @@ class SupConObjectModule(L.LightningModule):
 
     def __init__(self, model: dict[str, Any], temperature: float, optim: Any, aug: Any) -> None:
         super().__init__()
-        self.encoder = ObjectEncoder(**model)
+        self.encoder = build_object_network(model)
         self.temperature = temperature
         self.optim_cfg = optim
         self.aug_cfg = aug
         self.loss_history: list[float] = []
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
-        images, boxes = augment_objects(_images(batch["rgb"]), batch["boxes"], self.aug_cfg)
+        images, boxes = augment_objects(object_input(self.encoder, batch), batch["boxes"],
+                                        self.aug_cfg)
         rois, b, k = _rois(boxes, batch["mask"])
         labels = batch["labels"][b, k]
         z = self.encoder.embed_rois(images, rois)
@@ -193,7 +243,7 @@ class SupConObjectModule(L.LightningModule):
 
 
 @torch.no_grad()
-def embed_views(encoder: ObjectEncoder, views: ObjectViews, batch_size: int = 64
+def embed_views(encoder: ObjectEncoder | SharedEncoder, views: ObjectViews, batch_size: int = 64
                 ) -> dict[str, np.ndarray]:
     """Embeddings of every detection in ``views`` with their labels, houses and categories."""
     was_training = encoder.training
@@ -203,7 +253,7 @@ def embed_views(encoder: ObjectEncoder, views: ObjectViews, batch_size: int = 64
     for batch in views.batches(batch_size):
         mask = batch["mask"]
         rois, b, k = _rois(batch["boxes"], mask)
-        z = encoder.embed_rois(_images(batch["rgb"].to(dev)), rois.to(dev))
+        z = encoder.embed_rois(object_input(encoder, batch), rois.to(dev))
         feats.append(z.float().cpu().numpy())
         labels.append(batch["labels"][b, k].numpy())
         houses.append(batch["house"][b].numpy())
@@ -214,7 +264,7 @@ def embed_views(encoder: ObjectEncoder, views: ObjectViews, batch_size: int = 64
 
 
 def evaluate_object_encoder(
-    encoder: ObjectEncoder,
+    encoder: ObjectEncoder | SharedEncoder,
     views: ObjectViews,
     cluster_method: str = "kmeans",
     paper_tau: float = 0.8,

@@ -77,7 +77,7 @@ def build_graph_along_oracle(env, image_encoder, object_encoder, builder: GraphB
         t = _obs_tensors(obs)
         img = image_encoder(t["rgb"], t["depth"])
         mask = t["det_mask"].bool()
-        objf = object_encoder(t["rgb"], t["det_boxes"], mask)
+        objf = object_encoder(t["rgb"], t["det_boxes"], mask, depth=t["depth"])
         before = int(builder.state.num_object_nodes[0]) if step > 0 else 0
         events = builder.update(img, objf, t["det_categories"], t["det_scores"], mask)
         s = builder.state
