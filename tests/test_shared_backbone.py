@@ -213,4 +213,25 @@ def test_batched_act_over_envs_equals_one_env_at_a_time(tmp_path):
                 assert int(a[0]) == int(batched_actions[t][b])
                 assert torch.allclose(out.logits[0, 0], batched_logits[t][b], atol=1e-5)
             assert int(state.graph.num_image_nodes[0]) == int(nodes[b])
-    assert int(nodes.max()) >= 2  # the graphs grew
+        assert int(nodes.max()) >= 2  # the graphs grew
+
+        # lane 1 starts a new episode (another goal) at step 3: only its goal is re-encoded,
+        # and every lane still acts as it would alone
+        new_goal = _frames(B, seed=123)
+        for o in steps[3:]:
+            o["goal_rgb"] = o["goal_rgb"].copy()
+            o["goal_depth"] = o["goal_depth"].copy()
+            o["goal_rgb"][1], o["goal_depth"][1] = new_goal[0][1].numpy(), new_goal[1][1].numpy()
+        state, batched_logits = None, []
+        for t, o in enumerate(steps):
+            if t == 3:
+                state = agent.reset_state(state, torch.tensor([False, True, False]))
+                assert state.stale_goal_lanes().tolist() == [1]
+            _, state, out = agent.act(o, state, deterministic=True)
+            assert state.stale_goal_lanes().numel() == 0
+            batched_logits.append(out.logits[:, 0])
+        for b, start in ((0, 0), (1, 3)):
+            state = None
+            for t, o in enumerate(steps[start:], start):
+                _, state, out = agent.act(lanes(o, slice(b, b + 1)), state, deterministic=True)
+                assert torch.allclose(out.logits[0, 0], batched_logits[t][b], atol=1e-5), (b, t)

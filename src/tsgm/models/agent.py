@@ -349,10 +349,18 @@ class GraphEncoders(nn.Module):
             out["graph_goal_features"] = self.encode_goals(batch)
         return out
 
-    def encode_goals(self, batch: Mapping[str, Tensor]) -> Tensor:
-        """(B, Di) features of a batch's per-lane goals (``goal_rgb`` / ``goal_depth``)."""
+    def encode_goals(self, batch: Mapping[str, Tensor], lanes: Tensor | None = None) -> Tensor:
+        """(B, Di) features of a batch's per-lane goals (``goal_rgb`` / ``goal_depth``);
+        ``lanes``: encode only those (the other rows are zero)."""
         dev = self.fitted.device
-        return self.encode_images(batch["goal_rgb"].to(dev), batch["goal_depth"].to(dev)).float()
+        rgb, depth = batch["goal_rgb"], batch["goal_depth"]
+        if lanes is None:
+            return self.encode_images(rgb.to(dev), depth.to(dev)).float()
+        out = torch.zeros(rgb.shape[0], self.image_dim, device=dev)
+        if lanes.numel():
+            li = lanes.to(rgb.device)
+            out[lanes.to(dev)] = self.encode_images(rgb[li].to(dev), depth[li].to(dev)).float()
+        return out
 
 
 # ----------------------------------------------------------------------------- memory snapshots
@@ -513,12 +521,23 @@ class AgentState:
     (:class:`tsgm.memory.GraphState`, updated **in place** by every step: ``clone()`` for a
     snapshot), None without a graph; ``prev_action`` (B,) long, ``-1`` after a reset (used by
     :meth:`TSGMAgent.act`; BC batches carry their own); ``goal``: ``act``'s cache of the goal
-    embedding (B, d), cleared by resets."""
+    embedding (B, d) (None: none yet); ``goal_stale`` (B,) bool: the lanes whose cached goal
+    is out of date (a reset marks its lanes; ``act`` re-encodes only those goals), None: all
+    current."""
 
     rnn: RNNState
     graph: GraphState | None
     prev_action: Tensor
     goal: Tensor | None = None
+    goal_stale: Tensor | None = None
+
+    def stale_goal_lanes(self) -> Tensor | None:
+        """Indices of the lanes whose goal ``act`` must encode; None: every lane (no cache)."""
+        if self.goal is None:
+            return None
+        if self.goal_stale is None:
+            return self.prev_action.new_zeros(0)
+        return self.goal_stale.nonzero().squeeze(1)
 
     def detach(self) -> AgentState:
         rnn = (tuple(h.detach() for h in self.rnn) if isinstance(self.rnn, tuple)
@@ -531,7 +550,8 @@ class AgentState:
                else self.rnn.clone())
         return AgentState(rnn, None if self.graph is None else self.graph.clone(),
                           self.prev_action.clone(),
-                          None if self.goal is None else self.goal.clone())
+                          None if self.goal is None else self.goal.clone(),
+                          None if self.goal_stale is None else self.goal_stale.clone())
 
     def select(self, lanes: Tensor) -> AgentState:
         """The state of the lanes ``lanes`` (RNN, previous action, goal cache; the graph is
@@ -539,7 +559,8 @@ class AgentState:
         rnn = (tuple(h[:, lanes] for h in self.rnn) if isinstance(self.rnn, tuple)
                else self.rnn[:, lanes])
         return AgentState(rnn, None, self.prev_action[lanes],
-                          None if self.goal is None else self.goal[lanes])
+                          None if self.goal is None else self.goal[lanes],
+                          None if self.goal_stale is None else self.goal_stale[lanes])
 
     @staticmethod
     def cat(states: Sequence[AgentState]) -> AgentState:
@@ -724,20 +745,24 @@ class TSGMAgent(nn.Module):
 
     def reset_state(self, state: AgentState, mask: Tensor) -> AgentState:
         """Start new episodes in the lanes where ``mask`` (B,) is True (in place for the graph,
-        a new RNN state); the goal cache is dropped (recomputed at the next ``act``)."""
+        a new RNN state); their cached goals are marked stale (the next ``act`` encodes the
+        new goals of those lanes only)."""
         mask = torch.as_tensor(mask, dtype=torch.bool, device=self.device)
         if state.graph is not None and bool(mask.any()):
             b = self._builder(mask.shape[0])
             b.state = state.graph
             b.reset(mask)
         prev = torch.where(mask, torch.full_like(state.prev_action, -1), state.prev_action)
-        return AgentState(mask_state(state.rnn, ~mask), state.graph, prev, None)
+        stale = None
+        if state.goal is not None:
+            stale = mask if state.goal_stale is None else state.goal_stale | mask
+        return AgentState(mask_state(state.rnn, ~mask), state.graph, prev, state.goal, stale)
 
     # -- frozen part ---------------------------------------------------------------------------
 
     @torch.no_grad()
     def build_memory(self, batch: Mapping[str, Tensor], state: AgentState,
-                     goal: bool = True) -> MemoryBatch:
+                     goal: bool = True, goal_lanes: Tensor | None = None) -> MemoryBatch:
         """The frozen half of a step: encode the frames, update the lanes' graphs step by step
         (``state.graph``, in place), snapshot each distinct graph. ``batch`` holds (B, T, ...)
         step keys (``rgb``, ``depth``, ``det_*``), ``mask`` (B, T), ``episode_start`` (B, T),
@@ -745,7 +770,8 @@ class TSGMAgent(nn.Module):
         windows), or (B, T, ...) per step (PPO rollouts, whose lanes cross episodes: each
         episode segment's goal is encoded once). Lanes start afresh (graph and RNN) at step 0
         where ``continues`` is False and at any ``episode_start``.
-        ``goal=False`` skips the goal's frozen feature (``act`` has it cached)."""
+        ``goal=False`` skips the goal's frozen feature (``act`` has it cached); ``goal_lanes``
+        (one goal per lane only) encodes just those lanes' goals (the other rows stay zero)."""
         mask = batch["mask"].bool()
         B, T = mask.shape
         starts = batch["episode_start"].bool().clone()
@@ -757,11 +783,10 @@ class TSGMAgent(nn.Module):
         per_step_goal = batch["goal_rgb"].dim() == 5
         if FEATURE_KEYS[0] in batch:  # computed by the data loader's workers or by the caller
             feats = {k: batch[k].to(dev) for k in FEATURE_KEYS if k in batch}
-            if goal and not per_step_goal and FEATURE_KEYS[2] not in feats:
-                feats[FEATURE_KEYS[2]] = self.graph_encoders.encode_goals(batch)
         else:
-            feats = self.graph_encoders.encode_batch(batch, goal and not per_step_goal,
-                                                     self.encode_chunk)
+            feats = self.graph_encoders.encode_batch(batch, False, self.encode_chunk)
+        if goal and not per_step_goal and FEATURE_KEYS[2] not in feats:
+            feats[FEATURE_KEYS[2]] = self.graph_encoders.encode_goals(batch, goal_lanes)
         img, obj = feats["graph_image_features"], feats["graph_object_features"]
         if goal and per_step_goal:  # one goal per episode segment, spread over its steps
             first, segment = goal_segments(starts)
@@ -841,6 +866,7 @@ class TSGMAgent(nn.Module):
         valid = batch["mask"].bool().flatten()
         pano = self._embed_frames(batch["rgb"].flatten(0, 1), batch["depth"].flatten(0, 1), valid)
         goal = state.goal if use_goal_cache else None
+        stale = state.stale_goal_lanes() if use_goal_cache else None
         if batch["goal_rgb"].dim() == 5:  # per-step goals: embed each episode segment's once
             first, segment = goal_segments(mem.starts)
             goal_pano = self.encoder(batch["goal_rgb"].flatten(0, 1)[first],
@@ -853,6 +879,11 @@ class TSGMAgent(nn.Module):
             if goal is None:
                 goal_pano = self.encoder(batch["goal_rgb"], batch["goal_depth"])
                 goal = self._observation(goal_pano, mem.goal_features)
+            elif stale is not None and stale.numel():  # only the lanes that got a new goal
+                goal_pano = self.encoder(batch["goal_rgb"][stale], batch["goal_depth"][stale])
+                frozen_goal = None if mem.goal_features is None else mem.goal_features[stale]
+                goal = goal.index_copy(0, stale, self._observation(goal_pano, frozen_goal)
+                                       .to(goal.dtype))
             g = goal.repeat_interleave(T, 0)  # (B T, d)
         frozen = None if mem.image_features is None else mem.image_features.flatten(0, 1)
         x_t = self._observation(pano, frozen)  # (B T, d), b-major
@@ -935,7 +966,9 @@ class TSGMAgent(nn.Module):
         ones = torch.ones(B, 1, dtype=torch.bool, device=self.device)
         batch.update(prev_action=state.prev_action[:, None], mask=ones,
                      episode_start=~ones, continues=ones[:, 0])
-        mem = self.build_memory(batch, state, goal=state.goal is None)
+        stale = state.stale_goal_lanes()  # None: every lane's goal; else just these lanes
+        mem = self.build_memory(batch, state, goal=stale is None or bool(stale.numel()),
+                                goal_lanes=stale)
         out, state = self.forward_memory(batch, mem, state, use_goal_cache=True)
         logits = out.logits[:, 0].float()
         if deterministic:
