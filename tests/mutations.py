@@ -112,6 +112,18 @@ MUTATIONS = (
              '        out["continues"] = torch.tensor(start > 0 or chained)',
              '        out["continues"] = torch.tensor(start > 0)',
              ("tests/test_multigoal.py",)),
+    Mutation("stale-goal-kept", "src/tsgm/models/agent.py",
+             "            elif stale is not None and stale.numel():  # only the lanes that got a",
+             "            elif False:  # only the lanes that got a",
+             ("tests/test_shared_backbone.py",)),
+    Mutation("any-object-checkpoint-accepted", "src/tsgm/models/encoders.py",
+             "    if recorded and sha256_file(obj) == recorded:",
+             "    if True:",
+             ("tests/test_shared_backbone.py",)),
+    Mutation("image-stage-trains-the-trunk", "src/tsgm/train/pretrain_image.py",
+             "        prm.requires_grad_(False)",
+             "        prm.requires_grad_(True)",
+             ("tests/test_shared_backbone.py",)),
 )
 
 

@@ -315,16 +315,25 @@ def test_box_stats_descriptor_equals_reference_loop():
     assert torch.allclose(out, ref, atol=1e-5)
 
 
-def test_checkpoint_graph_encoders_build_and_rebuild(tmp_path):
-    from tsgm.models.encoders import ImageEncoder, ObjectEncoder, save_encoder
+@pytest.mark.parametrize("layout", ["separate", "shared"])
+def test_checkpoint_graph_encoders_build_and_rebuild(tmp_path, layout):
+    from tsgm.models.encoders import ImageEncoder, ObjectEncoder, SharedEncoder, save_encoder
 
     torch.manual_seed(0)
-    img = save_encoder(ImageEncoder(embed_dim=12, width=4, hidden_dim=8, use_depth=True),
-                       tmp_path / "image.pt")
-    obj = save_encoder(ObjectEncoder(embed_dim=6, width=4, hidden_dim=8, category_hidden=4,
-                                     category_dim=4), tmp_path / "object.pt")
-    agent = small_agent(memory=dict(image_checkpoint=str(img), object_checkpoint=str(obj)))
+    if layout == "shared":  # one file, one trunk pass for both features
+        img = save_encoder(SharedEncoder(width=4, object_dim=6, object_hidden=8, image_dim=12,
+                                         image_hidden=8, category_hidden=4, category_dim=4),
+                           tmp_path / "shared.pt")
+        obj = None
+    else:
+        img = save_encoder(ImageEncoder(embed_dim=12, width=4, hidden_dim=8, use_depth=True),
+                           tmp_path / "image.pt")
+        obj = save_encoder(ObjectEncoder(embed_dim=6, width=4, hidden_dim=8, category_hidden=4,
+                                         category_dim=4), tmp_path / "object.pt")
+    agent = small_agent(memory=dict(image_checkpoint=str(img),
+                                    object_checkpoint=None if obj is None else str(obj)))
     ge = agent.graph_encoders
+    assert (ge.shared is not None) == (layout == "shared")
     assert (ge.image_dim, ge.object_dim) == (12, 6) and not ge.needs_fit
     assert not any(p.requires_grad for p in ge.parameters())
     agent.train()

@@ -162,6 +162,19 @@ def test_object_view_cache_is_reproducible_and_a_corrupt_file_is_named(tmp_path)
     b = ObjectViews(again)
     assert again == path and np.array_equal(a.boxes, b.boxes)  # same seed, same data
     assert np.array_equal(a.get_batch([0])["rgb"], b.get_batch([0])["rgb"])
+    # depth for a shared RGB-D backbone: metres, as the renderer gives them (mm precision)
+    from tsgm.data.panoramas import make_simulator
+
+    first = a.get_batch([0])
+    x, y, heading = a.src.array("pose")[0]
+    sim = make_simulator()
+    try:
+        sim.load_house(1000)
+        ref = sim.render_at(float(x), float(y), float(heading)).depth
+    finally:
+        sim.close()
+    assert first["depth"].shape == first["rgb"].shape[:3] and first["depth"].dtype == torch.float32
+    np.testing.assert_allclose(first["depth"][0].numpy(), ref, atol=5e-4)
     other = build_object_views(ObjectDataConfig(**{**cfg.__dict__, "seed": 1}), "train",
                                log=lambda s: None)
     assert other != path  # the key follows the config
