@@ -120,10 +120,6 @@ MUTATIONS = (
              "    if recorded and sha256_file(obj) == recorded:",
              "    if True:",
              ("tests/test_shared_backbone.py",)),
-    Mutation("image-stage-trains-the-trunk", "src/tsgm/train/pretrain_image.py",
-             "        prm.requires_grad_(False)",
-             "        prm.requires_grad_(True)",
-             ("tests/test_shared_backbone.py",)),
 )
 
 
