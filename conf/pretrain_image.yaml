@@ -18,7 +18,7 @@ checkpoint: image_encoder.pt
 backbone_checkpoint: null   # tsgm-pretrain-object model.arch=shared's object_encoder.pt: train the image branch on its frozen trunk (one backbone pass for both features); null: a separate ResNet18
 model:
   embed_dim: 512
-  width: 64                 # ResNet18 width (64 = the standard network)
+  width: 16                 # ResNet18 width; with backbone_checkpoint it must equal the backbone's (16: the CPU trade-off)
   norm: group               # group | batch
   hidden_dim: 512
   use_depth: true           # RGB-D input; false = RGB only

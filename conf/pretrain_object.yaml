@@ -18,7 +18,7 @@ checkpoint: object_encoder.pt
 model:
   arch: shared              # shared: one trunk for the object and (later) image features; object: ObjectEncoder
   embed_dim: 32             # D of the visual feature F^o (L2-normalised)
-  width: 64                 # ResNet18 width (64 = the standard network)
+  width: 16                 # ResNet18 width (64 = the standard network; 16: the measured CPU trade-off, docs/pretraining.md)
   norm: group               # group | batch (encoders.py explains the choice)
   output_stride: 8          # conv4 at stride 8 (dilated) for 64-px-high panoramas; 16 = stock
   roi_size: 3               # ROI-align output cells per side

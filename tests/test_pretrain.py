@@ -294,6 +294,13 @@ def test_presets_logger_configs_and_typed_schemas_compose(monkeypatch):
             assert gpu.trainer.accelerator == "gpu" and gpu.trainer.precision == "bf16-mixed"
             cpu = compose(stage, overrides=["debug=cpu"])
             assert cpu.num_threads == 2 and cpu.trainer.max_time == "00:00:25:00"
+            # cpu/demo: the chosen shared backbone, width 16, both stages on one trunk size;
+            # gpu: the separate full-width ResNet18s
+            demo = compose(stage, overrides=["debug=demo"])
+            assert cpu.model.width == demo.model.width == 16 and gpu.model.width == 64
+            if stage == "pretrain_object":
+                assert cpu.model.arch == demo.model.arch == "shared"
+                assert gpu.model.arch == "object" and not gpu.model.use_depth
             wandb = compose(stage, overrides=["logger=wandb"])
             assert wandb.logger.mode == "offline"
             ddp = compose(stage, overrides=["trainer=ddp"])

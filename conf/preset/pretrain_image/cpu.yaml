@@ -4,7 +4,7 @@
 num_threads: 2
 batch_size: 32
 model:
-  width: 64
+  width: 16                 # = the object stage's shared trunk (backbone_checkpoint)
   use_depth: true
 data:
   train_houses: null

@@ -4,7 +4,7 @@
 num_threads: 2
 batch_size: 32
 model:
-  width: 32
+  width: 16
   use_depth: true
 data:
   train_houses: 8

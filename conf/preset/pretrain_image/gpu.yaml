@@ -4,6 +4,8 @@
 # evaluation on all 14 test houses, 25 places each.
 num_threads: null
 batch_size: 256
+model:                      # the separate full-width ResNet18 (the pipeline's gpu preset:
+  width: 64                 # backbone=separate)
 data:
   episodes_per_house: 30
   frame_stride: 1

@@ -5,7 +5,9 @@
 num_threads: 2
 places_per_batch: 8
 model:
-  width: 64
+  arch: shared              # one backbone for both graph encoders (the image stage adds its branch)
+  width: 16                 # the measured trade-off (docs/pretraining.md, "Choosing the backbone")
+  use_depth: true
   output_stride: 8
 data:
   train_houses: null

@@ -4,7 +4,8 @@
 num_threads: 2
 places_per_batch: 8
 model:
-  width: 32
+  arch: shared
+  width: 16
   hidden_dim: 256
 data:
   train_houses: 8
