@@ -250,3 +250,21 @@ def test_augmented_training_runs_live_and_refuses_cached_features(tiny_data, tmp
     with pytest.raises(ValueError, match="data.augment is on but data.cache_features=true"):
         run(train_cfg(tmp_path / "c", "debug=smoke", f"data_dir={tiny_data}",
                       "data.augment.mirror=0.5", "data.cache_features=true"), tmp_path / "c")
+
+
+def test_feature_caching_phase_uses_every_core_then_restores_the_cap():
+    import os
+
+    from tsgm.train.common import all_cores
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # the cpu preset's training-loop cap
+    try:
+        with all_cores():
+            assert torch.get_num_threads() == len(os.sched_getaffinity(0))
+        assert torch.get_num_threads() == 1
+        with pytest.raises(KeyError), all_cores():
+            raise KeyError("a failed phase restores the cap too")
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

@@ -77,6 +77,7 @@ from tsgm.models.encoders import CheckpointError  # one error type for unusable 
 from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS
 from tsgm.train.common import (
     NonFiniteLossError,
+    all_cores,
     close_logger,
     flatten,
     newest_checkpoint,
@@ -724,9 +725,10 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     feature_s = 0.0
     if cfg.data.cache_features and agent.graph_encoders is not None:
         t1 = time.perf_counter()  # once per encoders: a rerun or a resume only checks the files
-        features = [cache_features(r, agent.graph_encoders, chunk=agent.encode_chunk,
-                                   progress=True, device=_feature_device(cfg),
-                                   verify=cfg.data.verify) for r in roots]
+        with all_cores():  # nothing else runs yet: num_threads is the training loop's cap
+            features = [cache_features(r, agent.graph_encoders, chunk=agent.encode_chunk,
+                                       progress=True, device=_feature_device(cfg),
+                                       verify=cfg.data.verify) for r in roots]
         feature_s = time.perf_counter() - t1
     collate: Any = collate_windows
     if cfg.data.encode_in_workers and agent.graph_encoders is not None and features is None:

@@ -4,8 +4,11 @@ groups, final-metric logging, config flattening."""
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -67,6 +70,19 @@ def set_threads(num_threads: int | None) -> None:
     """Cap torch's intra-op threads (None: torch's default)."""
     if num_threads:
         torch.set_num_threads(int(num_threads))
+
+
+@contextlib.contextmanager
+def all_cores() -> Iterator[None]:
+    """Torch intra-op threads = the machine's cores for the block, then the previous count: for
+    a one-off phase nothing else runs beside (the feature cache before BC's loader and
+    trainer start), where a stage capped at fewer threads would leave cores idle."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(before, len(os.sched_getaffinity(0))))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def build_trainer(cfg: DictConfig, **overrides: Any) -> tuple[L.Trainer, Any]:
