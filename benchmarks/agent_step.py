@@ -1,26 +1,28 @@
 """Cost of one TSGM agent step, split into its parts, against the env's own step.
 
-    .venv/bin/python benchmarks/agent_step.py [--encoders resnet18|descriptor] [--envs 1 2 16]
-        [--steps 20] [--vector async|sync]
+    .venv/bin/python benchmarks/agent_step.py [--encoders shared|separate|descriptor]
+        [--width 16] [--envs 1 2 16] [--steps 20] [--vector async|sync]
 
 For each env count B, a vector env of ``tsgm/ImageGoalNav-v0`` (sampled episodes in the
 training houses, as PPO rollouts) is stepped by the agent for ``--steps`` steps after two
 warm-up steps; every step is timed in four parts:
 
 - ``encoders``: the frozen graph encoders on the B panoramas and their detections
-  (``TSGMAgent.frozen_features``: the image encoder and the object encoder's crops);
-- ``graph``: the graph memory update from those features (``build_memory`` given them);
+  (``TSGMAgent.frozen_features``: one batched call; one trunk pass with a shared backbone),
+  and the reset of finished lanes;
+- ``graph``: the graph memory update from those features (``build_memory`` given them),
+  with the frozen goal features of the lanes that started an episode (only those);
 - ``learned``: the learned part (embeddings, mixer, attention, policy: ``forward_memory``) and
   the action sample;
 - ``env``: ``envs.step`` (wall time: with ``async`` the B envs step in parallel processes),
   resets included (an episode that ends resets at the next step; houses are not recompiled).
 
 It prints ms per vector step and per env step, and the ratio the target is written in: the
-agent's own time (encoders + graph + learned) over the env's. The frozen encoders are the
-cpu presets' architecture, untrained (``--encoders resnet18``: a width-64 RGB-D ResNet18 image
-encoder and the object encoder, as ``tsgm-pretrain-* debug=cpu`` make them; their weights do
-not change the cost), or the training-free descriptors. Timings on a shared 2-core machine
-are noisy: compare the ratios of one run.
+agent's own time (encoders + graph + learned) over the env's. The frozen encoders are
+untrained (their weights do not change the cost): ``shared`` (default), the cpu presets'
+one-backbone SharedEncoder of ``--width`` 16; ``separate``, the two width-64 ResNet18s (an
+RGB-D ImageEncoder and the ObjectEncoder) the presets used before; or the training-free
+descriptors. Timings on a shared 2-core machine are noisy: compare the ratios of one run.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import numpy as np
 import torch
 
 
-def make_agent(encoders: str, obs: dict):
+def make_agent(encoders: str, width: int, obs: dict):
     from hydra import compose, initialize_config_dir
 
     from tsgm.config import CONF_DIR
@@ -42,9 +44,11 @@ def make_agent(encoders: str, obs: dict):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("train", overrides=["debug=cpu"])
     arch = None
-    if encoders == "resnet18":
+    if encoders == "separate":
         arch = {"image": {"kind": "checkpoint", "config": {"width": 64, "use_depth": True}},
                 "object": {"kind": "checkpoint", "config": {}}}
+    elif encoders == "shared":
+        arch = {"shared": {"kind": "shared", "config": {"width": width}}, "objects": True}
     agent = build_agent(model_kwargs(cfg.model), arch).eval()
     ge = agent.graph_encoders
     if ge is not None and ge.needs_fit and not bool(ge.fitted):
@@ -52,7 +56,8 @@ def make_agent(encoders: str, obs: dict):
     return agent
 
 
-def run(num_envs: int, steps: int, encoders: str, vector: str) -> dict[str, float]:
+def run(num_envs: int, steps: int, encoders: str, width: int, vector: str
+        ) -> dict[str, float]:
     from functools import partial
 
     import gymnasium as gym
@@ -68,16 +73,16 @@ def run(num_envs: int, steps: int, encoders: str, vector: str) -> dict[str, floa
     envs = (gym.vector.AsyncVectorEnv(fns, context="spawn") if vector == "async"
             else gym.vector.SyncVectorEnv(fns))
     obs, _ = envs.reset(seed=0)
-    agent = make_agent(encoders, obs)
+    agent = make_agent(encoders, width, obs)
     gen = torch.Generator().manual_seed(0)
     state = agent.initial_state(num_envs)
     parts = {"encoders": 0.0, "graph": 0.0, "learned": 0.0, "env": 0.0}
     done = np.zeros(num_envs, dtype=bool)
     with torch.inference_mode():
         for t in range(steps + 2):
-            if done.any():
-                state = agent.reset_state(state, torch.as_tensor(done))
             t0 = time.perf_counter()
+            if done.any():  # the new goals are encoded at the next step (graph part)
+                state = agent.reset_state(state, torch.as_tensor(done))
             feats = agent.frozen_features(obs)
             t1 = time.perf_counter()
             o = batch_observations({**obs, **feats}, agent.device)
@@ -86,7 +91,9 @@ def run(num_envs: int, steps: int, encoders: str, vector: str) -> dict[str, floa
             ones = torch.ones(num_envs, 1, dtype=torch.bool)
             batch.update(prev_action=state.prev_action[:, None], mask=ones,
                          episode_start=~ones, continues=ones[:, 0])
-            mem = agent.build_memory(batch, state, goal=state.goal is None)
+            stale = state.stale_goal_lanes()  # as act: only the lanes with a new goal
+            mem = agent.build_memory(batch, state, goal=stale is None or bool(stale.numel()),
+                                     goal_lanes=stale)
             t2 = time.perf_counter()
             out, state = agent.forward_memory(batch, mem, state, use_goal_cache=True)
             action = torch.multinomial(out.logits[:, 0].float().softmax(-1), 1,
@@ -114,18 +121,20 @@ def run(num_envs: int, steps: int, encoders: str, vector: str) -> dict[str, floa
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--encoders", choices=("resnet18", "descriptor"), default="resnet18")
+    p.add_argument("--encoders", choices=("shared", "separate", "descriptor"), default="shared")
+    p.add_argument("--width", type=int, default=16)
     p.add_argument("--envs", type=int, nargs="+", default=[1, 2, 16])
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--vector", choices=("async", "sync"), default="async")
     args = p.parse_args()
-    print(f"encoders={args.encoders}, vector={args.vector}, {args.steps} timed steps, "
+    print(f"encoders={args.encoders} (width {args.width} if shared), vector={args.vector}, "
+          f"{args.steps} timed steps, "
           f"torch threads {torch.get_num_threads()}")
     print("| envs | encoders | graph | learned | agent | env | env only | agent / env "
           "| agent ms per env step |")
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for n in args.envs:
-        ms = run(n, args.steps, args.encoders, args.vector)
+        ms = run(n, args.steps, args.encoders, args.width, args.vector)
         agent = ms["encoders"] + ms["graph"] + ms["learned"]
         print(f"| {n} | {ms['encoders']:.1f} | {ms['graph']:.1f} | {ms['learned']:.1f} | "
               f"{agent:.1f} | {ms['env']:.1f} | {ms['env_only']:.1f} | "
