@@ -57,6 +57,9 @@ model:
     backend: auto           # graph step: auto (C on CPU where it applies) | torch | native
 loss:
   aux_weight: 1.0           # lambda
+  inflection_weight: 1.0    # action-loss weight where the label changes (Wijmans et al. 2019: ~1/p(inflection), ~2.5 here); 1 = off
+  stop_weight: 1.0          # action-loss weight on STOP labels; 1 = off
+  prev_action_dropout: 0.0  # probability a training step's previous-action input is hidden; 0 = off
 optim:
   lr: 5.0e-4
   weight_decay: 1.0e-4

@@ -9,6 +9,7 @@ import json
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 from hydra.errors import ConfigCompositionException
@@ -268,3 +269,18 @@ def test_feature_caching_phase_uses_every_core_then_restores_the_cap():
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_weighted_loss_options_train_and_report_and_bad_values_are_refused(tiny_data, tmp_path):
+    common = ("debug=smoke", f"data_dir={tiny_data}", "~logger", "trainer.max_steps=3")
+    m = run(train_cfg(tmp_path / "w", *common, "loss.inflection_weight=2.5",
+                      "loss.stop_weight=2.0", "loss.prev_action_dropout=0.5"), tmp_path / "w")
+    assert m["steps"] == 3 and np.isfinite(m["train"]["loss"])
+    for key in ("inflection_accuracy", "inflection_fraction", "stop_recall"):
+        assert key in m["train"], key
+    assert 0 < m["train"]["inflection_fraction"] < 1
+    for bad, match in (("loss.stop_weight=0", r"loss.stop_weight must be > 0"),
+                       ("loss.prev_action_dropout=1.0",
+                        r"loss.prev_action_dropout must be in \[0, 1\)")):
+        with pytest.raises(ValueError, match=match):
+            run(train_cfg(tmp_path / "bad", *common, bad), tmp_path / "bad")

@@ -20,7 +20,7 @@ from tsgm.rl.losses import (
     value_loss,
 )
 from tsgm.rl.storage import compute_gae
-from tsgm.train.bc import bc_losses
+from tsgm.train.bc import bc_losses, drop_previous_actions, step_counts, summarize
 
 CLIP = 0.2
 
@@ -189,6 +189,57 @@ def test_bc_loss_by_hand_on_a_padded_batch():
                     ("goal_sensor", out.goal_sensor)):
         assert torch.isfinite(t.grad).all(), name
         assert not t.grad[1, 2].any(), f"{name}: the padded step gets a gradient"
+
+
+def test_inflection_and_stop_weighted_action_loss_by_hand():
+    out, batch = _padded_batch()
+    # lane 0's labels 0 -> 1 -> 2: the first step and the change to 2 are marked here (the
+    # weights read the flag as given); the padded step's flag is junk and must not count
+    batch["inflection"] = torch.tensor([[True, False, True], [True, True, True]])
+    losses = bc_losses(out, batch, aux_weight=0.5, inflection_weight=2.0, stop_weight=3.0)
+    # weights: (0,0) inflection and STOP: 2 * 3 = 6, NLL ln 2; (0,1): 1, ln 4; (0,2), (1,0),
+    # (1,1): inflections, 2 each, ln 4 -> (6 ln 2 + 7 ln 4) / 13 = 20 ln 2 / 13
+    assert losses["loss_action"].item() == pytest.approx(20 * math.log(2) / 13)
+    progress = (0.25 + 0 + 0.25 + 0 + 0.16) / 5  # the aux terms are not weighted
+    assert losses["loss_progress"].item() == pytest.approx(progress)
+    losses["loss"].backward()
+    assert not out.logits.grad[1, 2].any()
+    # both weights 1: the plain mean of the unweighted test above
+    out, batch = _padded_batch()
+    batch["inflection"] = torch.ones(2, 3, dtype=torch.bool)
+    plain = bc_losses(out, batch, aux_weight=0.5, inflection_weight=1.0, stop_weight=1.0)
+    assert plain["loss_action"].item() == pytest.approx((math.log(2) + 4 * math.log(4)) / 5)
+
+
+def test_previous_action_dropout_hides_a_fraction_of_the_inputs():
+    prev = torch.arange(10_000) % 4
+    assert torch.equal(drop_previous_actions(prev, 0.0), prev)
+    assert (drop_previous_actions(prev, 1.0) == -1).all()
+    g = torch.Generator().manual_seed(0)
+    dropped = drop_previous_actions(prev, 0.5, g)
+    hidden = dropped == -1
+    assert 0.47 < float(hidden.float().mean()) < 0.53  # 10,000 draws: 3 std ~ 0.015
+    assert torch.equal(dropped[~hidden], prev[~hidden])  # the rest untouched
+
+
+def test_stop_precision_recall_and_inflection_accuracy_by_hand():
+    # predictions (argmax): STOP, FWD, STOP, LEFT | STOP, FWD; labels: STOP, FWD, FWD, LEFT |
+    # FWD, STOP; inflection flags on steps 0, 2 (lane 0) and 0, 1 (lane 1)
+    e = torch.eye(4) * 5
+    logits = torch.stack([e[[0, 1, 0, 2]], e[[0, 1, 1, 1]]])
+    out = _outputs(logits, torch.zeros(2, 4), torch.zeros(2, 4))
+    batch = {"mask": torch.tensor([[True] * 4, [True, True, False, False]]),
+             "action": torch.tensor([[0, 1, 1, 2], [1, 0, 1, 1]]),
+             "inflection": torch.tensor([[True, False, True, False], [True, True, False, False]]),
+             "progress": torch.zeros(2, 4), "goal_sensor": torch.zeros(2, 4)}
+    m = summarize([step_counts(out, batch)])
+    # STOP predicted at (0,0), (0,2), (1,0): one right of 3 -> precision 1/3; STOP labels at
+    # (0,0), (1,1): one found -> recall 1/2
+    assert m["stop_precision"] == pytest.approx(1 / 3) and m["stop_recall"] == pytest.approx(0.5)
+    # inflection steps (0,0) right, (0,2) wrong, (1,0) wrong, (1,1) wrong -> 1/4 of 6 real steps
+    assert m["inflection_accuracy"] == pytest.approx(0.25)
+    assert m["inflection_fraction"] == pytest.approx(4 / 6)
+    assert m["action_accuracy"] == pytest.approx(3 / 6)
 
 
 def test_bc_loss_of_a_padded_batch_equals_the_trimmed_batch():

@@ -282,6 +282,12 @@ def test_windows_masks_and_continuation_flags(collection):
             # the window boundary too
             expect_prev = [-1, *steps["executed"][:-1]][4 * w : 4 * w + valid]
             assert item["prev_action"][:valid].tolist() == list(expect_prev)
+            # inflection: the label differs from the previous step's label (the first step
+            # of the episode counts), across the window boundary too; never in padding
+            labels = steps["action"].tolist()
+            expect_infl = [t == 0 or labels[t] != labels[t - 1] for t in range(len(labels))]
+            assert item["inflection"][:valid].tolist() == expect_infl[4 * w : 4 * w + valid]
+            assert not item["inflection"][valid:].any()
         assert actions == steps["action"].tolist() and actions[-1] == 0
     pad = ds[PAD_INDEX]
     real = ds[0]

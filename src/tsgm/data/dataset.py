@@ -26,6 +26,10 @@ prev_action               (T,)             int64    the action executed at t-1 (
                                                     padding (shift by 1 for an embedding)
 executed / off_path       (T,)             int64 /  the action executed from step t / its pose
                                            bool     is off the oracle's own path
+inflection                (T,)             bool     the label differs from the previous step's
+                                                    label (True at an episode's first step and
+                                                    after a chained goal's STOP; False in
+                                                    padding): Wijmans et al. 2019's weighting
 progress                  (T,)             float32  p*_t
 goal_sensor               (T,)             float32  s*_t in {0, 1}
 distance_to_goal          (T,)             float32  geodesic metres
@@ -351,13 +355,22 @@ class TrajectoryDataset(Dataset):
         t_len = self.seq_len
         # one extra leading row gives prev_action without a second read
         lead = 1 if start > 0 else 0
-        keys = list(self.keys) if "executed" in self.keys else [*self.keys, "executed"]
+        keys = [*self.keys, *(k for k in ("executed", "action") if k not in self.keys)]
         data = reader.read_steps(row, start - lead, start + n, keys)
         executed = data["executed"].astype(np.int64)
         prev = np.full(t_len, -1, np.int64)
         prev[1:n] = executed[lead : lead + n - 1]
         if lead:
             prev[0] = executed[0]
+        labels = data["action"].astype(np.int64)
+        prev_label = np.full(n, -1, np.int64)  # -1: none before the episode's first step
+        prev_label[1:] = labels[lead : lead + n - 1]
+        if lead:
+            prev_label[0] = labels[0]
+        elif bool(self.episode_chained[ep]):
+            prev_label[0] = 0  # a chained goal follows the previous goal's STOP label
+        inflection = np.zeros(t_len, np.bool_)
+        inflection[:n] = labels[lead:] != prev_label
         out: dict[str, torch.Tensor] = {}
         for k in self.keys:
             arr = data[k][lead:]
@@ -365,6 +378,7 @@ class TrajectoryDataset(Dataset):
             buf[:n] = arr
             out[k] = torch.from_numpy(buf)
         out["prev_action"] = torch.from_numpy(prev)
+        out["inflection"] = torch.from_numpy(inflection)
         mask = np.arange(t_len) < n
         out["mask"] = torch.from_numpy(mask)
         out["step"] = torch.from_numpy(np.where(mask, start + np.arange(t_len), -1))
@@ -454,6 +468,7 @@ class TrajectoryDataset(Dataset):
         for key in self.keys:
             out[key] = full(shapes.get(key, (t,)), key)
         out["prev_action"] = torch.full((t,), -1, dtype=torch.int64)
+        out["inflection"] = torch.zeros(t, dtype=torch.bool)
         out["mask"] = torch.zeros(t, dtype=torch.bool)
         out["step"] = torch.full((t,), -1, dtype=torch.int64)
         out["episode_start"] = torch.zeros(t, dtype=torch.bool)

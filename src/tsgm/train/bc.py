@@ -74,7 +74,7 @@ from tsgm.data.dataset import (
 from tsgm.data.features import cache_features
 from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
 from tsgm.models.encoders import CheckpointError  # one error type for unusable checkpoints
-from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS
+from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS, Action
 from tsgm.train.common import (
     NonFiniteLossError,
     all_cores,
@@ -172,17 +172,36 @@ def agent_from_checkpoint(ckpt: Mapping[str, Any], source: str | Path = "checkpo
 # ------------------------------------------------------------------------------- losses, metrics
 
 
-def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float) -> dict[str, Tensor]:
-    """``loss = NLL(a*) + aux_weight * (MSE(p^, p*) + MSE(s^, s*))``, each a mean over the real
-    steps (``batch["mask"]``): whatever the padded steps hold, outputs or targets, the loss is
-    that of the batch without them."""
+def action_weights(batch: dict[str, Tensor], inflection_weight: float = 1.0,
+                   stop_weight: float = 1.0) -> Tensor:
+    """Per-step weights of the action loss (B, T): ``inflection_weight`` at inflection steps
+    (the label changes, ``batch["inflection"]``; Wijmans et al. 2019 use 1 / p(inflection)),
+    times ``stop_weight`` where the label is STOP; 1 elsewhere (both 1: the plain mean)."""
+    w = torch.ones_like(batch["action"], dtype=torch.float32)
+    if inflection_weight != 1.0:
+        w = torch.where(batch["inflection"].bool(), w * float(inflection_weight), w)
+    if stop_weight != 1.0:
+        w = torch.where(batch["action"] == int(Action.STOP), w * float(stop_weight), w)
+    return w
+
+
+def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float,
+              inflection_weight: float = 1.0, stop_weight: float = 1.0) -> dict[str, Tensor]:
+    """``loss = L_act + aux_weight * (MSE(p^, p*) + MSE(s^, s*))`` over the real steps
+    (``batch["mask"]``): whatever the padded steps hold, outputs or targets, the loss is that
+    of the batch without them. ``L_act`` is the weighted mean of the steps' NLL,
+    ``sum(w NLL) / sum(w)`` with :func:`action_weights` (the plain mean when both weights
+    are 1), as in Habitat-Web's inflection-weighted imitation loss."""
     real = batch["mask"].bool()
     mask = real.to(out.progress.dtype)
     n = mask.sum().clamp(min=1.0)
     target = batch["action"].masked_fill(~real, IGNORE_ACTION)
     if bool((target != IGNORE_ACTION).any()):
-        action = F.cross_entropy(out.logits.flatten(0, 1).float(), target.flatten(),
-                                 ignore_index=IGNORE_ACTION)
+        nll = F.cross_entropy(out.logits.flatten(0, 1).float(), target.flatten(),
+                              ignore_index=IGNORE_ACTION, reduction="none")
+        w = (action_weights(batch, inflection_weight, stop_weight).flatten()
+             * real.flatten().float())
+        action = (w * nll).sum() / w.sum().clamp(min=1e-12)
     else:
         action = out.logits.sum() * 0.0  # an all-padding batch: zero, still a graph node
     # the error selected before squaring, not multiplied by the mask: junk in a padded step
@@ -193,6 +212,18 @@ def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float) -> 
             "loss_progress": progress, "loss_goal_sensor": goal}
 
 
+def drop_previous_actions(prev_action: Tensor, p: float, generator: torch.Generator | None
+                          = None) -> Tensor:
+    """``prev_action`` with each step's entry replaced, with probability ``p``, by -1 (the
+    "no previous action" input of an episode's first step): the policy cannot lean on the
+    previous action alone (training only)."""
+    if p <= 0:
+        return prev_action
+    drop = torch.rand(prev_action.shape, generator=generator,
+                      device=prev_action.device) < p
+    return prev_action.masked_fill(drop, -1)
+
+
 @torch.no_grad()
 def step_counts(out: AgentOutput, batch: dict[str, Tensor]) -> dict[str, Any]:
     """Counts and sums for the accuracy / error figures of one batch (python numbers)."""
@@ -201,15 +232,22 @@ def step_counts(out: AgentOutput, batch: dict[str, Tensor]) -> dict[str, Any]:
     pred = out.logits.argmax(-1)
     per_total = [int(((act == a) & mask).sum()) for a in range(NUM_ACTIONS)]
     per_correct = [int(((act == a) & mask & (pred == a)).sum()) for a in range(NUM_ACTIONS)]
+    infl = mask & batch["inflection"].bool() if "inflection" in batch else None
+    stop = int(Action.STOP)
     counts: dict[str, Any] = {
         "n": int(mask.sum()),
         "correct": int(((pred == act) & mask).sum()),
+        "stop_predicted": int(((pred == stop) & mask).sum()),
+        "stop_true_positive": int(((pred == stop) & (act == stop) & mask).sum()),
         "per_action_total": per_total,
         "per_action_correct": per_correct,
         "progress_abs_err": float(((out.progress.float() - batch["progress"]).abs()[mask]).sum()),
         "goal_correct": int((((out.goal_sensor > 0.5).float() == batch["goal_sensor"])
                              & mask).sum()),
     }
+    if infl is not None:
+        counts["inflection_total"] = int(infl.sum())
+        counts["inflection_correct"] = int(((pred == act) & infl).sum())
     if out.num_image_nodes is not None:
         last = (mask.long().sum(1) - 1).clamp(min=0)[:, None]  # last real step of each lane
         lanes = mask.any(1)
@@ -239,6 +277,16 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "progress_mae": sum(r["progress_abs_err"] for r in records) / max(n, 1),
         "goal_sensor_accuracy": sum(r["goal_correct"] for r in records) / max(n, 1),
     }
+    # STOP as a detection: precision over the steps predicted STOP, recall over the STOP labels
+    stop_tp = sum(r.get("stop_true_positive", 0) for r in records)
+    stop_pred = sum(r.get("stop_predicted", 0) for r in records)
+    stop_true = int(tot[int(Action.STOP)])
+    out["stop_precision"] = stop_tp / stop_pred if stop_pred else None
+    out["stop_recall"] = stop_tp / stop_true if stop_true else None
+    infl = sum(r.get("inflection_total", 0) for r in records)
+    if infl:  # where the oracle changes action: the previous action does not predict these
+        out["inflection_accuracy"] = sum(r["inflection_correct"] for r in records) / infl
+        out["inflection_fraction"] = infl / max(n, 1)
     for key in ("loss", "loss_action", "loss_progress", "loss_goal_sensor"):
         if key in records[0]:
             w = [r["n"] for r in records]
@@ -378,6 +426,15 @@ class BCModule(L.LightningModule):
         self.final_fraction = float(final_fraction)
         self.agent = agent if agent is not None else build_agent(model, graph_encoder_arch)
         self.aux_weight = float(loss["aux_weight"])
+        self.inflection_weight = float(loss.get("inflection_weight", 1.0))
+        self.stop_weight = float(loss.get("stop_weight", 1.0))
+        self.prev_action_dropout = float(loss.get("prev_action_dropout", 0.0))
+        for key in ("inflection_weight", "stop_weight"):
+            if not getattr(self, key) > 0:
+                raise ValueError(f"loss.{key} must be > 0 (1 = off), got {getattr(self, key)}")
+        if not 0.0 <= self.prev_action_dropout < 1.0:
+            raise ValueError(f"loss.prev_action_dropout must be in [0, 1), got "
+                             f"{self.prev_action_dropout}")
         self.optim_cfg = dict(optim)
         self.debug_nan_at_step = debug_nan_at_step
         self.progress = LaneProgress()
@@ -427,9 +484,11 @@ class BCModule(L.LightningModule):
         t0 = time.perf_counter()
         mem = self.agent.build_memory(batch, state)  # frozen encoders + graph, no gradient
         t1 = time.perf_counter()
-        out, state = self.agent.forward_memory(batch, mem, state)
+        seen = {**batch, "prev_action": drop_previous_actions(batch["prev_action"],
+                                                              self.prev_action_dropout)}
+        out, state = self.agent.forward_memory(seen, mem, state)
         self._lanes = state.detach()  # truncated BPTT: the state crosses, the gradient doesn't
-        losses = bc_losses(out, batch, self.aux_weight)
+        losses = bc_losses(out, batch, self.aux_weight, self.inflection_weight, self.stop_weight)
         if self.debug_nan_at_step is not None and self.global_step == self.debug_nan_at_step:
             losses["loss"] = losses["loss"] * float("nan")
         finite = torch.isfinite(losses["loss"].detach()).float()
@@ -497,7 +556,7 @@ class BCModule(L.LightningModule):
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         out, state = self.agent.forward_sequence(batch, self._val_lanes)
         self._val_lanes = state.detach()
-        losses = bc_losses(out, batch, self.aux_weight)
+        losses = bc_losses(out, batch, self.aux_weight, self.inflection_weight, self.stop_weight)
         counts = step_counts(out, batch)
         self._val_records.append({**counts, **{k: float(v) for k, v in losses.items()}})
         self.log("val/loss", losses["loss"], batch_size=max(counts["n"], 1), prog_bar=True)

@@ -186,9 +186,16 @@ class DataConfig:
 
 @dataclass
 class LossConfig:
-    """``L_bc = L_act + aux_weight * (L_progress + L_goal_sensor)`` (Section 3.6)."""
+    """``L_bc = L_act + aux_weight * (L_progress + L_goal_sensor)`` (Section 3.6); ``L_act``
+    the weighted mean NLL: ``inflection_weight`` at steps where the label changes (Wijmans et
+    al. 2019: ~1 / p(inflection); 1 = off), ``stop_weight`` on STOP labels (1 = off);
+    ``prev_action_dropout``: the probability a training step's previous-action input is
+    hidden (0 = off)."""
 
     aux_weight: float = 1.0
+    inflection_weight: float = 1.0
+    stop_weight: float = 1.0
+    prev_action_dropout: float = 0.0
 
 
 @dataclass
