@@ -226,9 +226,16 @@ def test_validation_keeps_the_best_checkpoint(two_house_data, tmp_path):
     assert best["global_step"] == best_step + 1
     assert bool(load_agent(m["best_checkpoint"]).graph_encoders.fitted)
     assert newest_checkpoint(out / "checkpoints", ".ckpt").name != "best.ckpt"
+    # the blind baselines beside the validation accuracy, on the same (held-out) episode
+    bl = m["val_baselines"]
+    assert bl["n"] == 3 and bl["steps"] == m["val"]["samples"]
+    assert 0 <= bl["ngram_accuracy"] <= 1 and 0 <= bl["majority_accuracy"] <= 1
+    assert 0 < bl["inflection_steps"] < bl["steps"]
+    assert m["val"]["inflection_fraction"] == pytest.approx(bl["inflection_steps"] / bl["steps"])
     smoke = run(train_cfg(tmp_path / "noval", "debug=smoke", f"data_dir={two_house_data}",
                           "trainer.max_steps=2"), tmp_path / "noval")
     assert smoke["best_checkpoint"] is None and smoke["best_val_loss"] is None
+    assert smoke["val_baselines"] is None
 
 
 def test_training_on_an_aggregate_of_collections(tiny_data, two_house_data, tmp_path):

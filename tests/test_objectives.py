@@ -262,3 +262,28 @@ def test_bc_loss_of_an_all_padding_batch_is_zero_and_differentiable():
     assert losses["loss"].item() == 0.0
     losses["loss"].backward()
     assert not out.logits.grad.any()
+
+
+def test_blind_previous_action_ngram_and_majority_by_hand():
+    import numpy as np
+
+    from tsgm.train.blind import previous_action_ngram
+
+    # training: labels = executed = 1, 1, 1, 0. With n = 1 the contexts are -1 -> 1, 1 -> 1,
+    # 1 -> 1, 1 -> 0: after -1 predict 1, after 1 predict 1 (2 of 3); majority label 1
+    train = [(np.array([1, 1, 1, 0]), np.array([1, 1, 1, 0]))]
+    val = [(np.array([1, 2, 2, 0]), np.array([1, 2, 2, 0]))]
+    m = previous_action_ngram(train, val, n=1)
+    # val contexts: -1 -> 1 (right), 1 -> 1 (label 2: wrong), 2 unseen -> majority 1 (wrong),
+    # 2 -> 1 (label 0: wrong); inflection steps t = 0, 1, 3: only t = 0 right
+    assert m["ngram_accuracy"] == pytest.approx(1 / 4)
+    assert m["ngram_inflection_accuracy"] == pytest.approx(1 / 3)
+    assert m["majority_action"] == 1 and m["majority_accuracy"] == pytest.approx(1 / 4)
+    assert (m["steps"], m["inflection_steps"]) == (4, 3)
+    # n = 2, scored on its own training sequence: (1, 1) was followed by 1 and by 0 (a tie,
+    # broken by the first seen), so only the last step is wrong
+    m2 = previous_action_ngram(train, train, n=2)
+    # contexts (-1,-1) -> 1, (-1,1) -> 1, (1,1) -> 1 and (1,1) -> 0: the last one is wrong
+    assert m2["ngram_accuracy"] == pytest.approx(3 / 4)
+    with pytest.raises(ValueError, match="n must be >= 1"):
+        previous_action_ngram(train, val, n=0)

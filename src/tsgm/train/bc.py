@@ -75,6 +75,7 @@ from tsgm.data.features import cache_features
 from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
 from tsgm.models.encoders import CheckpointError  # one error type for unusable checkpoints
 from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS, Action
+from tsgm.train.blind import episode_actions, previous_action_ngram
 from tsgm.train.common import (
     NonFiniteLossError,
     all_cores,
@@ -822,6 +823,9 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         "features_dirs": None if features is None else [str(f) for f in features],
         "feature_cache_seconds": feature_s,
         "trainable_parameters": sum(p.numel() for p in agent.parameters() if p.requires_grad),
+        # what the validation accuracy is worth: the blind baselines on the same episodes
+        "val_baselines": None if data.val_set is None else previous_action_ngram(
+            episode_actions(data.train_set), episode_actions(data.val_set), n=3),
         "config": plain_config(cfg),
     }
     print(f"tsgm-train: {base['train_episodes']} training episodes ({base['train_steps']} steps), "
@@ -876,6 +880,12 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
               f"{metrics['train_first']['loss']:.4f}), action accuracy "
               f"{tr['action_accuracy']:.3f}, {metrics['samples_per_second'] or 0:.1f} samples/s; "
               f"wrote {out}/metrics.json")
+    va, bl = metrics["val"], base["val_baselines"]
+    if va and bl and trainer.is_global_zero:
+        print(f"validation action accuracy {va['action_accuracy']:.3f} (blind: previous-action "
+              f"3-gram {bl['ngram_accuracy']:.3f}, majority {bl['majority_accuracy']:.3f}); at "
+              f"inflection steps {va.get('inflection_accuracy', float('nan')):.3f} (3-gram "
+              f"{bl['ngram_inflection_accuracy']:.3f})")
     return metrics
 
 
