@@ -14,6 +14,7 @@ max_steps: 500             # an episode is truncated after this many actions (th
 sliding: true              # blocked forward steps slide along walls, as habitat (false: stay put)
 max_stuck_steps: null      # end an episode after N blocked steps in a row (habitat's 50); off
 deterministic: true        # checkpoint agent: argmax actions (false: sample)
+stop_threshold: null       # checkpoint agent: STOP iff p(STOP) >= this, else a move (sampled or argmax); null: STOP like any action
 detector: gt               # gt | noisy (the paper tests with a real detector)
 device: cpu                # checkpoint agent: where it runs (cpu | cuda)
 seed: 0                    # episode i is reset with seed + i; the random agent's seed

@@ -138,12 +138,30 @@ def test_agent_localization_scores_attention_and_current_node():
     assert summarize_agent_localization([{"difficulty": "easy"}]) is None
 
 
+def test_stop_rule_through_the_evaluator(tmp_path, trained_ckpt):
+    """stop_threshold: STOP as soon as p(STOP) reaches it. A threshold no probability misses
+    (1e-9) stops at the first step; the same agent without the rule never stops in 20 steps
+    (the test above)."""
+    from tsgm.eval.evaluate import evaluate
+
+    out = tmp_path / "ev"
+    out.mkdir()
+    m = evaluate(_cfg(agent="checkpoint", ckpt_path=str(trained_ckpt), max_episodes=1,
+                      max_steps=20, deterministic=True, stop_threshold=1e-9), out)
+    (row,) = _rows(out)
+    assert row["stopped"] == "True" and int(row["steps"]) == 1, row
+    assert m["overall"]["steps"] == 1
+
+
 def test_bad_settings_name_the_field(tmp_path):
     res = run_stage("evaluate", ["num_env=2", f"hydra.run.dir={tmp_path / 'a'}"], tmp_path)
     assert res.returncode != 0 and "num_env" in res.stderr  # the typed schema rejects it
     res = run_stage("evaluate", ["debug=smoke", "num_envs=2", "vector=fork",
                                  f"hydra.run.dir={tmp_path / 'b'}"], tmp_path)
     assert res.returncode != 0 and "vector='fork'" in res.stderr
+    res = run_stage("evaluate", ["debug=smoke", "stop_threshold=0",
+                                 f"hydra.run.dir={tmp_path / 'c'}"], tmp_path)
+    assert res.returncode != 0 and "stop_threshold=0" in res.stderr
 
 
 @pytest.mark.parametrize("agent", ["oracle", "random", "checkpoint"])

@@ -287,3 +287,21 @@ def test_blind_previous_action_ngram_and_majority_by_hand():
     assert m2["ngram_accuracy"] == pytest.approx(3 / 4)
     with pytest.raises(ValueError, match="n must be >= 1"):
         previous_action_ngram(train, val, n=0)
+
+
+def test_stop_rule_by_hand():
+    from tsgm.models.agent import choose_actions
+
+    # lane 0: p = (STOP .3, FWD .5, LEFT .1, RIGHT .1); lane 1: (.1, .2, .6, .1)
+    logits = torch.tensor([[0.3, 0.5, 0.1, 0.1], [0.1, 0.2, 0.6, 0.1]]).log()
+    assert choose_actions(logits, deterministic=True).tolist() == [1, 2]
+    # tau = .25: lane 0's .3 passes -> STOP; lane 1's .1 does not -> the best move
+    assert choose_actions(logits, True, stop_threshold=0.25).tolist() == [0, 2]
+    assert choose_actions(logits, True, stop_threshold=0.5).tolist() == [1, 2]
+    # sampled: lane 0 always STOPs, lane 1 never, its moves drawn from (.2, .6, .1) / .9
+    g = torch.Generator().manual_seed(0)
+    draws = torch.stack([choose_actions(logits, False, g, 0.25) for _ in range(3000)])
+    assert (draws[:, 0] == 0).all() and (draws[:, 1] != 0).all()
+    assert float((draws[:, 1] == 2).float().mean()) == pytest.approx(0.6 / 0.9, abs=0.03)
+    with pytest.raises(ValueError, match="stop_threshold must be in"):
+        choose_actions(logits, True, stop_threshold=0.0)

@@ -62,6 +62,7 @@ class EvaluateConfig:
     sliding: bool = True  # blocked forward steps slide along walls (false: they stay put)
     max_stuck_steps: int | None = None  # end an episode after N blocked steps in a row
     deterministic: bool = True
+    stop_threshold: float | None = None  # checkpoint agent: STOP iff p(STOP) >= this
     detector: str = "gt"
     device: str = "cpu"
     seed: int = 0
@@ -126,7 +127,7 @@ class CheckpointAgent:
     paper's localisation measure (:class:`~tsgm.eval.localization.AgentLocalization`)."""
 
     def __init__(self, path: str, deterministic: bool, seed: int, num_lanes: int,
-                 device: str = "cpu") -> None:
+                 device: str = "cpu", stop_threshold: float | None = None) -> None:
         import torch
 
         from tsgm.train.bc import load_agent
@@ -135,6 +136,7 @@ class CheckpointAgent:
             raise FileNotFoundError(f"ckpt_path: no checkpoint at {path}")
         self.agent = load_agent(path, map_location=device)
         self.deterministic = deterministic
+        self.stop_threshold = stop_threshold
         self.generator = torch.Generator(device=device).manual_seed(seed)
         self.num_lanes = num_lanes
         self.state = None
@@ -162,7 +164,8 @@ class CheckpointAgent:
 
         with torch.inference_mode():  # evaluation never trains: no autograd bookkeeping
             actions, self.state, self.out = self.agent.act(
-                obs, self.state, self.deterministic, generator=self.generator)
+                obs, self.state, self.deterministic, generator=self.generator,
+                stop_threshold=self.stop_threshold)
         graph, out = self.state.graph, self.out
         if graph is not None and out.image_attention is not None:
             if self.localization is None:
@@ -204,7 +207,8 @@ def make_agent(cfg: DictConfig, num_lanes: int = 1):
     if cfg.agent == "checkpoint":
         if not cfg.ckpt_path:
             raise ValueError("agent=checkpoint needs ckpt_path=<a tsgm-train .ckpt>")
-        return CheckpointAgent(cfg.ckpt_path, cfg.deterministic, cfg.seed, num_lanes, cfg.device)
+        return CheckpointAgent(cfg.ckpt_path, cfg.deterministic, cfg.seed, num_lanes, cfg.device,
+                               cfg.stop_threshold)
     raise ValueError(f"agent={cfg.agent!r}: choose one of {', '.join(AGENTS)}")
 
 
@@ -447,6 +451,9 @@ def _check(cfg: DictConfig) -> None:
         raise ValueError(f"max_steps={cfg.max_steps}: must be >= 1")
     if cfg.max_episodes is not None and cfg.max_episodes < 1:
         raise ValueError(f"max_episodes={cfg.max_episodes}: must be >= 1 (or null: all)")
+    if cfg.stop_threshold is not None and not 0.0 < cfg.stop_threshold <= 1.0:
+        raise ValueError(f"stop_threshold={cfg.stop_threshold}: must be in (0, 1] (or null: "
+                         "STOP sampled like any action)")
 
 
 def _read_log(log: Path, episode_set) -> list[dict]:

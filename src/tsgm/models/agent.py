@@ -63,6 +63,7 @@ from tsgm.models.descriptors import PanoramaDescriptor
 from tsgm.models.mixer import CrossGraphMixer
 from tsgm.models.panorama import PanoramaEncoder
 from tsgm.models.policy import RecurrentPolicy, RNNState, mask_state
+from tsgm.sim.actions import Action
 from tsgm.sim.catalog import NUM_COCO_CLASSES
 
 __all__ = [
@@ -76,6 +77,7 @@ __all__ = [
     "MemoryView",
     "TSGMAgent",
     "batch_observations",
+    "choose_actions",
     "goal_segments",
 ]
 
@@ -632,6 +634,30 @@ def batch_observations(obs: Mapping[str, Any], device: torch.device | str | None
 # ----------------------------------------------------------------------------- the agent
 
 
+def choose_actions(logits: Tensor, deterministic: bool = False,
+                   generator: torch.Generator | None = None,
+                   stop_threshold: float | None = None) -> Tensor:
+    """Actions (B,) from policy logits (B, A): sampled from the softmax, or its argmax
+    (``deterministic``). With ``stop_threshold`` τ, STOP is a decision rather than a per-step
+    draw: STOP where p(STOP) >= τ, otherwise a move sampled (or argmax-ed) from the moves'
+    renormalised probabilities, so an agent far from the goal never stops by chance."""
+    probs = logits.float().softmax(-1)
+    stop = int(Action.STOP)
+    if stop_threshold is None:
+        if deterministic:
+            return probs.argmax(-1)
+        return torch.multinomial(probs, 1, generator=generator).squeeze(1)
+    if not 0.0 < stop_threshold <= 1.0:
+        raise ValueError(f"stop_threshold must be in (0, 1], got {stop_threshold}")
+    moves = probs.clone()
+    moves[:, stop] = 0.0
+    if deterministic:
+        move = moves.argmax(-1)
+    else:
+        move = torch.multinomial(moves, 1, generator=generator).squeeze(1)
+    return torch.where(probs[:, stop] >= stop_threshold, torch.full_like(move, stop), move)
+
+
 class TSGMAgent(nn.Module):
     """TSGM (or a baseline) for image-goal navigation; see the module docstring.
 
@@ -951,12 +977,14 @@ class TSGMAgent(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: Mapping[str, Any], state: AgentState | None = None,
-            deterministic: bool = False, generator: torch.Generator | None = None
+            deterministic: bool = False, generator: torch.Generator | None = None,
+            stop_threshold: float | None = None
             ) -> tuple[Tensor, AgentState, AgentOutput]:
         """One env step for B envs: ``obs`` as the env returns it (one env, or a vector env's
         batch), ``state`` from the previous call (None: new episodes; after an env reset call
         :meth:`reset_state`). Returns ``(actions (B,), state, outputs (B, 1, ...))``; actions
-        are sampled (``deterministic``: argmax)."""
+        are sampled (``deterministic``: argmax), or with ``stop_threshold`` chosen by the stop
+        rule (:func:`choose_actions`)."""
         o = batch_observations(obs, self.device)
         B = o["rgb"].shape[0]
         state = self.initial_state(B) if state is None else state
@@ -970,10 +998,6 @@ class TSGMAgent(nn.Module):
         mem = self.build_memory(batch, state, goal=stale is None or bool(stale.numel()),
                                 goal_lanes=stale)
         out, state = self.forward_memory(batch, mem, state, use_goal_cache=True)
-        logits = out.logits[:, 0].float()
-        if deterministic:
-            action = logits.argmax(-1)
-        else:
-            action = torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(1)
+        action = choose_actions(out.logits[:, 0], deterministic, generator, stop_threshold)
         state.prev_action = action
         return action, state, out
