@@ -96,14 +96,12 @@ def trained_figures(root: Path) -> dict[tuple[int, float], dict[str, float]]:
     for f in sorted(root.rglob("metrics.json")):
         m = json.loads(f.read_text())
         model = m.get("config", {}).get("model", {})
-        stage = m.get("config", {}).get("hydra_job", "")
         key = (int(model.get("width", 0)), float(model.get("input_scale", 1.0)))
         row = out.setdefault(key, {})
         if "nmi" in m:
             row.update(nmi=m["nmi"], purity=m["purity"], tau_o=m.get("tau_o", float("nan")))
         if "precision_at_1" in m:
             row.update(p1=m["precision_at_1"], tau_i=m.get("tau_i", float("nan")))
-        del stage
     return out
 
 
@@ -130,8 +128,10 @@ def main() -> None:
         n = sum(t.numel() for t in ge.parameters()) / 1e6
         ms = [time_call(ge, b, args.repeats, v) for b in args.batch for v in variants]
         base = ms[0] if base is None else base
-        fig = trained.get(((kwargs or {}).get("width", 0), (kwargs or {}).get("input_scale", 1.0))
-                          if kwargs and kwargs.get("image_stage", True) else (-1, -1.0), {})
+        # trained figures exist for shared options with the (default) image stage only
+        trained_option = kwargs is not None and kwargs.get("image_stage", True)
+        fig = trained.get((kwargs["width"], kwargs.get("input_scale", 1.0)), {}) \
+            if trained_option else {}
         cells = [f"{fig[k]:.3f}" if k in fig else "" for k in ("nmi", "purity", "tau_o", "p1",
                                                                "tau_i")]
         print(f"| {name} | {n:.2f} | " + " | ".join(f"{v:.2f}" for v in ms)

@@ -201,30 +201,26 @@ class GraphEncoders(nn.Module):
         """Checkpoint encoders where a path is given, descriptors otherwise. A shared-backbone
         ``image_checkpoint`` serves both halves (``object_checkpoint``: null, the same file or
         the object-stage checkpoint it was built on; :func:`check_backbone_pair`)."""
-        from tsgm.models.encoders import (
-            CheckpointError,
-            check_backbone_pair,
-            checkpoint_kind,
-            load_image_encoder,
-            load_object_encoder,
-            load_shared_encoder,
-        )
+        from tsgm.models.encoders import CheckpointError, check_backbone_pair, load_encoder
 
-        if image_checkpoint and checkpoint_kind(image_checkpoint) == "shared":
+        loaded = load_encoder(image_checkpoint) if image_checkpoint else None
+        if loaded is not None and loaded.kind == "shared":  # one read of the file
             if objects:
-                check_backbone_pair(image_checkpoint, object_checkpoint)
-            shared = load_shared_encoder(image_checkpoint)
-            if not shared.has_image_branch:
+                check_backbone_pair(image_checkpoint, object_checkpoint, loaded.checkpoint_meta)
+            if not loaded.has_image_branch:
                 raise CheckpointError(
                     f"{image_checkpoint}: a shared backbone without an image branch (the object "
                     "stage's output): train the image branch with tsgm-pretrain-image "
                     f"backbone_checkpoint={image_checkpoint} and pass its image_encoder.pt")
-            arch = {"shared": {"kind": "shared", "config": dict(shared.config),
+            arch = {"shared": {"kind": "shared", "config": dict(loaded.config),
                                "path": str(image_checkpoint)}, "objects": bool(objects)}
-            return cls(None, None, arch, shared=shared, objects=objects)
-        if image_checkpoint:
-            image: nn.Module = load_image_encoder(image_checkpoint)
-            arch_i = {"kind": "checkpoint", "config": dict(image.config),
+            return cls(None, None, arch, shared=loaded, objects=objects)
+        if loaded is not None:
+            if loaded.kind != "image":
+                raise CheckpointError(f"{image_checkpoint}: holds an {loaded.kind!r} encoder, "
+                                      "expected an 'image' or 'shared' encoder")
+            image: nn.Module = loaded
+            arch_i = {"kind": "checkpoint", "config": dict(loaded.config),
                       "path": str(image_checkpoint)}
         else:
             image, arch_i = PanoramaDescriptor(), {"kind": "descriptor"}
@@ -232,12 +228,15 @@ class GraphEncoders(nn.Module):
         arch_o: dict[str, Any] | None = None
         if objects:
             if object_checkpoint:
-                if checkpoint_kind(object_checkpoint) == "shared":
+                obj = load_encoder(object_checkpoint)
+                if obj.kind == "shared":
                     raise CheckpointError(
                         f"object_checkpoint {object_checkpoint} holds a shared backbone but "
                         f"image_checkpoint {image_checkpoint or 'null'} is not one: pass the "
                         "image stage's shared image_encoder.pt as image_checkpoint")
-                obj = load_object_encoder(object_checkpoint)
+                if obj.kind != "object":
+                    raise CheckpointError(f"{object_checkpoint}: holds an {obj.kind!r} encoder, "
+                                          "expected an 'object' encoder")
                 arch_o = {"kind": "checkpoint", "config": dict(obj.config),
                           "path": str(object_checkpoint)}
             else:
@@ -282,14 +281,15 @@ class GraphEncoders(nn.Module):
             )
 
     @torch.no_grad()
-    def encode_frames(self, rgb: Tensor, depth: Tensor, boxes: Tensor, mask: Tensor,
+    def encode_frames(self, rgb: Tensor, depth: Tensor | None, boxes: Tensor, mask: Tensor,
                       images: bool = True) -> tuple[Tensor | None, Tensor | None]:
         """Both features of F frames: ``(F, Di)`` (None when ``images`` is False) and
-        ``(F, K, Do)`` (None without an object encoder); a shared backbone runs once."""
+        ``(F, K, Do)`` (None without an object encoder); a shared backbone runs once.
+        ``depth`` may be None where nothing reads it (object features of an RGB encoder)."""
         self._check_fitted()
         with torch.autocast(rgb.device.type, enabled=False):
             if self.shared is not None:
-                x = self.shared.prepare(rgb, depth.float())
+                x = self.shared.prepare(rgb, None if depth is None else depth.float())
                 if not self.has_objects:
                     return self.shared(x) if images else None, None
                 return self.shared.encode(x, boxes.float(), mask.bool(), images=images)
@@ -318,8 +318,7 @@ class GraphEncoders(nn.Module):
             raise RuntimeError("this agent has no object encoder (objects=False)")
         if self.shared is not None and self.shared.use_depth and depth is None:
             raise ValueError("encode_objects: this shared backbone reads RGB-D, pass depth")
-        d = depth if depth is not None else torch.zeros(rgb.shape[:3], device=rgb.device)
-        return self.encode_frames(rgb, d, boxes, mask, images=False)[1]
+        return self.encode_frames(rgb, depth, boxes, mask, images=False)[1]
 
     @torch.no_grad()
     def encode_batch(self, batch: Mapping[str, Tensor], goal: bool = True, chunk: int = 32

@@ -58,7 +58,7 @@ __all__ = [
     "load_object_encoder",
     "load_shared_encoder",
     "check_backbone_pair",
-    "checkpoint_kind",
+    "load_encoder",
     "make_norm",
     "prepare_panorama",
     "read_checkpoint",
@@ -288,18 +288,8 @@ class ObjectEncoder(_Encoder):
         self.num_categories = num_categories
         self.category_dim = category_dim
         self.trunk = ResNet18Trunk(3, width, norm, depth=3, output_stride=output_stride)
-        c = self.trunk.out_channels
-        self.head = nn.Sequential(
-            nn.Linear(c * roi_size * roi_size, hidden_dim),
-            nn.ReLU(inplace=True),
-            nn.Linear(hidden_dim, embed_dim),
-        )
-        # Two layers over one-hot COCO ids: an embedding table is the first linear layer.
-        self.category_encoder = nn.Sequential(
-            nn.Embedding(num_categories, category_hidden),
-            nn.ReLU(inplace=True),
-            nn.Linear(category_hidden, category_dim),
-        )
+        self.head = _object_head(self.trunk.out_channels, roi_size, hidden_dim, embed_dim)
+        self.category_encoder = _category_network(num_categories, category_hidden, category_dim)
 
     @property
     def node_dim(self) -> int:
@@ -315,15 +305,7 @@ class ObjectEncoder(_Encoder):
 
     def pool_rois(self, fmap: Tensor, rois: Tensor) -> Tensor:
         """Embeddings ``(R, embed_dim)`` of ``rois`` (R, 5) on a precomputed conv4 map."""
-        pooled = roi_align(
-            fmap,
-            rois.to(fmap.dtype),
-            output_size=self.roi_size,
-            spatial_scale=1.0 / self.trunk.stride,
-            sampling_ratio=2,
-            aligned=True,  # box edges are continuous pixel coordinates ([x0, x1) exclusive)
-        )
-        return F.normalize(self.head(pooled.flatten(1)), dim=-1)
+        return _roi_embeddings(fmap, rois, self.head, self.roi_size, 1.0 / self.trunk.stride)
 
     def embed_rois(self, images: Tensor, rois: Tensor) -> Tensor:
         """Embeddings ``(R, embed_dim)`` for ``rois`` (R, 5) = [batch index, x0, y0, x1, y1]."""
@@ -398,11 +380,7 @@ class ImageEncoder(_Encoder):
 
     def prepare(self, rgb: np.ndarray | Tensor, depth: np.ndarray | Tensor | None = None) -> Tensor:
         """Observations -> input on this encoder's device (depth required iff ``use_depth``)."""
-        if self.use_depth and depth is None:
-            raise ValueError("this ImageEncoder was built with use_depth=True: pass depth")
-        return prepare_panorama(
-            rgb, depth if self.use_depth else None, self.max_depth, device=self.device
-        )
+        return _prepare_rgbd(self, rgb, depth)
 
     def features(self, x: Tensor) -> Tensor:
         return self.trunk(_normalise_input(x, self.in_channels)).mean((2, 3))
@@ -480,16 +458,8 @@ class SharedEncoder(_Encoder):
         self.trunk = ResNet18Trunk(self.in_channels, width, norm, depth=3,
                                    output_stride=output_stride)
         c = self.trunk.out_channels
-        self.head = nn.Sequential(
-            nn.Linear(c * roi_size * roi_size, object_hidden),
-            nn.ReLU(inplace=True),
-            nn.Linear(object_hidden, object_dim),
-        )
-        self.category_encoder = nn.Sequential(
-            nn.Embedding(num_categories, category_hidden),
-            nn.ReLU(inplace=True),
-            nn.Linear(category_hidden, category_dim),
-        )
+        self.head = _object_head(c, roi_size, object_hidden, object_dim)
+        self.category_encoder = _category_network(num_categories, category_hidden, category_dim)
         self.image_stage: nn.Module | None = None
         self.image_head: nn.Module | None = None
         if image_dim:
@@ -529,11 +499,7 @@ class SharedEncoder(_Encoder):
     def prepare(self, rgb: np.ndarray | Tensor, depth: np.ndarray | Tensor | None = None
                 ) -> Tensor:
         """Observations -> input on this encoder's device (depth required iff ``use_depth``)."""
-        if self.use_depth and depth is None:
-            raise ValueError("this SharedEncoder was built with use_depth=True: pass depth")
-        return prepare_panorama(
-            rgb, depth if self.use_depth else None, self.max_depth, device=self.device
-        )
+        return _prepare_rgbd(self, rgb, depth)
 
     def feature_map(self, x: Tensor) -> Tensor:
         """The trunk's map ``(B, 4 * width, ~H s / stride, ~W s / stride)`` of prepared input."""
@@ -546,11 +512,8 @@ class SharedEncoder(_Encoder):
     def objects_from_map(self, fmap: Tensor, rois: Tensor) -> Tensor:
         """Object embeddings ``(R, object_dim)`` of ``rois`` (R, 5) [b, x0, y0, x1, y1] in the
         original pixels, on a precomputed map."""
-        pooled = roi_align(
-            fmap, rois.to(fmap.dtype), output_size=self.roi_size,
-            spatial_scale=self.input_scale / self.trunk.stride, sampling_ratio=2, aligned=True,
-        )
-        return F.normalize(self.head(pooled.flatten(1)), dim=-1)
+        return _roi_embeddings(fmap, rois, self.head, self.roi_size,
+                               self.input_scale / self.trunk.stride)
 
     def images_from_map(self, fmap: Tensor) -> Tensor:
         """Image embeddings ``(B, image_dim)`` from a precomputed map."""
@@ -577,6 +540,39 @@ class SharedEncoder(_Encoder):
 
     def embed_categories(self, categories: Tensor) -> Tensor:
         return _embed_categories(self.category_encoder, self.num_categories, categories)
+
+
+def _object_head(channels: int, roi_size: int, hidden: int, dim: int) -> nn.Module:
+    """The MLP from a flattened ``roi_size x roi_size`` ROI of ``channels`` to ``dim``."""
+    return nn.Sequential(nn.Linear(channels * roi_size * roi_size, hidden),
+                         nn.ReLU(inplace=True), nn.Linear(hidden, dim))
+
+
+def _category_network(num_categories: int, hidden: int, dim: int) -> nn.Module:
+    """Two layers over one-hot COCO ids: an embedding table is the first linear layer."""
+    return nn.Sequential(nn.Embedding(num_categories, hidden), nn.ReLU(inplace=True),
+                         nn.Linear(hidden, dim))
+
+
+def _roi_embeddings(fmap: Tensor, rois: Tensor, head: nn.Module, roi_size: int,
+                    spatial_scale: float) -> Tensor:
+    """L2-normalised ``head`` embeddings (R, D) of ``rois`` (R, 5) ROI-aligned on ``fmap``."""
+    pooled = roi_align(
+        fmap, rois.to(fmap.dtype), output_size=roi_size, spatial_scale=spatial_scale,
+        sampling_ratio=2,
+        aligned=True,  # box edges are continuous pixel coordinates ([x0, x1) exclusive)
+    )
+    return F.normalize(head(pooled.flatten(1)), dim=-1)
+
+
+def _prepare_rgbd(encoder: Any, rgb: np.ndarray | Tensor, depth: np.ndarray | Tensor | None
+                  ) -> Tensor:
+    """``prepare`` of an encoder with ``use_depth`` / ``max_depth``: the input on its device."""
+    if encoder.use_depth and depth is None:
+        raise ValueError(f"this {type(encoder).__name__} was built with use_depth=True: "
+                         "pass depth")
+    return prepare_panorama(rgb, depth if encoder.use_depth else None, encoder.max_depth,
+                            device=encoder.device)
 
 
 def _padded_objects(fmap: Tensor, boxes: Tensor, mask: Tensor | None, dim: int, pool: Any
@@ -722,7 +718,7 @@ def _build(path: Path, ckpt: dict[str, Any]) -> _Encoder:
     return encoder
 
 
-def _load(path: str | Path, kind: str, map_location: Any, freeze: bool) -> _Encoder:
+def _load(path: str | Path, kind: str | None, map_location: Any, freeze: bool) -> _Encoder:
     path = Path(path)
     encoder = _build(path, read_checkpoint(path, kind)).to(map_location)
     if freeze:
@@ -757,17 +753,20 @@ def load_shared_encoder(
     return _load(path, "shared", map_location, freeze)  # type: ignore[return-value]
 
 
-def checkpoint_kind(path: str | Path) -> str:
-    """The ``kind`` a checkpoint holds ("object" | "image" | "shared"); errors name the file."""
-    return str(read_checkpoint(path)["kind"])
+def load_encoder(
+    path: str | Path, map_location: torch.device | str = "cpu", freeze: bool = True
+) -> _Encoder:
+    """Whichever encoder a checkpoint holds (its ``kind``: an ObjectEncoder, ImageEncoder or
+    SharedEncoder), from one read of the file (see :func:`load_object_encoder`)."""
+    return _load(path, None, map_location, freeze)
 
 
-def check_backbone_pair(image_checkpoint: str | Path, object_checkpoint: str | Path | None
-                        ) -> None:
+def check_backbone_pair(image_checkpoint: str | Path, object_checkpoint: str | Path | None,
+                        meta: Mapping[str, Any] | None = None) -> None:
     """With a shared-backbone ``image_checkpoint`` (its own object head), the object
     checkpoint must be absent, the same file, or the object-stage checkpoint the image stage
-    was built on (the sha256 its meta records); anything else raises :class:`CheckpointError`
-    naming both files."""
+    was built on (the sha256 its meta records; ``meta``: that checkpoint's, when already
+    loaded); anything else raises :class:`CheckpointError` naming both files."""
     from tsgm.data.shards import sha256_file
 
     if object_checkpoint is None or str(object_checkpoint) == "":
@@ -777,7 +776,8 @@ def check_backbone_pair(image_checkpoint: str | Path, object_checkpoint: str | P
         raise FileNotFoundError(f"object checkpoint {obj} does not exist")
     if img.resolve() == obj.resolve():
         return
-    meta = read_checkpoint(img, "shared")["meta"]
+    if meta is None:
+        meta = read_checkpoint(img, "shared")["meta"]
     recorded = meta.get("backbone_sha256")
     if recorded and sha256_file(obj) == recorded:
         return

@@ -49,7 +49,7 @@ from torch import Tensor
 
 from tsgm.config import CONF_DIR, plain_config, run_dir
 from tsgm.data.object_crops import ObjectDataConfig, ObjectViews, PlaceBatchSampler
-from tsgm.models.encoders import ObjectEncoder, SharedEncoder, prepare_panorama, save_encoder
+from tsgm.models.encoders import ObjectEncoder, SharedEncoder, save_encoder
 from tsgm.train import metrics as M
 from tsgm.train.common import (  # noqa: F401  (OptimConfig re-exported for callers)
     OptimConfig,
@@ -128,10 +128,9 @@ def build_object_network(model: dict[str, Any]) -> ObjectEncoder | SharedEncoder
 
 def object_input(encoder: ObjectEncoder | SharedEncoder, batch: dict[str, Tensor]) -> Tensor:
     """The network's input for an ObjectViews batch, on its device: RGB in [0, 1] (+ depth)."""
-    dev = encoder.device
-    if isinstance(encoder, SharedEncoder) and encoder.use_depth:
-        return prepare_panorama(batch["rgb"].to(dev), batch["depth"].to(dev), encoder.max_depth)
-    return prepare_panorama(batch["rgb"].to(dev))
+    if isinstance(encoder, SharedEncoder):
+        return encoder.prepare(batch["rgb"], batch["depth"])
+    return encoder.prepare(batch["rgb"])
 
 
 @dataclass
