@@ -43,6 +43,7 @@ model:
   _target_: tsgm.models.agent.TSGMAgent
   dim: 128                  # d: node states, queries, embeddings
   category_dim: 32          # object category embedding (two-layer network, Appendix B)
+  node_age: false           # an embedding of each image node's age (the current node its own): a "where am I" cue
   memory:
     type: graph             # graph | none (rgbd_rl)
     objects: true           # object nodes (TSGM); false: image graph only (VGM)
@@ -60,11 +61,23 @@ loss:
   inflection_weight: 1.0    # action-loss weight where the label changes (Wijmans et al. 2019: ~1/p(inflection), ~2.5 here); 1 = off
   stop_weight: 1.0          # action-loss weight on STOP labels; 1 = off
   prev_action_dropout: 0.0  # probability a training step's previous-action input is hidden; 0 = off
+  direction_weight: 0.0     # goal-relative heads (model.policy.direction_bins > 0): CE of the goal / path direction + smooth L1 of log distance; 0 = off
 optim:
   lr: 5.0e-4
   weight_decay: 1.0e-4
   warmup_steps: 100
   min_lr_ratio: 0.1
+  fit_to_time: true         # with trainer.max_time: the cosine schedule's length from the measured step rate (ends inside the cap)
+selection:                  # best.ckpt by navigation instead of validation loss (episodes: null = off)
+  episodes: null            # an episode set played every every_n_steps and after the last step, e.g. val_mini
+  every_n_steps: 500
+  max_episodes: null        # the first n episodes of the set
+  num_envs: 2
+  vector: sync              # sync (in the training process) | async (one process per env)
+  seed: 0
+  deterministic: false      # sampled actions, as tsgm-evaluate's default for learned agents
+  stop_threshold: null      # the stop rule (tsgm-evaluate stop_threshold)
+  max_steps: 200            # actions per episode (the evaluation's 500 is slower and rarely used)
 checkpoint:
   every_n_steps: 500
   save_top_k: 1             # periodic checkpoints kept (-1: all); last.ckpt at the end

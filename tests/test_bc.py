@@ -291,3 +291,60 @@ def test_weighted_loss_options_train_and_report_and_bad_values_are_refused(tiny_
                         r"loss.prev_action_dropout must be in \[0, 1\)")):
         with pytest.raises(ValueError, match=match):
             run(train_cfg(tmp_path / "bad", *common, bad), tmp_path / "bad")
+
+
+def test_selection_by_success_keeps_the_best_evaluated_checkpoint(tiny_data, tmp_path):
+    """selection.episodes: the agent plays 2 test_mini episodes (sampled, 12 steps) after every
+    training step (a learning rate that moves the weights in 3 steps, so they play apart);
+    best.ckpt is the step with the best (success, SPL, -final distance), the earliest on a tie,
+    and replaying best.ckpt through tsgm-evaluate gives exactly the figures recorded for it."""
+    from tsgm.eval.evaluate import EvaluateConfig, evaluate
+
+    out = tmp_path / "sel"
+    m = run(train_cfg(out, "debug=smoke", f"data_dir={tiny_data}", "~logger",
+                      "trainer.max_steps=3", "checkpoint.every_n_steps=1", "optim.lr=0.05",
+                      "selection.episodes=test_mini", "selection.every_n_steps=1",
+                      "selection.max_episodes=2", "selection.max_steps=12",
+                      "selection.num_envs=2"), out)
+    hist = m["selection"]["history"]
+    assert [h["step"] for h in hist] == [1, 2, 3] and all(h["episodes"] == 2 for h in hist)
+    key = [(h["success"], h["spl"], -h["distance_to_goal"], -h["step"]) for h in hist]
+    best = hist[max(range(3), key=lambda i: key[i])]  # ties: the earlier step (-step larger)
+    assert m["best_step"] == best["step"]
+    assert len({h["distance_to_goal"] for h in hist}) > 1  # a real choice, not a 3-way tie
+    assert m["best_checkpoint"] == str(out / "checkpoints" / "best.ckpt")
+    # best.ckpt holds the weights of that step's periodic checkpoint
+    chosen = torch.load(m["best_checkpoint"], weights_only=False)["state_dict"]
+    same = torch.load(out / "checkpoints" / f"step{best['step']:06d}.ckpt",
+                      weights_only=False)["state_dict"]
+    assert all(torch.equal(chosen[k], same[k]) for k in same)
+    cfg = OmegaConf.structured(EvaluateConfig)
+    for k, v in dict(agent="checkpoint", ckpt_path=m["best_checkpoint"], max_episodes=2,
+                     max_steps=12, deterministic=False, num_envs=2, vector="sync",
+                     progress=False).items():
+        OmegaConf.update(cfg, k, v)
+    (tmp_path / "replay").mkdir()
+    replay = evaluate(cfg, tmp_path / "replay")
+    assert replay["overall"]["success"] == pytest.approx(best["success"])
+    assert replay["overall"]["spl"] == pytest.approx(best["spl"])
+    assert replay["overall"]["distance_to_goal"] == pytest.approx(best["distance_to_goal"])
+
+
+def test_goal_directed_options_train_and_report_and_mismatches_are_refused(tiny_data, tmp_path):
+    common = ("debug=smoke", f"data_dir={tiny_data}", "~logger", "trainer.max_steps=3")
+    recipe = ("model.policy.aux_from=recurrent", "model.policy.feed_aux=true",
+              "model.policy.direction_bins=12", "loss.direction_weight=1.0", "model.node_age=true")
+    m = run(train_cfg(tmp_path / "g", *common, *recipe), tmp_path / "g")
+    tr = m["train"]
+    assert m["steps"] == 3 and np.isfinite(tr["loss"])
+    for key in ("loss_goal_direction", "loss_path_direction", "loss_distance"):
+        assert np.isfinite(tr[key]), key
+    for key in ("goal_direction", "path_direction"):  # the majority bin printed beside it
+        assert 0 <= tr[f"{key}_accuracy"] <= 1 and 0 < tr[f"{key}_majority"] <= 1
+    agent = load_agent(m["checkpoint"])  # the options travel in the checkpoint
+    assert agent.policy.direction_bins == 12 and agent.node_age is not None
+    for bad in (("model.policy.direction_bins=12",), ("loss.direction_weight=1.0",)):
+        with pytest.raises(ValueError, match="loss.direction_weight"):
+            run(train_cfg(tmp_path / "bad", *common, *bad), tmp_path / "bad")
+    with pytest.raises(ConfigCompositionException):
+        train_cfg(tmp_path / "bad2", *common, "model.policy.aux_from=hiden")

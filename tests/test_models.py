@@ -382,6 +382,39 @@ def test_forward_sequence_equals_act_step_by_step():
     assert torch.allclose(s.graph.image_features, state.graph.image_features, atol=1e-6)
 
 
+@pytest.mark.parametrize("over", [
+    dict(node_age=True),
+    dict(policy=dict(aux_from="context", direction_bins=12, feed_aux=True)),
+    dict(policy=dict(aux_from="recurrent", direction_bins=12, feed_aux=True)),
+])
+def test_goal_directed_options_keep_sequence_and_act_equal(over):
+    """The node-age cue and the aux heads' sources through forward_sequence == act() step by
+    step. The age embedding starts at zero (the model without it), so it is randomised here:
+    a window reads its graphs from snapshots taken when they changed, act from one per step,
+    and the current node's age must agree while the agent STAYs."""
+    batch = synthetic_batch(B=2, T=10)
+    agent = fitted(small_agent(**over), batch)
+    if agent.node_age is not None:
+        torch.nn.init.normal_(agent.node_age.weight)
+    out, _ = agent.forward_sequence(batch)
+    assert (out.events == int(GraphEvent.STAY)).any()
+    s = agent.initial_state(2)
+    logits, progress = [], []
+    for t in range(10):
+        obs = {k: batch[k][:, t].numpy() for k in agent_mod.STEP_OBS_KEYS}
+        obs.update({k: batch[k].numpy() for k in agent_mod.GOAL_OBS_KEYS})
+        s.prev_action = batch["prev_action"][:, t].clone()
+        _, s, o = agent.act(obs, s, deterministic=True)
+        logits.append(o.logits[:, 0])
+        progress.append(o.progress[:, 0])
+    assert torch.allclose(torch.stack(logits, 1), out.logits, atol=1e-4)
+    assert torch.allclose(torch.stack(progress, 1), out.progress, atol=1e-5)
+    if agent.node_age is not None:  # and the cue is not a no-op: without it the actions differ
+        agent.node_age = None
+        assert not torch.allclose(agent.forward_sequence(batch)[0].logits, out.logits,
+                                  atol=1e-4)
+
+
 def test_windows_carry_rnn_and_graph_state():
     batch = synthetic_batch(B=2, T=10, seed=1)
     agent = fitted(small_agent(), batch)

@@ -5,6 +5,7 @@ sampler's continuation contract."""
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from dataclasses import replace
 
@@ -459,12 +460,45 @@ def test_mirror_swaps_left_and_right_and_nothing_else(collection):
             elif key in ("action", "prev_action", "executed"):
                 swap = {2: 3, 3: 2}
                 assert b.tolist() == [swap.get(int(x), int(x)) for x in a], key
+            elif key in ("goal_direction", "path_direction"):  # bin j -> -j mod 12
+                assert b.tolist() == [(-int(x)) % 12 if x >= 0 else int(x) for x in a], key
             else:
                 np.testing.assert_array_equal(b, a, err_msg=key)
     # the box rule by hand: a 2-column box at x 1..3 of 12 columns is at 9..11 in the mirror
     boxes = np.array([[1.0, 0.0, 3.0, 4.0], [0.0, 0.0, 0.0, 0.0]], np.float32)
     got = mirror_boxes(boxes, np.array([1, 0]), 12)
     np.testing.assert_array_equal(got, [[9.0, 0.0, 11.0, 4.0], [0.0, 0.0, 0.0, 0.0]])
+
+
+def test_direction_labels_are_the_bearings_of_the_goal_and_the_path_ahead(collection):
+    """Each real step's goal_direction is round(bearing to the episode's goal relative to the
+    heading / 30 degrees) mod 12; path_direction the same for the first later position of the
+    episode 1 m away (the goal when there is none); padding is ignored (-100)."""
+    root, names, records = collection
+    ds = TrajectoryDataset(root, seq_len=4)
+    checked = 0
+    for window in range(len(ds)):
+        item = ds[window]
+        ep = int(item["episode_key"])
+        steps, meta = records[(names[int(ds.episode_shard[ep])], int(ds.episode_row[ep]))]
+        t0, n = int(item["step"][0]), int(item["length"])
+        pos, head = steps["position"], steps["heading"]
+        for i in range(4):
+            if i >= n:
+                assert item["goal_direction"][i] == item["path_direction"][i] == -100
+                continue
+            t = t0 + i
+            later = [s for s in range(t + 1, len(pos)) if math.dist(pos[s], pos[t]) >= 1.0]
+            for key, target in (("goal_direction", meta["goal_position"]),
+                                ("path_direction", pos[later[0]] if later else
+                                 meta["goal_position"])):
+                rel = math.atan2(target[1] - pos[t][1], target[0] - pos[t][0]) - head[t]
+                want = round(rel / (math.pi / 6)) % 12
+                if math.dist(target, pos[t]) < 0.1:
+                    want = -100
+                assert int(item[key][i]) == want, (window, i, key)
+                checked += 1
+    assert checked > 20
 
 
 def test_goal_roll_rolls_the_goal_and_keeps_every_label(collection):

@@ -33,6 +33,12 @@ inflection                (T,)             bool     the label differs from the p
 progress                  (T,)             float32  p*_t
 goal_sensor               (T,)             float32  s*_t in {0, 1}
 distance_to_goal          (T,)             float32  geodesic metres
+goal_direction            (T,)             int64    goal-relative labels (:func:`direction_bins`,
+path_direction                                      12 bins of 30 degrees, bin 0 ahead, counter-
+                                                    clockwise): the bearing to the goal, and to
+                                                    the path 1 m ahead (the episode's first later
+                                                    position >= 1 m away, else the goal); -100
+                                                    in padding or within 0.1 m of the target
 collided                  (T,)             bool
 position / heading        (T, 2) / (T,)    float32  pose (evaluation, visualisation only)
 step                      (T,)             int64    t within the episode; -1 in padding
@@ -59,7 +65,8 @@ boxes) horizontally by a random whole number of views, the goal seen from anothe
 headings 30 degrees apart (a roll by part of a view would cut the pinhole views and their
 z-depth where the renderer never does), labels unchanged; ``mirror`` (a probability) mirrors
 the episode left-right: every panorama, depth map and box of its observations and its goal,
-with TURN_LEFT and TURN_RIGHT swapped in ``action``, ``prev_action`` and ``executed``. View k
+with TURN_LEFT and TURN_RIGHT swapped in ``action``, ``prev_action`` and ``executed`` and the
+direction bins mirrored (bin j -> -j mod 12). View k
 of a panorama looks at heading + pi - (k + 1/2) 2 pi / V, so the mirror (angle -> -angle) sends
 view k to view V - 1 - k, each pinhole view is symmetric about its axis, and a horizontal flip
 of the whole panorama is exactly the mirror image of the world about the agent's forward axis.
@@ -197,6 +204,43 @@ def roll_boxes(boxes: np.ndarray, mask: np.ndarray, shift: int, width: int) -> n
     out[..., 0] = np.where(m, nx0, boxes[..., 0])
     out[..., 2] = np.where(m, nx1, boxes[..., 2])
     return out
+
+DIRECTION_BINS = 12
+"""Bins of the goal-relative direction labels (30 degrees each, as the panorama's views)."""
+PATH_LOOKAHEAD = 1.0
+"""Metres ahead on the episode's path for ``path_direction`` (the oracle's waypoint lookahead)."""
+_MIN_TARGET_DISTANCE = 0.1  # nearer than this the bearing is noise: the label is ignored
+
+
+def direction_bins(position: np.ndarray, heading: np.ndarray, target: np.ndarray,
+                   bins: int = DIRECTION_BINS) -> np.ndarray:
+    """The bin of each target's bearing relative to the agent's heading: ``round(rel / (2 pi /
+    bins)) mod bins`` with ``rel = atan2(target - position) - heading`` (counter-clockwise, the
+    simulator's heading convention: TURN_LEFT adds), so bin 0 is straight ahead, bin 1 is 30
+    degrees to the left and bin ``bins - 1`` 30 degrees to the right. ``position``/``target``
+    (n, 2), ``heading`` (n,); :data:`IGNORE_ACTION` where the target is within 0.1 m."""
+    d = np.asarray(target, np.float64) - np.asarray(position, np.float64)
+    rel = np.arctan2(d[:, 1], d[:, 0]) - np.asarray(heading, np.float64)
+    out = np.mod(np.rint(rel / (2 * np.pi / bins)).astype(np.int64), bins)
+    return np.where(np.hypot(d[:, 0], d[:, 1]) < _MIN_TARGET_DISTANCE, IGNORE_ACTION, out)
+
+
+def path_targets(window: np.ndarray, ahead: np.ndarray, goal: np.ndarray,
+                 lookahead: float = PATH_LOOKAHEAD) -> np.ndarray:
+    """For each window position (n, 2), step t of ``ahead`` (the positions from the window's
+    first step to the episode's end, (m, 2), m >= n): the first later position at least
+    ``lookahead`` metres away, or ``goal`` (2,) when the rest of the episode stays nearer."""
+    n, m = len(window), len(ahead)
+    far = np.hypot(*(ahead[None, :, :] - window[:, None, :]).transpose(2, 0, 1)) >= lookahead
+    far &= np.arange(m)[None, :] > np.arange(n)[:, None]  # later steps only
+    first = far.argmax(1)
+    return np.where(far.any(1)[:, None], ahead[first], np.asarray(goal, np.float64)[None, :])
+
+
+def _mirror_bins(b: np.ndarray, bins: int = DIRECTION_BINS) -> np.ndarray:
+    """Direction bins of the mirror image (angle -> -angle); the ignore index unchanged."""
+    return np.where(b >= 0, np.mod(-b, bins), b)
+
 
 
 class TrajectoryDataset(Dataset):
@@ -371,6 +415,7 @@ class TrajectoryDataset(Dataset):
             prev_label[0] = 0  # a chained goal follows the previous goal's STOP label
         inflection = np.zeros(t_len, np.bool_)
         inflection[:n] = labels[lead:] != prev_label
+        directions = self._directions(reader, row, start, n, length, t_len)
         out: dict[str, torch.Tensor] = {}
         for k in self.keys:
             arr = data[k][lead:]
@@ -379,6 +424,7 @@ class TrajectoryDataset(Dataset):
             out[k] = torch.from_numpy(buf)
         out["prev_action"] = torch.from_numpy(prev)
         out["inflection"] = torch.from_numpy(inflection)
+        out.update(directions)
         mask = np.arange(t_len) < n
         out["mask"] = torch.from_numpy(mask)
         out["step"] = torch.from_numpy(np.where(mask, start + np.arange(t_len), -1))
@@ -417,6 +463,22 @@ class TrajectoryDataset(Dataset):
         out["geodesic_distance"] = torch.tensor(float(e["geodesic_distance"][row]))
         return out
 
+    def _directions(self, reader: ShardReader, row: int, start: int, n: int, length: int,
+                    t_len: int) -> dict[str, torch.Tensor]:
+        """``goal_direction`` / ``path_direction`` of a window's n real steps (padded to
+        t_len with the ignore index): labels from the stored poses, never an input."""
+        pose = reader.read_steps(row, start, length, ["position", "heading"])
+        ahead = pose["position"].astype(np.float64)
+        goal = np.asarray(reader.episodes["goal_position"][row], np.float64)
+        here, heading = ahead[:n], pose["heading"][:n]
+        out = {}
+        for key, target in (("goal_direction", np.broadcast_to(goal, here.shape)),
+                            ("path_direction", path_targets(here, ahead, goal))):
+            buf = np.full(t_len, IGNORE_ACTION, np.int64)
+            buf[:n] = direction_bins(here, heading, target)
+            out[key] = torch.from_numpy(buf)
+        return out
+
     def _augment(self, out: dict[str, torch.Tensor], code: int) -> None:
         """Apply augmentation ``code`` (:meth:`Augment.code`) to an item, in place."""
         width = self.dims["W"]
@@ -441,6 +503,8 @@ class TrajectoryDataset(Dataset):
             for k in ("action", "prev_action", "executed"):
                 if k in out:
                     out[k] = torch.from_numpy(_mirror_actions(out[k].numpy()))
+            for k in ("goal_direction", "path_direction"):
+                out[k] = torch.from_numpy(_mirror_bins(out[k].numpy()))
 
     def pad_item(self) -> dict[str, torch.Tensor]:
         """An all-padding item (idle lane): zeros, ``mask`` all False, ``continues`` False."""
@@ -469,6 +533,8 @@ class TrajectoryDataset(Dataset):
             out[key] = full(shapes.get(key, (t,)), key)
         out["prev_action"] = torch.full((t,), -1, dtype=torch.int64)
         out["inflection"] = torch.zeros(t, dtype=torch.bool)
+        for key in ("goal_direction", "path_direction"):
+            out[key] = torch.full((t,), IGNORE_ACTION, dtype=torch.int64)
         out["mask"] = torch.zeros(t, dtype=torch.bool)
         out["step"] = torch.full((t,), -1, dtype=torch.int64)
         out["episode_start"] = torch.zeros(t, dtype=torch.bool)
@@ -734,15 +800,19 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
 
 __all__ = [
     "AUG_SHIFT",
+    "DIRECTION_BINS",
     "GOAL_KEYS",
     "Augment",
     "IGNORE_ACTION",
     "PAD_INDEX",
+    "PATH_LOOKAHEAD",
     "STEP_KEYS",
     "EpisodeLaneBatchSampler",
     "TrajectoryDataModule",
     "TrajectoryDataset",
+    "path_targets",
     "collate_windows",
+    "direction_bins",
     "held_out_houses",
     "validation_houses",
 ]

@@ -126,15 +126,21 @@ class CheckpointAgent:
     ``reset_state`` when a lane starts an episode. With a graph memory it also scores the
     paper's localisation measure (:class:`~tsgm.eval.localization.AgentLocalization`)."""
 
-    def __init__(self, path: str, deterministic: bool, seed: int, num_lanes: int,
+    def __init__(self, path: str | Any, deterministic: bool, seed: int, num_lanes: int,
                  device: str = "cpu", stop_threshold: float | None = None) -> None:
+        """``path``: a ``tsgm-train`` checkpoint, or a ``TSGMAgent`` already in memory (the
+        training-time selection evaluates the module's own agent)."""
         import torch
 
         from tsgm.train.bc import load_agent
 
-        if not Path(path).is_file():
+        if not isinstance(path, (str, Path)):
+            self.agent = path
+            device = str(path.device)
+        elif not Path(path).is_file():
             raise FileNotFoundError(f"ckpt_path: no checkpoint at {path}")
-        self.agent = load_agent(path, map_location=device)
+        else:
+            self.agent = load_agent(path, map_location=device)
         self.deterministic = deterministic
         self.stop_threshold = stop_threshold
         self.generator = torch.Generator(device=device).manual_seed(seed)
@@ -345,6 +351,35 @@ def run_vector(envs, agent, todo: Sequence[int], seed: int,
         if figures is not None:
             for lane in started:
                 figures.start(lane, playing[lane], lane_info(infos, lane))
+
+
+def evaluate_in_memory(agent: Any, episodes: str, *, indices: Sequence[int] | None = None,
+                       num_envs: int = 2, vector: str = "sync", seed: int = 0,
+                       deterministic: bool = False, stop_threshold: float | None = None,
+                       max_steps: int = 500, detector: str = "gt", sliding: bool = True
+                       ) -> list[dict[str, Any]]:
+    """The rows of a ``TSGMAgent`` (in memory, any mode: it is switched to eval and back) on
+    the episodes ``indices`` (None: all) of the set ``episodes``, exactly as ``tsgm-evaluate
+    agent=checkpoint`` plays them (same seeds ``seed + index``, same loop)."""
+    from tsgm.env.episodes import load_episode_set, resolve_episode_file
+    from tsgm.eval.vector import make_eval_vector_env
+
+    todo = list(range(len(load_episode_set(resolve_episode_file(episodes))))
+                if indices is None else indices)
+    num_envs = max(1, min(num_envs, len(todo)))
+    was_training = agent.training
+    agent.eval()
+    rows: list[dict[str, Any]] = []
+    envs = make_eval_vector_env(num_envs, vector, episodes=episodes, detector=detector,
+                                max_steps=max_steps, sliding=sliding)
+    try:
+        player = CheckpointAgent(agent, deterministic, seed, num_envs,
+                                 stop_threshold=stop_threshold)
+        run_vector(envs, player, todo, seed, rows.append)
+    finally:
+        envs.close()
+        agent.train(was_training)
+    return sorted(rows, key=lambda r: r["index"])
 
 
 # ----------------------------------------------------------------------------- tables
@@ -575,5 +610,6 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     return metrics
 
 
-__all__ = ["EvaluateConfig", "evaluate", "main", "markdown_tables", "run_episode", "run_vector",
+__all__ = ["EvaluateConfig", "evaluate", "evaluate_in_memory", "main", "markdown_tables",
+           "run_episode", "run_vector",
            "summarize", "tables"]

@@ -69,6 +69,8 @@ from tsgm.sim.catalog import NUM_COCO_CLASSES
 __all__ = [
     "MEMORY_TYPES",
     "AgentOutput",
+    "NODE_AGE_BUCKETS",
+    "node_age_buckets",
     "AgentState",
     "FEATURE_KEYS",
     "BoxStatsDescriptor",
@@ -385,6 +387,8 @@ class MemoryView:
     image_features: Tensor  #: (G, n, Di)
     image_mask: Tensor  #: (G, n) bool
     A_im: Tensor  #: (G, n, n) bool, no self loops
+    image_last_visit: Tensor | None = None  #: (G, n) long graph step of the last visit, -1 pad
+    current_node: Tensor | None = None  #: (G,) long the current node, -1 for an empty graph
     node_objects: Tensor | None = None  #: (G, n, Kn) long object ids < m, -1 padded
     object_features: Tensor | None = None  #: (G, m, Do)
     object_categories: Tensor | None = None  #: (G, m) long, -1 empty
@@ -399,6 +403,8 @@ class MemoryView:
             image_features=s.image_features[lanes, :n],
             image_mask=s.image_mask[lanes, :n],
             A_im=s.A_im[lanes, :n, :n],
+            image_last_visit=s.image_last_visit[lanes, :n],
+            current_node=s.current_node[lanes],
         )
         if objects:
             m = max(1, int(s.object_mask[lanes].sum(1).max())) if lanes.numel() else 1
@@ -421,6 +427,9 @@ class MemoryView:
             "image_mask": torch.cat([_pad_dim(v.image_mask, 1, n, False) for v in views]),
             "A_im": torch.cat([_pad_dim(_pad_dim(v.A_im, 1, n, False), 2, n, False)
                                for v in views]),
+            "image_last_visit": torch.cat([_pad_dim(v.image_last_visit, 1, n, -1)
+                                           for v in views]),
+            "current_node": torch.cat([v.current_node for v in views]),
         }
         if views[0].object_mask is not None:
             m = max(v.object_mask.shape[1] for v in views)
@@ -477,6 +486,7 @@ class MemoryBatch:
     events: Tensor | None = None  #: (B, T) GraphEvent codes
     num_image_nodes: Tensor | None = None  #: (B, T)
     num_object_nodes: Tensor | None = None  #: (B, T)
+    graph_step: Tensor | None = None  #: (B, T) the graph's step counter after this step
 
     def select(self, lanes: Tensor) -> MemoryBatch:
         """The memory of the lanes ``lanes`` (B',) only, graphs and indices renumbered: PPO's
@@ -484,7 +494,7 @@ class MemoryBatch:
         lanes = lanes.to(self.starts.device)
         out = MemoryBatch(B=lanes.numel(), T=self.T, starts=self.starts[lanes])
         for key in ("image_features", "goal_features", "events", "num_image_nodes",
-                    "num_object_nodes"):
+                    "num_object_nodes", "graph_step"):
             value = getattr(self, key)
             setattr(out, key, None if value is None else value[lanes])
         if self.view is None:
@@ -605,6 +615,9 @@ class AgentOutput(NamedTuple):
     events: Tensor | None  #: (B, T) GraphEvent codes
     num_image_nodes: Tensor | None  #: (B, T)
     num_object_nodes: Tensor | None  #: (B, T)
+    goal_direction: Tensor | None = None  #: (B, T, bins) logits (policy.direction_bins > 0)
+    path_direction: Tensor | None = None  #: (B, T, bins) logits
+    distance: Tensor | None = None  #: (B, T) metres to the goal
 
 
 def batch_observations(obs: Mapping[str, Any], device: torch.device | str | None = None
@@ -657,6 +670,24 @@ def choose_actions(logits: Tensor, deterministic: bool = False,
     return torch.where(probs[:, stop] >= stop_threshold, torch.full_like(move, stop), move)
 
 
+NODE_AGE_BUCKETS = 10  #: the current node, then ages 1, 2-3, 4-7, ..., >= 256 steps
+
+
+def node_age_buckets(view: MemoryView, src: Tensor, graph_step: Tensor) -> Tensor:
+    """(F, n) long node-age bucket of every image node of the graph each of F (lane, step)
+    pairs sees (``src`` (F,) into the view's graphs; ``graph_step`` (F,) the graph's step
+    counter after that step): 0 for the current node, else ``1 + min(floor(log2(age)), 8)``
+    with ``age = graph_step - 1 - last visit`` (>= 1). The view is a snapshot from the last step
+    that changed the graph; the steps after it (the agent STAYs at its current node, the only
+    node whose last visit moves) are exactly what ``graph_step`` adds."""
+    last = view.image_last_visit[src]
+    age = (graph_step[:, None] - 1 - last).clamp(min=1)
+    bucket = 1 + torch.floor(torch.log2(age.float())).long().clamp(max=NODE_AGE_BUCKETS - 2)
+    slot = torch.arange(last.shape[1], device=last.device)[None, :]
+    current = slot == view.current_node[src][:, None]
+    return torch.where(current, torch.zeros_like(bucket), bucket)
+
+
 class TSGMAgent(nn.Module):
     """TSGM (or a baseline) for image-goal navigation; see the module docstring.
 
@@ -673,6 +704,10 @@ class TSGMAgent(nn.Module):
         policy: :class:`~tsgm.models.policy.RecurrentPolicy` arguments (``rnn``,
             ``hidden_dim``, ``num_layers``, ``action_embed_dim``).
         category_dim: size of the object category embedding (two-layer network, Appendix B).
+        node_age: add a learned embedding of each image node's age to its state after the
+            mixer (the reference's node-time embedding): the current node gets its own row,
+            the others one per log2 bucket of the steps since their last visit (1, 2-3, 4-7,
+            ..., >= 256): a "where am I, where have I been" cue.
         graph_encoders: ready frozen encoders (default: built from ``memory``'s paths).
         graph_encoder_arch: build the frozen encoders untrained from this recorded
             architecture instead (a saved agent: its state_dict holds their weights).
@@ -687,6 +722,7 @@ class TSGMAgent(nn.Module):
         attention: Mapping[str, Any] | None = None,
         policy: Mapping[str, Any] | None = None,
         category_dim: int = 32,
+        node_age: bool = False,
         graph_encoders: GraphEncoders | None = None,
         graph_encoder_arch: Mapping[str, Any] | None = None,
     ) -> None:
@@ -724,6 +760,9 @@ class TSGMAgent(nn.Module):
                     nn.LayerNorm(dim))
             self.mixer = CrossGraphMixer(dim, dim, objects=self.use_objects, **dict(mixer or {}))
             self.image_attention = MemoryAttention(dim, **dict(attention or {}))
+            self.node_age = nn.Embedding(NODE_AGE_BUCKETS, dim) if node_age else None
+            if self.node_age is not None:
+                nn.init.zeros_(self.node_age.weight)  # starts as the model without it
             n_context = 2
             if self.use_objects:
                 self.object_attention = MemoryAttention(dim, **dict(attention or {}))
@@ -733,7 +772,10 @@ class TSGMAgent(nn.Module):
                 self.builder_kwargs.update(empty_co_passes=True, max_object_nodes=1)
         else:
             self.obs_proj = nn.Sequential(nn.Linear(e_dim, dim), nn.LayerNorm(dim))
-        self.policy = RecurrentPolicy((n_context + 2) * dim, 2 * dim, **dict(policy or {}))
+        policy = dict(policy or {})
+        feat_dim = (n_context + 2) * dim
+        aux_dim = feat_dim if policy.get("aux_from") == "context" else 2 * dim
+        self.policy = RecurrentPolicy(feat_dim, aux_dim, **policy)
         self.encode_chunk = 32  # frames per frozen-encoder call (GraphEncoders.encode_batch)
         self._builders: dict[tuple[int, str], GraphBuilder] = {}
 
@@ -834,6 +876,7 @@ class TSGMAgent(nn.Module):
         events = torch.empty(B, T, dtype=torch.long, device=dev)
         n_img = torch.empty(B, T, dtype=torch.long, device=dev)
         n_obj = torch.zeros(B, T, dtype=torch.long, device=dev)
+        graph_step = torch.empty(B, T, dtype=torch.long, device=dev)
         unchanged = torch.tensor(_UNCHANGED, device=dev)
         count = 0
         for t in range(T):
@@ -856,6 +899,7 @@ class TSGMAgent(nn.Module):
             else:
                 source[:, t] = source[:, t - 1]
             events[:, t] = ev
+            graph_step[:, t] = s.step
             n_img[:, t] = s.num_image_nodes
             if self.use_objects:
                 n_obj[:, t] = s.num_object_nodes
@@ -865,6 +909,7 @@ class TSGMAgent(nn.Module):
         out.source = source
         out.image_features = img
         out.events, out.num_image_nodes, out.num_object_nodes = events, n_img, n_obj
+        out.graph_step = graph_step
         return out
 
     # -- learned part --------------------------------------------------------------------------
@@ -928,21 +973,25 @@ class TSGMAgent(nn.Module):
                                 v.object_mask)
             src = mem.source.flatten()  # the graph each (lane, step) sees
             queries = torch.stack([g, x_t], 1)  # (B T, 2, d): goal and current observation
-            ci, w_i = self.image_attention(queries, mi[src], v.image_mask[src])
+            nodes = mi[src]
+            if self.node_age is not None:
+                nodes = nodes + self.node_age(node_age_buckets(v, src, mem.graph_step.flatten()))
+            ci, w_i = self.image_attention(queries, nodes, v.image_mask[src])
             parts += [ci[:, 0], ci[:, 1]]
             attention = w_i[:, 1].view(B, T, -1)
             if self.use_objects:
                 co, _ = self.object_attention(queries, mo[src], v.object_mask[src])
                 parts += [co[:, 0], co[:, 1]]
         feats = torch.cat([*parts, x_t, g], -1).view(B, T, -1)
-        aux = torch.cat([x_t, g], -1).view(B, T, -1)
+        aux = feats if self.policy.aux_from == "context" else torch.cat([x_t, g], -1).view(B, T, -1)
         out, rnn = self.policy(feats, batch["prev_action"], batch["collided"], aux, state.rnn,
                                mem.starts)
         new_state = AgentState(rnn, state.graph, state.prev_action,
                                goal.detach() if use_goal_cache else None)
         return (
             AgentOutput(out.logits, out.progress, out.goal_sensor, out.features, attention,
-                        mem.events, mem.num_image_nodes, mem.num_object_nodes),
+                        mem.events, mem.num_image_nodes, mem.num_object_nodes,
+                        out.goal_direction, out.path_direction, out.distance),
             new_state,
         )
 

@@ -86,6 +86,7 @@ from tsgm.train.common import (
     resolve_checkpoint,
 )
 from tsgm.train.schema import TrainConfig, model_kwargs
+from tsgm.train.selection import SuccessSelection, TimeFittedSchedule
 
 __all__ = [
     "BCDataModule",
@@ -186,13 +187,37 @@ def action_weights(batch: dict[str, Tensor], inflection_weight: float = 1.0,
     return w
 
 
+def direction_losses(out: AgentOutput, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+    """The goal-relative heads' losses over the real steps: cross-entropy of the goal and the
+    path direction bins (steps labelled -100, near their target, left out) and smooth L1
+    between log(1 + d^) and log(1 + d), d the geodesic distance to the goal."""
+    real = batch["mask"].bool()
+    n = real.sum().clamp(min=1)
+    out_terms = {}
+    for key in ("goal_direction", "path_direction"):
+        logits = getattr(out, key)
+        target = batch[key].masked_fill(~real, IGNORE_ACTION)
+        if bool((target != IGNORE_ACTION).any()):
+            out_terms[f"loss_{key}"] = F.cross_entropy(
+                logits.flatten(0, 1).float(), target.flatten(), ignore_index=IGNORE_ACTION)
+        else:
+            out_terms[f"loss_{key}"] = logits.sum() * 0.0
+    err = F.smooth_l1_loss(torch.log1p(out.distance.float()),
+                           torch.log1p(batch["distance_to_goal"].float().clamp(min=0)),
+                           reduction="none")
+    out_terms["loss_distance"] = torch.where(real, err, 0.0).sum() / n
+    return out_terms
+
+
 def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float,
-              inflection_weight: float = 1.0, stop_weight: float = 1.0) -> dict[str, Tensor]:
+              inflection_weight: float = 1.0, stop_weight: float = 1.0,
+              direction_weight: float = 0.0) -> dict[str, Tensor]:
     """``loss = L_act + aux_weight * (MSE(p^, p*) + MSE(s^, s*))`` over the real steps
     (``batch["mask"]``): whatever the padded steps hold, outputs or targets, the loss is that
     of the batch without them. ``L_act`` is the weighted mean of the steps' NLL,
     ``sum(w NLL) / sum(w)`` with :func:`action_weights` (the plain mean when both weights
-    are 1), as in Habitat-Web's inflection-weighted imitation loss."""
+    are 1), as in Habitat-Web's inflection-weighted imitation loss. With goal-relative heads
+    ``direction_weight`` times the sum of :func:`direction_losses` is added."""
     real = batch["mask"].bool()
     mask = real.to(out.progress.dtype)
     n = mask.sum().clamp(min=1.0)
@@ -209,8 +234,13 @@ def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float,
     # may be inf or nan (0 * nan is nan, in the loss and in its gradient)
     progress = (torch.where(real, out.progress.float() - batch["progress"], 0.0) ** 2).sum() / n
     goal = (torch.where(real, out.goal_sensor.float() - batch["goal_sensor"], 0.0) ** 2).sum() / n
-    return {"loss": action + aux_weight * (progress + goal), "loss_action": action,
-            "loss_progress": progress, "loss_goal_sensor": goal}
+    losses = {"loss": action + aux_weight * (progress + goal), "loss_action": action,
+              "loss_progress": progress, "loss_goal_sensor": goal}
+    if out.goal_direction is not None and direction_weight > 0:
+        terms = direction_losses(out, batch)
+        losses["loss"] = losses["loss"] + direction_weight * sum(terms.values())
+        losses.update(terms)
+    return losses
 
 
 def drop_previous_actions(prev_action: Tensor, p: float, generator: torch.Generator | None
@@ -246,6 +276,17 @@ def step_counts(out: AgentOutput, batch: dict[str, Tensor]) -> dict[str, Any]:
         "goal_correct": int((((out.goal_sensor > 0.5).float() == batch["goal_sensor"])
                              & mask).sum()),
     }
+    if out.goal_direction is not None and "goal_direction" in batch:
+        for key in ("goal_direction", "path_direction"):
+            target = batch[key]
+            labelled = mask & (target >= 0)
+            counts[f"{key}_total"] = int(labelled.sum())
+            counts[f"{key}_correct"] = int(((getattr(out, key).argmax(-1) == target)
+                                            & labelled).sum())
+            counts[f"{key}_histogram"] = torch.bincount(
+                target[labelled], minlength=getattr(out, key).shape[-1]).tolist()
+        counts["distance_abs_err"] = float((out.distance.float()
+                                            - batch["distance_to_goal"]).abs()[mask].sum())
     if infl is not None:
         counts["inflection_total"] = int(infl.sum())
         counts["inflection_correct"] = int(((pred == act) & infl).sum())
@@ -288,7 +329,16 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     if infl:  # where the oracle changes action: the previous action does not predict these
         out["inflection_accuracy"] = sum(r["inflection_correct"] for r in records) / infl
         out["inflection_fraction"] = infl / max(n, 1)
-    for key in ("loss", "loss_action", "loss_progress", "loss_goal_sensor"):
+    for key in ("goal_direction", "path_direction"):
+        total = sum(r.get(f"{key}_total", 0) for r in records)
+        if total:  # beside it, the trivial baseline: always the most frequent bin
+            hist = np.sum([r[f"{key}_histogram"] for r in records if f"{key}_histogram" in r], 0)
+            out[f"{key}_accuracy"] = sum(r[f"{key}_correct"] for r in records) / total
+            out[f"{key}_majority"] = float(hist.max() / total)
+    if any("distance_abs_err" in r for r in records):
+        out["distance_mae"] = sum(r.get("distance_abs_err", 0.0) for r in records) / max(n, 1)
+    for key in ("loss", "loss_action", "loss_progress", "loss_goal_sensor", "loss_goal_direction",
+                "loss_path_direction", "loss_distance"):
         if key in records[0]:
             w = [r["n"] for r in records]
             out[key] = float(np.average([r[key] for r in records], weights=w)) if n else None
@@ -430,6 +480,13 @@ class BCModule(L.LightningModule):
         self.inflection_weight = float(loss.get("inflection_weight", 1.0))
         self.stop_weight = float(loss.get("stop_weight", 1.0))
         self.prev_action_dropout = float(loss.get("prev_action_dropout", 0.0))
+        self.direction_weight = float(loss.get("direction_weight", 0.0))
+        heads = self.agent.policy.direction_bins > 0
+        if heads != (self.direction_weight > 0):  # heads nothing trains, or a weight on nothing
+            raise ValueError(
+                f"loss.direction_weight={self.direction_weight} with model.policy.direction_bins="
+                f"{self.agent.policy.direction_bins}: the goal-relative heads need a weight > 0, "
+                f"and a weight > 0 needs the heads (direction_bins >= 2)")
         for key in ("inflection_weight", "stop_weight"):
             if not getattr(self, key) > 0:
                 raise ValueError(f"loss.{key} must be > 0 (1 = off), got {getattr(self, key)}")
@@ -437,6 +494,8 @@ class BCModule(L.LightningModule):
             raise ValueError(f"loss.prev_action_dropout must be in [0, 1), got "
                              f"{self.prev_action_dropout}")
         self.optim_cfg = dict(optim)
+        #: the LR schedule's length, fitted to the time cap (optim.fit_to_time) or None: fixed
+        self.time_schedule: TimeFittedSchedule | None = None
         self.debug_nan_at_step = debug_nan_at_step
         self.progress = LaneProgress()
         # per-step records for metrics.json: the first and the last `_keep` steps only (a long
@@ -467,6 +526,8 @@ class BCModule(L.LightningModule):
         steps = int(self.trainer.max_steps)
         if steps > 0:
             self._keep = min(5000, max(100, math.ceil(self.final_fraction * steps)))
+        if self.time_schedule is not None:
+            self.time_schedule.start(self.global_step)
 
     def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
         self._t_start = time.perf_counter()
@@ -489,7 +550,8 @@ class BCModule(L.LightningModule):
                                                               self.prev_action_dropout)}
         out, state = self.agent.forward_memory(seen, mem, state)
         self._lanes = state.detach()  # truncated BPTT: the state crosses, the gradient doesn't
-        losses = bc_losses(out, batch, self.aux_weight, self.inflection_weight, self.stop_weight)
+        losses = bc_losses(out, batch, self.aux_weight, self.inflection_weight, self.stop_weight,
+                           self.direction_weight)
         if self.debug_nan_at_step is not None and self.global_step == self.debug_nan_at_step:
             losses["loss"] = losses["loss"] * float("nan")
         finite = torch.isfinite(losses["loss"].detach()).float()
@@ -515,8 +577,10 @@ class BCModule(L.LightningModule):
         self.totals["steps"] += 1
         self.totals["samples"] += counts["n"]
         self.log("train/loss", losses["loss"], prog_bar=True, batch_size=n)
-        for k in ("loss_action", "loss_progress", "loss_goal_sensor"):
-            self.log(f"train/{k}", losses[k], batch_size=n)
+        for k in ("loss_action", "loss_progress", "loss_goal_sensor", "loss_goal_direction",
+                  "loss_path_direction", "loss_distance"):
+            if k in losses:
+                self.log(f"train/{k}", losses[k], batch_size=n)
         self.log("train/action_accuracy", counts["correct"] / n, prog_bar=True, batch_size=n)
         for a in range(NUM_ACTIONS):
             if counts["per_action_total"][a]:
@@ -542,6 +606,10 @@ class BCModule(L.LightningModule):
         self.log("train/grad_norm", norm)
 
     def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
+        step = int(self.global_step)
+        warm = max(20, int(self.optim_cfg["warmup_steps"]))
+        if self.time_schedule is not None and (step == warm or step > warm and step % 50 == 0):
+            self.time_schedule.refit(self.trainer)  # the step rate so far, evaluations included
         if self._t_start is not None and self.history:
             seconds = time.perf_counter() - self._t_start
             self.history[-1]["seconds"] = seconds
@@ -557,7 +625,8 @@ class BCModule(L.LightningModule):
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         out, state = self.agent.forward_sequence(batch, self._val_lanes)
         self._val_lanes = state.detach()
-        losses = bc_losses(out, batch, self.aux_weight, self.inflection_weight, self.stop_weight)
+        losses = bc_losses(out, batch, self.aux_weight, self.inflection_weight, self.stop_weight,
+                           self.direction_weight)
         counts = step_counts(out, batch)
         self._val_records.append({**counts, **{k: float(v) for k, v in losses.items()}})
         self.log("val/loss", losses["loss"], batch_size=max(counts["n"], 1), prog_bar=True)
@@ -568,6 +637,10 @@ class BCModule(L.LightningModule):
             self.log("val/action_accuracy", float(self.val_summary["action_accuracy"]))
             self.log("val/progress_mae", float(self.val_summary["progress_mae"]))
             self.log("val/goal_sensor_accuracy", float(self.val_summary["goal_sensor_accuracy"]))
+            for key in ("goal_direction_accuracy", "path_direction_accuracy", "distance_mae",
+                        "inflection_accuracy"):
+                if key in self.val_summary:
+                    self.log(f"val/{key}", float(self.val_summary[key]))
             for name, acc in self.val_summary["per_action_accuracy"].items():
                 if acc is not None:
                     self.log(f"val/accuracy_{name}", acc)
@@ -584,7 +657,9 @@ class BCModule(L.LightningModule):
         if lanes is not None:
             lanes = apply_to_collection(lanes, Tensor, lambda t: t.cpu())
         checkpoint[CKPT_KEY] = {"format_version": 1, "world_size": world, "lanes": lanes,
-                                "history": self.history, "totals": self.totals}
+                                "history": self.history, "totals": self.totals,
+                                "schedule": None if self.time_schedule is None
+                                else self.time_schedule.state_dict()}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         saved = checkpoint.get(CKPT_KEY)
@@ -592,6 +667,8 @@ class BCModule(L.LightningModule):
             return
         self.history = list(saved["history"])
         self.totals = dict(saved.get("totals", self.totals))
+        if self.time_schedule is not None and saved.get("schedule"):
+            self.time_schedule.load_state_dict(saved["schedule"])
         lanes, saved_world = saved["lanes"], int(saved.get("world_size", 1))
         world = self.trainer.world_size if self._trainer is not None else 1
         if lanes is not None and saved_world > 1:
@@ -612,14 +689,15 @@ class BCModule(L.LightningModule):
         params = [p for p in self.parameters() if p.requires_grad]  # not the frozen encoders
         opt = torch.optim.AdamW(params, lr=cfg["lr"], weight_decay=cfg["weight_decay"])
         max_steps = int(self.trainer.max_steps)
-        total = max_steps if max_steps > 0 else int(self.trainer.estimated_stepping_batches)
-        total = max(1, total)
-        warm = max(0, min(int(cfg["warmup_steps"]), total - 1))
+        fixed = max_steps if max_steps > 0 else int(self.trainer.estimated_stepping_batches)
+        fixed = max(1, fixed)
+        warm = max(0, min(int(cfg["warmup_steps"]), fixed - 1))
         floor = float(cfg["min_lr_ratio"])
 
         def factor(step: int) -> float:
             if step < warm:
                 return (step + 1) / warm
+            total = fixed if self.time_schedule is None else self.time_schedule.total
             t = min(1.0, (step - warm) / max(1, total - warm))
             return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * t))
 
@@ -697,7 +775,14 @@ def build_trainer(cfg: DictConfig, out: Path, has_val: bool, identity: dict[str,
         every_n_train_steps=cfg.checkpoint.every_n_steps, save_top_k=cfg.checkpoint.save_top_k,
         auto_insert_metric_name=False, enable_version_counter=False, save_last=False,
     )]
-    if has_val:  # the lowest validation loss so far: checkpoints/best.ckpt
+    sel = cfg.get("selection") or {}
+    if sel.get("episodes"):  # the best navigation so far: checkpoints/best.ckpt
+        callbacks.append(SuccessSelection(
+            out / cfg.checkpoint.dirname, sel.every_n_steps, sel.max_episodes,
+            episodes=sel.episodes, num_envs=sel.num_envs, vector=sel.vector, seed=sel.seed,
+            deterministic=sel.deterministic, stop_threshold=sel.stop_threshold,
+            max_steps=sel.max_steps))
+    elif has_val:  # the lowest validation loss so far: checkpoints/best.ckpt
         callbacks.append(L.callbacks.ModelCheckpoint(
             dirpath=str(out / cfg.checkpoint.dirname), filename="best", monitor="val/loss",
             mode="min", save_top_k=1, auto_insert_metric_name=False,
@@ -809,6 +894,10 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     module.progress = progress
     setup_s = time.perf_counter() - t0
     trainer, logger = build_trainer(cfg, out, data.val_set is not None, identity)
+    timer = any(isinstance(c, L.callbacks.Timer) for c in trainer.callbacks)
+    if cfg.optim.fit_to_time and timer and int(trainer.max_steps) > 0:
+        module.time_schedule = TimeFittedSchedule(int(trainer.max_steps))
+    selection = next((c for c in trainer.callbacks if isinstance(c, SuccessSelection)), None)
     ckpt_dir = out / cfg.checkpoint.dirname
     base: dict[str, Any] = {
         "experiment": identity.get("choices", {}).get("experiment"),
@@ -849,6 +938,8 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         trainer.save_checkpoint(final_ckpt, weights_only=False)
         if data.val_set is not None:  # the final figures come from a full pass of the final model
             trainer.validate(module, datamodule=data, verbose=False)
+    chosen = (best_checkpoint(trainer) if selection is None or final_ckpt is None
+              else selection.finish(trainer, module, final_ckpt))
     hist, totals = module.history, module.totals
     k = max(1, min(module._keep, round(totals["steps"] * cfg.final_fraction))) if hist else 0
     seconds = totals["seconds"]
@@ -865,7 +956,8 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         "setup_seconds": setup_s,
         "train_seconds": train_s,
         "checkpoint": final_ckpt,
-        **best_checkpoint(trainer),
+        "schedule_steps": None if module.time_schedule is None else module.time_schedule.total,
+        **chosen,
     }
     if trainer.is_global_zero:  # one metrics.json (DDP: rank 0's lanes and figures)
         write_metrics(out, metrics)
@@ -886,6 +978,10 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
               f"3-gram {bl['ngram_accuracy']:.3f}, majority {bl['majority_accuracy']:.3f}); at "
               f"inflection steps {va.get('inflection_accuracy', float('nan')):.3f} (3-gram "
               f"{bl['ngram_inflection_accuracy']:.3f})")
+        for key in ("goal_direction", "path_direction"):
+            if f"{key}_accuracy" in va:
+                print(f"validation {key.replace('_', ' ')} accuracy {va[f'{key}_accuracy']:.3f} "
+                      f"(majority bin {va[f'{key}_majority']:.3f})")
     return metrics
 
 

@@ -81,6 +81,12 @@ class Rnn(str, Enum):
     lstm = "lstm"
 
 
+class AuxFrom(str, Enum):
+    observation = "observation"
+    context = "context"
+    recurrent = "recurrent"
+
+
 @dataclass
 class EncoderConfig:
     """The learned panorama encoder (``tsgm.models.panorama.PanoramaEncoder``)."""
@@ -143,10 +149,17 @@ class AttentionConfig:
 
 @dataclass
 class PolicyConfig:
+    """The recurrent policy and its auxiliary heads (tsgm.models.policy)."""
+
     rnn: Rnn = Rnn.gru
     hidden_dim: int = 256
     num_layers: int = 1
     action_embed_dim: int = 32
+    #: what the aux heads read: observation ([x_t, x_g], the paper), context (every memory
+    #: context too, the reference implementation), recurrent (the RNN's output)
+    aux_from: AuxFrom = AuxFrom.observation
+    direction_bins: int = 0  # goal-relative heads (goal / path direction, distance); 0 = off
+    feed_aux: bool = False  # the heads' estimates are an input of the policy
 
 
 @dataclass
@@ -154,6 +167,7 @@ class ModelConfig:
     _target_: str = "tsgm.models.agent.TSGMAgent"
     dim: int = 128
     category_dim: int = 32
+    node_age: bool = False  # an embedding of each image node's age (current node: its own)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
     mixer: MixerConfig = field(default_factory=MixerConfig)
@@ -190,12 +204,15 @@ class LossConfig:
     the weighted mean NLL: ``inflection_weight`` at steps where the label changes (Wijmans et
     al. 2019: ~1 / p(inflection); 1 = off), ``stop_weight`` on STOP labels (1 = off);
     ``prev_action_dropout``: the probability a training step's previous-action input is
-    hidden (0 = off)."""
+    hidden (0 = off); ``direction_weight``: the goal-relative heads' loss (cross-entropy of the
+    goal and path directions, smooth L1 of log(1 + distance)), needed exactly when
+    ``model.policy.direction_bins > 0``."""
 
     aux_weight: float = 1.0
     inflection_weight: float = 1.0
     stop_weight: float = 1.0
     prev_action_dropout: float = 0.0
+    direction_weight: float = 0.0
 
 
 @dataclass
@@ -206,6 +223,22 @@ class OptimConfig:
     weight_decay: float = 1.0e-4
     warmup_steps: int = 100
     min_lr_ratio: float = 0.1
+    fit_to_time: bool = True  # with trainer.max_time: the schedule's length from the step rate
+
+
+@dataclass
+class SelectionConfig:
+    """best.ckpt by navigation (tsgm.train.selection): ``episodes`` null = off (val loss)."""
+
+    episodes: str | None = None
+    every_n_steps: int = 500
+    max_episodes: int | None = None
+    num_envs: int = 2
+    vector: str = "sync"
+    seed: int = 0
+    deterministic: bool = False
+    stop_threshold: float | None = None
+    max_steps: int = 200
 
 
 @dataclass
@@ -232,6 +265,7 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     trainer: Any = None
     logger: Any = None
