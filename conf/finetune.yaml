@@ -39,9 +39,10 @@ env:
   difficulty: [easy, medium, hard]
   episodes_per_house: 10
   max_steps: 500
-  success_distance: 1.0
+  success_distance: 1.0     # the reference trains with 0.5 (and evaluates at 1.0)
   success_reward: 10.0
-  slack_reward: -0.01
+  slack_reward: -0.001      # per step (the reference's; -0.01 with reward=progress before)
+  reward: paper             # paper: 0.2 max(progress, 0) + slack + 10 SPL on success | progress: d_{t-1} - d_t + slack + 10
   detector: gt
   sliding: true             # blocked forward steps slide along walls (false: stay put)
   max_stuck_steps: null     # truncate an episode after N blocked steps in a row
@@ -50,7 +51,8 @@ ppo:                        # habitat-baselines PPO defaults (src/tsgm/rl/schema
   num_envs: 4
   num_steps: 128
   total_frames: 10000000
-  lr: 2.5e-4
+  lr: 2.5e-4                # from scratch
+  lr_from_bc: 3.0e-6        # from a bc_checkpoint (the paper's range); null: lr
   anneal_lr: true
   gamma: 0.99
   gae_lambda: 0.95

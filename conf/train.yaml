@@ -78,6 +78,7 @@ selection:                  # best.ckpt by navigation instead of validation loss
   deterministic: false      # sampled actions, as tsgm-evaluate's default for learned agents
   stop_threshold: null      # the stop rule (tsgm-evaluate stop_threshold)
   max_steps: 200            # actions per episode (the evaluation's 500 is slower and rarely used)
+  stop_thresholds: []       # after training: the best agent played with each stop rule (null: sampled STOP); the best is stored in best.ckpt
 checkpoint:
   every_n_steps: 500
   save_top_k: 1             # periodic checkpoints kept (-1: all); last.ckpt at the end

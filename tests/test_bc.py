@@ -299,13 +299,14 @@ def test_selection_by_success_keeps_the_best_evaluated_checkpoint(tiny_data, tmp
     best.ckpt is the step with the best (success, SPL, -final distance), the earliest on a tie,
     and replaying best.ckpt through tsgm-evaluate gives exactly the figures recorded for it."""
     from tsgm.eval.evaluate import EvaluateConfig, evaluate
+    from tsgm.train.selection import better
 
     out = tmp_path / "sel"
     m = run(train_cfg(out, "debug=smoke", f"data_dir={tiny_data}", "~logger",
                       "trainer.max_steps=3", "checkpoint.every_n_steps=1", "optim.lr=0.05",
                       "selection.episodes=test_mini", "selection.every_n_steps=1",
                       "selection.max_episodes=2", "selection.max_steps=12",
-                      "selection.num_envs=2"), out)
+                      "selection.num_envs=2", "selection.stop_thresholds=[null,0.3]"), out)
     hist = m["selection"]["history"]
     assert [h["step"] for h in hist] == [1, 2, 3] and all(h["episodes"] == 2 for h in hist)
     key = [(h["success"], h["spl"], -h["distance_to_goal"], -h["step"]) for h in hist]
@@ -321,13 +322,28 @@ def test_selection_by_success_keeps_the_best_evaluated_checkpoint(tiny_data, tmp
     cfg = OmegaConf.structured(EvaluateConfig)
     for k, v in dict(agent="checkpoint", ckpt_path=m["best_checkpoint"], max_episodes=2,
                      max_steps=12, deterministic=False, num_envs=2, vector="sync",
-                     progress=False).items():
+                     progress=False, tuned_stop=False).items():
         OmegaConf.update(cfg, k, v)
     (tmp_path / "replay").mkdir()
     replay = evaluate(cfg, tmp_path / "replay")
     assert replay["overall"]["success"] == pytest.approx(best["success"])
     assert replay["overall"]["spl"] == pytest.approx(best["spl"])
     assert replay["overall"]["distance_to_goal"] == pytest.approx(best["distance_to_goal"])
+    assert replay["stop_rule"] == "config" and replay["stop_threshold"] is None
+    # the stop rule: best.ckpt's agent played with tau = 0.3 too; the better rule is stored
+    rule = m["stop_rule"]
+    table = {r["stop_threshold"]: r for r in rule["table"]}
+    assert set(table) == {None, 0.3} and table[None]["success"] == best["success"]
+    want = 0.3 if better(table[0.3], table[None]) else None
+    assert rule["stop_threshold"] == want
+    assert torch.load(m["best_checkpoint"], weights_only=True)["tsgm_stop_rule"][
+        "stop_threshold"] == want
+    OmegaConf.update(cfg, "tuned_stop", True)  # tsgm-evaluate's default: the stored rule
+    (tmp_path / "tuned").mkdir()
+    tuned = evaluate(cfg, tmp_path / "tuned")
+    assert tuned["stop_rule"] == "tuned" and tuned["stop_threshold"] == want
+    assert tuned["overall"]["distance_to_goal"] == pytest.approx(
+        table[want]["distance_to_goal"])
 
 
 def test_goal_directed_options_train_and_report_and_mismatches_are_refused(tiny_data, tmp_path):

@@ -99,6 +99,38 @@ def test_oracle_episode_through_the_env_succeeds_with_metrics(env):
         assert sum(rewards) == pytest.approx(total, abs=0.01)
 
 
+def test_paper_reward_by_hand():
+    """reward="paper" (the authors'): 0.2 * max(d_{t-1} - d_t, 0) + slack per step, and
+    10 * SPL on a successful STOP; a turn (no progress) earns the slack alone, a step away from
+    the goal never costs more than the slack."""
+    e = gym.make("tsgm/ImageGoalNav-v0", split="test_mini", reward="paper", slack_reward=-0.001)
+    _, info = e.reset(options={"episode_index": 0})
+    u = e.unwrapped
+    rewards, dists, done = [], [info["distance_to_goal"]], False
+    _, r, *_ = e.step(Action.TURN_LEFT)
+    assert r == pytest.approx(-0.001)
+    _, r, *_ = e.step(Action.TURN_RIGHT)
+    first = True
+    while not done:
+        # a detour first (about turn, 6 forward steps: a path longer than the geodesic),
+        # then the oracle to the goal
+        a = [Action.TURN_LEFT] * 18 + [Action.MOVE_FORWARD] * 6 if first else [u.oracle_action()]
+        first = False
+        for act in a:
+            _, r, term, trunc, info = e.step(act)
+            rewards.append(r)
+            dists.append(info["distance_to_goal"])
+            done = term or trunc
+    assert term and info["success"]
+    for k, r in enumerate(rewards[:-1]):  # the moves and turns
+        assert r == pytest.approx(0.2 * max(dists[k] - dists[k + 1], 0.0) - 0.001, abs=1e-9)
+    assert rewards[-1] == pytest.approx(10 * info["spl"] - 0.001, abs=1e-9)  # STOP: no move
+    assert 0 < info["spl"] < 0.99  # the detour: a bonus below the full 10
+    with pytest.raises(ValueError, match="reward must be one of"):
+        gym.make("tsgm/ImageGoalNav-v0", split="test_mini", reward="dense")
+    e.close()
+
+
 def test_stop_far_from_goal_fails():
     e = gym.make("tsgm/ImageGoalNav-v0", split="test_mini")
     e.reset(options={"episode_index": 25})  # a hard episode: start is >= 5 m away

@@ -140,6 +140,8 @@ def test_finetune_from_a_bc_checkpoint_standalone(tmp_path, smoke_checkpoint):
     assert m["source"].endswith("last.ckpt") and m["descriptor_fit_frames"] == 0
     assert m["updates"] == 2 and m["sps"] > 0
     assert m["config"]["model"]["dim"] == 32
+    assert m["lr"] == pytest.approx(3e-6)  # ppo.lr_from_bc, not the from-scratch ppo.lr
+    assert m["config"]["env"]["reward"] == "paper"
     # the BC agent's weights were the starting point: BC's model config, BC's fitted descriptor
     bc_agent, ft_agent = load_agent(smoke_checkpoint), load_agent(ft / "checkpoints" / "last.pt")
     assert torch.equal(bc_agent.graph_encoders.image.mean, ft_agent.graph_encoders.image.mean)

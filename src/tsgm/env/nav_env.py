@@ -34,8 +34,11 @@ it. ``None`` (the default, and the fixed evaluation sets') never ends an episode
 ``info["stuck"]`` says it happened. ``path_length`` adds what a step travelled (a slide: to the
 wall, then along it).
 
-Reward (the paper's, used by PPO): geodesic progress ``d_{t-1} - d_t`` minus a small per-step
-slack, plus ``success_reward`` (10) on a successful stop. Success = STOP within
+Reward (used by PPO), ``reward``: ``"progress"``, geodesic progress ``d_{t-1} - d_t`` plus a
+small per-step ``slack_reward``, plus ``success_reward`` (10) on a successful stop; or
+``"paper"``, the authors' image-goal reward (their ``env_utils/imagegoal_env.py``):
+``0.2 * max(d_{t-1} - d_t, 0)`` plus the slack (-0.001 in their config) plus ``success_reward *
+SPL`` on a successful stop. Success = STOP within
 ``success_distance`` (1 m, geodesic). SPL = S * l / max(p, l). Soft SPL (habitat) =
 (1 - d_T / d_0) * l / max(p, l) (:mod:`tsgm.env.measures`; both 0 until the episode ends). The
 episode ends on STOP, or is truncated after ``max_steps`` (a STOP on the last allowed step
@@ -77,6 +80,8 @@ from tsgm.sim.splits import SPLITS
 
 MAX_INSTANCE_ID = 10_000
 STUCK_DISTANCE = 0.01
+REWARDS = ("progress", "paper")
+PAPER_PROGRESS_SCALE = 0.2  # the reference's weight on geodesic progress (reward="paper")
 """Metres: a blocked forward step that moves less than this is a stuck step."""
 
 
@@ -102,6 +107,7 @@ class ImageGoalNavEnv(gym.Env):
         success_distance: float = 1.0,
         success_reward: float = 10.0,
         slack_reward: float = -0.01,
+        reward: str = "progress",
         forward_step: float = 0.25,
         turn_angle_deg: float = 10.0,
         actuation_noise: ActuationNoise | dict | None = None,
@@ -131,6 +137,9 @@ class ImageGoalNavEnv(gym.Env):
         self.success_distance = float(success_distance)
         self.success_reward = float(success_reward)
         self.slack_reward = float(slack_reward)
+        if reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
+        self.reward = reward
         self.forward_step = float(forward_step)
         self.turn_angle = math.radians(turn_angle_deg)
         self.actuation_noise = actuation_noise
@@ -322,13 +331,19 @@ class ImageGoalNavEnv(gym.Env):
             self._stuck_run = 0
         self.steps += 1
         self._distance = float(self._field.distance(self.position))
-        reward = (prev - self._distance) + self.slack_reward
+        progress = prev - self._distance
+        if self.reward == "paper":
+            progress = PAPER_PROGRESS_SCALE * max(progress, 0.0)
+        reward = progress + self.slack_reward
         terminated = act == Action.STOP
         if terminated:
             self.stopped = True
             self._success = stop_succeeds(self._distance, self.success_distance)
             if self._success:
-                reward += self.success_reward
+                bonus = 1.0
+                if self.reward == "paper":
+                    bonus = spl(True, self.episode.geodesic_distance, self.path_length)
+                reward += self.success_reward * bonus
         self.stuck = (not terminated and self.max_stuck_steps is not None
                       and self._stuck_run >= self.max_stuck_steps)
         truncated = not terminated and (self.steps >= self.max_steps or self.stuck)
@@ -434,4 +449,4 @@ def _det_obs(det: Detections, prefix: str) -> dict[str, np.ndarray]:
 
 
 # path_type_of / replace are re-exported for convenience of callers building custom episodes
-__all__ = ["ImageGoalNavEnv", "path_type_of", "replace"]
+__all__ = ["REWARDS", "ImageGoalNavEnv", "path_type_of", "replace"]

@@ -63,6 +63,7 @@ class EvaluateConfig:
     max_stuck_steps: int | None = None  # end an episode after N blocked steps in a row
     deterministic: bool = True
     stop_threshold: float | None = None  # checkpoint agent: STOP iff p(STOP) >= this
+    tuned_stop: bool = True  # stop_threshold null: the rule tuned at training, if the ckpt has one
     detector: str = "gt"
     device: str = "cpu"
     seed: int = 0
@@ -127,20 +128,30 @@ class CheckpointAgent:
     paper's localisation measure (:class:`~tsgm.eval.localization.AgentLocalization`)."""
 
     def __init__(self, path: str | Any, deterministic: bool, seed: int, num_lanes: int,
-                 device: str = "cpu", stop_threshold: float | None = None) -> None:
+                 device: str = "cpu", stop_threshold: float | None = None,
+                 tuned_stop: bool = False) -> None:
         """``path``: a ``tsgm-train`` checkpoint, or a ``TSGMAgent`` already in memory (the
-        training-time selection evaluates the module's own agent)."""
+        training-time selection evaluates the module's own agent). ``tuned_stop``: with
+        ``stop_threshold`` None, the stop rule the checkpoint's selection tuned, if any
+        (``stop_rule`` records what was used)."""
         import torch
 
-        from tsgm.train.bc import load_agent
+        from tsgm.train.bc import agent_from_checkpoint, read_agent_checkpoint
+        from tsgm.train.selection import STOP_RULE_KEY
 
+        self.stop_rule = "config"
         if not isinstance(path, (str, Path)):
             self.agent = path
             device = str(path.device)
         elif not Path(path).is_file():
             raise FileNotFoundError(f"ckpt_path: no checkpoint at {path}")
         else:
-            self.agent = load_agent(path, map_location=device)
+            ckpt = read_agent_checkpoint(path, map_location=device)
+            self.agent = agent_from_checkpoint(ckpt, path).to(device).eval()
+            tuned = ckpt.get(STOP_RULE_KEY)
+            if tuned_stop and stop_threshold is None and tuned is not None:
+                stop_threshold = tuned["stop_threshold"]
+                self.stop_rule = "tuned"
         self.deterministic = deterministic
         self.stop_threshold = stop_threshold
         self.generator = torch.Generator(device=device).manual_seed(seed)
@@ -214,7 +225,7 @@ def make_agent(cfg: DictConfig, num_lanes: int = 1):
         if not cfg.ckpt_path:
             raise ValueError("agent=checkpoint needs ckpt_path=<a tsgm-train .ckpt>")
         return CheckpointAgent(cfg.ckpt_path, cfg.deterministic, cfg.seed, num_lanes, cfg.device,
-                               cfg.stop_threshold)
+                               cfg.stop_threshold, cfg.tuned_stop)
     raise ValueError(f"agent={cfg.agent!r}: choose one of {', '.join(AGENTS)}")
 
 
@@ -584,6 +595,8 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
             "episodes_per_minute": len(todo) / max(elapsed, 1e-9) * 60,
             "figures": [] if figures is None else figures.files, **summary,
             **({} if localization is None else {"localization": localization}),
+            "stop_threshold": getattr(agent, "stop_threshold", None),
+            "stop_rule": getattr(agent, "stop_rule", None),
             "config": plain_config(cfg)}
 
 

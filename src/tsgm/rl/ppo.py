@@ -242,7 +242,8 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
     ac.to(device)
     agent = ac.agent
     params = [q for q in ac.parameters() if q.requires_grad]  # the frozen encoders are not
-    optimizer = torch.optim.Adam(params, lr=p.lr, eps=p.adam_eps)
+    base_lr = p.lr_from_bc if cfg.bc_checkpoint and p.lr_from_bc is not None else p.lr
+    optimizer = torch.optim.Adam(params, lr=base_lr, eps=p.adam_eps)
     B, T = int(p.num_envs), int(p.num_steps)
     num_updates = max(1, int(p.total_frames) // (B * T))
     start_update, global_step, history = 0, 0, []
@@ -319,7 +320,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
                    unit="update")
         for update in range(start_update, num_updates):
             t0 = time.perf_counter()
-            lr = p.lr * (1.0 - update / num_updates) if p.anneal_lr else p.lr
+            lr = base_lr * (1.0 - update / num_updates) if p.anneal_lr else base_lr
             for group in optimizer.param_groups:
                 group["lr"] = lr
 
@@ -482,7 +483,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
         "num_envs": B, "env_groups": G, "num_steps": T, "stop_reason": stop_reason,
         "device": str(device),
         "sps": float(np.mean([r["sps"] for r in new_rows])) if new_rows else float("nan"),
-        "seconds": elapsed, "descriptor_fit_frames": fitted,
+        "seconds": elapsed, "descriptor_fit_frames": fitted, "lr": base_lr,
         "checkpoint": str(ckpt_dir / "last.pt"),
         "best_checkpoint": str(ckpt_dir / "best.pt") if best_success is not None else None,
         "best_success": best_success,

@@ -35,7 +35,10 @@ class FinetuneEnvConfig:
     max_steps: int = 500
     success_distance: float = 1.0
     success_reward: float = 10.0  # the paper's +10
-    slack_reward: float = -0.01  # per step
+    slack_reward: float = -0.001  # per step (the reference's)
+    #: progress: d_{t-1} - d_t + slack + success_reward; paper: the authors' 0.2 max(progress,
+    #: 0) + slack + success_reward * SPL (with slack_reward -0.001 as theirs)
+    reward: str = "paper"
     detector: str = "gt"  # gt | noisy
     sliding: bool = True  # blocked forward steps slide along the obstacle (habitat-sim)
     max_stuck_steps: int | None = None  # truncate after this many blocked steps in a row
@@ -50,7 +53,10 @@ class PPOConfig:
     env_groups: int = 1
     num_steps: int = 128  # rollout length per env (T)
     total_frames: int = 10_000_000  # the paper's 10M
-    lr: float = 2.5e-4
+    lr: float = 2.5e-4  # from scratch
+    #: from a bc_checkpoint: the paper's fine-tuning rate (the reference's 3e-6; a BC policy
+    #: unlearns its imitation at from-scratch rates); null: lr
+    lr_from_bc: float | None = 3.0e-6
     anneal_lr: bool = True  # linear decay to 0 over total_frames
     adam_eps: float = 1.0e-5
     gamma: float = 0.99

@@ -781,7 +781,7 @@ def build_trainer(cfg: DictConfig, out: Path, has_val: bool, identity: dict[str,
             out / cfg.checkpoint.dirname, sel.every_n_steps, sel.max_episodes,
             episodes=sel.episodes, num_envs=sel.num_envs, vector=sel.vector, seed=sel.seed,
             deterministic=sel.deterministic, stop_threshold=sel.stop_threshold,
-            max_steps=sel.max_steps))
+            max_steps=sel.max_steps, stop_thresholds=list(sel.stop_thresholds)))
     elif has_val:  # the lowest validation loss so far: checkpoints/best.ckpt
         callbacks.append(L.callbacks.ModelCheckpoint(
             dirpath=str(out / cfg.checkpoint.dirname), filename="best", monitor="val/loss",

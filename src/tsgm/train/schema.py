@@ -239,6 +239,9 @@ class SelectionConfig:
     deterministic: bool = False
     stop_threshold: float | None = None
     max_steps: int = 200
+    #: stop rules the best agent is played with after training (null: sampled STOP); the
+    #: best is stored in best.ckpt for tsgm-evaluate
+    stop_thresholds: list[Any] = field(default_factory=list)
 
 
 @dataclass

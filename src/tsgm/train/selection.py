@@ -12,6 +12,12 @@ then the earlier step. Its history and the best
 so far travel in the checkpoints, so a resumed run keeps selecting among all its evaluations.
 The evaluation time counts against ``trainer.max_time``.
 
+``selection.stop_thresholds`` (a list; ``null`` in it: STOP sampled like any action): after
+training, the best agent is played again with each stop rule (:func:`tsgm.models.agent.
+choose_actions`) and the best rule is stored in ``best.ckpt`` (``STOP_RULE_KEY``), with the
+table it was chosen from; ``tsgm-evaluate`` uses it when its own ``stop_threshold`` is null
+(``tuned_stop=false`` ignores it).
+
 :class:`TimeFittedSchedule`: a cosine schedule cut by a time cap never decays (the reproduce
 preset's 15 min ended it at 43 %). With ``optim.fit_to_time`` and ``trainer.max_time``, the
 schedule's length is re-estimated from the measured step rate (evaluations included) after
@@ -29,7 +35,9 @@ from typing import Any
 import lightning.pytorch as L
 import numpy as np
 
-__all__ = ["SuccessSelection", "TimeFittedSchedule", "better"]
+__all__ = ["STOP_RULE_KEY", "SuccessSelection", "TimeFittedSchedule", "better"]
+
+STOP_RULE_KEY = "tsgm_stop_rule"  #: the tuned stop rule in a checkpoint
 
 
 def better(a: dict[str, Any], b: dict[str, Any] | None) -> bool:
@@ -49,7 +57,7 @@ class SuccessSelection(L.Callback):
     first n of the set."""
 
     def __init__(self, dirpath: str | Path, every_n_steps: int, max_episodes: int | None = None,
-                 **evaluate: Any) -> None:
+                 stop_thresholds: list[float | None] | None = None, **evaluate: Any) -> None:
         if every_n_steps < 1:
             raise ValueError(f"selection.every_n_steps must be >= 1, got {every_n_steps}")
         if max_episodes is not None and max_episodes < 1:
@@ -59,6 +67,10 @@ class SuccessSelection(L.Callback):
         self.every_n_steps = int(every_n_steps)
         self.indices = None if max_episodes is None else list(range(int(max_episodes)))
         self.evaluate = evaluate
+        self.stop_thresholds = list(stop_thresholds or [])
+        for tau in self.stop_thresholds:
+            if tau is not None and not 0.0 < float(tau) <= 1.0:
+                raise ValueError(f"selection.stop_thresholds: {tau} is not in (0, 1] (or null)")
         self.history: list[dict[str, Any]] = []
         self.best: dict[str, Any] | None = None
         self.seconds = 0.0
@@ -69,20 +81,20 @@ class SuccessSelection(L.Callback):
 
     # -- evaluation ----------------------------------------------------------------------------
 
-    def _play(self, trainer: L.Trainer, module: L.LightningModule) -> dict[str, Any]:
-        """Evaluate the module's agent (rank 0 plays; every rank gets the figures)."""
+    def _score(self, agent: Any, **override: Any) -> dict[str, Any]:
         from tsgm.eval.evaluate import evaluate_in_memory
 
+        rows = evaluate_in_memory(agent, indices=self.indices, **{**self.evaluate, **override})
+        return {"episodes": len(rows),
+                **{k: float(np.mean([r[k] for r in rows]))
+                   for k in ("success", "spl", "distance_to_goal", "collisions", "steps")}}
+
+    def _play(self, trainer: L.Trainer, module: L.LightningModule) -> dict[str, Any]:
+        """Evaluate the module's agent (rank 0 plays; every rank gets the figures)."""
         t0 = time.perf_counter()
         result: dict[str, Any] | None = None
         if trainer.is_global_zero:
-            rows = evaluate_in_memory(module.agent, indices=self.indices, **self.evaluate)
-            result = {"step": int(trainer.global_step), "episodes": len(rows),
-                      "success": float(np.mean([r["success"] for r in rows])),
-                      "spl": float(np.mean([r["spl"] for r in rows])),
-                      "distance_to_goal": float(np.mean([r["distance_to_goal"] for r in rows])),
-                      "collisions": float(np.mean([r["collisions"] for r in rows])),
-                      "steps": float(np.mean([r["steps"] for r in rows]))}
+            result = {"step": int(trainer.global_step), **self._score(module.agent)}
         result = trainer.strategy.broadcast(result, src=0)
         result["seconds"] = time.perf_counter() - t0
         self.seconds += result["seconds"]
@@ -116,12 +128,48 @@ class SuccessSelection(L.Callback):
                 self.best = result
                 if trainer.is_global_zero:
                     shutil.copyfile(last_checkpoint, self.best_path)
+        stop_rule = None
+        if self.stop_thresholds and self.best is not None and trainer.is_global_zero:
+            stop_rule = self.tune_stop_rule()
         return {"best_checkpoint": str(self.best_path) if self.best else None,
+                "stop_rule": stop_rule,
                 "best_success": None if self.best is None else self.best["success"],
                 "best_spl": None if self.best is None else self.best["spl"],
                 "best_step": None if self.best is None else self.best["step"],
                 "selection": {"episodes": self.evaluate.get("episodes"),
                               "history": self.history, "seconds": self.seconds}}
+
+    def tune_stop_rule(self) -> dict[str, Any]:
+        """Play best.ckpt's agent with every rule of ``stop_thresholds`` (the selection's own
+        rule is already scored), store the best in best.ckpt; returns what was stored."""
+        import torch
+
+        from tsgm.train.bc import agent_from_checkpoint, read_agent_checkpoint
+
+        t0 = time.perf_counter()
+        own = self.evaluate.get("stop_threshold")
+        table = [{"stop_threshold": own, **{k: self.best[k] for k in
+                                            ("episodes", "success", "spl", "distance_to_goal",
+                                             "collisions", "steps")}}]
+        ckpt = read_agent_checkpoint(self.best_path)
+        agent = agent_from_checkpoint(ckpt, self.best_path)
+        for tau in self.stop_thresholds:
+            if tau == own or any(r["stop_threshold"] == tau for r in table):
+                continue
+            table.append({"stop_threshold": tau, **self._score(agent, stop_threshold=tau)})
+        chosen = table[0]
+        for row in table[1:]:
+            if better(row, chosen):
+                chosen = row
+        rule = {"stop_threshold": chosen["stop_threshold"],
+                "episodes": self.evaluate.get("episodes"), "table": table,
+                "seconds": time.perf_counter() - t0}
+        ckpt[STOP_RULE_KEY] = rule
+        tmp = self.best_path.with_suffix(".tmp")
+        torch.save(ckpt, tmp)
+        tmp.replace(self.best_path)  # a kill mid-write leaves the old best.ckpt whole
+        self.seconds += rule["seconds"]
+        return rule
 
     # -- resumable -----------------------------------------------------------------------------
 
