@@ -43,6 +43,7 @@ model:
   _target_: tsgm.models.agent.TSGMAgent
   dim: 128                  # d: node states, queries, embeddings
   category_dim: 32          # object category embedding (two-layer network, Appendix B)
+  fusion: late              # late: observation and goal encoded apart (the paper) | early: the goal's channels stacked onto each observation's (FGPrompt)
   node_age: false           # an embedding of each image node's age (the current node its own): a "where am I" cue
   memory:
     type: graph             # graph | none (rgbd_rl)

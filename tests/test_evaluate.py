@@ -98,6 +98,12 @@ def test_trained_checkpoint_runs_through_the_evaluator(tmp_path, trained_ckpt):
     assert loc["attention"]["overall"] == int(row["loc_attention_correct"]) / 20
     assert loc["current_node"]["overall"] == int(row["loc_current_node_correct"]) / 20
     assert "## Localisation" in (out / "results.md").read_text()
+    # p(STOP) and s^ by distance: one entry per act, all 20 of them; argmax never stopped, so
+    # no step had p(STOP) >= 0.5 (STOP would have been the argmax)
+    prof = m["stop_profile"]
+    assert sum(r["steps"] for r in prof) == 20
+    assert all(r["p_stop_at_least_half"] in (None, 0.0) for r in prof)
+    assert (out / "stop_profile.png").is_file()
 
 
 def test_agent_localization_scores_attention_and_current_node():
@@ -250,3 +256,31 @@ def test_resume_drops_a_torn_line_and_refuses_another_set(tmp_path):
     (other / "episodes.jsonl").write_text(json.dumps({"index": 0, "episode_id": "val-1"}) + "\n")
     with pytest.raises(ValueError, match="resume into a fresh hydra.run.dir"):
         evaluate(_cfg(max_episodes=1), other)
+
+
+def test_stop_profile_bins_by_hand():
+    import math
+    from types import SimpleNamespace
+
+    import torch
+
+    from tsgm.eval.evaluate import StopProfile
+
+    prof = StopProfile()
+    ln3 = math.log(3)
+    # lane 0: logits (ln 3, 0, 0, 0) -> p(STOP) = 3 / 6 = 0.5; lane 1: uniform -> 0.25; lane 2
+    # idle (NaN distance): not counted
+    logits = torch.tensor([[[ln3, 0, 0, 0]], [[0.0, 0, 0, 0]], [[9.0, 0, 0, 0]]])
+    out = SimpleNamespace(logits=logits,
+                          goal_sensor=torch.tensor([[0.9], [0.2], [0.5]]))
+    prof.add(SimpleNamespace(out=out), np.array([0.3, 1.5, np.nan]))
+    prof.add(SimpleNamespace(out=out), np.array([0.7, 9.0, 2.0]))
+    rows = {r["distance"]: r for r in prof.summary()}
+    assert rows["0-0.5 m"]["steps"] == 1 and rows["0-0.5 m"]["p_stop"] == pytest.approx(0.5)
+    assert rows["0-0.5 m"]["p_stop_at_least_half"] == 1.0
+    assert rows["0.5-1 m"]["goal_sensor"] == pytest.approx(0.9)
+    assert rows["1-2 m"]["p_stop"] == pytest.approx(0.25)
+    assert rows["2-4 m"]["p_stop"] > 0.99  # lane 2 at 2.0 m: the 2-4 m bin (edges left-closed)
+    assert rows["4-inf m"]["steps"] == 1 and rows["4-inf m"]["p_stop_at_least_half"] == 0.0
+    assert StopProfile().summary() is None
+    prof.add(SimpleNamespace(out=None), np.array([1.0]))  # agents without outputs: nothing

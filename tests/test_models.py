@@ -386,6 +386,7 @@ def test_forward_sequence_equals_act_step_by_step():
     dict(node_age=True),
     dict(policy=dict(aux_from="context", direction_bins=12, feed_aux=True)),
     dict(policy=dict(aux_from="recurrent", direction_bins=12, feed_aux=True)),
+    dict(fusion="early"),
 ])
 def test_goal_directed_options_keep_sequence_and_act_equal(over):
     """The node-age cue and the aux heads' sources through forward_sequence == act() step by
@@ -413,6 +414,28 @@ def test_goal_directed_options_keep_sequence_and_act_equal(over):
         agent.node_age = None
         assert not torch.allclose(agent.forward_sequence(batch)[0].logits, out.logits,
                                   atol=1e-4)
+
+
+def test_early_fusion_sees_the_goal_in_every_frame():
+    """fusion=early: the panorama encoder takes observation and goal stacked (8 channels), so
+    a frame's embedding changes with the goal; late fusion's does not."""
+    g = torch.Generator().manual_seed(0)
+    rgb = torch.randint(0, 256, (2, H, W, 3), generator=g, dtype=torch.uint8)
+    depth = torch.rand(2, H, W, generator=g) * 5
+    goal_a = torch.randint(0, 256, (2, H, W, 3), generator=g, dtype=torch.uint8)
+    goal_b = torch.randint(0, 256, (2, H, W, 3), generator=g, dtype=torch.uint8)
+    valid = torch.ones(2, dtype=torch.bool)
+    early = small_agent(fusion="early")
+    assert early.encoder.trunk[0].conv.in_channels == 8
+    a = early._embed_frames(rgb, depth, valid, goal_a, depth)
+    b = early._embed_frames(rgb, depth, valid, goal_b, depth)
+    assert not torch.allclose(a, b)
+    late = small_agent()
+    assert late.encoder.trunk[0].conv.in_channels == 4
+    with pytest.raises(ValueError, match="fusion must be one of"):
+        small_agent(fusion="middle")
+    with pytest.raises(ValueError, match="needs the goal"):
+        early.encoder(rgb, depth)
 
 
 def test_windows_carry_rnn_and_graph_state():

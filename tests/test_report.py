@@ -93,3 +93,29 @@ def test_report_stage_standalone_and_bad_inputs(runs, tmp_path):
     (bad / "metrics.json").write_text("{not json")
     with pytest.raises(ValueError, match="bad/metrics.json: not valid JSON"):
         load_run(bad)
+
+
+def test_a_single_validation_point_is_a_marker_at_its_step(tmp_path):
+    """A BC log with training points at steps 0..99 and one validation point at step 51: the
+    val panel spans the training steps and draws the point as a marker near 51 % of the axis,
+    not a line over the whole panel (what a lone point plotted as a line looked like)."""
+    from tsgm.viz.report import Run, learning_curves
+
+    run_dir = tmp_path / "train_x"
+    (run_dir / "csv").mkdir(parents=True)
+    with (run_dir / "csv" / "metrics.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["step", "train/loss", "val/loss"])
+        w.writeheader()
+        for step in range(100):
+            w.writerow({"step": step, "train/loss": 2.0 - step / 100})
+        w.writerow({"step": 51, "val/loss": 1.2})
+    png = learning_curves(Run(run_dir, "train", {}), tmp_path / "c.png")
+    img = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    panel = img[:, img.shape[1] // 2:]  # the second panel: val/loss
+    blue = np.abs(panel - [31, 119, 180]).max(-1) < 40
+    cols = np.nonzero(blue.any(0))[0]
+    assert 0 < len(cols) < 15  # a marker a few pixels wide
+    train = np.abs(img[:, : img.shape[1] // 2] - [31, 119, 180]).max(-1) < 40
+    t_cols = np.nonzero(train.any(0))[0]  # the training curve spans the axis: its extent
+    frac = (cols.mean() - t_cols.min()) / (t_cols.max() - t_cols.min())
+    assert 0.4 < frac < 0.62

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
@@ -289,8 +290,72 @@ class _Figures:
                                                   self.cfg.video_every)]
 
 
-def run_episode(env, agent, index: int, seed: int, figures: _Figures | None = None
-                ) -> dict[str, Any]:
+STOP_PROFILE_BINS = (0.0, 0.5, 1.0, 2.0, 4.0, math.inf)  #: geodesic metres to the goal
+
+
+class StopProfile:
+    """A learned agent's p(STOP) and goal-sensor estimate s^ against the geodesic distance to
+    the goal at the step it acted (bins :data:`STOP_PROFILE_BINS`): STOP should be likely
+    within the 1 m success radius and rare beyond it, and s^ should follow. Agents without
+    outputs (oracle, random) record nothing."""
+
+    def __init__(self) -> None:
+        n = len(STOP_PROFILE_BINS) - 1
+        self.steps = np.zeros(n, np.int64)
+        self.p_stop = np.zeros(n)
+        self.goal_sensor = np.zeros(n)
+        self.stop_likely = np.zeros(n, np.int64)  # steps with p(STOP) >= 0.5
+
+    def add(self, agent: Any, distances: np.ndarray) -> None:
+        out = getattr(agent, "out", None)
+        if out is None:
+            return
+        p = out.logits[:, 0].float().softmax(-1)[:, 0].cpu().numpy()
+        s = out.goal_sensor[:, 0].float().cpu().numpy()
+        ok = np.isfinite(distances)
+        b = np.digitize(distances[ok], STOP_PROFILE_BINS[1:-1])
+        np.add.at(self.steps, b, 1)
+        np.add.at(self.p_stop, b, p[ok])
+        np.add.at(self.goal_sensor, b, s[ok])
+        np.add.at(self.stop_likely, b, (p[ok] >= 0.5).astype(np.int64))
+
+    def summary(self) -> list[dict[str, Any]] | None:
+        if not self.steps.any():
+            return None
+        edges = STOP_PROFILE_BINS
+        return [{"distance": f"{edges[i]:g}-{edges[i + 1]:g} m", "steps": int(n),
+                 "p_stop": float(self.p_stop[i] / n) if n else None,
+                 "goal_sensor": float(self.goal_sensor[i] / n) if n else None,
+                 "p_stop_at_least_half": float(self.stop_likely[i] / n) if n else None}
+                for i, n in enumerate(self.steps)]
+
+
+def stop_profile_figure(rows: list[dict[str, Any]], out_png: Path, title: str) -> Path:
+    """Bars of mean p(STOP) and s^ per distance bin, the 1 m success radius marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.0, 2.8))
+    x = np.arange(len(rows))
+    for k, (key, label) in enumerate((("p_stop", "mean p(STOP)"),
+                                      ("goal_sensor", "mean goal sensor")), ):
+        ax.bar(x + (k - 0.5) * 0.38, [r[key] or 0.0 for r in rows], 0.38, label=label)
+    ax.axvline(1.5, color="k", ls=":", lw=1)  # between the 0.5-1 and 1-2 m bins
+    ax.set_xticks(x, [f"{r['distance']}\n({r['steps']})" for r in rows], fontsize=7)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("geodesic distance to the goal (steps)", fontsize=8)
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def run_episode(env, agent, index: int, seed: int, figures: _Figures | None = None,
+                profile: StopProfile | None = None) -> dict[str, Any]:
     """One episode in one env (``num_envs=1``)."""
     obs, info = env.reset(seed=seed, options={"episode_index": index})
     agent.start([0], [index])
@@ -300,6 +365,8 @@ def run_episode(env, agent, index: int, seed: int, figures: _Figures | None = No
     done = False
     while not done:
         action = int(agent.act(obs, oracle, np.array([info["agent_position"]]))[0])
+        if profile is not None:
+            profile.add(agent, np.array([info["distance_to_goal"]]))
         if figures is not None:
             figures.acted(agent, 0, obs)
         obs, _, term, trunc, info = env.step(action)
@@ -312,7 +379,8 @@ def run_episode(env, agent, index: int, seed: int, figures: _Figures | None = No
 
 
 def run_vector(envs, agent, todo: Sequence[int], seed: int,
-               on_row: Callable[[dict[str, Any]], None], figures: _Figures | None = None) -> None:
+               on_row: Callable[[dict[str, Any]], None], figures: _Figures | None = None,
+               profile: StopProfile | None = None) -> None:
     """The episodes ``todo`` over the lanes of ``envs`` (:func:`make_eval_vector_env`, at most
     ``len(todo)`` lanes): each lane takes the next unplayed episode when its own ends; the
     finished lanes are reset together (one ``reset_mask`` call) before the next step."""
@@ -324,14 +392,18 @@ def run_vector(envs, agent, todo: Sequence[int], seed: int,
     obs, infos = envs.reset(seed=[seed + i for i in playing], options={"episode_index": playing})
     agent.start(range(B), playing)
     positions = np.full((B, 2), np.nan)  # each lane's true position; NaN: idle (scoring only)
+    distances = np.full(B, np.nan)  # each lane's geodesic distance to its goal (profile only)
     for lane in range(B):
         positions[lane] = lane_info(infos, lane)["agent_position"]
+        distances[lane] = lane_info(infos, lane)["distance_to_goal"]
     if figures is not None:
         for lane, index in enumerate(playing):
             figures.start(lane, index, lane_info(infos, lane))
     oracle = lambda: envs.call("oracle_action")  # noqa: E731
     while any(i != IDLE for i in playing):
         actions = agent.act(obs, oracle, positions)
+        if profile is not None:
+            profile.add(agent, distances)
         active = [lane for lane in range(B) if playing[lane] != IDLE]
         if figures is not None:
             for lane in active:
@@ -343,6 +415,7 @@ def run_vector(envs, agent, todo: Sequence[int], seed: int,
             if figures is not None:
                 figures.stepped(lane, info)
             positions[lane] = info["agent_position"]
+            distances[lane] = info["distance_to_goal"]
             if term[lane] or trunc[lane]:
                 on_row(_row(info, playing[lane]) | agent.episode_stats(lane))
                 if figures is not None:
@@ -350,6 +423,7 @@ def run_vector(envs, agent, todo: Sequence[int], seed: int,
                 done[lane] = True
                 playing[lane] = queue.popleft() if queue else IDLE
                 positions[lane] = np.nan
+                distances[lane] = np.nan
         if not done.any():
             continue
         seeds = [seed + playing[b] if done[b] and playing[b] != IDLE else None for b in range(B)]
@@ -359,6 +433,7 @@ def run_vector(envs, agent, todo: Sequence[int], seed: int,
         agent.start(started, [playing[b] for b in started])
         for lane in started:
             positions[lane] = lane_info(infos, lane)["agent_position"]
+            distances[lane] = lane_info(infos, lane)["distance_to_goal"]
         if figures is not None:
             for lane in started:
                 figures.start(lane, playing[lane], lane_info(infos, lane))
@@ -416,6 +491,10 @@ def summarize(rows: list[dict]) -> dict[str, Any]:
     out["house"] = {str(h): block(r for r in rows if r["house_seed"] == h)
                     for h in sorted({r["house_seed"] for r in rows})}
     return out
+
+
+def _fmt_p(x: float | None) -> str:
+    return "–" if x is None else f"{x:.3f}"
 
 
 def _pct(x: float) -> str:
@@ -547,6 +626,7 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
                   "max_stuck_steps": cfg.max_stuck_steps}
     from tqdm import tqdm
 
+    profile = StopProfile()
     t0 = time.perf_counter()
     rows = [r for r in done_rows if r["index"] in set(indices)]
     played = 0
@@ -566,7 +646,7 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
             env = gym.make("tsgm/ImageGoalNav-v0", **env_kwargs)
             try:
                 for i in todo:
-                    on_row(run_episode(env, agent, i, cfg.seed + i, figures))
+                    on_row(run_episode(env, agent, i, cfg.seed + i, figures, profile))
             finally:
                 env.close()
         elif todo:
@@ -574,7 +654,7 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
 
             envs = make_eval_vector_env(num_envs, cfg.vector, **env_kwargs)
             try:
-                run_vector(envs, agent, todo, cfg.seed, on_row, figures)
+                run_vector(envs, agent, todo, cfg.seed, on_row, figures, profile)
             finally:
                 envs.close()
     elapsed = time.perf_counter() - t0
@@ -589,12 +669,22 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
     page = f"# {name} on {cfg.episodes} ({len(rows)} episodes)\n\n" + markdown_tables(summary, name)
     if localization is not None:
         page += "\n" + localization_table(localization)
+    stop_rows = profile.summary()  # this run's played steps (a resumed run: its new ones)
+    if stop_rows is not None:
+        stop_profile_figure(stop_rows, out / "stop_profile.png", f"{name}: STOP by distance")
+        page += "\n## p(STOP) and the goal sensor by distance to the goal\n\n" + "\n".join(
+            ["| distance | steps | mean p(STOP) | p(STOP) >= 0.5 | mean goal sensor |",
+             "| --- | ---: | ---: | ---: | ---: |"]
+            + [f"| {r['distance']} | {r['steps']} | {_fmt_p(r['p_stop'])} | "
+               f"{_fmt_p(r['p_stop_at_least_half'])} | {_fmt_p(r['goal_sensor'])} |"
+               for r in stop_rows]) + "\n\n![](stop_profile.png)\n"
     (out / "results.md").write_text(page)
     return {"agent": cfg.agent, "name": name, "episodes": len(rows), "resumed": len(finished),
             "evaluated": len(todo), "num_envs": num_envs,
             "episodes_per_minute": len(todo) / max(elapsed, 1e-9) * 60,
             "figures": [] if figures is None else figures.files, **summary,
             **({} if localization is None else {"localization": localization}),
+            "stop_profile": stop_rows,
             "stop_threshold": getattr(agent, "stop_threshold", None),
             "stop_rule": getattr(agent, "stop_rule", None),
             "config": plain_config(cfg)}

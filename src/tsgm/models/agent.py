@@ -84,6 +84,7 @@ __all__ = [
 ]
 
 MEMORY_TYPES = ("graph", "none")
+FUSIONS = ("late", "early")  # how the panorama encoder meets the goal (TSGMAgent fusion)
 # GraphBuilder options a memory config may set (everything else in it is the agent's)
 BUILDER_KEYS = (
     "max_image_nodes", "max_object_nodes", "image_threshold", "object_threshold",
@@ -704,6 +705,9 @@ class TSGMAgent(nn.Module):
         policy: :class:`~tsgm.models.policy.RecurrentPolicy` arguments (``rnn``,
             ``hidden_dim``, ``num_layers``, ``action_embed_dim``).
         category_dim: size of the object category embedding (two-layer network, Appendix B).
+        fusion: ``"late"`` (the paper: observation and goal encoded apart, met in the memory
+            attention and the policy) or ``"early"`` (their channels stacked into one panorama
+            encoder pass, :class:`~tsgm.models.panorama.PanoramaEncoder` ``paired``).
         node_age: add a learned embedding of each image node's age to its state after the
             mixer (the reference's node-time embedding): the current node gets its own row,
             the others one per log2 bucket of the steps since their last visit (1, 2-3, 4-7,
@@ -723,6 +727,7 @@ class TSGMAgent(nn.Module):
         policy: Mapping[str, Any] | None = None,
         category_dim: int = 32,
         node_age: bool = False,
+        fusion: str = "late",
         graph_encoders: GraphEncoders | None = None,
         graph_encoder_arch: Mapping[str, Any] | None = None,
     ) -> None:
@@ -735,7 +740,10 @@ class TSGMAgent(nn.Module):
         self.dim = dim
         self.has_graph = self.memory_type == "graph"
         self.use_objects = self.has_graph and bool(memory.get("objects", True))
-        self.encoder = PanoramaEncoder(**dict(encoder or {}))
+        if fusion not in FUSIONS:
+            raise ValueError(f"fusion must be one of {FUSIONS}, got {fusion!r}")
+        self.fusion = fusion
+        self.encoder = PanoramaEncoder(**dict(encoder or {}), paired=fusion == "early")
         e_dim = self.encoder.out_dim
         n_context = 0
         self.graph_encoders: GraphEncoders | None = None
@@ -914,14 +922,35 @@ class TSGMAgent(nn.Module):
 
     # -- learned part --------------------------------------------------------------------------
 
-    def _embed_frames(self, rgb: Tensor, depth: Tensor, valid: Tensor) -> Tensor:
-        """Panorama embeddings of the valid frames (F, ...) -> (F, E), zeros elsewhere."""
+    def _embed_frames(self, rgb: Tensor, depth: Tensor, valid: Tensor,
+                      goal_rgb: Tensor | None = None, goal_depth: Tensor | None = None
+                      ) -> Tensor:
+        """Panorama embeddings of the valid frames (F, ...) -> (F, E), zeros elsewhere (early
+        fusion: each frame with its goal, (F, ...) too)."""
         idx = valid.nonzero().squeeze(1)
         out = torch.zeros(rgb.shape[0], self.encoder.out_dim, device=self.device)
         if idx.numel() == 0:
             return out
-        emb = self.encoder(rgb[idx], depth[idx])
+        if self.fusion == "early":
+            emb = self.encoder(rgb[idx], depth[idx], goal_rgb[idx], goal_depth[idx])
+        else:
+            emb = self.encoder(rgb[idx], depth[idx])
         return out.to(emb.dtype).index_copy(0, idx, emb)
+
+    def _embed_goals(self, rgb: Tensor, depth: Tensor) -> Tensor:
+        """Goal panorama embeddings (late: alone; early: paired with itself)."""
+        if self.fusion == "early":
+            return self.encoder(rgb, depth, rgb, depth)
+        return self.encoder(rgb, depth)
+
+    def _frame_goals(self, batch: Mapping[str, Tensor], T: int) -> tuple[Tensor, Tensor] | None:
+        """Each frame's goal panorama (B T, ...) for early fusion; None for late fusion."""
+        if self.fusion != "early":
+            return None
+        rgb, depth = batch["goal_rgb"], batch["goal_depth"]
+        if rgb.dim() == 5:  # per-step goals
+            return rgb.flatten(0, 1), depth.flatten(0, 1)
+        return rgb.repeat_interleave(T, 0), depth.repeat_interleave(T, 0)
 
     def _observation(self, pano: Tensor, frozen: Tensor | None) -> Tensor:
         if not self.has_graph:
@@ -934,23 +963,24 @@ class TSGMAgent(nn.Module):
         returns the outputs and the new state (RNN advanced, graph as left by build_memory)."""
         B, T = mem.B, mem.T
         valid = batch["mask"].bool().flatten()
-        pano = self._embed_frames(batch["rgb"].flatten(0, 1), batch["depth"].flatten(0, 1), valid)
+        pano = self._embed_frames(batch["rgb"].flatten(0, 1), batch["depth"].flatten(0, 1), valid,
+                                  *(self._frame_goals(batch, T) or ()))
         goal = state.goal if use_goal_cache else None
         stale = state.stale_goal_lanes() if use_goal_cache else None
         if batch["goal_rgb"].dim() == 5:  # per-step goals: embed each episode segment's once
             first, segment = goal_segments(mem.starts)
-            goal_pano = self.encoder(batch["goal_rgb"].flatten(0, 1)[first],
-                                     batch["goal_depth"].flatten(0, 1)[first])
+            goal_pano = self._embed_goals(batch["goal_rgb"].flatten(0, 1)[first],
+                                          batch["goal_depth"].flatten(0, 1)[first])
             frozen_goal = (None if mem.goal_features is None
                            else mem.goal_features.flatten(0, 1)[first])
             g = self._observation(goal_pano, frozen_goal)[segment]  # (B T, d)
             goal = g.view(B, T, -1)[:, -1]  # the lanes' current goals (act's cache)
         else:
             if goal is None:
-                goal_pano = self.encoder(batch["goal_rgb"], batch["goal_depth"])
+                goal_pano = self._embed_goals(batch["goal_rgb"], batch["goal_depth"])
                 goal = self._observation(goal_pano, mem.goal_features)
             elif stale is not None and stale.numel():  # only the lanes that got a new goal
-                goal_pano = self.encoder(batch["goal_rgb"][stale], batch["goal_depth"][stale])
+                goal_pano = self._embed_goals(batch["goal_rgb"][stale], batch["goal_depth"][stale])
                 frozen_goal = None if mem.goal_features is None else mem.goal_features[stale]
                 goal = goal.index_copy(0, stale, self._observation(goal_pano, frozen_goal)
                                        .to(goal.dtype))

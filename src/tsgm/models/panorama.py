@@ -21,6 +21,11 @@ things are (the frozen graph descriptors are heading-invariant on purpose; this 
 
 Input: ``rgb`` uint8 ``(B, H, W, 3)`` (or float in [0, 1]) and ``depth`` metres ``(B, H, W)``;
 output ``(B, out_dim)`` after a ReLU.
+
+``paired=True`` is the *early fusion* option (as FGPrompt, NeurIPS 2023, found for ImageNav):
+the goal panorama's channels are stacked onto the observation's before the first convolution,
+``forward(rgb, depth, goal_rgb, goal_depth)``, so the whole trunk compares the two. (The agent
+encodes the goal itself as the pair goal-goal: "what being at the goal looks like".)
 """
 
 from __future__ import annotations
@@ -96,6 +101,7 @@ class PanoramaEncoder(nn.Module):
         max_depth: metres mapped to 1.0 in the depth channel (clipped).
         spatial_channels: channels of the 1x1 compression before flattening the map.
         image_height, image_width: the panorama size (fixes the flattened size).
+        paired: early fusion, the goal's channels stacked onto the observation's.
     """
 
     def __init__(
@@ -109,6 +115,7 @@ class PanoramaEncoder(nn.Module):
         spatial_channels: int = 16,
         image_height: int = 64,
         image_width: int = 252,
+        paired: bool = False,
     ) -> None:
         super().__init__()
         if arch not in ARCHS:
@@ -117,7 +124,9 @@ class PanoramaEncoder(nn.Module):
         self.out_dim = out_dim
         self.use_depth = use_depth
         self.max_depth = max_depth
-        channels = 4 if use_depth else 3
+        self.paired = paired
+        single = 4 if use_depth else 3
+        channels = 2 * single if paired else single
         if arch == "resnet18":
             self.trunk: nn.Module = ResNet18Trunk(channels, width, norm, depth=4)
             trunk_out = self.trunk.out_channels
@@ -139,9 +148,9 @@ class PanoramaEncoder(nn.Module):
             probe = torch.zeros(1, channels, image_height, image_width)
             flat = self.compress(self.trunk(probe)).numel()
         self.fc = nn.Linear(flat, out_dim)
-        self.register_buffer("mean", torch.tensor(_MEAN[:channels]).view(1, -1, 1, 1),
+        self.register_buffer("mean", torch.tensor(_MEAN[:single]).view(1, -1, 1, 1),
                              persistent=False)
-        self.register_buffer("std", torch.tensor(_STD[:channels]).view(1, -1, 1, 1),
+        self.register_buffer("std", torch.tensor(_STD[:single]).view(1, -1, 1, 1),
                              persistent=False)
 
     def prepare(self, rgb: Tensor, depth: Tensor | None) -> Tensor:
@@ -150,8 +159,14 @@ class PanoramaEncoder(nn.Module):
         x = prepare_panorama(rgb, depth if self.use_depth else None, self.max_depth, device=dev)
         return (x - self.mean) / self.std
 
-    def forward(self, rgb: Tensor, depth: Tensor | None = None) -> Tensor:
+    def forward(self, rgb: Tensor, depth: Tensor | None = None, goal_rgb: Tensor | None = None,
+                goal_depth: Tensor | None = None) -> Tensor:
         if self.use_depth and depth is None:
             raise ValueError("this PanoramaEncoder takes RGB-D (use_depth=True): pass depth")
-        x = self.compress(self.trunk(self.prepare(rgb, depth)))
+        x = self.prepare(rgb, depth)
+        if self.paired:
+            if goal_rgb is None:
+                raise ValueError("a paired (early fusion) PanoramaEncoder needs the goal too")
+            x = torch.cat([x, self.prepare(goal_rgb, goal_depth)], 1)
+        x = self.compress(self.trunk(x))
         return F.relu(self.fc(x.flatten(1)))

@@ -81,6 +81,11 @@ class Rnn(str, Enum):
     lstm = "lstm"
 
 
+class Fusion(str, Enum):
+    late = "late"
+    early = "early"
+
+
 class AuxFrom(str, Enum):
     observation = "observation"
     context = "context"
@@ -168,6 +173,7 @@ class ModelConfig:
     dim: int = 128
     category_dim: int = 32
     node_age: bool = False  # an embedding of each image node's age (current node: its own)
+    fusion: Fusion = Fusion.late  # late (the paper) | early (goal channels stacked, FGPrompt)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
     mixer: MixerConfig = field(default_factory=MixerConfig)

@@ -40,7 +40,8 @@ __all__ = ["Run", "ReportConfig", "build_report", "find_runs", "learning_curves"
 DIFFICULTIES = ("easy", "medium", "hard", "overall")
 #: curves drawn per stage (the keys present in the run's CSV log are used)
 CURVES: dict[str, tuple[str, ...]] = {
-    "train": ("train/loss", "train/action_accuracy", "val/loss", "val/action_accuracy"),
+    "train": ("train/loss", "train/action_accuracy", "val/loss", "val/action_accuracy",
+              "val/success", "val/spl"),
     "finetune": ("ppo/episode_success", "ppo/episode_spl", "ppo/value_loss", "ppo/entropy"),
     "pretrain_object": ("train/loss", "train/loss_step", "val/nmi", "val/purity"),
     "pretrain_image": ("train/loss", "train/loss_step", "train/instance_loss", "val/loss"),
@@ -124,6 +125,11 @@ def read_csv_log(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
             for k, s in series.items()}
 
 
+def is_sparse(key: str) -> bool:
+    """Curves logged at a few points (validation, evaluation), drawn as markers."""
+    return key.startswith("val/")
+
+
 def learning_curves(run: Run, out_png: Path) -> Path | None:
     """A PNG of the run's curves (``CURVES[stage]`` present in ``csv/metrics.csv``), or None
     when the run has no CSV log or none of the keys."""
@@ -140,9 +146,16 @@ def learning_curves(run: Run, out_png: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(keys), figsize=(3.6 * len(keys), 2.8), squeeze=False)
+    steps = [series[k][0] for k in keys if not is_sparse(k)]
+    span = (min(s.min() for s in steps), max(s.max() for s in steps)) if steps else None
     for ax, key in zip(axes[0], keys, strict=True):
         x, y = series[key]
-        ax.plot(x, y, lw=1.2)
+        if is_sparse(key):  # a few evaluations: markers at their steps on the training axis
+            ax.plot(x, y, "o-", ms=4, lw=0.8)
+            if span is not None and span[1] > span[0]:
+                ax.set_xlim(span[0], span[1] + 0.02 * (span[1] - span[0]))
+        else:
+            ax.plot(x, y, lw=1.2)
         ax.set_title(key, fontsize=9)
         ax.set_xlabel("frames" if run.stage == "finetune" else "step", fontsize=8)
         ax.tick_params(labelsize=7)
