@@ -44,6 +44,7 @@ model:
   dim: 128                  # d: node states, queries, embeddings
   category_dim: 32          # object category embedding (two-layer network, Appendix B)
   fusion: late              # late: observation and goal encoded apart (the paper) | early: the goal's channels stacked onto each observation's (FGPrompt)
+  goal_objects: false       # the goal image's detected objects query the object memory too (the reference's; TSGM only)
   node_age: false           # an embedding of each image node's age (the current node its own): a "where am I" cue
   memory:
     type: graph             # graph | none (rgbd_rl)

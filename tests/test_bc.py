@@ -349,7 +349,8 @@ def test_selection_by_success_keeps_the_best_evaluated_checkpoint(tiny_data, tmp
 def test_goal_directed_options_train_and_report_and_mismatches_are_refused(tiny_data, tmp_path):
     common = ("debug=smoke", f"data_dir={tiny_data}", "~logger", "trainer.max_steps=3")
     recipe = ("model.policy.aux_from=recurrent", "model.policy.feed_aux=true",
-              "model.policy.direction_bins=12", "loss.direction_weight=1.0", "model.node_age=true")
+              "model.policy.direction_bins=12", "loss.direction_weight=1.0", "model.node_age=true",
+              "model.goal_objects=true", "model.fusion=early")
     m = run(train_cfg(tmp_path / "g", *common, *recipe), tmp_path / "g")
     tr = m["train"]
     assert m["steps"] == 3 and np.isfinite(tr["loss"])
@@ -359,6 +360,7 @@ def test_goal_directed_options_train_and_report_and_mismatches_are_refused(tiny_
         assert 0 <= tr[f"{key}_accuracy"] <= 1 and 0 < tr[f"{key}_majority"] <= 1
     agent = load_agent(m["checkpoint"])  # the options travel in the checkpoint
     assert agent.policy.direction_bins == 12 and agent.node_age is not None
+    assert agent.goal_objects and agent.fusion == "early"
     for bad in (("model.policy.direction_bins=12",), ("loss.direction_weight=1.0",)):
         with pytest.raises(ValueError, match="loss.direction_weight"):
             run(train_cfg(tmp_path / "bad", *common, *bad), tmp_path / "bad")

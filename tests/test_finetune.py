@@ -27,6 +27,19 @@ def ft_cfg(out: Path, *overrides: str):
     return compose_stage("finetune", out, *overrides)
 
 
+def test_goal_directed_options_replay_exactly_in_ppo(tmp_path):
+    """The rollout's act (goal embeddings and goal objects cached per lane) and the update's
+    replay (per-step goals, one per episode segment) agree with the goal-object queries, early
+    fusion, the node-age cue and fed-back aux heads on."""
+    out = tmp_path / "run"
+    m = finetune(ft_cfg(out, "debug=smoke", "seed=1", "model.goal_objects=true",
+                        "model.fusion=early", "model.node_age=true",
+                        "model.policy.aux_from=context", "model.policy.feed_aux=true"), out)
+    assert m["updates"] == 2
+    for row in m["history"]:
+        assert row["replay_logprob_error"] < 1e-4
+
+
 def test_two_updates_replay_exact_diagnostics_and_checkpoint(tmp_path):
     out = tmp_path / "run"
     m = finetune(ft_cfg(out, "debug=smoke", "seed=1"), out)

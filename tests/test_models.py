@@ -74,6 +74,8 @@ def synthetic_batch(B: int = 2, T: int = 10, seed: int = 0, places: int = 3) -> 
                                                                          True),
         "continues": torch.zeros(B, dtype=torch.bool),
         "goal_rgb": base[gi], "goal_depth": depth[gi],
+        "goal_det_boxes": boxes[gi], "goal_det_categories": cats[gi],
+        "goal_det_scores": torch.full((B, K), 0.9), "goal_det_mask": nmask[gi],
     }
 
 
@@ -387,6 +389,7 @@ def test_forward_sequence_equals_act_step_by_step():
     dict(policy=dict(aux_from="context", direction_bins=12, feed_aux=True)),
     dict(policy=dict(aux_from="recurrent", direction_bins=12, feed_aux=True)),
     dict(fusion="early"),
+    dict(goal_objects=True),
 ])
 def test_goal_directed_options_keep_sequence_and_act_equal(over):
     """The node-age cue and the aux heads' sources through forward_sequence == act() step by
@@ -403,7 +406,8 @@ def test_goal_directed_options_keep_sequence_and_act_equal(over):
     logits, progress = [], []
     for t in range(10):
         obs = {k: batch[k][:, t].numpy() for k in agent_mod.STEP_OBS_KEYS}
-        obs.update({k: batch[k].numpy() for k in agent_mod.GOAL_OBS_KEYS})
+        obs.update({k: batch[k].numpy() for k in (*agent_mod.GOAL_OBS_KEYS,
+                                                   *agent_mod.GOAL_OBJECT_KEYS)})
         s.prev_action = batch["prev_action"][:, t].clone()
         _, s, o = agent.act(obs, s, deterministic=True)
         logits.append(o.logits[:, 0])
@@ -414,6 +418,12 @@ def test_goal_directed_options_keep_sequence_and_act_equal(over):
         agent.node_age = None
         assert not torch.allclose(agent.forward_sequence(batch)[0].logits, out.logits,
                                   atol=1e-4)
+    if agent.goal_objects:  # the goal's detections matter: other goal objects, other actions
+        other = {**batch, "goal_det_categories": (batch["goal_det_categories"] % 90) + 1}
+        assert not torch.allclose(agent.forward_sequence(other)[0].logits, out.logits,
+                                  atol=1e-4)
+        with pytest.raises(ValueError, match="goal_objects=True needs object nodes"):
+            small_agent(goal_objects=True, memory=dict(objects=False))
 
 
 def test_early_fusion_sees_the_goal_in_every_frame():

@@ -73,6 +73,7 @@ __all__ = [
     "node_age_buckets",
     "AgentState",
     "FEATURE_KEYS",
+    "GOAL_OBJECT_KEYS",
     "BoxStatsDescriptor",
     "GraphEncoders",
     "MemoryBatch",
@@ -97,6 +98,8 @@ STEP_OBS_KEYS = ("rgb", "depth", "det_boxes", "det_categories", "det_scores", "d
 #: frozen features a batch may carry precomputed (GraphEncoders.encode_batch, e.g. in workers)
 FEATURE_KEYS = ("graph_image_features", "graph_object_features", "graph_goal_features")
 GOAL_OBS_KEYS = ("goal_rgb", "goal_depth")
+#: the goal image's detections: read (when present) by an agent with goal-object queries
+GOAL_OBJECT_KEYS = ("goal_det_boxes", "goal_det_categories", "goal_det_scores", "goal_det_mask")
 _UNCHANGED = (int(GraphEvent.INACTIVE), int(GraphEvent.STAY), int(GraphEvent.DROPPED))
 
 
@@ -488,6 +491,10 @@ class MemoryBatch:
     num_image_nodes: Tensor | None = None  #: (B, T)
     num_object_nodes: Tensor | None = None  #: (B, T)
     graph_step: Tensor | None = None  #: (B, T) the graph's step counter after this step
+    #: frozen features of the goal image's objects (goal-object queries): ``features`` (B, K,
+    #: Do), ``categories``, ``scores``, ``mask`` (B, K) per lane (rows of lanes whose goal was
+    #: not encoded are masked), or (B, T, K, ...) for per-step goals
+    goal_objects: dict[str, Tensor] | None = None
 
     def select(self, lanes: Tensor) -> MemoryBatch:
         """The memory of the lanes ``lanes`` (B',) only, graphs and indices renumbered: PPO's
@@ -498,6 +505,8 @@ class MemoryBatch:
                     "num_object_nodes", "graph_step"):
             value = getattr(self, key)
             setattr(out, key, None if value is None else value[lanes])
+        if self.goal_objects is not None:
+            out.goal_objects = {k: v[lanes] for k, v in self.goal_objects.items()}
         if self.view is None:
             return out
         new_lane = torch.full((self.B,), -1, dtype=torch.long, device=lanes.device)
@@ -535,13 +544,15 @@ class AgentState:
     :meth:`TSGMAgent.act`; BC batches carry their own); ``goal``: ``act``'s cache of the goal
     embedding (B, d) (None: none yet); ``goal_stale`` (B,) bool: the lanes whose cached goal
     is out of date (a reset marks its lanes; ``act`` re-encodes only those goals), None: all
-    current."""
+    current; ``goal_objects``: the cache of the embedded goal-image objects ``((B, K, d), mask
+    (B, K))`` of an agent with goal-object queries, stale with ``goal``."""
 
     rnn: RNNState
     graph: GraphState | None
     prev_action: Tensor
     goal: Tensor | None = None
     goal_stale: Tensor | None = None
+    goal_objects: tuple[Tensor, Tensor] | None = None
 
     def stale_goal_lanes(self) -> Tensor | None:
         """Indices of the lanes whose goal ``act`` must encode; None: every lane (no cache)."""
@@ -555,7 +566,9 @@ class AgentState:
         rnn = (tuple(h.detach() for h in self.rnn) if isinstance(self.rnn, tuple)
                else self.rnn.detach())
         goal = None if self.goal is None else self.goal.detach()
-        return replace(self, rnn=rnn, goal=goal)
+        objects = (None if self.goal_objects is None
+                   else (self.goal_objects[0].detach(), self.goal_objects[1]))
+        return replace(self, rnn=rnn, goal=goal, goal_objects=objects)
 
     def clone(self) -> AgentState:
         rnn = (tuple(h.clone() for h in self.rnn) if isinstance(self.rnn, tuple)
@@ -563,7 +576,9 @@ class AgentState:
         return AgentState(rnn, None if self.graph is None else self.graph.clone(),
                           self.prev_action.clone(),
                           None if self.goal is None else self.goal.clone(),
-                          None if self.goal_stale is None else self.goal_stale.clone())
+                          None if self.goal_stale is None else self.goal_stale.clone(),
+                          None if self.goal_objects is None
+                          else tuple(t.clone() for t in self.goal_objects))
 
     def select(self, lanes: Tensor) -> AgentState:
         """The state of the lanes ``lanes`` (RNN, previous action, goal cache; the graph is
@@ -572,7 +587,9 @@ class AgentState:
                else self.rnn[:, lanes])
         return AgentState(rnn, None, self.prev_action[lanes],
                           None if self.goal is None else self.goal[lanes],
-                          None if self.goal_stale is None else self.goal_stale[lanes])
+                          None if self.goal_stale is None else self.goal_stale[lanes],
+                          None if self.goal_objects is None
+                          else tuple(t[lanes] for t in self.goal_objects))
 
     @staticmethod
     def cat(states: Sequence[AgentState]) -> AgentState:
@@ -630,13 +647,14 @@ def batch_observations(obs: Mapping[str, Any], device: torch.device | str | None
     single = np.ndim(obs["rgb"]) == 3
     out: dict[str, Tensor] = {}
     given = tuple(k for k in FEATURE_KEYS[:2] if k in obs)
-    for key in (*STEP_OBS_KEYS, *GOAL_OBS_KEYS, *given):
+    goal_objects = tuple(k for k in GOAL_OBJECT_KEYS if k in obs)
+    for key in (*STEP_OBS_KEYS, *GOAL_OBS_KEYS, *goal_objects, *given):
         t = torch.as_tensor(np.asarray(obs[key]) if not torch.is_tensor(obs[key]) else obs[key])
         if single:
             t = t[None]
-        if key == "det_mask":
+        if key in ("det_mask", "goal_det_mask"):
             t = t.bool()
-        elif key == "det_categories":
+        elif key in ("det_categories", "goal_det_categories"):
             t = t.long()
         elif t.is_floating_point():
             t = t.float()
@@ -705,6 +723,9 @@ class TSGMAgent(nn.Module):
         policy: :class:`~tsgm.models.policy.RecurrentPolicy` arguments (``rnn``,
             ``hidden_dim``, ``num_layers``, ``action_embed_dim``).
         category_dim: size of the object category embedding (two-layer network, Appendix B).
+        goal_objects: query the object memory with the goal image's detected objects too (the
+            reference implementation's goal-object queries; TSGM only, it needs object nodes):
+            their attention contexts, averaged over the goal's objects, join the features.
         fusion: ``"late"`` (the paper: observation and goal encoded apart, met in the memory
             attention and the policy) or ``"early"`` (their channels stacked into one panorama
             encoder pass, :class:`~tsgm.models.panorama.PanoramaEncoder` ``paired``).
@@ -727,6 +748,7 @@ class TSGMAgent(nn.Module):
         policy: Mapping[str, Any] | None = None,
         category_dim: int = 32,
         node_age: bool = False,
+        goal_objects: bool = False,
         fusion: str = "late",
         graph_encoders: GraphEncoders | None = None,
         graph_encoder_arch: Mapping[str, Any] | None = None,
@@ -780,6 +802,13 @@ class TSGMAgent(nn.Module):
                 self.builder_kwargs.update(empty_co_passes=True, max_object_nodes=1)
         else:
             self.obs_proj = nn.Sequential(nn.Linear(e_dim, dim), nn.LayerNorm(dim))
+        self.goal_objects = bool(goal_objects)
+        if self.goal_objects:
+            if not self.use_objects:
+                raise ValueError("goal_objects=True needs object nodes (memory.type=graph, "
+                                 "memory.objects=true): VGM and RGBD+RL have none")
+            self.goal_object_attention = MemoryAttention(dim, **dict(attention or {}))
+            n_context += 1
         policy = dict(policy or {})
         feat_dim = (n_context + 2) * dim
         aux_dim = feat_dim if policy.get("aux_from") == "context" else 2 * dim
@@ -831,7 +860,8 @@ class TSGMAgent(nn.Module):
         stale = None
         if state.goal is not None:
             stale = mask if state.goal_stale is None else state.goal_stale | mask
-        return AgentState(mask_state(state.rnn, ~mask), state.graph, prev, state.goal, stale)
+        return AgentState(mask_state(state.rnn, ~mask), state.graph, prev, state.goal, stale,
+                          state.goal_objects)
 
     # -- frozen part ---------------------------------------------------------------------------
 
@@ -871,6 +901,8 @@ class TSGMAgent(nn.Module):
             out.goal_features = seg[segment.to(dev)].view(B, T, -1)
         elif goal:
             out.goal_features = feats["graph_goal_features"]
+        if goal and self.goal_objects:
+            out.goal_objects = self._goal_object_features(batch, starts, goal_lanes)
         builder = self._builder(B)
         builder.state = state.graph
         cats = batch["det_categories"].long()
@@ -919,6 +951,48 @@ class TSGMAgent(nn.Module):
         out.events, out.num_image_nodes, out.num_object_nodes = events, n_img, n_obj
         out.graph_step = graph_step
         return out
+
+    def _goal_object_features(self, batch: Mapping[str, Tensor], starts: Tensor,
+                              lanes: Tensor | None) -> dict[str, Tensor]:
+        """Frozen features of the goal images' detections (see ``MemoryBatch.goal_objects``)."""
+        missing = [k for k in GOAL_OBJECT_KEYS if k not in batch]
+        if missing:
+            raise KeyError(f"goal_objects=True: the batch has no {', '.join(missing)} (the "
+                           f"goal image's detections)")
+        dev = self.device
+        keys = ("goal_rgb", "goal_depth", *GOAL_OBJECT_KEYS)
+        per_step = batch["goal_rgb"].dim() == 5
+        if per_step:  # per-step goals: encoded at each episode segment's first step
+            first, segment = goal_segments(starts)
+            g = {k: batch[k].flatten(0, 1)[first.to(batch[k].device)].to(dev) for k in keys}
+            rows = None
+        else:
+            g = {k: batch[k].to(dev) for k in keys}
+            rows = None if lanes is None else lanes.to(dev)
+        n, k = g["goal_det_mask"].shape
+        mask = g["goal_det_mask"].bool()
+        if rows is not None:  # only these lanes' goals are new: the others stay masked
+            keep = torch.zeros(n, dtype=torch.bool, device=dev)
+            keep[rows] = True
+            mask = mask & keep[:, None]
+        feats = torch.zeros(n, k, self.graph_encoders.object_dim, device=dev)
+        todo = mask.any(1).nonzero().squeeze(1)
+        if todo.numel():
+            feats[todo] = self.graph_encoders.encode_objects(
+                g["goal_rgb"][todo], g["goal_det_boxes"][todo].float(), mask[todo],
+                g["goal_depth"][todo].float()).float()
+        out = {"features": feats, "categories": g["goal_det_categories"].long(),
+               "scores": g["goal_det_scores"].float(), "mask": mask}
+        if per_step:  # spread over the segments' steps: (B, T, K, ...)
+            B, T = starts.shape
+            seg = segment.to(dev)
+            out = {k: v[seg].view(B, T, *v.shape[1:]) for k, v in out.items()}
+        return out
+
+    def _embed_goal_objects(self, go: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        cats = self.category(go["categories"].clamp(min=0)).to(go["features"].dtype)
+        emb = self.object_node(torch.cat([go["features"], cats, go["scores"][..., None]], -1))
+        return emb, go["mask"]
 
     # -- learned part --------------------------------------------------------------------------
 
@@ -985,6 +1059,10 @@ class TSGMAgent(nn.Module):
                 goal = goal.index_copy(0, stale, self._observation(goal_pano, frozen_goal)
                                        .to(goal.dtype))
             g = goal.repeat_interleave(T, 0)  # (B T, d)
+        goal_objects = None  # (B T, K, d), (B T, K) per (lane, step); cache: (B, K, d), (B, K)
+        if self.goal_objects:
+            goal_objects, cache = self._goal_object_queries(mem, state, use_goal_cache, stale,
+                                                            batch["goal_rgb"].dim() == 5)
         frozen = None if mem.image_features is None else mem.image_features.flatten(0, 1)
         x_t = self._observation(pano, frozen)  # (B T, d), b-major
         parts: list[Tensor] = []
@@ -1012,18 +1090,44 @@ class TSGMAgent(nn.Module):
             if self.use_objects:
                 co, _ = self.object_attention(queries, mo[src], v.object_mask[src])
                 parts += [co[:, 0], co[:, 1]]
+            if goal_objects is not None:  # the goal's objects query the object memory
+                q, q_mask = goal_objects
+                cg, _ = self.goal_object_attention(q, mo[src], v.object_mask[src])
+                w = q_mask.to(cg.dtype)[..., None]
+                parts.append((cg * w).sum(1) / w.sum(1).clamp(min=1.0))  # zeros: no objects
         feats = torch.cat([*parts, x_t, g], -1).view(B, T, -1)
         aux = feats if self.policy.aux_from == "context" else torch.cat([x_t, g], -1).view(B, T, -1)
         out, rnn = self.policy(feats, batch["prev_action"], batch["collided"], aux, state.rnn,
                                mem.starts)
         new_state = AgentState(rnn, state.graph, state.prev_action,
-                               goal.detach() if use_goal_cache else None)
+                               goal.detach() if use_goal_cache else None,
+                               goal_objects=(cache if use_goal_cache and self.goal_objects
+                                             else None))
         return (
             AgentOutput(out.logits, out.progress, out.goal_sensor, out.features, attention,
                         mem.events, mem.num_image_nodes, mem.num_object_nodes,
                         out.goal_direction, out.path_direction, out.distance),
             new_state,
         )
+
+    def _goal_object_queries(self, mem: MemoryBatch, state: AgentState, use_goal_cache: bool,
+                             stale: Tensor | None, per_step: bool
+                             ) -> tuple[tuple[Tensor, Tensor], tuple[Tensor, Tensor] | None]:
+        """The embedded goal objects of every (lane, step) and the lanes' cache for ``act``."""
+        B, T = mem.B, mem.T
+        if per_step:  # each step's goal (B, T, K, ...)
+            emb, mask = self._embed_goal_objects({k: v.flatten(0, 1)
+                                                  for k, v in mem.goal_objects.items()})
+            last = (emb.view(B, T, *emb.shape[1:])[:, -1], mask.view(B, T, -1)[:, -1])
+            return (emb, mask), last
+        cache = state.goal_objects if use_goal_cache else None
+        if cache is None or mem.goal_objects is not None and stale is None:
+            cache = self._embed_goal_objects(mem.goal_objects)
+        elif stale is not None and stale.numel():  # only the lanes that got a new goal
+            emb, mask = self._embed_goal_objects(mem.goal_objects)
+            cache = (cache[0].index_copy(0, stale, emb[stale].to(cache[0].dtype)),
+                     cache[1].index_copy(0, stale, mask[stale]))
+        return (cache[0].repeat_interleave(T, 0), cache[1].repeat_interleave(T, 0)), cache
 
     def forward_sequence(self, batch: Mapping[str, Tensor], state: AgentState | None = None
                          ) -> tuple[AgentOutput, AgentState]:
@@ -1068,7 +1172,7 @@ class TSGMAgent(nn.Module):
         state = self.initial_state(B) if state is None else state
         batch: dict[str, Tensor] = {k: o[k][:, None] for k in (*STEP_OBS_KEYS, *FEATURE_KEYS)
                                     if k in o}
-        batch.update({k: o[k] for k in GOAL_OBS_KEYS})
+        batch.update({k: o[k] for k in (*GOAL_OBS_KEYS, *GOAL_OBJECT_KEYS) if k in o})
         ones = torch.ones(B, 1, dtype=torch.bool, device=self.device)
         batch.update(prev_action=state.prev_action[:, None], mask=ones,
                      episode_start=~ones, continues=ones[:, 0])
