@@ -1,0 +1,155 @@
+"""Released agent weights: ``data/checkpoints/<name>.ckpt`` and ``manifest.json``.
+
+``tsgm-release <ckpt> --name tsgm --command "<how it was trained>"`` writes a *weights-only*
+copy of a ``tsgm-train`` (or ``tsgm-finetune``) checkpoint: the agent's ``state_dict`` (the
+frozen encoders and the fitted descriptor included), its model config and frozen-encoder
+architecture, and the stop rule its selection tuned, without optimizer, loop or lane state.
+It loads with ``torch.load(weights_only=True)``, and ``tsgm-evaluate agent=checkpoint
+ckpt_path=data/checkpoints/<name>.ckpt`` plays it without training anything.
+
+The manifest records per file: its sha256 and size, the command and the git commit it came
+from, the source checkpoint, the training run's figures, and a **replay record**: success and
+SPL on the first ``replay_episodes`` (6) of ``test_mini``, sampled actions, seed 0, 200 steps
+at most (the rule the checkpoint carries). ``tests/test_release.py`` checks the hashes (fast)
+and replays the record (slow); the figures on the full sets are in ``docs/imitation.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import subprocess
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["MANIFEST", "RELEASE_DIR", "REPLAY", "export_checkpoint", "main", "read_manifest",
+           "replay", "sha256_of"]
+
+RELEASE_DIR = Path(__file__).resolve().parents[2] / "data" / "checkpoints"
+MANIFEST = "manifest.json"
+#: how the replay record is played (tsgm-evaluate's keys)
+REPLAY: dict[str, Any] = {"episodes": "test_mini", "indices": list(range(6)), "seed": 0,
+                          "deterministic": False, "max_steps": 200, "num_envs": 2}
+MAX_TOTAL_BYTES = 50 * 2**20  # every released file together
+
+
+def sha256_of(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_manifest(root: str | Path = RELEASE_DIR) -> dict[str, Any]:
+    """The manifest (``{"format_version": 1, "checkpoints": {name: entry}}``); errors name the
+    file."""
+    path = Path(root) / MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no release manifest")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+
+
+def replay(path: str | Path, stop_threshold: float | None = None) -> dict[str, Any]:
+    """Success and SPL of the checkpoint at ``path`` on the replay episodes (:data:`REPLAY`),
+    with the stop rule it carries (or ``stop_threshold``)."""
+    from tsgm.eval.evaluate import evaluate_in_memory
+    from tsgm.train.bc import agent_from_checkpoint, read_agent_checkpoint
+    from tsgm.train.selection import STOP_RULE_KEY
+
+    ckpt = read_agent_checkpoint(path)
+    if stop_threshold is None and ckpt.get(STOP_RULE_KEY):
+        stop_threshold = ckpt[STOP_RULE_KEY]["stop_threshold"]
+    agent = agent_from_checkpoint(ckpt, path).eval()
+    rows = evaluate_in_memory(agent, stop_threshold=stop_threshold, **REPLAY)
+    return {"episodes": len(rows), "success": float(np.mean([r["success"] for r in rows])),
+            "spl": float(np.mean([r["spl"] for r in rows])),
+            "distance_to_goal": float(np.mean([r["distance_to_goal"] for r in rows])),
+            "stop_threshold": stop_threshold}
+
+
+def _commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).resolve().parent, check=True)
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def export_checkpoint(source: str | Path, name: str, command: str, root: str | Path = RELEASE_DIR,
+                      notes: str | None = None) -> dict[str, Any]:
+    """Write ``<root>/<name>.ckpt`` (weights only) from ``source`` and its manifest entry;
+    returns the entry. The run's ``metrics.json`` beside ``source``'s ``checkpoints/`` folder
+    contributes its figures (``val``/``best_*``) when present."""
+    from tsgm.train.bc import read_agent_checkpoint
+    from tsgm.train.selection import STOP_RULE_KEY
+
+    source = Path(source)
+    ckpt = read_agent_checkpoint(source)
+    agent_weights = {k: v for k, v in ckpt["state_dict"].items() if k.startswith("agent.")}
+    if not agent_weights:
+        raise ValueError(f"{source}: no agent.* weights in state_dict")
+    out = {"hyper_parameters": ckpt["hyper_parameters"], "state_dict": agent_weights}
+    if ckpt.get(STOP_RULE_KEY):
+        out[STOP_RULE_KEY] = ckpt[STOP_RULE_KEY]
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    dst = root / f"{name}.ckpt"
+    tmp = dst.with_suffix(".tmp")
+    torch.save(out, tmp)
+    tmp.replace(dst)
+    run_metrics: dict[str, Any] = {}
+    metrics_file = source.parent.parent / "metrics.json"
+    if metrics_file.is_file():
+        m = json.loads(metrics_file.read_text())
+        run_metrics = {k: m.get(k) for k in ("steps", "train_episodes", "best_success",
+                                             "best_spl", "best_step")}
+        val = m.get("val") or {}
+        run_metrics["val_action_accuracy"] = val.get("action_accuracy")
+        run_metrics["val_inflection_accuracy"] = val.get("inflection_accuracy")
+    entry = {"file": dst.name, "sha256": sha256_of(dst), "bytes": dst.stat().st_size,
+             "command": command, "commit": _commit(), "source": str(source),
+             "training": run_metrics, "replay": {**{k: v for k, v in REPLAY.items()
+                                                     if k != "indices"},
+                                                 "indices": REPLAY["indices"],
+                                                 **replay(dst)},
+             "notes": notes}
+    try:
+        manifest = read_manifest(root)
+    except FileNotFoundError:
+        manifest = {"format_version": 1, "checkpoints": {}}
+    manifest["checkpoints"][name] = entry
+    total = sum(e["bytes"] for e in manifest["checkpoints"].values())
+    if total > MAX_TOTAL_BYTES:
+        raise ValueError(f"released checkpoints would total {total / 2**20:.1f} MB, over the "
+                         f"{MAX_TOTAL_BYTES / 2**20:.0f} MB budget")
+    (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    return entry
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="tsgm-release", description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", help="a tsgm-train / tsgm-finetune checkpoint")
+    ap.add_argument("--name", required=True, help="released as data/checkpoints/<name>.ckpt")
+    ap.add_argument("--command", required=True, help="the command that trained it")
+    ap.add_argument("--notes", default=None)
+    ap.add_argument("--root", default=str(RELEASE_DIR))
+    a = ap.parse_args(argv)
+    entry = export_checkpoint(a.checkpoint, a.name, a.command, a.root, a.notes)
+    r = entry["replay"]
+    print(f"released {a.name}: {entry['bytes'] / 2**20:.1f} MB, sha256 {entry['sha256'][:12]}, "
+          f"replay on {r['episodes']} test_mini episodes: success {100 * r['success']:.1f} %, "
+          f"SPL {100 * r['spl']:.1f} %")
+
+
+if __name__ == "__main__":
+    main()
