@@ -176,3 +176,18 @@ def test_bad_pipeline_settings_fail_naming_them(tmp_path):
     res = run_stage("pipeline", ["debug=smoke", "encoders=learned",
                                  f"hydra.run.dir={tmp_path / 'q'}"], tmp_path)
     assert res.returncode != 0 and "encoders='learned'" in res.stderr
+
+
+def test_reproduce_selects_by_success_and_plays_the_best_checkpoints(demo_root, tmp_path):
+    """make reproduce: BC keeps the best navigator on val_mini (its args compose in tsgm-train,
+    every key valid) and PPO and evaluation take best.ckpt."""
+    cfg = compose_stage("pipeline", demo_root, "debug=reproduce")
+    assert cfg.checkpoint == "best"
+    train = _args(train_steps(cfg, demo_root))["train_tsgm"]
+    assert "selection.episodes=val_mini" in train and "selection.every_n_steps=400" in train
+    import tsgm.train.schema  # noqa: F401  (registers the train schema)
+
+    composed = compose_stage("train", tmp_path, *train)
+    assert composed.selection.episodes == "val_mini" and composed.optim.fit_to_time
+    assert _args(finetune_steps(cfg, demo_root))["finetune_tsgm"][1] == \
+        "bc_checkpoint=/ck/train_tsgm/best"
