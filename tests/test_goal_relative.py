@@ -204,3 +204,41 @@ def test_time_fitted_schedule_ends_inside_the_cap_by_hand():
     no_cap.start(0)
     no_cap.refit(type("T", (), {"global_step": 50, "callbacks": []})())
     assert no_cap.total == 500  # without a Timer nothing changes
+
+
+# ----------------------------------------------------------------------------- blind baseline
+
+
+def test_ngram_policy_by_hand():
+    from tsgm.train.blind import NgramPolicy
+
+    # labels / executed: forward, forward, left, stop; and forward, stop
+    train = [(np.array([1, 1, 2, 0]), np.array([1, 1, 2, 0])),
+             (np.array([1, 0]), np.array([1, 0]))]
+    pol = NgramPolicy(train, n=1, alpha=0.5)
+    # after "nothing" (-1): forward twice in 2 episodes -> (2 + .5) / (2 + 2) for forward
+    np.testing.assert_allclose(pol.probabilities([]), [0.125, 0.625, 0.125, 0.125])
+    # after forward: forward once, left once, stop once -> (1.5, 1.5, 1.5 for 1, 2, 0; .5 for 3)
+    np.testing.assert_allclose(pol.probabilities([2, 1]), np.array([1.5, 1.5, 1.5, 0.5]) / 5)
+    # an unseen context (after right): the action frequencies 2/6, 3/6, 1/6, 0
+    np.testing.assert_allclose(pol.probabilities([3]), [2 / 6, 3 / 6, 1 / 6, 0])
+
+
+def test_blind_agent_through_the_evaluator(tmp_path):
+    from omegaconf import OmegaConf
+
+    from tsgm.eval.evaluate import EvaluateConfig, evaluate
+    from tsgm.train.bc import make_tiny_data
+
+    data = make_tiny_data(tmp_path / "data")
+    cfg = OmegaConf.structured(EvaluateConfig)
+    for k, v in dict(agent="blind", blind_data=str(data), max_episodes=2, max_steps=30,
+                     progress=False).items():
+        OmegaConf.update(cfg, k, v)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    a, b = evaluate(cfg, tmp_path / "a"), evaluate(cfg, tmp_path / "b")
+    assert a["episodes"] == 2 and a["overall"]["steps"] == b["overall"]["steps"]  # seeded
+    OmegaConf.update(cfg, "blind_data", str(tmp_path / "none"))
+    with pytest.raises(FileNotFoundError, match="blind_data"):
+        evaluate(cfg, tmp_path / "b")

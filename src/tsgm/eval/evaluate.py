@@ -48,7 +48,7 @@ ROW_KEYS = ("episode_id", "house_seed", "difficulty", "path_type", "geodesic_dis
             "stopped")
 DIFFICULTIES = ("easy", "medium", "hard")
 PATH_TYPES = ("straight", "curved")
-AGENTS = ("oracle", "random", "checkpoint")
+AGENTS = ("oracle", "random", "blind", "checkpoint")
 
 
 @dataclass
@@ -65,6 +65,7 @@ class EvaluateConfig:
     deterministic: bool = True
     stop_threshold: float | None = None  # checkpoint agent: STOP iff p(STOP) >= this
     tuned_stop: bool = True  # stop_threshold null: the rule tuned at training, if the ckpt has one
+    blind_data: str | None = "data/trajectories/small"  # agent=blind: the n-gram's training data
     detector: str = "gt"
     device: str = "cpu"
     seed: int = 0
@@ -115,6 +116,47 @@ class RandomAgent:
 
     def act(self, obs: dict, oracle: OracleFn, positions: np.ndarray) -> np.ndarray:
         return np.array([int(rng.integers(4)) for rng in self.rngs], dtype=np.int64)
+
+    def lane_graph(self, lane: int) -> None:
+        return None
+
+    def episode_stats(self, lane: int) -> dict[str, Any]:
+        return {}
+
+
+class BlindAgent:
+    """The blind baseline (:class:`tsgm.train.blind.NgramPolicy`, fit on the training episodes
+    of ``blind_data``): actions sampled from the oracle's next-action distribution given the
+    last 3 executed actions; it never looks. Seeded per episode like :class:`RandomAgent`."""
+
+    def __init__(self, data_dir: str, seed: int, num_lanes: int, n: int = 3) -> None:
+        from tsgm.data.dataset import TrajectoryDataset
+        from tsgm.train.blind import NgramPolicy, episode_actions
+
+        if not data_dir or not (Path(data_dir) / "manifest.json").is_file():
+            raise FileNotFoundError(f"agent=blind: blind_data={data_dir} is not a tsgm-collect "
+                                    f"output (no manifest.json); e.g. tsgm-collect debug=cpu "
+                                    f"writes data/trajectories/small")
+        ds = TrajectoryDataset(data_dir, keys=["action", "executed"], goal_keys=[],
+                               verify="size")
+        self.policy = NgramPolicy(episode_actions(ds), n)
+        self.seed = seed
+        self.rngs = [np.random.default_rng([seed, 0]) for _ in range(num_lanes)]
+        self.history: list[list[int]] = [[] for _ in range(num_lanes)]
+
+    def start(self, lanes: Sequence[int], indices: Sequence[int]) -> None:
+        for lane, index in zip(lanes, indices, strict=True):
+            self.rngs[lane] = np.random.default_rng([self.seed, index])
+            self.history[lane] = []
+
+    def act(self, obs: dict, oracle: OracleFn, positions: np.ndarray) -> np.ndarray:
+        out = []
+        for lane, rng in enumerate(self.rngs):
+            p = self.policy.probabilities(self.history[lane])
+            a = int(rng.choice(len(p), p=p))
+            self.history[lane].append(a)
+            out.append(a)
+        return np.array(out, dtype=np.int64)
 
     def lane_graph(self, lane: int) -> None:
         return None
@@ -222,6 +264,8 @@ def make_agent(cfg: DictConfig, num_lanes: int = 1):
         return OracleAgent()
     if cfg.agent == "random":
         return RandomAgent(cfg.seed, num_lanes)
+    if cfg.agent == "blind":
+        return BlindAgent(cfg.blind_data, cfg.seed, num_lanes)
     if cfg.agent == "checkpoint":
         if not cfg.ckpt_path:
             raise ValueError("agent=checkpoint needs ckpt_path=<a tsgm-train .ckpt>")

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["episode_actions", "previous_action_ngram"]
+__all__ = ["NgramPolicy", "episode_actions", "previous_action_ngram"]
 
 Episode = tuple[np.ndarray, np.ndarray]  #: (labels (T,), executed actions (T,))
 
@@ -41,6 +41,37 @@ def episode_actions(dataset: Any) -> list[Episode]:
 def _contexts(executed: np.ndarray, n: int) -> list[tuple[int, ...]]:
     padded = np.concatenate([np.full(n, -1, np.int64), executed])
     return [tuple(int(a) for a in padded[t:t + n]) for t in range(len(executed))]
+
+
+class NgramPolicy:
+    """The blind *navigation* baseline: the oracle's next-action distribution given the last
+    ``n`` executed actions (counted on training episodes, with add-``alpha`` smoothing; an
+    unseen context backs off to the action frequencies). Sampling from it moves like the
+    oracle moves on average (runs of forward steps, turns, STOP about once per episode) while
+    seeing nothing."""
+
+    def __init__(self, train: Sequence[Episode], n: int = 3, alpha: float = 0.5,
+                 num_actions: int = 4) -> None:
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        if not train:
+            raise ValueError("NgramPolicy: no training episodes")
+        self.n = n
+        counts: dict[tuple[int, ...], np.ndarray] = defaultdict(
+            lambda: np.zeros(num_actions))
+        prior = np.zeros(num_actions)
+        for lab, exe in train:
+            for ctx, a in zip(_contexts(exe, n), lab.tolist(), strict=True):
+                counts[ctx][a] += 1
+                prior[a] += 1
+        self.prior = prior / prior.sum()
+        self.table = {ctx: (c + alpha) / (c.sum() + alpha * num_actions)
+                      for ctx, c in counts.items()}
+
+    def probabilities(self, history: Sequence[int]) -> np.ndarray:
+        """p(next action | the last n executed actions of ``history``, -1 padded)."""
+        ctx = tuple([-1] * max(0, self.n - len(history)) + [int(a) for a in history][-self.n:])
+        return self.table.get(ctx, self.prior)
 
 
 def previous_action_ngram(train: Sequence[Episode], val: Sequence[Episode], n: int = 3
