@@ -120,6 +120,28 @@ MUTATIONS = (
              "    if recorded and sha256_file(obj) == recorded:",
              "    if True:",
              ("tests/test_shared_backbone.py",)),
+    # issue 16: goal-relative labels, the node-age cue, selection by success, the paper reward
+    Mutation("direction-bins-clockwise", "src/tsgm/data/dataset.py",
+             "    rel = np.arctan2(d[:, 1], d[:, 0]) - np.asarray(heading, np.float64)",
+             "    rel = np.asarray(heading, np.float64) - np.arctan2(d[:, 1], d[:, 0])",
+             ("tests/test_goal_relative.py", "tests/test_shards.py")),
+    Mutation("mirror-keeps-direction-bins", "src/tsgm/data/dataset.py",
+             "    return np.where(b >= 0, np.mod(-b, bins), b)",
+             "    return b",
+             ("tests/test_goal_relative.py", "tests/test_shards.py")),
+    Mutation("current-node-aged", "src/tsgm/models/agent.py",
+             "    return torch.where(current, torch.zeros_like(bucket), bucket)",
+             "    return bucket",
+             ("tests/test_goal_relative.py",)),
+    Mutation("selection-keeps-the-latest", "src/tsgm/train/selection.py",
+             "    if b is None:\n        return True\n    return ((a",
+             "    if b is None or True:\n        return True\n    return ((a",
+             ("tests/test_goal_relative.py", "tests/test_bc.py::"
+              "test_selection_by_success_keeps_the_best_evaluated_checkpoint")),
+    Mutation("paper-reward-unclipped", "src/tsgm/env/nav_env.py",
+             "            progress = PAPER_PROGRESS_SCALE * max(progress, 0.0)",
+             "            progress = PAPER_PROGRESS_SCALE * progress",
+             ("tests/test_env.py",)),
 )
 
 
