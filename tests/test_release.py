@@ -9,13 +9,13 @@ import json
 import pytest
 import torch
 
+from tsgm.data.shards import sha256_file
 from tsgm.release import (
     MAX_TOTAL_BYTES,
     RELEASE_DIR,
     export_checkpoint,
     read_manifest,
     replay,
-    sha256_of,
 )
 
 
@@ -32,7 +32,7 @@ def test_manifest_hashes_sizes_and_weights_only_loading():
     for name, e in entries.items():
         path = RELEASE_DIR / e["file"]
         assert path.is_file(), name
-        assert path.stat().st_size == e["bytes"] and sha256_of(path) == e["sha256"], name
+        assert path.stat().st_size == e["bytes"] and sha256_file(path) == e["sha256"], name
         total += e["bytes"]
         ckpt = torch.load(path, weights_only=True)  # no pickled code in a released file
         assert set(ckpt) <= {"hyper_parameters", "state_dict", "tsgm_stop_rule"}, name
@@ -57,7 +57,7 @@ def test_export_writes_a_weights_only_copy_that_replays(smoke_checkpoint, tmp_pa
     full, slim = smoke_checkpoint.stat().st_size, path.stat().st_size
     assert slim < full  # no optimizer, loop or lane state
     manifest = json.loads((tmp_path / "manifest.json").read_text())
-    assert manifest["checkpoints"]["smoke"]["sha256"] == sha256_of(path) == entry["sha256"]
+    assert manifest["checkpoints"]["smoke"]["sha256"] == sha256_file(path) == entry["sha256"]
     again = replay(path)
     assert again["success"] == pytest.approx(entry["replay"]["success"])
     assert again["distance_to_goal"] == pytest.approx(entry["replay"]["distance_to_goal"])

@@ -17,7 +17,6 @@ and replays the record (slow); the figures on the full sets are in ``docs/imitat
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import subprocess
 from collections.abc import Sequence
@@ -27,8 +26,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from tsgm.data.shards import sha256_file
+from tsgm.utils import read_json
+
 __all__ = ["MANIFEST", "RELEASE_DIR", "REPLAY", "export_checkpoint", "main", "read_manifest",
-           "replay", "sha256_of"]
+           "replay"]
 
 RELEASE_DIR = Path(__file__).resolve().parents[2] / "data" / "checkpoints"
 MANIFEST = "manifest.json"
@@ -38,24 +40,11 @@ REPLAY: dict[str, Any] = {"episodes": "test_mini", "indices": list(range(6)), "s
 MAX_TOTAL_BYTES = 50 * 2**20  # every released file together
 
 
-def sha256_of(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with Path(path).open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def read_manifest(root: str | Path = RELEASE_DIR) -> dict[str, Any]:
     """The manifest (``{"format_version": 1, "checkpoints": {name: entry}}``); errors name the
     file."""
     path = Path(root) / MANIFEST
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no release manifest")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    return read_json(path, f"{path}: no release manifest")
 
 
 def replay(path: str | Path, stop_threshold: float | None = None) -> dict[str, Any]:
@@ -116,7 +105,7 @@ def export_checkpoint(source: str | Path, name: str, command: str, root: str | P
         val = m.get("val") or {}
         run_metrics["val_action_accuracy"] = val.get("action_accuracy")
         run_metrics["val_inflection_accuracy"] = val.get("inflection_accuracy")
-    entry = {"file": dst.name, "sha256": sha256_of(dst), "bytes": dst.stat().st_size,
+    entry = {"file": dst.name, "sha256": sha256_file(dst), "bytes": dst.stat().st_size,
              "command": command, "commit": _commit(), "source": str(source),
              "training": run_metrics, "replay": {**{k: v for k, v in REPLAY.items()
                                                      if k != "indices"},

@@ -20,6 +20,18 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def read_json(path: str | Path, missing: str) -> Any:
+    """A JSON file's content: FileNotFoundError ``missing`` when there is no file, ValueError
+    ``<path>: not valid JSON (...)`` when it does not parse."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(missing)
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+
+
 def write_metrics(run_dir: str | Path, metrics: dict[str, Any], name: str = "metrics.json") -> Path:
     """Write a stage's final figures as JSON (atomically: temp file, then rename)."""
     path = Path(run_dir) / name

@@ -19,7 +19,6 @@ The page (``report.md`` in the report's run directory, figures beside it):
 from __future__ import annotations
 
 import csv
-import json
 import math
 import shutil
 from dataclasses import dataclass, field
@@ -34,6 +33,7 @@ from omegaconf import DictConfig
 
 from tsgm.config import CONF_DIR, run_dir
 from tsgm.eval.evaluate import block_of, tables
+from tsgm.utils import read_json
 
 __all__ = ["Run", "ReportConfig", "build_report", "find_runs", "learning_curves", "main"]
 
@@ -85,12 +85,7 @@ def load_run(path: str | Path) -> Run:
     """A run directory; its ``metrics.json`` must exist and parse (errors name the file)."""
     p = Path(path)
     m = p / "metrics.json"
-    if not m.is_file():
-        raise FileNotFoundError(f"run {p}: no metrics.json (not a finished stage run)")
-    try:
-        metrics = json.loads(m.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{m}: not valid JSON ({e})") from None
+    metrics = read_json(m, f"run {p}: no metrics.json (not a finished stage run)")
     return Run(p, _stage_of(p), metrics)
 
 
