@@ -31,6 +31,7 @@ COMMITTED_SHA256 = {
     "test_mini": "9cfb83fc173df5702e43b0bbf5fe0b474131780a781da1055e8cf5de46d31b97",
     "val": "2d692f7faf6697b84d82c7aceab29c93c94beadfeef5280449e9808714b0c04f",
     "val_mini": "38bd5910a8ee11bb2977f93179e94718c67ba5bf3f8256df63b02fa32dfd5eec",
+    "test_300": "dbbd5ab2acda26c38a14b82fd44f84fd81268e82f52c8cbaadc82074b027f66e",
 }
 
 
@@ -83,13 +84,14 @@ def test_starts_and_goals_are_navigable_and_distances_true(test_set):
 
 
 def test_minis_are_subsets():
-    for mini, full in (("test_mini", "test"), ("val_mini", "val")):
+    for mini, full, n in (("test_mini", "test", 10), ("val_mini", "val", 10),
+                          ("test_300", "test", 100)):
         m = load_episode_set(EPISODES_DIR / f"{mini}.json")
         f = {e.episode_id: e for e in load_episode_set(EPISODES_DIR / f"{full}.json").episodes}
-        assert len(m) == 30 and Counter(e.difficulty for e in m.episodes) == {
-            "easy": 10,
-            "medium": 10,
-            "hard": 10,
+        assert len(m) == 3 * n and Counter(e.difficulty for e in m.episodes) == {
+            "easy": n,
+            "medium": n,
+            "hard": n,
         }
         assert all(f[e.episode_id] == e for e in m.episodes)
         assert len({e.house_seed for e in m.episodes}) >= 10

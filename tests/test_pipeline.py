@@ -191,3 +191,55 @@ def test_reproduce_selects_by_success_and_plays_the_best_checkpoints(demo_root, 
     assert composed.selection.episodes == "val_mini" and composed.optim.fit_to_time
     assert _args(finetune_steps(cfg, demo_root))["finetune_tsgm"][1] == \
         "bc_checkpoint=/ck/train_tsgm/best"
+
+
+def test_budgets_train_each_agent_per_budget_and_tabulate_success_by_budget(demo_root,
+                                                                              tmp_path):
+    """budgets=[...] (the scaling curve): one BC per budget with the cap written as
+    trainer.max_time after the preset's extras, evaluated each, PPO from the largest;
+    scaling_table joins each training run with its evaluation."""
+    from tsgm.pipeline import scaling_table
+
+    cfg = compose_stage("pipeline", demo_root, "debug=demo", "agents=[tsgm]",
+                        "budgets=[15,7.5]")
+    train = _args(train_steps(cfg, demo_root))
+    assert list(train) == ["train_tsgm_7p5min", "train_tsgm_15min"]  # ascending
+    assert train["train_tsgm_7p5min"][-1] == "trainer.max_time=00:00:07:30"
+    assert train["train_tsgm_15min"][-1] == "trainer.max_time=00:00:15:00"
+    import tsgm.train.schema  # noqa: F401  (registers the train schema)
+
+    assert compose_stage("train", tmp_path, *train["train_tsgm_7p5min"]).trainer.max_time == \
+        "00:00:07:30"  # the budget wins over the preset's own cap
+    for b, steps in (("7p5min", 300), ("15min", 610)):
+        _stub(demo_root, f"train_tsgm_{b}", checkpoint=f"/ck/{b}/last", steps=steps,
+              train_seconds=60.0 * steps)
+    assert _args(finetune_steps(cfg, demo_root))["finetune_tsgm"][1] == \
+        "bc_checkpoint=/ck/15min/last"
+    evals = _args(eval_steps(cfg, demo_root))
+    assert "ckpt_path=/ck/7p5min/last" in evals["eval_tsgm_bc_7p5min"]
+    assert "ckpt_path=/ck/15min/last" in evals["eval_tsgm_bc_15min"]
+    _stub(demo_root, "eval_tsgm_bc_7p5min", episodes=30, overall={"success": 0.1, "spl": 0.08},
+          easy={"success": 0.3, "spl": 0.24}, medium={"success": 0.0, "spl": 0.0},
+          hard={"success": 0.0, "spl": 0.0})
+    _stub(demo_root, "eval_tsgm_bc_15min", episodes=30, overall={"success": 0.2, "spl": 0.15})
+    rows = scaling_table(cfg, demo_root)
+    assert [(r["budget_minutes"], r["steps"], r["success_overall"], r["success_easy"])
+            for r in rows] == [(7.5, 300, 0.1, 0.3), (15.0, 610, 0.2, None)]
+    with pytest.raises(ValueError, match=r"budgets=\[0(\.0)?\]: give positive minutes"):
+        data_and_encoder_steps(compose_stage("pipeline", demo_root, "debug=demo",
+                                             "budgets=[0]"), demo_root)
+    with pytest.raises(ValueError, match="il_rounds=1"):
+        data_and_encoder_steps(compose_stage("pipeline", demo_root, "debug=demo",
+                                             "budgets=[15]", "il_rounds=1"), demo_root)
+
+
+def test_the_scaling_preset_trains_tsgm_at_four_budgets_and_evaluates_on_val(demo_root):
+    cfg = compose_stage("pipeline", demo_root, "debug=scaling")
+    assert list(cfg.budgets) == [15, 30, 60, 120] and list(cfg.agents) == ["tsgm"]
+    assert cfg.eval_episodes == "val" and cfg.eval_per_difficulty is None
+    assert list(cfg.finetune) == [] and cfg.stage_preset == "cpu"
+    names = [s.name for s in train_steps(cfg, demo_root)]
+    assert names == ["train_tsgm_15min", "train_tsgm_30min", "train_tsgm_60min",
+                     "train_tsgm_120min"]
+    # the time cap, not the preset's 2,000 steps, ends every run
+    assert all("trainer.max_steps=1000000" in s.args for s in train_steps(cfg, demo_root))

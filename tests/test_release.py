@@ -67,3 +67,33 @@ def test_export_writes_a_weights_only_copy_that_replays(smoke_checkpoint, tmp_pa
     a, b = load_agent(smoke_checkpoint), load_agent(path)
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(),
                                                  b.state_dict().values(), strict=True))
+
+
+def test_released_agent_encoders_export_to_a_file_that_gives_the_same_features(tmp_path):
+    from tsgm.models.agent import GraphEncoders
+    from tsgm.release import export_encoders
+    from tsgm.train.bc import load_agent
+
+    src = RELEASE_DIR / "tsgm.ckpt"
+    out = export_encoders(src, tmp_path / "image_encoder.pt")
+    inside = load_agent(src).graph_encoders
+    loaded = GraphEncoders.from_paths(str(out), None, objects=True)
+    g = torch.Generator().manual_seed(0)
+    rgb = torch.randint(0, 256, (2, 32, 128, 3), generator=g, dtype=torch.uint8)
+    depth = torch.rand(2, 32, 128, generator=g) * 5
+    boxes = torch.tensor([[[4.0, 4.0, 20.0, 20.0], [30.0, 2.0, 60.0, 28.0]]]).repeat(2, 1, 1)
+    mask = torch.ones(2, 2, dtype=torch.bool)
+    a_img, a_obj = inside.encode_frames(rgb, depth, boxes, mask)
+    b_img, b_obj = loaded.encode_frames(rgb, depth, boxes, mask)
+    assert torch.equal(a_img, b_img) and torch.equal(a_obj, b_obj)
+    meta = torch.load(out, weights_only=True)["meta"]
+    assert meta["tau_i"] == pytest.approx(0.6335) and meta["tau_o"] == pytest.approx(0.6417)
+
+
+def test_exporting_encoders_of_a_descriptor_agent_is_refused_naming_the_file(smoke_checkpoint,
+                                                                              tmp_path):
+    from tsgm.release import export_encoders
+
+    with pytest.raises(ValueError, match=str(smoke_checkpoint)):
+        export_encoders(smoke_checkpoint, tmp_path / "x.pt")
+    assert not (tmp_path / "x.pt").exists()

@@ -119,3 +119,16 @@ def test_a_single_validation_point_is_a_marker_at_its_step(tmp_path):
     t_cols = np.nonzero(train.any(0))[0]  # the training curve spans the axis: its extent
     frac = (cols.mean() - t_cols.min()) / (t_cols.max() - t_cols.min())
     assert 0.4 < frac < 0.62
+
+
+def test_a_scaling_table_becomes_a_section_with_a_success_by_budget_figure(tmp_path):
+    rows = [{"agent": "tsgm", "budget_minutes": b, "steps": s, "success_overall": o,
+             "spl_overall": o * 0.9, "success_easy": e, "success_medium": 0.0,
+             "success_hard": 0.0} for b, s, o, e in ((15.0, 600, 0.1, 0.3),
+                                                      (30.0, 1200, 0.2, 0.6))]
+    text = build_report([], tmp_path / "out", "scaling", scaling=rows).read_text()
+    assert "## Scaling: success against the BC budget" in text
+    assert "| tsgm | 30 | 1200 | 60.0 | 0.0 | 0.0 | 20.0 / 18.0 |" in text
+    img = np.asarray(Image.open(tmp_path / "out" / "figures" / "scaling.png").convert("RGB"))
+    line = (np.abs(img.astype(int) - [31, 119, 180]).max(-1) < 40)  # tsgm in C0
+    assert line.sum() > 100  # the curves are drawn, not only the axes

@@ -17,6 +17,11 @@ out the previous round's checkpoint in the training houses (``collect_<agent>_r<
 step executing the oracle's action with probability ``il_beta ** r``, the oracle labelling
 every state) and trains again on the aggregate of the oracle data and every round so far
 (``train_<agent>_r<r>``). PPO and evaluation use the last round's checkpoint.
+``budgets: [15, 30, 60, 120]`` (minutes) is the scaling curve: every agent trains once per
+budget from scratch (``train_<agent>_<m>min``, ``trainer.max_time`` set to the budget, the
+cosine schedule fitted to it), each is evaluated (``eval_<agent>_bc_<m>min``), and
+``<root>/scaling.json`` gathers success and SPL by budget for the report's scaling figure; PPO
+starts from the largest budget's run (``tsgm-pipeline debug=scaling``, docs/pipeline.md).
 ``<root>/pipeline.json`` records every step's command, status and wall time.
 """
 
@@ -36,8 +41,9 @@ from omegaconf import DictConfig
 
 from tsgm.config import CONF_DIR, run_dir
 
-__all__ = ["PipelineConfig", "Step", "checkpoint_of", "dagger_steps", "data_and_encoder_steps",
-           "eval_steps", "finetune_steps", "main", "train_step", "train_steps"]
+__all__ = ["PipelineConfig", "Step", "budgets_of", "checkpoint_of", "dagger_steps",
+           "data_and_encoder_steps", "eval_steps", "final_train_step", "finetune_steps", "main",
+           "scaling_table", "train_step", "train_steps"]
 
 
 #: ``checkpoint=`` -> the training stages' metrics.json key naming that checkpoint
@@ -64,6 +70,9 @@ class PipelineConfig:
     il_rounds: int = 0
     il_beta: float = 0.5
     il_max_steps: int = 200
+    #: BC time caps in minutes, one training per agent and budget (the scaling curve); null:
+    #: one training per agent at the stage preset's cap
+    budgets: list[float] | None = None
     eval_episodes: str = "test_mini"
     eval_per_difficulty: int | None = 3  # a balanced subset of the set; null: all of it
     eval_num_envs: int = 2
@@ -105,6 +114,13 @@ def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
         raise ValueError(f"il_rounds={cfg.il_rounds}, il_beta={cfg.il_beta}, il_max_steps="
                          f"{cfg.il_max_steps}: need il_rounds >= 0, 0 <= il_beta <= 1 and "
                          "il_max_steps >= 1")
+    if cfg.budgets is not None:
+        if not cfg.budgets or any(float(b) <= 0 for b in cfg.budgets):
+            raise ValueError(f"budgets={list(cfg.budgets)}: give positive minutes, e.g. "
+                             "[15,30,60,120], or null for one training per agent")
+        if cfg.il_rounds:
+            raise ValueError(f"budgets={list(cfg.budgets)} with il_rounds={cfg.il_rounds}: the "
+                             "scaling curve trains on the oracle data only; set il_rounds=0")
     unknown = [a for a in cfg.finetune if a not in cfg.agents]
     if unknown:
         raise ValueError(f"finetune={list(cfg.finetune)}: {unknown} not among agents="
@@ -176,15 +192,40 @@ def train_steps(cfg: DictConfig, root: Path, il_round: int = 0) -> list[Step]:
     for a in cfg.agents:
         rounds = [str(root / dagger_data(a, r)) for r in range(1, il_round + 1)]
         aggregate = [f"extra_data_dirs=[{','.join(repr(d) for d in rounds)}]"] if rounds else []
-        steps.append(Step(train_step(a, il_round), "train", [
-            f"debug={cfg.stage_preset}", f"experiment={a}", f"data_dir={root / 'data'}",
-            *aggregate, f"seed={cfg.seed}", *enc, *_extra(cfg, "train")]))
+        for budget in budgets_of(cfg):
+            cap = [] if budget is None else [f"trainer.max_time={_hms(budget)}"]
+            steps.append(Step(train_step(a, il_round, budget), "train", [
+                f"debug={cfg.stage_preset}", f"experiment={a}", f"data_dir={root / 'data'}",
+                *aggregate, f"seed={cfg.seed}", *enc, *_extra(cfg, "train"), *cap]))
     return steps
 
 
-def train_step(agent: str, il_round: int) -> str:
-    """The run directory of an agent's BC step of DAgger round ``il_round`` (0: oracle data)."""
-    return f"train_{agent}" if il_round == 0 else f"train_{agent}_r{il_round}"
+def budgets_of(cfg: DictConfig) -> list[float | None]:
+    """The BC budgets in minutes, ascending (``[None]``: the stage preset's own cap)."""
+    return [None] if cfg.budgets is None else sorted(float(b) for b in cfg.budgets)
+
+
+def _hms(minutes: float) -> str:
+    """``trainer.max_time`` (DD:HH:MM:SS) of ``minutes``."""
+    s = round(minutes * 60)
+    return f"00:{s // 3600:02d}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+def _budget_tag(budget: float) -> str:
+    return f"{budget:g}min".replace(".", "p")
+
+
+def train_step(agent: str, il_round: int, budget: float | None = None) -> str:
+    """The run directory of an agent's BC step of DAgger round ``il_round`` (0: oracle data),
+    with ``budget`` minutes for the scaling curve's runs."""
+    name = f"train_{agent}" if il_round == 0 else f"train_{agent}_r{il_round}"
+    return name if budget is None else f"{name}_{_budget_tag(budget)}"
+
+
+def final_train_step(cfg: DictConfig, agent: str) -> str:
+    """The training step PPO continues and the single-budget evaluation plays: the last DAgger
+    round's, or the largest budget's."""
+    return train_step(agent, int(cfg.il_rounds), budgets_of(cfg)[-1])
 
 
 def dagger_data(agent: str, il_round: int) -> str:
@@ -209,10 +250,9 @@ def dagger_steps(cfg: DictConfig, root: Path, il_round: int) -> list[Step]:
 
 def finetune_steps(cfg: DictConfig, root: Path) -> list[Step]:
     """PPO of ``finetune``'s agents from their BC step's ``checkpoint`` (after BC ran)."""
-    last = int(cfg.il_rounds)
     return [Step(f"finetune_{a}", "finetune",
                  [f"debug={cfg.stage_preset}",
-                  f"bc_checkpoint={checkpoint_of(root, train_step(a, last), cfg.checkpoint)}",
+                  f"bc_checkpoint={checkpoint_of(root, final_train_step(cfg, a), cfg.checkpoint)}",
                   f"seed={cfg.seed}", *_extra(cfg, "finetune")]) for a in cfg.finetune]
 
 
@@ -226,12 +266,31 @@ def eval_steps(cfg: DictConfig, root: Path) -> list[Step]:
     if cfg.bounds:
         agents += [("oracle", ["agent=oracle"]), ("random", ["agent=random"])]
     figures = f"figures={cfg.eval_figures}"
-    trained = [(f"{a}_bc", train_step(a, int(cfg.il_rounds))) for a in cfg.agents]
+    trained = [(f"{a}_bc" + ("" if b is None else f"_{_budget_tag(b)}"),
+                train_step(a, int(cfg.il_rounds), b)) for a in cfg.agents for b in budgets_of(cfg)]
     trained += [(f"{a}_ppo", f"finetune_{a}") for a in cfg.finetune]
     agents += [(name, ["agent=checkpoint", figures,
                        f"ckpt_path={checkpoint_of(root, step, cfg.checkpoint)}"])
                for name, step in trained]
     return [Step(f"eval_{name}", "evaluate", [*args, *common]) for name, args in agents]
+
+
+def scaling_table(cfg: DictConfig, root: Path) -> list[dict[str, Any]]:
+    """One row per agent and budget (after the evaluations ran): the budget, the training
+    run's steps and seconds, and the evaluation's success and SPL overall and per
+    difficulty; ``<root>/scaling.json`` holds them for the report."""
+    rows = []
+    for a in cfg.agents:
+        for b in budgets_of(cfg):
+            train = stage_metrics(root, train_step(a, int(cfg.il_rounds), b))
+            ev = stage_metrics(root, f"eval_{a}_bc_{_budget_tag(b)}")
+            rows.append({"agent": a, "budget_minutes": b, "steps": train.get("steps"),
+                         "train_seconds": train.get("train_seconds"),
+                         "episodes": ev.get("episodes"),
+                         **{f"{k}_{d}": (ev.get(d) or {}).get(k)
+                            for d in ("overall", "easy", "medium", "hard")
+                            for k in ("success", "spl")}})
+    return rows
 
 
 def _extra(cfg: DictConfig, kind: str) -> list[str]:
@@ -294,6 +353,9 @@ def main(cfg: DictConfig) -> dict[str, Any]:
             for step in build(cfg, root):  # built once the steps before it ran
                 records.append(run_step(step, root))
                 save("running")
+        if cfg.budgets is not None:
+            (root / "scaling.json").write_text(
+                json.dumps(scaling_table(cfg, root), indent=2) + "\n")
         records.append(run_step(Step("report", "report", [
             f"root={root}", f"title='tsgm pipeline, {cfg.stage_preset} preset'",
             *_extra(cfg, "report")]), root))

@@ -29,8 +29,8 @@ import torch
 from tsgm.data.shards import sha256_file
 from tsgm.utils import read_json
 
-__all__ = ["MANIFEST", "RELEASE_DIR", "REPLAY", "export_checkpoint", "main", "read_manifest",
-           "replay"]
+__all__ = ["MANIFEST", "RELEASE_DIR", "REPLAY", "export_checkpoint", "export_encoders", "main",
+           "read_manifest", "replay"]
 
 RELEASE_DIR = Path(__file__).resolve().parents[2] / "data" / "checkpoints"
 MANIFEST = "manifest.json"
@@ -125,14 +125,45 @@ def export_checkpoint(source: str | Path, name: str, command: str, root: str | P
     return entry
 
 
+def export_encoders(source: str | Path, out: str | Path) -> Path:
+    """Write the frozen graph encoders inside the agent checkpoint ``source`` (a training or a
+    released one) as an encoder checkpoint at ``out``, the format ``tsgm-pretrain-image``
+    writes: a new agent trains on them with ``model.memory.image_checkpoint=<out>`` and the
+    thresholds recorded in its meta, without pretraining again. Only the shared backbone and
+    trained separate encoders can be exported (descriptors are fitted per run)."""
+    from tsgm.models.encoders import save_encoder
+    from tsgm.train.bc import agent_from_checkpoint, read_agent_checkpoint
+
+    ckpt = read_agent_checkpoint(source)
+    encoders = agent_from_checkpoint(ckpt, source).graph_encoders
+    shared = None if encoders is None else encoders.shared
+    if shared is None:
+        raise ValueError(f"{source}: the agent's graph encoders are not one shared backbone "
+                         f"(architecture {None if encoders is None else encoders.arch}); only a "
+                         "shared-backbone agent's encoders export to one file")
+    memory = ckpt["hyper_parameters"]["model"].get("memory", {})
+    meta = {"exported_from": str(source), "tau_i": memory.get("image_threshold"),
+            "tau_o": memory.get("object_threshold"),
+            "original_path": encoders.arch["shared"].get("path")}
+    return save_encoder(shared, out, meta)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="tsgm-release", description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", help="a tsgm-train / tsgm-finetune checkpoint")
-    ap.add_argument("--name", required=True, help="released as data/checkpoints/<name>.ckpt")
-    ap.add_argument("--command", required=True, help="the command that trained it")
+    ap.add_argument("--name", help="released as data/checkpoints/<name>.ckpt")
+    ap.add_argument("--command", help="the command that trained it")
     ap.add_argument("--notes", default=None)
     ap.add_argument("--root", default=str(RELEASE_DIR))
+    ap.add_argument("--encoders-out", default=None, metavar="PATH",
+                    help="only write the checkpoint's frozen graph encoders to PATH (an encoder "
+                         "checkpoint for model.memory.image_checkpoint)")
     a = ap.parse_args(argv)
+    if a.encoders_out:
+        print(f"wrote the graph encoders to {export_encoders(a.checkpoint, a.encoders_out)}")
+        return
+    if not (a.name and a.command):
+        ap.error("--name and --command are required to release an agent checkpoint")
     entry = export_checkpoint(a.checkpoint, a.name, a.command, a.root, a.notes)
     r = entry["replay"]
     print(f"released {a.name}: {entry['bytes'] / 2**20:.1f} MB, sha256 {entry['sha256'][:12]}, "

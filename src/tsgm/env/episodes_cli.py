@@ -28,7 +28,9 @@ from tsgm.sim.splits import split_seeds
 
 # The committed sets: (name, split, episodes per difficulty, sampling seed); minis are subsets.
 COMMITTED_SETS = [("test", "test", 1007, 0), ("val", "val", 100, 1)]
-COMMITTED_MINIS = [("test_mini", "test", 10), ("val_mini", "val", 10)]
+# test_300: a balanced 300-episode test subset, the size of val, for evaluations between the
+# 30-episode mini and the full 3,021-episode test set.
+COMMITTED_MINIS = [("test_mini", "test", 10), ("val_mini", "val", 10), ("test_300", "test", 100)]
 
 
 def _generate(split: str, per_difficulty: int, seed: int, name: str, out: Path) -> None:

@@ -14,6 +14,9 @@ The page (``report.md`` in the report's run directory, figures beside it):
 - **Encoders** (``pretrain_object``, ``pretrain_image``): NMI, purity, tau_o / precision@1,
   tau_i against the paper's numbers, with their curves.
 - **Data** (``collect``): episodes, steps, throughput.
+- **Scaling** (a ``root`` holding the pipeline's ``scaling.json``, ``budgets=[...]``): success
+  and SPL against the BC budget in minutes, a table and a figure with one line per agent
+  (overall, and per difficulty dashed).
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ from tsgm.config import CONF_DIR, run_dir
 from tsgm.eval.evaluate import block_of, tables
 from tsgm.utils import read_json
 
-__all__ = ["Run", "ReportConfig", "build_report", "find_runs", "learning_curves", "main"]
+__all__ = ["Run", "ReportConfig", "build_report", "find_runs", "learning_curves", "main",
+           "scaling_figure"]
 
 DIFFICULTIES = ("easy", "medium", "hard", "overall")
 #: curves drawn per stage (the keys present in the run's CSV log are used)
@@ -163,6 +167,49 @@ def learning_curves(run: Run, out_png: Path) -> Path | None:
     return out_png
 
 
+def scaling_figure(rows: list[dict[str, Any]], out_png: Path) -> Path:
+    """Success (%) against the BC budget (minutes) of the pipeline's ``scaling.json`` rows:
+    overall solid with markers, easy / medium / hard dashed, one colour per agent."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 3.4))
+    for i, agent in enumerate(dict.fromkeys(r["agent"] for r in rows)):
+        mine = sorted((r for r in rows if r["agent"] == agent), key=lambda r: r["budget_minutes"])
+        x = [r["budget_minutes"] for r in mine]
+        for d, style in (("overall", "o-"), ("easy", ":"), ("medium", "--"), ("hard", "-.")):
+            y = [100 * r[f"success_{d}"] if r.get(f"success_{d}") is not None else np.nan
+                 for r in mine]
+            ax.plot(x, y, style, color=f"C{i}", lw=1.6 if d == "overall" else 0.9,
+                    label=f"{agent} {d}")
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("BC budget (minutes)")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def scaling_rows(rows: list[dict[str, Any]]) -> str:
+    lines = ["| agent | budget (min) | BC steps | easy S | medium S | hard S | overall S / SPL |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in sorted(rows, key=lambda r: (r["agent"], r["budget_minutes"])):
+        pct = {k: "-" if r.get(k) is None else f"{100 * r[k]:.1f}"
+               for k in ("success_easy", "success_medium", "success_hard", "success_overall",
+                         "spl_overall")}
+        lines.append(f"| {r['agent']} | {r['budget_minutes']:g} | {r.get('steps', '-')} | "
+                     f"{pct['success_easy']} | {pct['success_medium']} | {pct['success_hard']} | "
+                     f"{pct['success_overall']} / {pct['spl_overall']} |")
+    return "\n".join(lines) + "\n"
+
+
 # ----------------------------------------------------------------------------- tables
 
 
@@ -252,11 +299,17 @@ def _training_rows(run: Run) -> list[tuple[str, Any]]:
 # ----------------------------------------------------------------------------- the page
 
 
-def build_report(runs: list[Run], out: Path, title: str = "tsgm report") -> Path:
-    """Write ``out/report.md`` (and its figures under ``out/figures``) for ``runs``."""
+def build_report(runs: list[Run], out: Path, title: str = "tsgm report",
+                 scaling: list[dict[str, Any]] | None = None) -> Path:
+    """Write ``out/report.md`` (and its figures under ``out/figures``) for ``runs``, with the
+    scaling section when ``scaling`` (the pipeline's ``scaling.json`` rows) is given."""
     out.mkdir(parents=True, exist_ok=True)
     fig_dir = out / "figures"
     parts = [f"# {title}\n", f"{len(runs)} runs.\n"]
+    if scaling:
+        png = scaling_figure(scaling, fig_dir / "scaling.png")
+        parts.append("## Scaling: success against the BC budget\n\n" + scaling_rows(scaling)
+                     + f"\n![scaling](figures/{png.name})\n")
     evals = [r for r in runs if r.stage == "evaluate"]
     if evals:
         parts.append("## Navigation\n\n" + navigation_tables(evals))
@@ -299,7 +352,10 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         runs += [r for r in find_runs(cfg.root) if r.path.resolve() != out.resolve()]
     if not runs:
         raise ValueError("no runs: give runs=[<run dir>,...] or root=<directory of runs>")
-    report = build_report(runs, out, cfg.title)
+    scaling_file = Path(cfg.root) / "scaling.json" if cfg.root else None
+    scaling = (read_json(scaling_file, f"{scaling_file}: no scaling table")
+               if scaling_file is not None and scaling_file.is_file() else None)
+    report = build_report(runs, out, cfg.title, scaling)
     metrics = {"report": str(report), "runs": [str(r.path) for r in runs],
                "stages": sorted({r.stage for r in runs})}
     write_metrics(out, metrics)
