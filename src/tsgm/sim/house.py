@@ -31,6 +31,7 @@ from tsgm.sim.catalog import (
     CATEGORIES,
     ROOM_TYPES,
     Part,
+    RoomType,
     instance_color,
 )
 
@@ -126,6 +127,7 @@ class House:
     objects: tuple[ObjectInstance, ...]
     nav_resolution: float = 0.05
     agent_radius: float = 0.18
+    aliasing: str = "none"  # the generator's setting (ALIASING); "none" for hand-built houses
     _cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     # --- geometry for the navigation grid -------------------------------------------------
@@ -688,10 +690,30 @@ def _reachable(house: House) -> bool:
     return bool(np.all(labels > 0) and len(set(labels.tolist())) == 1)
 
 
-def generate_house(seed: int, agent_radius: float = 0.18, nav_resolution: float = 0.05) -> House:
-    """Build house ``seed``. Pure function of (GENERATOR_VERSION, seed, radius, resolution)."""
+#: perceptual aliasing settings of :func:`generate_house` (issue 17; docs/environment.md)
+ALIASING = ("none", "rooms", "high")
+#: room types of the aliased plans, drawn in pairs so that every type occurs at least twice
+_ALIAS_TYPES = ("bedroom", "office", "bathroom", "kitchen", "dining room", "living room")
+
+
+def generate_house(seed: int, agent_radius: float = 0.18, nav_resolution: float = 0.05,
+                   aliasing: str = "none") -> House:
+    """Build house ``seed``. Pure function of (GENERATOR_VERSION, seed, aliasing, radius,
+    resolution).
+
+    ``aliasing`` (:data:`ALIASING`): ``none`` is the free floor plan above (the committed
+    episode sets' houses). ``rooms`` and ``high`` are a repeated plan, drawn from their own
+    random stream: a corridor of identical segments with a row of identical room shells (size,
+    door position) on each side, every room type used at least twice. At ``rooms`` the rooms of
+    one type share their floor and wall materials (and the global lighting), so same-type rooms
+    look alike and other types differ; at ``high`` every room shell has the same materials, so
+    only the objects (category, colour, placement) tell two rooms apart."""
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
         raise TypeError(f"house seed must be an int, got {seed!r}")
+    if aliasing not in ALIASING:
+        raise ValueError(f"aliasing={aliasing!r}: choose one of {', '.join(ALIASING)}")
+    if aliasing != "none":
+        return _generate_repeated(int(seed), aliasing, agent_radius, nav_resolution)
     rng = np.random.default_rng([GENERATOR_VERSION, int(seed) & 0xFFFFFFFF, int(seed) >> 32])
     width = _r(rng.uniform(6.0, 14.0), 1)
     height = _r(rng.uniform(6.0, 12.0), 1)
@@ -712,6 +734,60 @@ def generate_house(seed: int, agent_radius: float = 0.18, nav_resolution: float 
         floor, wall = looks[rtype]
         rooms.append(Room(i, rtype, *(_r(v, 2) for v in rect), floor=floor, wall=wall))
     doors = _doors(rng, [(r.x0, r.y0, r.x1, r.y1) for r in rooms], corridor)
+    return _furnished_house(rng, int(seed), width, height, rooms, doors, agent_radius,
+                            nav_resolution, "none")
+
+
+def _generate_repeated(seed: int, aliasing: str, agent_radius: float,
+                       nav_resolution: float) -> House:
+    """The repeated plan of ``aliasing`` ``rooms`` / ``high`` (:func:`generate_house`): k room
+    shells of w x d below a corridor of width c and k above it (each the one below turned by
+    180 degrees), one door per room into the corridor at the same place in every shell."""
+    rng = np.random.default_rng([GENERATOR_VERSION, ALIASING.index(aliasing),
+                                 seed & 0xFFFFFFFF, seed >> 32])
+    k = int(rng.integers(2, 4))  # rooms per side: 4 or 6 rooms in all
+    w = _r(rng.uniform(2.8, 3.6), 2)
+    d = _r(rng.uniform(3.0, 4.0), 2)
+    c = _r(rng.uniform(1.3, 1.6), 2)
+    door_w = _r(rng.uniform(0.9, 1.0), 2)
+    offset = _r(rng.uniform(0.3 + door_w / 2, w - 0.3 - door_w / 2), 2)  # door centre from x0
+    kinds = [str(t) for t in rng.choice(_ALIAS_TYPES, size=k, replace=False)] * 2
+    rng.shuffle(kinds)
+
+    def look(spec: RoomType) -> tuple[str, str]:
+        return (spec.floors[int(rng.integers(len(spec.floors)))],
+                spec.walls[int(rng.integers(len(spec.walls)))])
+
+    if aliasing == "high":  # one shell look for every room
+        looks = dict.fromkeys(kinds, look(ROOM_TYPES[kinds[0]]))
+    else:  # one look per room type
+        looks = {t: look(ROOM_TYPES[t]) for t in dict.fromkeys(kinds)}
+    rooms, doors = [], []
+    corridor = 2 * k
+    for i, t in enumerate(kinds):
+        side, j = divmod(i, k)
+        x0 = _r(j * w, 2)
+        x1 = _r((j + 1) * w, 2)
+        if side == 0:  # below the corridor, the door in its top wall
+            rect, door_x, door_y = (x0, 0.0, x1, d), x0 + offset, d
+        else:  # above it, turned by 180 degrees: the door in its bottom wall, mirrored in x
+            rect, door_x, door_y = (x0, _r(d + c, 2), x1, _r(2 * d + c, 2)), x1 - offset, d + c
+        floor, wall = looks[t]
+        rooms.append(Room(i, t, *rect, floor=floor, wall=wall))
+        doors.append(Door(rooms=(i, corridor), center=(_r(door_x, 2), _r(door_y, 2)),
+                          horizontal=True, width=door_w))
+    cspec = ROOM_TYPES["corridor"]
+    rooms.append(Room(corridor, "corridor", 0.0, d, _r(k * w, 2), _r(d + c, 2),
+                      floor=cspec.floors[0], wall=cspec.walls[0]))
+    return _furnished_house(rng, seed, _r(k * w, 2), _r(2 * d + c, 2), rooms, doors,
+                            agent_radius, nav_resolution, aliasing)
+
+
+def _furnished_house(rng: np.random.Generator, seed: int, width: float, height: float,
+                     rooms: list[Room], doors: list[Door], agent_radius: float,
+                     nav_resolution: float, aliasing: str) -> House:
+    """Walls, objects (room by room, from ``rng``) and the reachability repair: every door
+    reachable from every other, dropping the floor objects that would cut one off."""
     walls = [w for room in rooms for w in _room_walls(room, doors)]
     objects: list[ObjectInstance] = []
     for room in rooms:
@@ -729,6 +805,7 @@ def generate_house(seed: int, agent_radius: float = 0.18, nav_resolution: float 
             objects=tuple(objs),
             nav_resolution=nav_resolution,
             agent_radius=agent_radius,
+            aliasing=aliasing,
         )
 
     house = build(objects)
