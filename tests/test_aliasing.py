@@ -133,3 +133,18 @@ def test_the_env_plays_an_aliased_house_passed_by_hand():
         obs, *_ = env.step(1)
     finally:
         env.close()
+
+
+def test_the_env_builds_an_alias_sets_houses_with_its_setting():
+    from tsgm.env.nav_env import ImageGoalNavEnv
+
+    env = ImageGoalNavEnv(split="val_alias", episode_indices=[0])
+    try:
+        _, info = env.reset(seed=0)
+        assert env.sim.house.aliasing == "high" and env.sim.house.seed == info["house_seed"]
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="aliasing='none', but episode set 'val_alias'"):
+        ImageGoalNavEnv(split="val_alias", aliasing="none")
+    with pytest.raises(ValueError, match="aliasing='hi': choose one of"):
+        ImageGoalNavEnv(house_seed=1000, aliasing="hi")

@@ -17,6 +17,7 @@ from tsgm.env.episodes import (
     area_quotas,
     difficulty_of,
     file_sha256,
+    generate_episode_set,
     load_episode_set,
     path_type_of,
     sample_episodes,
@@ -32,6 +33,8 @@ COMMITTED_SHA256 = {
     "val": "2d692f7faf6697b84d82c7aceab29c93c94beadfeef5280449e9808714b0c04f",
     "val_mini": "38bd5910a8ee11bb2977f93179e94718c67ba5bf3f8256df63b02fa32dfd5eec",
     "test_300": "dbbd5ab2acda26c38a14b82fd44f84fd81268e82f52c8cbaadc82074b027f66e",
+    "test_alias": "3ccc9279c6b817b0741fb797f746789c4b4132bad1f88041ee72b342f6890f0e",
+    "val_alias": "1cfd7edcec23bd55d533ce5248adb52bafdb7b423d15cbd651cd5ccd01485caa",
 }
 
 
@@ -142,6 +145,7 @@ def _corrupt(tmp_path, mutate):
         (lambda d: d["episodes"][2].update(extra=1), r"episodes\[2\]: unknown field"),
         (lambda d: d.update(episodes=[]), "episodes: empty"),
         (lambda d: d["episodes"].append(d["episodes"][0]), "duplicate episode_id"),
+        (lambda d: d.update(aliasing="extreme"), "aliasing: 'extreme' is not a house generator"),
     ],
 )
 def test_bad_files_name_file_and_field(tmp_path, mutate, message):
@@ -159,3 +163,37 @@ def test_truncated_and_missing_files(tmp_path):
         load_episode_set(path)
     with pytest.raises(FileNotFoundError, match="nope.json"):
         load_episode_set(tmp_path / "nope.json")
+
+
+def test_alias_sets_are_made_in_look_alike_houses_and_hold_their_geodesics():
+    """test_alias / val_alias (issue 17): the test and val houses built with aliasing=high,
+    every difficulty and both path types; val_alias re-derived against those houses (the
+    stored geodesics are theirs, not the free plan's) and solved by the oracle."""
+    from tsgm.env.episodes_cli import check_episode_set
+
+    for name, split, n in (("test_alias", "test", 100), ("val_alias", "val", 30)):
+        s = load_episode_set(EPISODES_DIR / f"{name}.json")
+        assert s.aliasing == "high" and s.split == split and len(s) == 3 * n
+        assert Counter(e.difficulty for e in s.episodes) == dict.fromkeys(DIFFICULTIES, n)
+        assert {e.path_type for e in s.episodes} == {"straight", "curved"}
+        assert s.house(s[0].house_seed).aliasing == "high"
+    report = check_episode_set("val_alias")
+    assert report["geodesic_mismatches"] == 0 and report["oracle_success"] == 1.0
+    # the same episodes do not fit the free-plan houses of the same seeds
+    s = load_episode_set(EPISODES_DIR / "val_alias.json")
+    free = generate_house(s[0].house_seed)
+    moved = [e for e in s.episodes[:20] if e.house_seed == free.seed]
+    assert moved and any(abs(float(free.navgrid.geodesic_field(np.asarray(e.goal_position))
+                                   .distance(np.asarray(e.start_position)))
+                             - e.geodesic_distance) > 0.05 for e in moved)
+
+
+def test_the_aliasing_setting_round_trips_and_one_set_holds_one_setting(tmp_path):
+    houses = [generate_house(2000, aliasing="rooms"), generate_house(2001, aliasing="rooms")]
+    s = generate_episode_set(houses, 2, seed=0, name="tiny_alias", split="val")
+    again = load_episode_set(s.save(tmp_path / "a.json"))
+    assert again.aliasing == "rooms" and again.episodes == s.episodes
+    assert again.subset(1, "tinier").aliasing == "rooms"
+    assert "aliasing" not in json.loads((EPISODES_DIR / "val_mini.json").read_text())
+    with pytest.raises(ValueError, match=r"different aliasing settings \['none', 'rooms'\]"):
+        generate_episode_set([houses[0], generate_house(2002)], 2, seed=0, name="mixed")

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from tsgm.sim import GENERATOR_VERSION
-from tsgm.sim.house import House
+from tsgm.sim.house import ALIASING, House
 from tsgm.sim.motion import wrap_angle
 from tsgm.sim.navgrid import GEODESIC_VERSION
 
@@ -232,7 +232,12 @@ def area_quotas(areas: Sequence[float], total: int) -> list[int]:
 def generate_episode_set(
     houses: Sequence[House], per_difficulty: int, seed: int, name: str, split: str | None = None
 ) -> EpisodeSet:
-    """``per_difficulty`` episodes of each difficulty over ``houses``, in proportion to area."""
+    """``per_difficulty`` episodes of each difficulty over ``houses``, in proportion to area.
+    The houses share one ``aliasing`` setting, which the set records."""
+    settings = sorted({h.aliasing for h in houses})
+    if len(settings) != 1:
+        raise ValueError(f"episode set {name!r}: houses with different aliasing settings "
+                         f"{settings}; one set holds houses of one setting")
     quotas = area_quotas([h.navgrid.navigable_area() for h in houses], per_difficulty)
     episodes: list[Episode] = []
     for d_index, difficulty in enumerate(DIFFICULTIES):
@@ -249,6 +254,7 @@ def generate_episode_set(
         episodes=tuple(episodes),
         agent_radius=houses[0].agent_radius,
         nav_resolution=houses[0].nav_resolution,
+        aliasing=settings[0],
     )
 
 
@@ -261,12 +267,20 @@ class EpisodeSet:
     nav_resolution: float = 0.05
     generator_version: int = GENERATOR_VERSION
     geodesic_version: int = GEODESIC_VERSION
+    #: the house generator's setting (tsgm.sim.house.ALIASING) every house_seed is built with
+    aliasing: str = "none"
 
     def __len__(self) -> int:
         return len(self.episodes)
 
     def __getitem__(self, i: int) -> Episode:
         return self.episodes[i]
+
+    def house(self, seed: int) -> House:
+        """House ``seed`` as this set's episodes were made in (its radius, grid, aliasing)."""
+        from tsgm.sim.house import generate_house
+
+        return generate_house(seed, self.agent_radius, self.nav_resolution, self.aliasing)
 
     def to_json(self) -> dict:
         return {
@@ -277,6 +291,8 @@ class EpisodeSet:
             "split": self.split,
             "agent_radius": self.agent_radius,
             "nav_resolution": self.nav_resolution,
+            # written only when set: the files of the free-plan sets stay byte-identical
+            **({"aliasing": self.aliasing} if self.aliasing != "none" else {}),
             "episodes": [e.to_json() for e in self.episodes],
         }
 
@@ -315,6 +331,7 @@ class EpisodeSet:
             nav_resolution=self.nav_resolution,
             generator_version=self.generator_version,
             geodesic_version=self.geodesic_version,
+            aliasing=self.aliasing,
         )
 
     def summary(self) -> dict:
@@ -322,6 +339,7 @@ class EpisodeSet:
         return {
             "name": self.name,
             "split": self.split,
+            **({"aliasing": self.aliasing} if self.aliasing != "none" else {}),
             "episodes": len(eps),
             "houses": len({e.house_seed for e in eps}),
             "difficulty": dict(Counter(e.difficulty for e in eps)),
@@ -450,6 +468,10 @@ def load_episode_set(path: str | Path) -> EpisodeSet:
             raise _fail(path, key, f"expected {typ}, got {doc[key]!r}")
     if not doc["episodes"]:
         raise _fail(path, "episodes", "empty")
+    aliasing = doc.get("aliasing", "none")
+    if aliasing not in ALIASING:
+        raise _fail(path, "aliasing", f"{aliasing!r} is not a house generator setting; choose "
+                    f"one of {', '.join(ALIASING)}")
     episodes = tuple(_parse_episode(path, i, raw) for i, raw in enumerate(doc["episodes"]))
     dup = [k for k, n in Counter(e.episode_id for e in episodes).items() if n > 1]
     if dup:
@@ -462,6 +484,7 @@ def load_episode_set(path: str | Path) -> EpisodeSet:
         nav_resolution=float(doc["nav_resolution"]),
         generator_version=gen,
         geodesic_version=geo,
+        aliasing=aliasing,
     )
 
 

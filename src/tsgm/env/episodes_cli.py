@@ -3,7 +3,8 @@
 tsgm-episodes generate --split test --per-difficulty 1007 --out data/episodes/test.json
 tsgm-episodes subset data/episodes/test.json --per-difficulty 10 --name test_mini
 tsgm-episodes inspect test_mini
-tsgm-episodes generate-all      # the committed sets under data/episodes/
+tsgm-episodes generate-all      # the committed sets in data/episodes/ (--only NAME ...)
+tsgm-episodes generate --split val --per-difficulty 30 --aliasing high --out my_alias.json
 tsgm-episodes check test        # geodesics re-derived, and the oracle run on every episode
 """
 
@@ -23,19 +24,23 @@ from tsgm.env.episodes import (
     load_episode_set,
     resolve_episode_file,
 )
-from tsgm.sim.house import generate_house
+from tsgm.sim.house import ALIASING, generate_house
 from tsgm.sim.splits import split_seeds
 
-# The committed sets: (name, split, episodes per difficulty, sampling seed); minis are subsets.
-COMMITTED_SETS = [("test", "test", 1007, 0), ("val", "val", 100, 1)]
+# The committed sets: (name, split, episodes per difficulty, sampling seed, house aliasing);
+# minis are subsets. The *_alias sets are the same splits' houses built with aliasing=high
+# (look-alike room shells, objects the only cue: issue 17, docs/environment.md).
+COMMITTED_SETS = [("test", "test", 1007, 0, "none"), ("val", "val", 100, 1, "none"),
+                  ("test_alias", "test", 100, 2, "high"), ("val_alias", "val", 30, 3, "high")]
 # test_300: a balanced 300-episode test subset, the size of val, for evaluations between the
 # 30-episode mini and the full 3,021-episode test set.
 COMMITTED_MINIS = [("test_mini", "test", 10), ("val_mini", "val", 10), ("test_300", "test", 100)]
 
 
-def _generate(split: str, per_difficulty: int, seed: int, name: str, out: Path) -> None:
+def _generate(split: str, per_difficulty: int, seed: int, name: str, out: Path,
+              aliasing: str = "none") -> None:
     t0 = time.perf_counter()
-    houses = [generate_house(s) for s in split_seeds(split)]
+    houses = [generate_house(s, aliasing=aliasing) for s in split_seeds(split)]
     eps = generate_episode_set(houses, per_difficulty, seed=seed, name=name, split=split)
     eps.save(out)
     print(f"{out}: {len(eps)} episodes in {time.perf_counter() - t0:.1f} s")
@@ -55,6 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--name", default=None)
     g.add_argument("--out", type=Path, required=True)
+    g.add_argument("--aliasing", choices=ALIASING, default="none",
+                   help="the houses' perceptual aliasing (tsgm.sim.house.generate_house)")
     s = sub.add_parser("subset", help="first N per difficulty, round-robin over houses")
     s.add_argument("source")
     s.add_argument("--per-difficulty", type=int, required=True)
@@ -62,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--out", type=Path, default=None)
     i = sub.add_parser("inspect", help="counts per difficulty / path type / house")
     i.add_argument("source")
-    sub.add_parser("generate-all", help="regenerate the committed sets in data/episodes/")
+    ga = sub.add_parser("generate-all", help="regenerate the committed sets in data/episodes/")
+    ga.add_argument("--only", nargs="*", help="just these sets (names)")
     c = sub.add_parser("check", help="re-derive every geodesic and run the oracle on every "
                        "episode (no rendering)")
     c.add_argument("source")
@@ -71,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     if args.cmd == "generate":
-        _generate(args.split, args.per_difficulty, args.seed, args.name or args.split, args.out)
+        _generate(args.split, args.per_difficulty, args.seed, args.name or args.split, args.out,
+                  args.aliasing)
     elif args.cmd == "subset":
         src = load_episode_set(resolve_episode_file(args.source))
         sub_set = src.subset(args.per_difficulty, args.name)
@@ -82,9 +91,13 @@ def main(argv: list[str] | None = None) -> int:
         eps = load_episode_set(resolve_episode_file(args.source))
         print(json.dumps(eps.summary(), indent=2))
     elif args.cmd == "generate-all":
-        for name, split, n, seed in COMMITTED_SETS:
-            _generate(split, n, seed, name, EPISODES_DIR / f"{name}.json")
+        only = set(args.only or [])
+        for name, split, n, seed, aliasing in COMMITTED_SETS:
+            if not only or name in only:
+                _generate(split, n, seed, name, EPISODES_DIR / f"{name}.json", aliasing)
         for name, source, n in COMMITTED_MINIS:
+            if only and name not in only:
+                continue
             sub_set = load_episode_set(EPISODES_DIR / f"{source}.json").subset(n, name)
             sub_set.save(EPISODES_DIR / f"{name}.json")
             print(f"{name}: {len(sub_set)} episodes")
@@ -113,7 +126,7 @@ def check_episode_set(source: str, sliding: bool = True, max_steps: int = 500,
     by_difficulty: dict[str, list[float]] = {}
     for e in eps:
         if e.house_seed not in houses:
-            houses[e.house_seed] = generate_house(e.house_seed)
+            houses[e.house_seed] = eps.house(e.house_seed)
         house = houses[e.house_seed]
         check_episode_in_house(e, house)
         field = house.navgrid.geodesic_field(np.asarray(e.goal_position))

@@ -60,6 +60,7 @@ from gymnasium import spaces
 from tsgm.env.detectors import Detections, DetectorNoise, make_detector
 from tsgm.env.episodes import (
     DIFFICULTIES,
+    EPISODES_DIR,
     Episode,
     EpisodeSet,
     check_episode_in_house,
@@ -71,12 +72,11 @@ from tsgm.env.episodes import (
 from tsgm.env.measures import soft_spl, spl, stop_succeeds
 from tsgm.sim.actions import NUM_ACTIONS, Action, parse_action
 from tsgm.sim.catalog import NUM_COCO_CLASSES
-from tsgm.sim.house import House
+from tsgm.sim.house import ALIASING, House
 from tsgm.sim.mjcf import ZFAR, CameraRig
 from tsgm.sim.motion import ActuationNoise, apply_action
 from tsgm.sim.oracle import ShortestPathFollower
 from tsgm.sim.simulator import Simulator
-from tsgm.sim.splits import SPLITS
 
 MAX_INSTANCE_ID = 10_000
 STUCK_DISTANCE = 0.01
@@ -115,6 +115,7 @@ class ImageGoalNavEnv(gym.Env):
         agent_radius: float = 0.18,
         sliding: bool = True,
         max_stuck_steps: int | None = None,
+        aliasing: str | None = None,
         render_mode: str | None = None,
     ) -> None:
         super().__init__()
@@ -183,10 +184,10 @@ class ImageGoalNavEnv(gym.Env):
                 source = episodes if episodes is not None else split
                 if source is None:
                     raise ValueError("give split=, episodes= or house_seed=")
-                if episodes is None and split not in SPLITS and not str(split).endswith("_mini"):
-                    known = sorted(SPLITS) + ["test_mini", "val_mini"]
+                committed = sorted(f.stem for f in EPISODES_DIR.glob("*.json"))
+                if episodes is None and split not in committed:
                     raise ValueError(
-                        f"unknown split {split!r}; choose one of {known}, or pass "
+                        f"unknown split {split!r}; choose one of {committed}, or pass "
                         "episodes=<file> or house_seed=<int>"
                     )
                 self.episode_set = load_episode_set(resolve_episode_file(source))
@@ -199,6 +200,17 @@ class ImageGoalNavEnv(gym.Env):
                     f"{self.episode_set.name} ({n} episodes)"
                 )
             self._cursor = -1
+        # the house generator's setting: the episode set's, or aliasing= with house_seed
+        if self.episode_set is not None:
+            if aliasing is not None and aliasing != self.episode_set.aliasing:
+                raise ValueError(f"aliasing={aliasing!r}, but episode set "
+                                 f"{self.episode_set.name!r} was made in "
+                                 f"aliasing={self.episode_set.aliasing!r} houses")
+            aliasing = self.episode_set.aliasing
+        elif aliasing is not None and aliasing not in ALIASING:
+            raise ValueError(f"aliasing={aliasing!r}: choose one of {', '.join(ALIASING)}")
+        self.aliasing = aliasing or "none"
+        self.sim.aliasing = self.aliasing
 
         # --- spaces ---
         h, w = self.rig.height, self.rig.pano_width

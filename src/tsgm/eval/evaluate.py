@@ -302,12 +302,10 @@ class _Figures:
         if index not in self.indices:
             return
         from tsgm.eval.figures import EpisodeTrace
-        from tsgm.sim.house import generate_house
 
-        ep, es = self.episode_set[index], self.episode_set
+        ep = self.episode_set[index]
         if ep.house_seed not in self.houses:  # drawn here: the envs may live in other processes
-            self.houses[ep.house_seed] = generate_house(ep.house_seed, es.agent_radius,
-                                                        es.nav_resolution)
+            self.houses[ep.house_seed] = self.episode_set.house(ep.house_seed)
         trace = EpisodeTrace(index, ep, self.houses[ep.house_seed])
         trace.pose(info)
         self.traces[lane] = trace

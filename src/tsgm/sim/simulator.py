@@ -25,8 +25,10 @@ class Simulator:
         agent_radius: float = 0.18,
         nav_resolution: float = 0.05,
         cache_size: int = 16,
+        aliasing: str = "none",
     ) -> None:
         self.rig = rig or CameraRig()
+        self.aliasing = aliasing  # generated houses: generate_house(..., aliasing=)
         self.agent_radius = agent_radius
         self.nav_resolution = nav_resolution
         self._houses: OrderedDict[int, House] = OrderedDict()
@@ -51,7 +53,8 @@ class Simulator:
             self._houses.move_to_end(seed)
             return self._houses[seed]
         house = generate_house(
-            seed, agent_radius=self.agent_radius, nav_resolution=self.nav_resolution
+            seed, agent_radius=self.agent_radius, nav_resolution=self.nav_resolution,
+            aliasing=self.aliasing,
         )
         self._houses[seed] = house
         if len(self._houses) > self._cache_size:
