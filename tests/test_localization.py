@@ -12,6 +12,7 @@ from tsgm.memory import (
     GraphBuilder,
     GraphEvent,
     NodePositionRecorder,
+    RevisitDetector,
     localization_accuracy,
     localization_correct,
 )
@@ -115,3 +116,39 @@ def test_recorder_reset_some_envs():
     assert rec.positions[0, 0].tolist() == [1.0, 2.0, 3.0]  # STAY records nothing
     rec.reset(torch.tensor([False, True]))
     assert rec.mask.sum(1).tolist() == [1, 0] and not rec.positions[1].any()
+
+
+def test_revisits_on_a_walk_out_and_back_by_hand():
+    """Out along x in 0.25 m steps (t = 0..8, x = 0.25 t) and back (t = 9..16, x = 2 - 0.25
+    (t - 8)), radius 0.3 m, min_age 4: step t is a revisit iff some step s <= t - 4 stood
+    within 0.3 m. Out: everything 4+ steps back is >= 1 m behind. t = 9 (1.75 m): s <= 5 ends
+    at 1.25 m, 0.5 m away: no. t = 10 (1.5 m): s = 6 stood there: yes, and so on to t = 16."""
+    xs = [0.25 * t for t in range(9)] + [2.0 - 0.25 * (t - 8) for t in range(9, 17)]
+    det = RevisitDetector(1, radius=0.3, min_age=4)
+    got = [bool(det.step([[x, 0.0]])[0]) for x in xs]
+    assert [t for t, r in enumerate(got) if r] == list(range(10, 17))
+    det.reset()
+    assert not det.step([[1.5, 0.0]])[0]  # a reset lane has no past
+    # an inactive lane neither counts nor records
+    two = RevisitDetector(2, radius=0.3, min_age=1)
+    two.step([[0.0, 0.0], [0.0, 0.0]], active=[True, False])
+    assert two.step([[0.0, 0.0], [0.0, 0.0]]).tolist() == [True, False]
+    with pytest.raises(ValueError, match="min_age 0"):
+        RevisitDetector(1, min_age=0)
+
+
+def test_chance_baselines_random_valid_node_and_newest_node_by_hand():
+    """Nodes created at steps 0, 2, 3 at x = 0, 2, 4 (step 1 stays). At x = 0.2 the closest is
+    node 0: a random node is right 1/3 of the time, the newest (node 2) is wrong; at x = 3.9
+    the newest is right; at x = 1.0 nodes 0 and 1 tie: random 2/3."""
+    rec = NodePositionRecorder(1, 5, position_dim=2)
+    for event, node, x in ((GraphEvent.NEW_NODE, 0, 0.0), (GraphEvent.STAY, 0, 0.5),
+                           (GraphEvent.NEW_NODE, 1, 2.0), (GraphEvent.NEW_NODE, 2, 4.0)):
+        rec.record(torch.tensor([int(event)]), torch.tensor([node]), [[x, 0.0]])
+    assert rec.created[0, :3].tolist() == [0, 2, 3]
+    for x, random, newest in ((0.2, 1 / 3, False), (3.9, 1 / 3, True), (1.0, 2 / 3, False)):
+        r, n = rec.chance([[x, 0.0]])
+        assert float(r[0]) == pytest.approx(random) and bool(n[0]) is newest, x
+    empty = NodePositionRecorder(1, 5, position_dim=2)
+    r, n = empty.chance([[0.0, 0.0]])
+    assert float(r[0]) == 0.0 and not bool(n[0])

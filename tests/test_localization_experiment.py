@@ -78,3 +78,10 @@ def test_return_trip_revisits_places():
     assert loc["objects"]["relocalized"] > 0
     # coming back along the way out, a re-localisation picks the right node of the way out
     assert loc["objects"]["relocalized_accuracy"] >= 0.5
+    # the way back is where places are revisited: scored apart, against the chance choices
+    assert loc["objects"]["revisit_steps"] == sum(r["revisit_steps"] for r in rows) > 5
+    for v in ("objects", "no_objects"):
+        s = loc[v]
+        assert 0.0 < s["revisit_random_node"] < 1.0
+        # back at old places the newest node (made at the goal) is the wrong one
+        assert s["revisit_newest_node"] < s["revisit_accuracy"], (v, s)

@@ -49,6 +49,10 @@ class LocalizationGraphConfig:
     object_threshold: float = 0.8
     co_threshold: float = 0.1
     return_trip: bool = False  # the oracle also walks back to the start, keeping the graph
+    #: revisit steps (scored apart, with chance baselines): back within revisit_radius m of
+    #: where the agent stood at least revisit_min_age steps earlier
+    revisit_radius: float = 0.5
+    revisit_min_age: int = 20
 
 
 class AgentLocalization:
@@ -158,21 +162,24 @@ def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, s
     import torch
     from tqdm import tqdm
 
-    from tsgm.memory import GraphEvent, NodePositionRecorder
+    from tsgm.memory import GraphEvent, NodePositionRecorder, RevisitDetector
 
     builders = _builders(graph)
     recorders = {v: NodePositionRecorder(1, graph.max_image_nodes, position_dim=2)
                  for v in VARIANTS}
+    revisits = RevisitDetector(1, graph.revisit_radius, graph.revisit_min_age)
     n = len(env.unwrapped.episode_set) // (2 if return_trip else 1)
     rows = []
     for i in tqdm(indices, disable=not progress, unit="ep"):
         for v in VARIANTS:
             builders[v].reset()
             recorders[v].reset()
-        # correct, evaluable, re-localised, re-localised correctly; the current node
-        counts = {v: [0, 0, 0, 0] for v in VARIANTS}
+        revisits.reset()
+        # correct, evaluable, re-localised, re-localised correctly; on revisit steps: correct,
+        # a random node's expected correctness, the newest node correct; the current node
+        counts = {v: [0, 0, 0, 0, 0, 0.0, 0] for v in VARIANTS}
         current = dict.fromkeys(VARIANTS, -1)
-        steps = 0
+        steps = revisit_steps = 0
         for leg in ([i, n + i] if return_trip else [i]):
             obs, info = env.reset(seed=seed + i, options={"episode_index": leg})
             done = False
@@ -183,6 +190,8 @@ def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, s
                 img = image_fn(t["rgb"], t["depth"])
                 objf = object_fn(t["rgb"], t["det_boxes"], mask, depth=t["depth"])
                 pos = torch.tensor([info["agent_position"]], dtype=torch.float64)
+                revisit = bool(revisits.step(pos)[0])
+                revisit_steps += revisit
                 for v in VARIANTS:
                     b = builders[v]
                     if v == "objects":
@@ -200,6 +209,11 @@ def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, s
                     if int(ev[0]) == int(GraphEvent.LOCALIZED) and int(node[0]) != current[v]:
                         c[2] += 1
                         c[3] += ok
+                    if revisit:
+                        random, newest = recorders[v].chance(pos)
+                        c[4] += ok
+                        c[5] += float(random[0])
+                        c[6] += bool(newest[0])
                     current[v] = int(node[0])
                 if done:
                     break
@@ -208,13 +222,16 @@ def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, s
             steps += info["steps"]
         ep = env.unwrapped.episode_set[i]
         row: dict[str, Any] = {"index": i, "episode_id": ep.episode_id,
-                               "difficulty": ep.difficulty, "steps": steps}
+                               "difficulty": ep.difficulty, "steps": steps,
+                               "revisit_steps": revisit_steps}
         for v in VARIANTS:
             s = builders[v].state
             c = counts[v]
             row |= {f"{v}_correct": c[0], f"{v}_evaluable": c[1],
                     f"{v}_accuracy": c[0] / c[1] if c[1] else float("nan"),
                     f"{v}_relocalized": c[2], f"{v}_relocalized_correct": c[3],
+                    f"{v}_revisit_correct": c[4], f"{v}_revisit_random": c[5],
+                    f"{v}_revisit_newest": c[6],
                     f"{v}_image_nodes": int(s.num_image_nodes[0]),
                     f"{v}_object_nodes": int(s.num_object_nodes[0]) if v == "objects" else 0}
         rows.append(row)
@@ -231,6 +248,11 @@ def summarize_localization(rows: list[dict[str, Any]]) -> dict[str, Any]:
             return sum(r[f"{v}_correct"] for r in sel) / e if e else float("nan")
 
         reloc = sum(r[f"{v}_relocalized"] for r in rows)
+        rev = sum(r["revisit_steps"] for r in rows)
+
+        def on_revisits(key: str, v: str = v, rev: int = rev) -> float:
+            return sum(r[f"{v}_revisit_{key}"] for r in rows) / rev if rev else float("nan")
+
         out[v] = {"accuracy": acc(rows),
                   "episode_mean_accuracy": float(np.nanmean([r[f"{v}_accuracy"] for r in rows])),
                   **{d: acc([r for r in rows if r["difficulty"] == d]) for d in _DIFFICULTIES},
@@ -239,7 +261,10 @@ def summarize_localization(rows: list[dict[str, Any]]) -> dict[str, Any]:
                   "steps": sum(r[f"{v}_evaluable"] for r in rows),
                   "relocalized": reloc, "relocalized_accuracy":
                       sum(r[f"{v}_relocalized_correct"] for r in rows) / reloc if reloc
-                      else float("nan")}
+                      else float("nan"),
+                  "revisit_steps": rev, "revisit_accuracy": on_revisits("correct"),
+                  "revisit_random_node": on_revisits("random"),
+                  "revisit_newest_node": on_revisits("newest")}
     return out
 
 
@@ -259,11 +284,21 @@ def localization_markdown(summary: dict[str, Any], title: str) -> str:
                      f"| {pct(s['accuracy'])} | {paper[v]} | {s['relocalized']} "
                      f"({pct(s['relocalized_accuracy'])}) | {s['image_nodes']:.1f} "
                      f"| {s['object_nodes']:.1f} |")
+    rev = summary[VARIANTS[0]]["revisit_steps"]
+    lines += ["", f"On the {rev} revisit steps (back within the revisit radius of a place "
+              "stood on at least the minimum age earlier; the same steps for both graphs):", "",
+              "| Graph | Current node | Random valid node (expected) | Newest node |",
+              "| --- | ---: | ---: | ---: |"]
+    for v in VARIANTS:
+        s = summary[v]
+        lines.append(f"| {names[v]} | {pct(s['revisit_accuracy'])} | "
+                     f"{pct(s['revisit_random_node'])} | {pct(s['revisit_newest_node'])} |")
     lines += ["", "Localisation accuracy (%): steps whose current node is the image node created "
               "closest to the agent, over all steps of the oracle's episodes. Re-localisations: "
               "steps that moved the current node to an older node (place recognition), and the "
               "share of them that picked the closest node. Node counts: means per episode, at "
-              "its end."]
+              "its end. Revisits: only the steps where a place is being recognised; on the "
+              "others the newest node is trivially the closest."]
     return "\n".join(lines) + "\n"
 
 

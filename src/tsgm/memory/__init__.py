@@ -3,6 +3,7 @@
 from tsgm.memory.graph import GraphBuilder, GraphConfig, GraphEvent, GraphState, Stat
 from tsgm.memory.localization import (
     NodePositionRecorder,
+    RevisitDetector,
     localization_accuracy,
     localization_correct,
 )
@@ -13,6 +14,7 @@ __all__ = [
     "GraphEvent",
     "GraphState",
     "NodePositionRecorder",
+    "RevisitDetector",
     "Stat",
     "localization_accuracy",
     "localization_correct",
