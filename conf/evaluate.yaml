@@ -37,8 +37,8 @@ graph:                     # localization=true: frozen encoders and graph builde
   object_threshold: 0.8
   co_threshold: 0.1
   return_trip: false       # the oracle also walks back to the start (revisits: loop closures)
-  revisit_radius: 0.5      # revisit steps: back within this many metres of a place stood on
-  revisit_min_age: 20      #   at least this many steps earlier (scored apart, with chance baselines)
+  revisit_radius: 0.5      # revisit steps (tsgm.eval.localization.REVISIT_*): back within r m
+  revisit_min_age: 20      #   of a place stood on >= k steps before (scored apart, chance beside)
 progress: true
 
 hydra:

@@ -128,11 +128,11 @@ def test_agent_localization_scores_attention_and_current_node():
         pos = np.asarray(pos, dtype=float)
         loc.record(torch.tensor(events), torch.tensor(node), torch.tensor(att), np.nan_to_num(pos),
                    ~np.isnan(pos).any(1))
-    assert loc.row(0) == {"loc_attention_correct": 2, "loc_current_node_correct": 2,
-                          "loc_steps": 3}
+    keys = ("loc_attention_correct", "loc_current_node_correct", "loc_steps")
+    assert [loc.row(0)[k] for k in keys] == [2, 2, 3]
     # lane 1: one scored step, its attention all on the null token: no node chosen
-    assert loc.row(1) == {"loc_attention_correct": 0, "loc_current_node_correct": 1,
-                          "loc_steps": 1}
+    assert [loc.row(1)[k] for k in keys] == [0, 1, 1]
+    assert loc.row(0)["loc_revisit_steps"] == 0  # three steps: none 20 steps back
     rows = [{"difficulty": "easy", **loc.row(0)}, {"difficulty": "hard", **loc.row(1)}]
     summary = summarize_agent_localization(rows)
     assert summary["attention"]["overall"] == pytest.approx(2 / 4)
@@ -142,6 +142,34 @@ def test_agent_localization_scores_attention_and_current_node():
     assert loc.row(0)["loc_steps"] == 0 and loc.row(1)["loc_steps"] == 1
     assert not loc.recorder.mask[0].any() and loc.recorder.mask[1, 0]
     assert summarize_agent_localization([{"difficulty": "easy"}]) is None
+
+
+def test_agent_localization_scores_revisit_steps_beside_the_chance_choices():
+    """One lane, revisits within 0.3 m of a place stood on 2+ steps earlier. Nodes 0 at x = 0
+    (step 0) and 1 at x = 2 (step 1); step 2 at x = 1 is no revisit (x = 0 is 1 m away); step 3
+    back at x = 0.1 is one: the builder's node (0) and the attention (node 0) are right, a
+    random valid node is right half the time, the newest (node 1) is wrong."""
+    import torch
+
+    from tsgm.eval.localization import AgentLocalization, summarize_agent_localization
+    from tsgm.memory import GraphEvent
+
+    NEW, STAY, LOC = (int(GraphEvent.NEW_NODE), int(GraphEvent.STAY),
+                      int(GraphEvent.LOCALIZED))
+    loc = AgentLocalization(1, 4, revisit_radius=0.3, revisit_min_age=2)
+    loc.start([0])
+    for event, node, att, x in ((NEW, 0, [1, 0, 0, 0], 0.0), (NEW, 1, [0, 1, 0, 0], 2.0),
+                                (STAY, 1, [0, 1, 0, 0], 1.0), (LOC, 0, [.8, .2, 0, 0], 0.1)):
+        loc.record(torch.tensor([event]), torch.tensor([node]), torch.tensor([att]),
+                   np.array([[x, 0.0]]), np.array([True]))
+    row = loc.row(0)
+    assert row["loc_revisit_steps"] == 1 and row["loc_revisit_attention_correct"] == 1
+    assert row["loc_revisit_current_node_correct"] == 1
+    assert row["loc_revisit_random_node"] == pytest.approx(0.5)
+    assert row["loc_revisit_newest_node"] == 0
+    rev = summarize_agent_localization([{"difficulty": "easy", **row}])["revisit"]
+    assert rev == {"attention_correct": 1.0, "current_node_correct": 1.0, "random_node": 0.5,
+                   "newest_node": 0.0, "steps": 1}
 
 
 def test_stop_rule_through_the_evaluator(tmp_path, trained_ckpt):

@@ -134,7 +134,7 @@ def test_revisits_on_a_walk_out_and_back_by_hand():
     two.step([[0.0, 0.0], [0.0, 0.0]], active=[True, False])
     assert two.step([[0.0, 0.0], [0.0, 0.0]]).tolist() == [True, False]
     with pytest.raises(ValueError, match="min_age 0"):
-        RevisitDetector(1, min_age=0)
+        RevisitDetector(1, radius=0.5, min_age=0)
 
 
 def test_chance_baselines_random_valid_node_and_newest_node_by_hand():

@@ -41,7 +41,12 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
 from tsgm.config import CONF_DIR, plain_config, run_dir
-from tsgm.eval.localization import LocalizationGraphConfig, summarize_agent_localization
+from tsgm.eval.localization import (
+    REVISIT_MIN_AGE,
+    REVISIT_RADIUS,
+    LocalizationGraphConfig,
+    summarize_agent_localization,
+)
 
 METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "steps", "collisions")
 ROW_KEYS = ("episode_id", "house_seed", "difficulty", "path_type", "geodesic_distance", *METRICS,
@@ -592,6 +597,14 @@ def localization_table(loc: dict[str, Any]) -> str:
     for key, label in (("attention", "highest attention (the paper's measure)"),
                        ("current_node", "graph builder's current node")):
         lines.append(f"| {label} | " + " | ".join(_pct(loc[key][c]) for c in cols) + " |")
+    rev = loc.get("revisit")
+    if rev:
+        lines += ["", f"On the {rev['steps']} revisit steps (the agent back within "
+                  f"{REVISIT_RADIUS} m of where it stood {REVISIT_MIN_AGE} or more steps "
+                  "before): highest attention "
+                  f"{_pct(rev['attention_correct'])}, current node "
+                  f"{_pct(rev['current_node_correct'])}; chance: a random valid node "
+                  f"{_pct(rev['random_node'])}, the newest node {_pct(rev['newest_node'])}."]
     lines += ["", f"A step is correct when the chosen image node is the one created closest to "
               f"the agent ({loc['steps']} scored steps). The paper (hard episodes): 68.2 with "
               "object nodes, 38.5 without."]

@@ -28,6 +28,12 @@ from typing import Any
 
 import numpy as np
 
+#: a revisit (tsgm.memory.RevisitDetector): back within this many metres of a place stood on at
+#: least REVISIT_MIN_AGE steps earlier (20 steps: more than a half turn in place, 18 turns of
+#: 10 degrees, so turning on the spot is not a revisit)
+REVISIT_RADIUS = 0.5
+REVISIT_MIN_AGE = 20
+
 __all__ = ["VARIANTS", "AgentLocalization", "LocalizationGraphConfig", "localization_experiment",
            "run_localization", "summarize_agent_localization", "with_return_trips"]
 
@@ -51,8 +57,8 @@ class LocalizationGraphConfig:
     return_trip: bool = False  # the oracle also walks back to the start, keeping the graph
     #: revisit steps (scored apart, with chance baselines): back within revisit_radius m of
     #: where the agent stood at least revisit_min_age steps earlier
-    revisit_radius: float = 0.5
-    revisit_min_age: int = 20
+    revisit_radius: float = REVISIT_RADIUS
+    revisit_min_age: int = REVISIT_MIN_AGE
 
 
 class AgentLocalization:
@@ -66,12 +72,17 @@ class AgentLocalization:
     ``loc_*`` columns of ``results.csv``); :func:`summarize_agent_localization` the accuracies.
     """
 
-    def __init__(self, num_lanes: int, max_image_nodes: int) -> None:
-        from tsgm.memory import NodePositionRecorder
+    def __init__(self, num_lanes: int, max_image_nodes: int,
+                 revisit_radius: float = REVISIT_RADIUS,
+                 revisit_min_age: int = REVISIT_MIN_AGE) -> None:
+        from tsgm.memory import NodePositionRecorder, RevisitDetector
 
         self.recorder = NodePositionRecorder(num_lanes, max_image_nodes, position_dim=2)
-        # per lane: attention correct, current node correct, evaluable steps
-        self.counts = np.zeros((num_lanes, 3), dtype=np.int64)
+        self.revisits = RevisitDetector(num_lanes, revisit_radius, revisit_min_age)
+        # per lane: attention correct, current node correct, evaluable steps; on revisit
+        # steps: attention, current node, a random valid node (expected), the newest node,
+        # revisit steps
+        self.counts = np.zeros((num_lanes, 8), dtype=np.float64)
 
     def start(self, lanes: list[int] | range) -> None:
         import torch
@@ -79,6 +90,7 @@ class AgentLocalization:
         mask = torch.zeros(self.counts.shape[0], dtype=torch.bool)
         mask[list(lanes)] = True
         self.recorder.reset(mask)
+        self.revisits.reset(list(lanes))
         self.counts[list(lanes)] = 0
 
     def record(self, events: Any, current_node: Any, attention: Any, positions: Any,
@@ -102,10 +114,21 @@ class AgentLocalization:
         self.counts[:, 0] += (att_ok.numpy() & scored)
         self.counts[:, 1] += (node_ok.numpy() & scored)
         self.counts[:, 2] += scored
+        revisit = (self.revisits.step(pos, active).numpy() & scored)
+        random, newest = self.recorder.chance(pos)
+        self.counts[:, 3] += att_ok.numpy() & revisit
+        self.counts[:, 4] += node_ok.numpy() & revisit
+        self.counts[:, 5] += np.where(revisit, random.numpy(), 0.0)
+        self.counts[:, 6] += newest.numpy() & revisit
+        self.counts[:, 7] += revisit
 
-    def row(self, lane: int) -> dict[str, int]:
-        a, c, e = (int(x) for x in self.counts[lane])
-        return {"loc_attention_correct": a, "loc_current_node_correct": c, "loc_steps": e}
+    def row(self, lane: int) -> dict[str, int | float]:
+        c = self.counts[lane]
+        return {"loc_attention_correct": int(c[0]), "loc_current_node_correct": int(c[1]),
+                "loc_steps": int(c[2]), "loc_revisit_attention_correct": int(c[3]),
+                "loc_revisit_current_node_correct": int(c[4]),
+                "loc_revisit_random_node": float(c[5]), "loc_revisit_newest_node": int(c[6]),
+                "loc_revisit_steps": int(c[7])}
 
 
 def summarize_agent_localization(rows: list[dict[str, Any]]) -> dict[str, Any] | None:
@@ -116,9 +139,9 @@ def summarize_agent_localization(rows: list[dict[str, Any]]) -> dict[str, Any] |
     if not rows:
         return None
 
-    def acc(sel: list[dict[str, Any]], key: str) -> float:
-        n = sum(r["loc_steps"] for r in sel)
-        return sum(r[key] for r in sel) / n if n else float("nan")
+    def acc(sel: list[dict[str, Any]], key: str, steps: str = "loc_steps") -> float:
+        n = sum(r.get(steps, 0) for r in sel)
+        return sum(r.get(key, 0) for r in sel) / n if n else float("nan")
 
     out: dict[str, Any] = {}
     for name, key in (("attention", "loc_attention_correct"),
@@ -126,6 +149,11 @@ def summarize_agent_localization(rows: list[dict[str, Any]]) -> dict[str, Any] |
         out[name] = {d: acc([r for r in rows if r["difficulty"] == d], key)
                      for d in _DIFFICULTIES} | {"overall": acc(rows, key)}
     out["steps"] = sum(r["loc_steps"] for r in rows)
+    # revisit steps only (the agent back at a place it stood on), beside the chance choices
+    out["revisit"] = {name: acc(rows, f"loc_revisit_{name}", "loc_revisit_steps")
+                      for name in ("attention_correct", "current_node_correct", "random_node",
+                                   "newest_node")}
+    out["revisit"]["steps"] = sum(r.get("loc_revisit_steps", 0) for r in rows)
     return out
 
 

@@ -175,7 +175,7 @@ class RevisitDetector:
     where recognising the place is the task). Built from the trajectory alone, so every graph
     built along it is scored on the same steps."""
 
-    def __init__(self, num_envs: int, radius: float = 0.5, min_age: int = 20) -> None:
+    def __init__(self, num_envs: int, radius: float, min_age: int) -> None:
         if radius <= 0 or min_age < 1:
             raise ValueError(f"revisit radius {radius} must be > 0 and min_age {min_age} >= 1")
         self.radius, self.min_age = float(radius), int(min_age)
