@@ -7,6 +7,7 @@ defaults:
   - preset/explore@_global_: ${debug}
 
 house_seed: 3000          # first test house; any int builds that house
+aliasing: none            # none | rooms | high: look-alike rooms (adds look_alike_rooms.png)
 difficulty: hard          # easy | medium | hard
 num_episodes: 3
 seed: 0

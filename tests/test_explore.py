@@ -31,3 +31,21 @@ def test_config_typo_fails_before_running_and_names_the_key(tmp_path):
     assert not (tmp_path / "x" / "metrics.json").exists()
     res = run_stage("explore", ["num_episodes=three", f"hydra.run.dir={tmp_path / 'y'}"], tmp_path)
     assert res.returncode != 0 and "num_episodes" in res.stderr
+
+
+def test_explore_an_aliased_house_draws_its_look_alike_rooms(tmp_path):
+    """aliasing=high: house 1000's bathrooms 0 and 1 at the same pose are the same picture
+    without objects (mean |RGB difference| < 1 of 255) and differ with them (> 3)."""
+    out = tmp_path / "alias"
+    res = run_stage("explore", ["debug=smoke", "house_seed=1000", "aliasing=high",
+                                f"hydra.run.dir={out}"], tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())["look_alike"]
+    assert m["rooms"] == [0, 1] and m["type"] == "bathroom"
+    assert m["mean_abs_rgb_difference"]["bare"] < 1.0 < 3.0 < m["mean_abs_rgb_difference"][
+        "objects"]
+    img = np.asarray(Image.open(out / "look_alike_rooms.png"))
+    assert img.ndim == 3 and img.std() > 10
+    res = run_stage("explore", ["debug=smoke", "aliasing=hgih", f"hydra.run.dir={tmp_path / 'z'}"],
+                    tmp_path)
+    assert res.returncode != 0 and "aliasing='hgih'" in res.stderr

@@ -28,6 +28,7 @@ class ExploreConfig:
     """Typed schema: a misspelt key or a wrong type fails before anything runs."""
 
     house_seed: int = MISSING
+    aliasing: str = "none"  # the house generator's setting: none | rooms | high
     difficulty: str = "hard"
     num_episodes: int = 3
     seed: int = 0
@@ -82,6 +83,7 @@ def explore(cfg: DictConfig) -> dict:
         difficulty=cfg.difficulty,
         detector=cfg.env.detector,
         max_steps=cfg.env.max_steps,
+        aliasing=cfg.aliasing,
     )
     unwrapped = env.unwrapped
     house = unwrapped.sim.get_house(cfg.house_seed)
@@ -128,9 +130,15 @@ def explore(cfg: DictConfig) -> dict:
         "steps_per_second": steps / elapsed,
         "config": plain_config(cfg),
     }
+    if cfg.aliasing != "none":  # the look-alike rooms, bare and furnished, side by side
+        from tsgm.viz.aliasing import save_look_alike_figure
+
+        metrics["look_alike"] = save_look_alike_figure(
+            out / "look_alike_rooms.png", house, {"detector": cfg.env.detector})
     write_metrics(out, metrics)
     env.close()
-    print(f"wrote {out}/metrics.json, topdown*.png, panorama_*.png")
+    print(f"wrote {out}/metrics.json, topdown*.png, panorama_*.png"
+          + (", look_alike_rooms.png" if cfg.aliasing != "none" else ""))
     return metrics
 
 
