@@ -3,6 +3,7 @@ nodes along oracle episodes, localisation accuracy of each)."""
 
 from __future__ import annotations
 
+import csv
 import json
 
 import numpy as np
@@ -85,3 +86,29 @@ def test_return_trip_revisits_places():
         assert 0.0 < s["revisit_random_node"] < 1.0
         # back at old places the newest node (made at the goal) is the wrong one
         assert s["revisit_newest_node"] < s["revisit_accuracy"], (v, s)
+
+
+def test_a_trained_agent_can_drive_the_experiment(tmp_path, smoke_checkpoint):
+    """agent=checkpoint: both graphs are built along the smoke agent's own trajectory (sampled,
+    30 steps at most) and its own attention / current-node measure is reported beside them."""
+    out = tmp_path / "agent"
+    res = run_stage("evaluate", ["debug=smoke", "localization=true", "agent=checkpoint",
+                                 f"ckpt_path={smoke_checkpoint}", "max_episodes=1",
+                                 "max_steps=30", "deterministic=false",
+                                 f"hydra.run.dir={out}"], tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["driver"] == str(smoke_checkpoint) and m["episodes"] == 1
+    (row,) = list(csv.DictReader((out / "localization.csv").open()))
+    steps = int(row["steps"])
+    assert 1 <= steps <= 30
+    # every observation (the first included) is scored by both graphs, and by the agent's own
+    # measure after its first act
+    assert m["localization"]["objects"]["steps"] == steps + 1
+    assert int(row["loc_steps"]) == steps
+    assert m["agent_localization"]["steps"] == steps
+    assert "agent last.ckpt" in (out / "localization.md").read_text()
+    res = run_stage("evaluate", ["debug=smoke", "localization=true", "agent=checkpoint",
+                                 f"ckpt_path={smoke_checkpoint}", "graph.return_trip=true",
+                                 f"hydra.run.dir={tmp_path / 'bad'}"], tmp_path)
+    assert res.returncode != 0 and "set graph.return_trip=false" in res.stderr

@@ -180,13 +180,18 @@ def with_return_trips(episode_set):
 
 
 def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, seed: int,
-                     progress: bool = False, return_trip: bool = False) -> list[dict[str, Any]]:
+                     progress: bool = False, return_trip: bool = False,
+                     driver: Any = None) -> list[dict[str, Any]]:
     """Per episode of ``indices``: steps, and per variant the correct / evaluable step counts,
     the re-localisations (steps that moved the current node to an *older* node: where
     recognising a place matters) and how many were correct, and the final node counts.
     ``env`` is a ``tsgm/ImageGoalNav-v0`` of the set (of :func:`with_return_trips` of it with
     ``return_trip``: the graph is kept from the way out to the way back);
-    ``image_fn(rgb, depth) -> (1, Di)``, ``object_fn(rgb, boxes, mask) -> (1, K, Do)``."""
+    ``image_fn(rgb, depth) -> (1, Di)``, ``object_fn(rgb, boxes, mask) -> (1, K, Do)``.
+    ``driver``: who walks, the oracle when None, else a one-lane
+    :class:`~tsgm.eval.evaluate.CheckpointAgent` (``start``, ``act``, ``episode_stats``):
+    both graphs are then built along the trained agent's own, wandering trajectory, and its
+    own localisation measure (attention, current node) goes into the row too."""
     import torch
     from tqdm import tqdm
 
@@ -210,6 +215,8 @@ def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, s
         steps = revisit_steps = 0
         for leg in ([i, n + i] if return_trip else [i]):
             obs, info = env.reset(seed=seed + i, options={"episode_index": leg})
+            if driver is not None:
+                driver.start([0], [leg])
             done = False
             while True:  # the last observation (at the goal) is localised too
                 t = {k: torch.as_tensor(obs[k])[None] for k in
@@ -245,13 +252,17 @@ def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, s
                     current[v] = int(node[0])
                 if done:
                     break
-                obs, _, term, trunc, info = env.step(env.unwrapped.oracle_action())
+                action = (env.unwrapped.oracle_action() if driver is None else int(
+                    driver.act(obs, None, np.asarray([info["agent_position"]]))[0]))
+                obs, _, term, trunc, info = env.step(action)
                 done = term or trunc
             steps += info["steps"]
         ep = env.unwrapped.episode_set[i]
         row: dict[str, Any] = {"index": i, "episode_id": ep.episode_id,
                                "difficulty": ep.difficulty, "steps": steps,
                                "revisit_steps": revisit_steps}
+        if driver is not None:
+            row |= {"success": bool(info["success"]), **driver.episode_stats(0)}
         for v in VARIANTS:
             s = builders[v].state
             c = counts[v]
@@ -322,7 +333,7 @@ def localization_markdown(summary: dict[str, Any], title: str) -> str:
         lines.append(f"| {names[v]} | {pct(s['revisit_accuracy'])} | "
                      f"{pct(s['revisit_random_node'])} | {pct(s['revisit_newest_node'])} |")
     lines += ["", "Localisation accuracy (%): steps whose current node is the image node created "
-              "closest to the agent, over all steps of the oracle's episodes. Re-localisations: "
+              "closest to the agent, over all steps of the walked episodes. Re-localisations: "
               "steps that moved the current node to an older node (place recognition), and the "
               "share of them that picked the closest node. Node counts: means per episode, at "
               "its end. Revisits: only the steps where a place is being recognised; on the "
@@ -341,9 +352,14 @@ def localization_experiment(cfg: Any, out: Path) -> dict[str, Any]:
     from tsgm.config import plain_config
     from tsgm.env.episodes import load_episode_set, resolve_episode_file
 
-    if cfg.agent != "oracle":
-        raise ValueError(f"localization=true drives the oracle; agent={cfg.agent!r} is not used "
-                         "(leave agent=oracle)")
+    if cfg.agent not in ("oracle", "checkpoint"):
+        raise ValueError(f"localization=true is driven by the oracle or a trained agent; "
+                         f"agent={cfg.agent!r} is not used (agent=oracle or agent=checkpoint "
+                         "ckpt_path=...)")
+    if cfg.agent == "checkpoint" and cfg.graph.return_trip:
+        raise ValueError("graph.return_trip=true walks the oracle back along its way out; a "
+                         "trained agent (agent=checkpoint) revisits places on its own: set "
+                         "graph.return_trip=false")
     g = cfg.graph
     if g.encoder not in ("descriptor", "checkpoint"):
         raise ValueError(f"graph.encoder={g.encoder!r}: choose 'descriptor' or 'checkpoint'")
@@ -358,12 +374,18 @@ def localization_experiment(cfg: Any, out: Path) -> dict[str, Any]:
     episode_set = load_episode_set(resolve_episode_file(cfg.episodes))
     n = len(episode_set)
     indices = list(range(n if cfg.max_episodes is None else min(n, cfg.max_episodes)))
+    driver = None
+    if cfg.agent == "checkpoint":
+        from tsgm.eval.evaluate import CheckpointAgent
+
+        driver = CheckpointAgent(cfg.ckpt_path, cfg.deterministic, cfg.seed, 1, cfg.device,
+                                 cfg.stop_threshold, cfg.tuned_stop)
     env = gym.make("tsgm/ImageGoalNav-v0", detector=cfg.detector, max_steps=cfg.max_steps,
                    episodes=with_return_trips(episode_set) if g.return_trip else episode_set)
     try:
         with torch.inference_mode():
             rows = run_localization(env, image_fn, object_fn, indices, g, cfg.seed,
-                                    cfg.progress, g.return_trip)
+                                    cfg.progress, g.return_trip, driver)
     finally:
         env.close()
     summary = summarize_localization(rows)
@@ -371,9 +393,15 @@ def localization_experiment(cfg: Any, out: Path) -> dict[str, Any]:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    title = (f"Localisation, oracle on {cfg.episodes} ({len(rows)} episodes"
+    who = "oracle" if driver is None else f"agent {Path(cfg.ckpt_path).name}"
+    title = (f"Localisation, {who} on {cfg.episodes} ({len(rows)} episodes"
              f"{', there and back' if g.return_trip else ''}), {g.encoder} encoders")
     (out / "localization.md").write_text(localization_markdown(summary, title))
-    return {"mode": "localization", "episodes": len(rows), "localization": summary,
+    extra: dict[str, Any] = {}
+    if driver is not None:
+        extra = {"driver": str(cfg.ckpt_path),
+                 "success": float(np.mean([r["success"] for r in rows])),
+                 "agent_localization": summarize_agent_localization(rows)}
+    return {"mode": "localization", "episodes": len(rows), "localization": summary, **extra,
             "seconds": time.perf_counter() - t0,
             "config": plain_config(cfg)}
