@@ -21,6 +21,7 @@ memory:
   image_threshold: 0.75
   object_threshold: 0.8
   co_threshold: 0.1
+  objects: true            # false: the image-only graph (VGM's; localisation by tau_i alone)
 
 hydra:
   run:

@@ -41,3 +41,12 @@ def test_draw_graph_writes_png_gif_and_metrics(tmp_path):
     assert blue.sum() > 50 and pink.sum() > 20
     gif = Image.open(out / "graph.gif")
     assert gif.n_frames >= 3  # the graph grows frame by frame
+
+
+def test_draw_graph_of_the_image_only_graph_has_no_object_nodes(tmp_path):
+    out = tmp_path / "vgm"
+    res = run_stage("draw_graph", ["debug=smoke", "gif=false", "episode_index=12",
+                                   "memory.objects=false", f"hydra.run.dir={out}"], tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["object_nodes"] == 0 and m["image_nodes"] >= 2 and m["oracle_success"]

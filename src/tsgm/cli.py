@@ -46,6 +46,9 @@ class MemoryConfig:
     image_threshold: float = 0.75
     object_threshold: float = 0.8
     co_threshold: float = 0.1
+    #: false: the image-only graph (VGM's): no detections reach the builder, localisation by
+    #: tau_i alone, as the localisation experiment's no_objects variant
+    objects: bool = True
 
 
 @dataclass
@@ -244,11 +247,12 @@ def draw_graph(cfg: DictConfig) -> dict:
     image_encoder, object_encoder = _graph_encoders(cfg)
     env = gym.make("tsgm/ImageGoalNav-v0", episodes=cfg.episodes, detector="gt")
     m = cfg.memory
-    builder = GraphBuilder(1, m.max_image_nodes, m.max_object_nodes, m.image_threshold,
-                           m.object_threshold, co_threshold=m.co_threshold)
+    builder = GraphBuilder(1, m.max_image_nodes, m.max_object_nodes if m.objects else 1,
+                           m.image_threshold, m.object_threshold, co_threshold=m.co_threshold,
+                           empty_co_passes=not m.objects)
     with torch.no_grad():
         episode = build_graph_along_oracle(env.unwrapped, image_encoder, object_encoder, builder,
-                                           episode_index=cfg.episode_index)
+                                           episode_index=cfg.episode_index, objects=m.objects)
     house = env.unwrapped.sim.house
     draw_graph_episode(out / "graph.png", house, episode)
     if cfg.gif:

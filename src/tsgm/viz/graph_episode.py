@@ -58,10 +58,13 @@ def _obs_tensors(obs: dict, prefix: str = "") -> dict[str, torch.Tensor]:
 
 
 def build_graph_along_oracle(env, image_encoder, object_encoder, builder: GraphBuilder,
-                             episode_index: int = 0, max_steps: int = 500) -> GraphEpisode:
+                             episode_index: int = 0, max_steps: int = 500,
+                             objects: bool = True) -> GraphEpisode:
     """Run the oracle on one episode of ``env`` (unwrapped ImageGoalNavEnv, ground-truth
     detector) and build the graph with the given encoders. ``image_encoder(rgb, depth)`` ->
-    (1, Di); ``object_encoder(rgb, boxes, mask)`` -> (1, K, Do)."""
+    (1, Di); ``object_encoder(rgb, boxes, mask)`` -> (1, K, Do). ``objects=False``: the
+    image-only graph, the builder sees one always-masked detection slot per step (give it a
+    builder with ``empty_co_passes=True``)."""
     obs, info = env.reset(options={"episode_index": episode_index})
     ep = env.episode
     house = env.sim.house
@@ -79,7 +82,11 @@ def build_graph_along_oracle(env, image_encoder, object_encoder, builder: GraphB
         mask = t["det_mask"].bool()
         objf = object_encoder(t["rgb"], t["det_boxes"], mask, depth=t["depth"])
         before = int(builder.state.num_object_nodes[0]) if step > 0 else 0
-        events = builder.update(img, objf, t["det_categories"], t["det_scores"], mask)
+        if objects:
+            events = builder.update(img, objf, t["det_categories"], t["det_scores"], mask)
+        else:
+            events = builder.update(img, objf[:, :1], t["det_categories"][:, :1],
+                                    t["det_scores"][:, :1], torch.zeros_like(mask[:, :1]))
         s = builder.state
         pos = torch.tensor([info["agent_position"]], dtype=torch.float64)
         recorder.record(events, s.current_node, pos)
