@@ -249,3 +249,22 @@ def test_camera_rig_and_actuation_noise_are_configurable():
     moved = math.dist(a["agent_position"], e.unwrapped.episode.start_position)
     assert moved == 0.0 or abs(moved - 0.25) > 1e-6  # noisy: not exactly 0.25 m
     e.close()
+
+
+def test_import_tsgm_registers_the_env_without_torch_or_mujoco(tmp_path):
+    """The README's five lines: `import tsgm` is enough for gym.make, and it stays light (the
+    env module, torch and MuJoCo load at gym.make, not at import)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, time\nt = time.perf_counter()\nimport gymnasium as gym, tsgm\n"
+            "dt = time.perf_counter() - t\n"
+            "assert 'tsgm/ImageGoalNav-v0' in gym.registry\n"
+            "heavy = [m for m in ('torch', 'mujoco', 'tsgm.env.nav_env') if m in sys.modules]\n"
+            "assert not heavy, heavy\n"
+            "e = gym.make('tsgm/ImageGoalNav-v0', split='test_mini')\n"
+            "obs, info = e.reset(seed=0)\nassert obs['rgb'].shape[-1] == 3\ne.close()\n"
+            "print(f'{dt:.3f}')\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]

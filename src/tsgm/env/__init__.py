@@ -6,7 +6,7 @@ ENV_ID = "tsgm/ImageGoalNav-v0"
 
 
 def register_envs() -> None:
-    """Register ``tsgm/ImageGoalNav-v0`` (also run by gymnasium's entry point on gym.make)."""
+    """Register ``tsgm/ImageGoalNav-v0`` (run by ``import tsgm``; idempotent)."""
     import gymnasium as gym
 
     if ENV_ID not in gym.registry:
