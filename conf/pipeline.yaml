@@ -9,7 +9,8 @@ defaults:
   - preset/pipeline@_global_: ${debug}
 
 stage_preset: demo          # debug=<this> for collect, pretraining, BC and PPO
-encoders: pretrained        # pretrained | descriptors (training-free, no pretraining steps)
+encoders: pretrained        # pretrained | descriptors (training-free, no pretraining steps) |
+                            # checkpoint (encoders_checkpoint's frozen encoders and tau: no pretraining)
 backbone: shared            # shared: the image encoder trains on the object stage's frozen trunk (one pass per panorama) | separate
 thresholds: measured        # measured: tau_i / tau_o from the pretraining runs | paper: 0.75 / 0.8
 agents: [tsgm, vgm, rgbd_rl]
@@ -25,7 +26,8 @@ eval_deterministic: false   # sampled actions (habitat-baselines' evaluation); t
 eval_figures: 2             # trajectory figures per learned agent (into the report)
 bounds: true                # oracle and random too
 seed: 0
-extra: {}                   # e.g. extra={train:[trainer.max_steps=50]}
+# extra overrides per step kind (collect, pretrain_object, pretrain_image, train, finetune,
+# evaluate, report), each [] in the schema; on a shell: 'extra.train=["trainer.max_steps=50"]'
 
 hydra:
   run:

@@ -15,6 +15,7 @@ from tsgm.pipeline import (
     dagger_steps,
     data_and_encoder_steps,
     eval_steps,
+    export_checkpoint_encoders,
     finetune_steps,
     train_steps,
 )
@@ -88,6 +89,55 @@ def test_best_checkpoints_paper_thresholds_and_descriptors(demo_root):
     cfg = compose_stage("pipeline", demo_root, "debug=demo", "encoders=descriptors")
     assert [s.name for s in data_and_encoder_steps(cfg, demo_root)] == ["collect"]
     assert not any("model.memory" in a for a in _args(train_steps(cfg, demo_root))["train_tsgm"])
+
+
+def test_encoders_from_a_checkpoint_skip_pretraining_and_reuse_its_thresholds(demo_root):
+    """encoders=checkpoint: no pretraining steps; every agent trains on the exported shared
+    file (object half null: the same backbone) with the tau the export recorded."""
+    cfg = compose_stage("pipeline", demo_root, "debug=demo", "encoders=checkpoint")
+    assert [s.name for s in data_and_encoder_steps(cfg, demo_root)] == ["collect"]
+    _stub(demo_root, "encoders", tau_i=0.6335, tau_o=0.6417, source="x.ckpt")
+    train = _args(train_steps(cfg, demo_root))["train_vgm"]
+    assert train[-4:] == [
+        f"model.memory.image_checkpoint={demo_root / 'encoders' / 'image_encoder.pt'}",
+        "model.memory.object_checkpoint=null",
+        "model.memory.image_threshold=0.6335", "model.memory.object_threshold=0.6417"]
+    paper = compose_stage("pipeline", demo_root, "debug=demo", "encoders=checkpoint",
+                          "thresholds=paper")
+    assert not any("threshold" in a for a in _args(train_steps(paper, demo_root))["train_tsgm"])
+    missing = compose_stage("pipeline", demo_root, "debug=demo", "encoders=checkpoint",
+                            f"encoders_checkpoint={demo_root / 'nope.ckpt'}")
+    with pytest.raises(FileNotFoundError, match="encoders_checkpoint=.*nope.ckpt"):
+        export_checkpoint_encoders(missing, demo_root / "fresh")
+
+
+def test_extra_overrides_reach_their_step_kind_and_a_misspelt_kind_fails(demo_root):
+    """Every step kind's ``extra`` list exists empty, so one is set without ``+``; a kind the
+    pipeline has no steps of is refused naming it."""
+    cfg = compose_stage("pipeline", demo_root, "debug=demo",
+                        'extra.collect=["episodes_per_house=52"]')
+    assert data_and_encoder_steps(cfg, demo_root)[0].args[-1] == "episodes_per_house=52"
+    assert _args(train_steps(cfg, demo_root))["train_tsgm"][-1] != "episodes_per_house=52"
+    with pytest.raises(Exception, match="colect"):
+        compose_stage("pipeline", demo_root, "debug=demo", 'extra.colect=["a=1"]')
+
+
+def test_the_released_agent_exports_its_encoders_and_thresholds(demo_root):
+    """The released tsgm.ckpt was trained with tau_i 0.6335 / tau_o 0.6417 (its manifest's
+    command): the export writes both beside a loadable shared encoder, once."""
+    from tsgm.models.encoders import load_encoder
+    from tsgm.release import RELEASE_DIR
+
+    cfg = compose_stage("pipeline", demo_root, "debug=demo", "encoders=checkpoint",
+                        f"encoders_checkpoint={RELEASE_DIR / 'tsgm.ckpt'}")
+    root = demo_root / "fresh"
+    export_checkpoint_encoders(cfg, root)
+    m = json.loads((root / "encoders" / "metrics.json").read_text())
+    assert (m["tau_i"], m["tau_o"]) == pytest.approx((0.6335, 0.6417), abs=1e-6)
+    assert load_encoder(root / "encoders" / "image_encoder.pt").kind == "shared"
+    stamp = (root / "encoders" / "image_encoder.pt").stat().st_mtime_ns
+    export_checkpoint_encoders(cfg, root)  # done: skipped, as a finished step
+    assert (root / "encoders" / "image_encoder.pt").stat().st_mtime_ns == stamp
 
 
 def test_dagger_rounds_roll_out_the_previous_round_and_train_on_the_aggregate(demo_root):

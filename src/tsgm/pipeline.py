@@ -42,12 +42,20 @@ from omegaconf import DictConfig
 from tsgm.config import CONF_DIR, run_dir
 
 __all__ = ["PipelineConfig", "Step", "budgets_of", "checkpoint_of", "dagger_steps",
-           "data_and_encoder_steps", "eval_steps", "final_train_step", "finetune_steps", "main",
-           "scaling_table", "train_step", "train_steps"]
+           "data_and_encoder_steps", "eval_steps", "export_checkpoint_encoders",
+           "final_train_step", "finetune_steps", "main", "scaling_table", "train_step",
+           "train_steps"]
 
 
 #: ``checkpoint=`` -> the training stages' metrics.json key naming that checkpoint
 CHECKPOINT_KEYS = {"last": "checkpoint", "best": "best_checkpoint"}
+#: the step kinds ``extra.<kind>`` passes overrides to
+EXTRA_KINDS = ("collect", "pretrain_object", "pretrain_image", "train", "finetune", "evaluate",
+               "report")
+#: ``encoders=``: where the agents' frozen graph encoders come from
+ENCODER_SOURCES = ("pretrained", "descriptors", "checkpoint")
+#: ``encoders=checkpoint``: the run directory (under the root) of the exported encoders
+EXPORTED_ENCODERS = "encoders"
 
 
 @dataclass
@@ -55,7 +63,10 @@ class PipelineConfig:
     """Typed schema of conf/pipeline.yaml."""
 
     stage_preset: str = "demo"  # debug=<this> for collect, pretraining, BC and PPO
-    encoders: str = "pretrained"  # pretrained (both pretraining stages) | descriptors
+    #: pretrained (both pretraining stages) | descriptors (training-free) | checkpoint (the
+    #: frozen encoders and tau_i / tau_o of the agent checkpoint ``encoders_checkpoint``)
+    encoders: str = "pretrained"
+    encoders_checkpoint: str = "data/checkpoints/tsgm.ckpt"
     #: pretrained encoders on one backbone (the image stage trains on the object stage's
     #: frozen trunk: one pass per panorama) | separate (an ObjectEncoder and an ImageEncoder)
     backbone: str = "shared"
@@ -82,9 +93,9 @@ class PipelineConfig:
     eval_figures: int = 2  # trajectory figures (map, path, graph nodes) per learned agent
     bounds: bool = True  # evaluate the oracle (upper) and a random agent (lower) too
     seed: int = 0
-    #: extra overrides per step kind (collect, pretrain_object, pretrain_image, train,
-    #: finetune, evaluate, report)
-    extra: dict[str, list[str]] = field(default_factory=dict)
+    #: extra overrides per step kind (EXTRA_KINDS), each an empty list until given, so
+    #: ``'extra.collect=["episodes_per_house=52"]'`` needs no ``+`` and a misspelt kind fails
+    extra: dict[str, list[str]] = field(default_factory=lambda: {k: [] for k in EXTRA_KINDS})
     debug: Any = None
 
 
@@ -102,8 +113,8 @@ def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
     """Collection and the two pretraining stages. The later steps' arguments come from what
     these wrote: :func:`train_steps`, :func:`finetune_steps`, :func:`eval_steps` are each
     built once the steps before them ran."""
-    if cfg.encoders not in ("pretrained", "descriptors"):
-        raise ValueError(f"encoders={cfg.encoders!r}: choose 'pretrained' or 'descriptors'")
+    if cfg.encoders not in ENCODER_SOURCES:
+        raise ValueError(f"encoders={cfg.encoders!r}: choose one of {ENCODER_SOURCES}")
     if cfg.thresholds not in ("measured", "paper"):
         raise ValueError(f"thresholds={cfg.thresholds!r}: choose 'measured' or 'paper'")
     if cfg.backbone not in ("shared", "separate"):
@@ -164,12 +175,46 @@ def checkpoint_of(root: Path, step: str, which: str) -> str:
     return str(path)
 
 
+def export_checkpoint_encoders(cfg: DictConfig, root: Path) -> None:
+    """``encoders=checkpoint``: write the frozen encoders of the agent checkpoint
+    ``encoders_checkpoint`` to ``<root>/encoders/image_encoder.pt``, with its tau_i / tau_o in
+    ``<root>/encoders/metrics.json`` (skipped when that exists, as a finished step), so every
+    agent trains on the same perception without pretraining again."""
+    out = root / EXPORTED_ENCODERS
+    if cfg.encoders != "checkpoint" or (out / "metrics.json").is_file():
+        return
+    from tsgm.release import export_encoders
+    from tsgm.utils import write_metrics
+
+    source = Path(cfg.encoders_checkpoint)
+    if not source.is_file():
+        raise FileNotFoundError(f"encoders=checkpoint: encoders_checkpoint={source} does not "
+                                "exist (an agent checkpoint, e.g. data/checkpoints/tsgm.ckpt)")
+    meta = _encoder_meta(export_encoders(source, out / "image_encoder.pt"))
+    if meta.get("tau_i") is None or meta.get("tau_o") is None:
+        raise ValueError(f"encoders=checkpoint: {source} records no image / object threshold "
+                         "in its model config; use thresholds=paper")
+    write_metrics(out, {"source": str(source), "tau_i": float(meta["tau_i"]),
+                        "tau_o": float(meta["tau_o"])})
+    print(f"[pipeline] encoders: exported from {source} (tau_i {meta['tau_i']:.4f}, tau_o "
+          f"{meta['tau_o']:.4f})", flush=True)
+
+
+def _encoder_meta(encoder_file: Path) -> dict[str, Any]:
+    """The ``meta`` dict of an encoder checkpoint file."""
+    from tsgm.models.encoders import read_checkpoint
+
+    return dict(read_checkpoint(encoder_file)["meta"])
+
+
 def _threshold_args(root: Path, cfg: DictConfig) -> list[str]:
-    if cfg.encoders != "pretrained" or cfg.thresholds != "measured":
+    if cfg.encoders == "descriptors" or cfg.thresholds != "measured":
         return []
+    exported = cfg.encoders == "checkpoint"
     out = []
     for stage, key, arg in (("pretrain_image", "tau_i", "image_threshold"),
                             ("pretrain_object", "tau_o", "object_threshold")):
+        stage = EXPORTED_ENCODERS if exported else stage
         m = stage_metrics(root, stage)
         if key not in m:
             raise ValueError(f"thresholds=measured: {root / stage / 'metrics.json'} has no "
@@ -188,6 +233,9 @@ def train_steps(cfg: DictConfig, root: Path, il_round: int = 0) -> list[Step]:
         enc = [f"model.memory.image_checkpoint={root / 'pretrain_image' / 'image_encoder.pt'}",
                f"model.memory.object_checkpoint={root / 'pretrain_object' / 'object_encoder.pt'}",
                *_threshold_args(root, cfg)]
+    elif cfg.encoders == "checkpoint":  # one shared-backbone file serves both halves
+        enc = [f"model.memory.image_checkpoint={root / EXPORTED_ENCODERS / 'image_encoder.pt'}",
+               "model.memory.object_checkpoint=null", *_threshold_args(root, cfg)]
     steps = []
     for a in cfg.agents:
         rounds = [str(root / dagger_data(a, r)) for r in range(1, il_round + 1)]
@@ -346,6 +394,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         for step in data_and_encoder_steps(cfg, root):
             records.append(run_step(step, root))
             save("running")
+        export_checkpoint_encoders(cfg, root)
         _eval_subset(cfg, root)
         builds = [train_steps]
         builds += [lambda c, r, k=k: dagger_steps(c, r, k) for k in range(1, cfg.il_rounds + 1)]

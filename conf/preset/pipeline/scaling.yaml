@@ -5,7 +5,7 @@
 # with sampled actions; the oracle and random bounds on the same episodes. About 6 h on 2
 # cores (BC 3 h 45 min, four val evaluations). The report draws success against the budget
 # (report/figures/scaling.png, from <root>/scaling.json). Rerunning the same hydra.run.dir
-# resumes. Data size at a second point: the same with extra.collect=[episodes_per_house=52]
+# resumes. Data size at a second point: the same with 'extra.collect=["episodes_per_house=52"]'
 # (4x the episodes) into another root. The new recipe beside it: checkpoint=best and
 # extra.train with selection.episodes=val_mini (docs/imitation.md).
 stage_preset: cpu
