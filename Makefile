@@ -40,11 +40,11 @@ install: $(STAMP)
 # ~20 min on 2 cores, into outputs/pipeline/<date>/ (report/report.md). ARGS: more overrides,
 # e.g. ARGS="hydra.run.dir=outputs/pipeline/<date>" resumes a killed run.
 demo: install
-	$(VENV)/bin/tsgm-pipeline debug=demo $(ARGS)
+	$(VENV)/bin/tsgm-pipeline preset=demo $(ARGS)
 
 # the same pipeline at every stage's 2-core cpu preset, four agents (~2.5-3 h on 2 cores)
 reproduce: install
-	$(VENV)/bin/tsgm-pipeline debug=reproduce $(ARGS)
+	$(VENV)/bin/tsgm-pipeline preset=reproduce $(ARGS)
 
 # a quick look (about a minute): a house, the oracle, maps, panoramas, the graph memory
 explore: install

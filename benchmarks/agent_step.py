@@ -42,7 +42,7 @@ def make_agent(encoders: str, width: int, obs: dict):
     from tsgm.train.schema import model_kwargs
 
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("train", overrides=["debug=cpu"])
+        cfg = compose("train", overrides=["preset=cpu"])
     arch = None
     if encoders == "separate":
         arch = {"image": {"kind": "checkpoint", "config": {"width": 64, "use_depth": True}},

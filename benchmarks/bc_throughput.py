@@ -82,7 +82,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     root = ensure_data(args.data)
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("train", overrides=[f"debug={args.preset}", *args.overrides])
+        cfg = compose("train", overrides=[f"preset={args.preset}", *args.overrides])
     torch.manual_seed(0)
     agent = build_agent(cfg.model)
     fit_graph_encoders(agent, root, cfg.model.memory.fit_frames, 0)

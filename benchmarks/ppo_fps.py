@@ -91,7 +91,7 @@ def main() -> None:
     for v in variants:
         B = v["envs"]
         out = Path(tempfile.mkdtemp(prefix="ppo_fps_"))
-        overrides = [f"debug={a.preset}", f"ppo.num_envs={B}", f"ppo.env_groups={v['groups']}",
+        overrides = [f"preset={a.preset}", f"ppo.num_envs={B}", f"ppo.env_groups={v['groups']}",
                      f"ppo.num_steps={T}", f"ppo.num_minibatches={min(B, 2)}",
                      f"ppo.total_frames={(a.updates + 1) * B * T}", f"env.vector={a.vector}",
                      f"num_threads={v['threads']}", f"update_threads={v['update_threads']}",

@@ -1,16 +1,16 @@
 # tsgm-collect: oracle (shortest-path follower) episodes in the training houses, stored as
 # HDF5 shards + manifest.json for behaviour cloning (docs/data.md). Defaults = the paper's
 # scale (Appendix A): 200 episodes x 72 training houses = 14,400 episodes, difficulties in
-# equal thirds (debug=gpu: the same with 16 workers). Smaller: debug=smoke (2 tiny episodes),
-# debug=cpu (72 houses x 13 episodes, the 2-core CPU set). Who drives: rollout.policy=oracle |
+# equal thirds (preset=gpu: the same with 16 workers). Smaller: preset=smoke (2 tiny episodes),
+# preset=cpu (72 houses x 13 episodes, the 2-core CPU set). Who drives: rollout.policy=oracle |
 # dart | dagger (docs/data.md); stop examples and multi-goal episodes: stop_examples,
 # goals_per_episode.
 # Multirun over shard ranges: tsgm-collect -m num_jobs=4 job_index=0,1,2,3
 defaults:
   - collect_schema
   - _self_
-  - debug: none
-  - preset/collect@_global_: ${debug}
+  - preset: none
+  - preset/collect@_global_: ${preset}
 
 name: paper
 out_dir: data/trajectories/${name}   # relative to the working directory; git-ignored

@@ -3,8 +3,8 @@
 defaults:
   - draw_graph_schema
   - _self_
-  - debug: none
-  - preset/draw_graph@_global_: ${debug}
+  - preset: none
+  - preset/draw_graph@_global_: ${preset}
 
 episodes: test_mini        # a committed set name or a path to an episode file
 episode_index: 25          # test_mini 20-29 are hard episodes

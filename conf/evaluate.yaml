@@ -3,11 +3,11 @@
 defaults:
   - evaluate_schema
   - _self_
-  - debug: none
-  - preset/evaluate@_global_: ${debug}
+  - preset: none
+  - preset/evaluate@_global_: ${preset}
 
 agent: oracle              # oracle | random | blind (previous-action 3-gram, sampled) | checkpoint
-blind_data: data/trajectories/small  # agent=blind: the collection its n-gram is fit on (tsgm-collect debug=cpu)
+blind_data: data/trajectories/small  # agent=blind: the collection its n-gram is fit on (tsgm-collect preset=cpu)
 ckpt_path: null            # agent=checkpoint: a tsgm-train checkpoint (.ckpt)
 episodes: test_mini        # a committed set (test, test_mini, val, val_mini) or a file
 max_episodes: null         # the first n episodes of the set

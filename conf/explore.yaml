@@ -3,8 +3,8 @@
 defaults:
   - explore_schema
   - _self_
-  - debug: none
-  - preset/explore@_global_: ${debug}
+  - preset: none
+  - preset/explore@_global_: ${preset}
 
 house_seed: 3000          # first test house; any int builds that house
 aliasing: none            # none | rooms | high: look-alike rooms (adds look_alike_rooms.png)

@@ -1,7 +1,7 @@
 # tsgm-finetune: recurrent PPO fine-tuning (paper Section 3.6, Appendix A: 10M frames), from a
 # tsgm-train checkpoint (bc_checkpoint=...; its model config is used) or from scratch (the
 # model groups below, e.g. experiment=rgbd_rl). docs/rl.md.
-# debug=smoke (tiny, from scratch, two updates), debug=cpu (2-core scale), debug=gpu.
+# preset=smoke (tiny, from scratch, two updates), preset=cpu (2-core scale), preset=gpu.
 defaults:
   - finetune_schema
   - model/encoder: small
@@ -11,8 +11,8 @@ defaults:
   - logger: csv
   - _self_
   - experiment: tsgm
-  - debug: none
-  - preset/finetune@_global_: ${debug}
+  - preset: none
+  - preset/finetune@_global_: ${preset}
 
 seed: 0
 num_threads: null

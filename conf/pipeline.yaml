@@ -1,14 +1,14 @@
 # tsgm-pipeline: collect -> pretrain encoders -> BC (TSGM and baselines) -> short PPO ->
 # evaluate every agent and the bounds -> report (src/tsgm/pipeline.py, docs/pipeline.md).
-# make demo = tsgm-pipeline debug=demo (~20 min, 2 cores); make reproduce = debug=reproduce.
+# make demo = tsgm-pipeline preset=demo (~20 min, 2 cores); make reproduce = preset=reproduce.
 # Rerunning with the same hydra.run.dir resumes (finished steps are skipped).
 defaults:
   - pipeline_schema
   - _self_
-  - debug: none
-  - preset/pipeline@_global_: ${debug}
+  - preset: none
+  - preset/pipeline@_global_: ${preset}
 
-stage_preset: demo          # debug=<this> for collect, pretraining, BC and PPO
+stage_preset: demo          # preset=<this> for collect, pretraining, BC and PPO
 encoders: pretrained        # pretrained | descriptors (training-free, no pretraining steps) |
                             # checkpoint (encoders_checkpoint's frozen encoders and tau: no pretraining)
 backbone: shared            # shared: the image encoder trains on the object stage's frozen trunk (one pass per panorama) | separate

@@ -2,14 +2,15 @@
 # relative: in-batch instance contrast + k-means prototypes, docs/pretraining.md), trained on
 # panoramas of oracle trajectories in the training houses; similarity figures (near < 1 m vs
 # far > 3 m, tau_i, precision@1) measured on held-out test houses.
-# Defaults = the 2-core CPU scale (~30 min); debug=smoke (tiny), debug=gpu (paper scale).
+# Defaults = the 2-core CPU scale (~30 min); preset=smoke (tiny), preset=gpu (paper scale).
 defaults:
   - pretrain_image_schema
   - trainer: cpu
   - logger: csv
   - _self_
+  - preset: none
+  - preset/pretrain_image@_global_: ${preset}
   - debug: none
-  - preset/pretrain_image@_global_: ${debug}
 
 seed: 0
 num_threads: null           # torch intra-op threads; null = torch's default

@@ -1,14 +1,15 @@
 # tsgm-pretrain-object: the object encoder (ResNet18 conv4 + ROI-align + MLP, Appendix B),
 # trained with Supervised Contrastive learning on object instance ids in the training houses;
 # NMI, purity and tau_o measured on held-out test-house objects (docs/pretraining.md).
-# Defaults = the 2-core CPU scale (~30 min); debug=smoke (tiny), debug=gpu (paper scale).
+# Defaults = the 2-core CPU scale (~30 min); preset=smoke (tiny), preset=gpu (paper scale).
 defaults:
   - pretrain_object_schema
   - trainer: cpu
   - logger: csv
   - _self_
+  - preset: none
+  - preset/pretrain_object@_global_: ${preset}
   - debug: none
-  - preset/pretrain_object@_global_: ${debug}
 
 seed: 0
 num_threads: null           # torch intra-op threads; null = torch's default

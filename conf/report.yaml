@@ -3,8 +3,8 @@
 defaults:
   - report_schema
   - _self_
-  - debug: none
-  - preset/report@_global_: ${debug}
+  - preset: none
+  - preset/report@_global_: ${preset}
 
 runs: []
 root: null

@@ -2,8 +2,8 @@
 # (paper Section 3.6: L_bc = L_act + lambda L_aux), the graph memory built step by step with the
 # frozen encoders inside each training step (docs/training.md, docs/model.md).
 # Defaults = TSGM with the small CPU encoder on the paper's data (data/trajectories/paper);
-# debug=smoke (tiny, collects its own 2 episodes), debug=fdr (fast_dev_run on the smoke data),
-# debug=cpu (2-core scale on data/trajectories/small), debug=gpu (paper scale, ResNet18).
+# preset=smoke (tiny, collects its own 2 episodes), debug=fdr (fast_dev_run on the smoke data),
+# preset=cpu (2-core scale on data/trajectories/small), preset=gpu (paper scale, ResNet18).
 # Baselines: experiment=vgm | rgbd_rl. Table 3 ablation:
 #   tsgm-train -m model/mixer=none,visual,object,cross seed=0,1,2
 defaults:
@@ -16,8 +16,9 @@ defaults:
   - logger: csv
   - _self_
   - experiment: tsgm
+  - preset: none
+  - preset/train@_global_: ${preset}
   - debug: none
-  - preset/train@_global_: ${debug}
 
 seed: 0
 num_threads: null           # torch intra-op threads; null = torch's default (1 on a busy box)
@@ -103,4 +104,4 @@ hydra:
     name: train
     config:
       override_dirname:     # a multirun's logger group: its overrides without these keys
-        exclude_keys: [seed, data_dir, ckpt_path, num_threads, debug, logger, trainer]
+        exclude_keys: [seed, data_dir, ckpt_path, num_threads, preset, debug, logger, trainer]

@@ -29,14 +29,14 @@ def simulator():
 
 @pytest.fixture(scope="session")
 def smoke_train_run(tmp_path_factory):
-    """One ``tsgm-train debug=smoke`` run for the whole session, as a user starts it (its
+    """One ``tsgm-train preset=smoke`` run for the whole session, as a user starts it (its
     console entry point in a fresh interpreter; it collects its own two episodes): the run
     directory. Tests that need a trained checkpoint share it instead of training their own."""
     from stages import run_stage
 
     tmp = tmp_path_factory.mktemp("smoke_train")
     out = tmp / "train"
-    res = run_stage("train", ["debug=smoke", f"hydra.run.dir={out}"], tmp)
+    res = run_stage("train", ["preset=smoke", f"hydra.run.dir={out}"], tmp)
     assert res.returncode == 0, res.stderr[-3000:]
     return out
 

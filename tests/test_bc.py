@@ -40,7 +40,7 @@ def history(ckpt: Path) -> list[dict]:
 
 def test_smoke_training_checkpoint_reload_and_env_step(tiny_data, tmp_path):
     out = tmp_path / "run"
-    m = run(train_cfg(out, "debug=smoke", f"data_dir={tiny_data}", "trainer.max_steps=6",
+    m = run(train_cfg(out, "preset=smoke", f"data_dir={tiny_data}", "trainer.max_steps=6",
                       "seed=3"), out)
     assert m["status"] == "completed" and m["steps"] == 6 and m["train_episodes"] == 2
     assert m["descriptor_fit_frames"] == 32
@@ -94,7 +94,7 @@ def test_nan_stops_keeps_last_good_checkpoint_and_resume_continues_exactly(tiny_
     last good checkpoint is step 6, in the middle of the second epoch (4 batches an epoch).
     C: resumed from B's checkpoint directory -> steps 7..10 are A's, to the bit (same next
     batch, carried lanes, optimiser, schedule)."""
-    common = ("debug=smoke", f"data_dir={tiny_data}", "~logger", "trainer.max_steps=10",
+    common = ("preset=smoke", f"data_dir={tiny_data}", "~logger", "trainer.max_steps=10",
               "checkpoint.every_n_steps=2")
     run(train_cfg(tmp_path / "a", *common), tmp_path / "a")
     with pytest.raises(NonFiniteLossError, match="non-finite loss at global step 7"):
@@ -130,7 +130,7 @@ def test_nan_stops_keeps_last_good_checkpoint_and_resume_continues_exactly(tiny_
                                        ["model/policy=lstm", "model/mixer=object"]])
 def test_baselines_and_fast_dev_run(tiny_data, tmp_path, overrides):
     out = tmp_path / "fdr"
-    m = run(train_cfg(out, "debug=fdr", f"data_dir={tiny_data}", *overrides), out)
+    m = run(train_cfg(out, "preset=smoke", "debug=fdr", f"data_dir={tiny_data}", *overrides), out)
     assert m["status"] == "completed" and m["steps"] == 1 and m["checkpoint"] is None
     assert m["experiment"] == {"experiment=vgm": "vgm", "experiment=rgbd_rl": "rgbd_rl",
                                "experiment=smt": "smt"}.get(overrides[0], "tsgm")
@@ -152,15 +152,15 @@ def test_config_errors_name_the_key_before_anything_runs(tmp_path):
                      ("model.mixer.update_type=crosss", "update_type"),
                      ("data.batch_size=eight", "data.batch_size")):
         with pytest.raises(ConfigCompositionException) as err:
-            train_cfg(tmp_path, "debug=smoke", bad)
+            train_cfg(tmp_path, "preset=smoke", bad)
         text = f"{err.value} {err.value.__cause__}"
         assert key in text, text
     with pytest.raises(FileNotFoundError, match="tsgm-collect"):
-        run(train_cfg(tmp_path, "debug=smoke", f"data_dir={tmp_path / 'none'}"), tmp_path)
+        run(train_cfg(tmp_path, "preset=smoke", f"data_dir={tmp_path / 'none'}"), tmp_path)
 
 
 def test_tsgm_train_smoke_runs_standalone(smoke_train_run):
-    """``tsgm-train debug=smoke`` from nothing: it collects its own two episodes (the
+    """``tsgm-train preset=smoke`` from nothing: it collects its own two episodes (the
     session's shared smoke run, conftest.py)."""
     out = smoke_train_run
     m = json.loads((out / "metrics.json").read_text())
@@ -172,7 +172,7 @@ def test_tsgm_train_smoke_runs_standalone(smoke_train_run):
 
 def test_multirun_sweeps_and_groups_runs(tiny_data, tmp_path):
     sweep = tmp_path / "sweep"
-    res = run_stage("train", ["-m", "model/mixer=none,cross", "seed=0,1", "debug=fdr",
+    res = run_stage("train", ["-m", "model/mixer=none,cross", "seed=0,1", "preset=smoke", "debug=fdr",
                    f"data_dir={tiny_data}", f"hydra.sweep.dir={sweep}"], tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     runs = [json.loads((sweep / str(i) / "metrics.json").read_text()) for i in range(4)]
@@ -206,7 +206,7 @@ def test_validation_keeps_the_best_checkpoint(two_house_data, tmp_path):
     from tsgm.train.common import newest_checkpoint
 
     out = tmp_path / "run"
-    m = run(train_cfg(out, "debug=smoke", f"data_dir={two_house_data}",
+    m = run(train_cfg(out, "preset=smoke", f"data_dir={two_house_data}",
                       "data.val_fraction=0.1", "trainer.val_check_interval=2",
                       "trainer.max_steps=6"), out)
     assert m["train_episodes"] == 1 and m["val_episodes"] == 1
@@ -232,7 +232,7 @@ def test_validation_keeps_the_best_checkpoint(two_house_data, tmp_path):
     assert 0 <= bl["ngram_accuracy"] <= 1 and 0 <= bl["majority_accuracy"] <= 1
     assert 0 < bl["inflection_steps"] < bl["steps"]
     assert m["val"]["inflection_fraction"] == pytest.approx(bl["inflection_steps"] / bl["steps"])
-    smoke = run(train_cfg(tmp_path / "noval", "debug=smoke", f"data_dir={two_house_data}",
+    smoke = run(train_cfg(tmp_path / "noval", "preset=smoke", f"data_dir={two_house_data}",
                           "trainer.max_steps=2"), tmp_path / "noval")
     assert smoke["best_checkpoint"] is None and smoke["best_val_loss"] is None
     assert smoke["val_baselines"] is None
@@ -242,21 +242,21 @@ def test_training_on_an_aggregate_of_collections(tiny_data, two_house_data, tmp_
     """data_dir plus extra_data_dirs: every episode of both collections is trained on (2 + 2);
     a directory that is not a collection is named with its setting."""
     out = tmp_path / "agg"
-    m = run(train_cfg(out, "debug=smoke", f"data_dir={tiny_data}",
+    m = run(train_cfg(out, "preset=smoke", f"data_dir={tiny_data}",
                       f"extra_data_dirs=[{two_house_data}]", "trainer.max_steps=2"), out)
     assert m["train_episodes"] == 4 and m["data_dirs"] == [str(tiny_data), str(two_house_data)]
     with pytest.raises(FileNotFoundError, match=r"extra_data_dirs\[0\]=.*nowhere: no trajectory"):
-        run(train_cfg(tmp_path / "bad", "debug=smoke", f"data_dir={tiny_data}",
+        run(train_cfg(tmp_path / "bad", "preset=smoke", f"data_dir={tiny_data}",
                       f"extra_data_dirs=[{tmp_path / 'nowhere'}]"), tmp_path / "bad")
 
 
 def test_augmented_training_runs_live_and_refuses_cached_features(tiny_data, tmp_path):
     out = tmp_path / "aug"
-    m = run(train_cfg(out, "debug=smoke", f"data_dir={tiny_data}", "data.augment.mirror=0.5",
+    m = run(train_cfg(out, "preset=smoke", f"data_dir={tiny_data}", "data.augment.mirror=0.5",
                       "data.augment.goal_roll=true", "trainer.max_steps=3"), out)
     assert m["steps"] == 3 and m["features_dir"] is None
     with pytest.raises(ValueError, match="data.augment is on but data.cache_features=true"):
-        run(train_cfg(tmp_path / "c", "debug=smoke", f"data_dir={tiny_data}",
+        run(train_cfg(tmp_path / "c", "preset=smoke", f"data_dir={tiny_data}",
                       "data.augment.mirror=0.5", "data.cache_features=true"), tmp_path / "c")
 
 
@@ -279,7 +279,7 @@ def test_feature_caching_phase_uses_every_core_then_restores_the_cap():
 
 
 def test_weighted_loss_options_train_and_report_and_bad_values_are_refused(tiny_data, tmp_path):
-    common = ("debug=smoke", f"data_dir={tiny_data}", "~logger", "trainer.max_steps=3")
+    common = ("preset=smoke", f"data_dir={tiny_data}", "~logger", "trainer.max_steps=3")
     m = run(train_cfg(tmp_path / "w", *common, "loss.inflection_weight=2.5",
                       "loss.stop_weight=2.0", "loss.prev_action_dropout=0.5"), tmp_path / "w")
     assert m["steps"] == 3 and np.isfinite(m["train"]["loss"])
@@ -302,7 +302,7 @@ def test_selection_by_success_keeps_the_best_evaluated_checkpoint(tiny_data, tmp
     from tsgm.train.selection import better
 
     out = tmp_path / "sel"
-    m = run(train_cfg(out, "debug=smoke", f"data_dir={tiny_data}", "~logger",
+    m = run(train_cfg(out, "preset=smoke", f"data_dir={tiny_data}", "~logger",
                       "trainer.max_steps=3", "checkpoint.every_n_steps=1", "optim.lr=0.05",
                       "selection.episodes=test_mini", "selection.every_n_steps=1",
                       "selection.max_episodes=2", "selection.max_steps=12",
@@ -347,7 +347,7 @@ def test_selection_by_success_keeps_the_best_evaluated_checkpoint(tiny_data, tmp
 
 
 def test_goal_directed_options_train_and_report_and_mismatches_are_refused(tiny_data, tmp_path):
-    common = ("debug=smoke", f"data_dir={tiny_data}", "~logger", "trainer.max_steps=3")
+    common = ("preset=smoke", f"data_dir={tiny_data}", "~logger", "trainer.max_steps=3")
     recipe = ("model.policy.aux_from=recurrent", "model.policy.feed_aux=true",
               "model.policy.direction_bins=12", "loss.direction_weight=1.0", "model.node_age=true",
               "model.goal_objects=true", "model.fusion=early")

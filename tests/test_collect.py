@@ -1,6 +1,6 @@
 """tsgm-collect on two tiny oracle episodes: manifest, replay of the stored actions in a fresh env,
 labels, reruns that skip or repair shards, leftovers of a killed run, corruption, the Dataset
-over real shards, and the standalone ``tsgm-collect debug=smoke``."""
+over real shards, and the standalone ``tsgm-collect preset=smoke``."""
 
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ from tsgm.sim.actions import Action
 def smoke_cfg(out_dir: Path, *overrides: str):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         return compose(
-            "collect", overrides=["debug=smoke", f"out_dir={out_dir}", "progress=false", *overrides]
+            "collect", overrides=["preset=smoke", f"out_dir={out_dir}", "progress=false", *overrides]
         )
 
 
@@ -234,7 +234,7 @@ def test_dataset_over_real_shards(smoke):
 
 
 def test_collect_smoke_standalone(tmp_path):
-    """``tsgm-collect debug=smoke`` from a bare directory: default out_dir, metrics.json."""
+    """``tsgm-collect preset=smoke`` from a bare directory: default out_dir, metrics.json."""
     exe = Path(sys.executable).with_name("tsgm-collect")
     cmd = (
         [str(exe)]
@@ -248,7 +248,7 @@ def test_collect_smoke_standalone(tmp_path):
     run = tmp_path / "run"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     res = subprocess.run(
-        [*cmd, "debug=smoke", f"hydra.run.dir={run}"],
+        [*cmd, "preset=smoke", f"hydra.run.dir={run}"],
         cwd=tmp_path,
         env=env,
         capture_output=True,
@@ -263,7 +263,7 @@ def test_collect_smoke_standalone(tmp_path):
     assert read_manifest(out).complete
     # a typo fails before anything runs, naming the key
     bad = subprocess.run(
-        [*cmd, "debug=smoke", "episodes_per_hous=3", f"hydra.run.dir={run}2"],
+        [*cmd, "preset=smoke", "episodes_per_hous=3", f"hydra.run.dir={run}2"],
         cwd=tmp_path,
         env=env,
         capture_output=True,
@@ -274,9 +274,9 @@ def test_collect_smoke_standalone(tmp_path):
 
 
 def test_presets_compose():
-    def cfg(debug: str):
+    def cfg(preset: str):
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-            return compose("collect", overrides=[f"debug={debug}"])
+            return compose("collect", overrides=[f"preset={preset}"])
 
     def difficulty_counts(preset) -> dict[str, int]:
         counts: dict[str, int] = {}

@@ -28,7 +28,7 @@ MOVES = {int(Action.MOVE_FORWARD), int(Action.TURN_LEFT), int(Action.TURN_RIGHT)
 
 def collect(out: Path, *overrides: str) -> dict:
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("collect", overrides=["debug=smoke", f"out_dir={out}", "progress=false",
+        cfg = compose("collect", overrides=["preset=smoke", f"out_dir={out}", "progress=false",
                                             *overrides])
     return run_collection(cfg)
 

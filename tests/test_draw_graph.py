@@ -14,7 +14,7 @@ def test_draw_graph_writes_png_gif_and_metrics(tmp_path):
     out = tmp_path / "g"
     res = run_stage(
         "draw_graph",
-        ["debug=smoke", "gif=true", "gif_every=4", "episode_index=12", f"hydra.run.dir={out}"],
+        ["preset=smoke", "gif=true", "gif_every=4", "episode_index=12", f"hydra.run.dir={out}"],
         tmp_path,
     )
     assert res.returncode == 0, res.stderr[-3000:]
@@ -45,7 +45,7 @@ def test_draw_graph_writes_png_gif_and_metrics(tmp_path):
 
 def test_draw_graph_of_the_image_only_graph_has_no_object_nodes(tmp_path):
     out = tmp_path / "vgm"
-    res = run_stage("draw_graph", ["debug=smoke", "gif=false", "episode_index=12",
+    res = run_stage("draw_graph", ["preset=smoke", "gif=false", "episode_index=12",
                                    "memory.objects=false", f"hydra.run.dir={out}"], tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())

@@ -16,7 +16,7 @@ from stages import run_stage
 
 @pytest.fixture
 def trained_ckpt(smoke_checkpoint):
-    """A tiny TSGM checkpoint: the session's shared ``tsgm-train debug=smoke`` run."""
+    """A tiny TSGM checkpoint: the session's shared ``tsgm-train preset=smoke`` run."""
     return smoke_checkpoint
 
 
@@ -37,7 +37,7 @@ def _rows(out):
 
 def test_oracle_smoke_writes_tables_and_resumes(tmp_path):
     out = tmp_path / "ev"
-    res = run_stage("evaluate", ["debug=smoke", f"hydra.run.dir={out}"], tmp_path)
+    res = run_stage("evaluate", ["preset=smoke", f"hydra.run.dir={out}"], tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["episodes"] == 3 and m["overall"]["success"] == 1.0 and m["overall"]["spl"] > 0.95
@@ -48,7 +48,7 @@ def test_oracle_smoke_writes_tables_and_resumes(tmp_path):
     assert len((out / "results.csv").read_text().splitlines()) == 4  # header + 3 episodes
     # resume: 2 more episodes, the first 3 are not run again
     lines = (out / "episodes.jsonl").read_text().splitlines()
-    res = run_stage("evaluate", ["debug=smoke", "max_episodes=5", f"hydra.run.dir={out}"], tmp_path)
+    res = run_stage("evaluate", ["preset=smoke", "max_episodes=5", f"hydra.run.dir={out}"], tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["episodes"] == 5 and m["resumed"] == 3 and m["evaluated"] == 2
@@ -190,10 +190,10 @@ def test_stop_rule_through_the_evaluator(tmp_path, trained_ckpt):
 def test_bad_settings_name_the_field(tmp_path):
     res = run_stage("evaluate", ["num_env=2", f"hydra.run.dir={tmp_path / 'a'}"], tmp_path)
     assert res.returncode != 0 and "num_env" in res.stderr  # the typed schema rejects it
-    res = run_stage("evaluate", ["debug=smoke", "num_envs=2", "vector=fork",
+    res = run_stage("evaluate", ["preset=smoke", "num_envs=2", "vector=fork",
                                  f"hydra.run.dir={tmp_path / 'b'}"], tmp_path)
     assert res.returncode != 0 and "vector='fork'" in res.stderr
-    res = run_stage("evaluate", ["debug=smoke", "stop_threshold=0",
+    res = run_stage("evaluate", ["preset=smoke", "stop_threshold=0",
                                  f"hydra.run.dir={tmp_path / 'c'}"], tmp_path)
     assert res.returncode != 0 and "stop_threshold=0" in res.stderr
 

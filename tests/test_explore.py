@@ -12,7 +12,7 @@ from stages import run_stage
 
 def test_explore_smoke_writes_map_panoramas_and_metrics(tmp_path):
     out = tmp_path / "run"
-    res = run_stage("explore", ["debug=smoke", f"hydra.run.dir={out}"], tmp_path)
+    res = run_stage("explore", ["preset=smoke", f"hydra.run.dir={out}"], tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["episodes"] == 1 and metrics["oracle_success"] == 1.0
@@ -37,7 +37,7 @@ def test_explore_an_aliased_house_draws_its_look_alike_rooms(tmp_path):
     """aliasing=high: house 1000's bathrooms 0 and 1 at the same pose are the same picture
     without objects (mean |RGB difference| < 1 of 255) and differ with them (> 3)."""
     out = tmp_path / "alias"
-    res = run_stage("explore", ["debug=smoke", "house_seed=1000", "aliasing=high",
+    res = run_stage("explore", ["preset=smoke", "house_seed=1000", "aliasing=high",
                                 f"hydra.run.dir={out}"], tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     m = json.loads((out / "metrics.json").read_text())["look_alike"]
@@ -46,6 +46,6 @@ def test_explore_an_aliased_house_draws_its_look_alike_rooms(tmp_path):
         "objects"]
     img = np.asarray(Image.open(out / "look_alike_rooms.png"))
     assert img.ndim == 3 and img.std() > 10
-    res = run_stage("explore", ["debug=smoke", "aliasing=hgih", f"hydra.run.dir={tmp_path / 'z'}"],
+    res = run_stage("explore", ["preset=smoke", "aliasing=hgih", f"hydra.run.dir={tmp_path / 'z'}"],
                     tmp_path)
     assert res.returncode != 0 and "aliasing='hgih'" in res.stderr

@@ -192,7 +192,7 @@ def tiny_data(tmp_path_factory):
 
 def smoke_agent(root, *overrides):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("train", overrides=["debug=smoke", *overrides])
+        cfg = compose("train", overrides=["preset=smoke", *overrides])
     torch.manual_seed(0)
     agent = build_agent(cfg.model)
     fit_graph_encoders(agent, root, cfg.model.memory.fit_frames, 0)
@@ -259,7 +259,7 @@ def test_build_memory_and_logits_from_cached_features_equal_live(tiny_data, expe
 
 
 def test_bc_stage_with_cached_features_trains_exactly_as_live(tiny_data, tmp_path):
-    common = ("debug=smoke", f"data_dir={tiny_data}", "~logger", "trainer.max_steps=4")
+    common = ("preset=smoke", f"data_dir={tiny_data}", "~logger", "trainer.max_steps=4")
     a = run(train_cfg(tmp_path / "a", *common), tmp_path / "a")
     b = run(train_cfg(tmp_path / "b", *common, "data.cache_features=true"), tmp_path / "b")
     assert a["features_dir"] is None and b["features_dir"] is not None

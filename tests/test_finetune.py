@@ -32,7 +32,7 @@ def test_goal_directed_options_replay_exactly_in_ppo(tmp_path):
     replay (per-step goals, one per episode segment) agree with the goal-object queries, early
     fusion, the node-age cue and fed-back aux heads on."""
     out = tmp_path / "run"
-    m = finetune(ft_cfg(out, "debug=smoke", "seed=1", "model.goal_objects=true",
+    m = finetune(ft_cfg(out, "preset=smoke", "seed=1", "model.goal_objects=true",
                         "model.fusion=early", "model.node_age=true",
                         "model.policy.aux_from=context", "model.policy.feed_aux=true"), out)
     assert m["updates"] == 2
@@ -42,7 +42,7 @@ def test_goal_directed_options_replay_exactly_in_ppo(tmp_path):
 
 def test_two_updates_replay_exact_diagnostics_and_checkpoint(tmp_path):
     out = tmp_path / "run"
-    m = finetune(ft_cfg(out, "debug=smoke", "seed=1"), out)
+    m = finetune(ft_cfg(out, "preset=smoke", "seed=1"), out)
     assert m["updates"] == 2 and m["frames"] == 2 * 2 * 8 and m["sps"] > 0
     assert m["source"] == "scratch" and m["descriptor_fit_frames"] == 16
     p = m["config"]["ppo"]
@@ -86,8 +86,8 @@ def test_env_groups_stepped_in_turn_give_the_same_run(tmp_path, vector):
     """ppo.env_groups=2: two vector envs of one env each, the learner acting for one while the
     other steps (async processes), give the run of one vector env of two: same episodes and
     losses (to float rounding: the agent acts on batches of 1 instead of 2), exact replay."""
-    ref = finetune(ft_cfg(tmp_path / "one", "debug=smoke", "seed=1"), tmp_path / "one")
-    m = finetune(ft_cfg(tmp_path / "two", "debug=smoke", "seed=1", "ppo.env_groups=2",
+    ref = finetune(ft_cfg(tmp_path / "one", "preset=smoke", "seed=1"), tmp_path / "one")
+    m = finetune(ft_cfg(tmp_path / "two", "preset=smoke", "seed=1", "ppo.env_groups=2",
                         f"env.vector={vector}"), tmp_path / "two")
     assert m["env_groups"] == 2 and m["frames"] == ref["frames"] == 32
     assert m["descriptor_fit_frames"] == ref["descriptor_fit_frames"]
@@ -100,9 +100,9 @@ def test_env_groups_stepped_in_turn_give_the_same_run(tmp_path, vector):
 
 def test_resume_continues_from_the_newest_checkpoint(tmp_path):
     first = tmp_path / "first"
-    m1 = finetune(ft_cfg(first, "debug=smoke"), first)
+    m1 = finetune(ft_cfg(first, "preset=smoke"), first)
     second = tmp_path / "second"
-    m2 = finetune(ft_cfg(second, "debug=smoke", "ppo.total_frames=64",
+    m2 = finetune(ft_cfg(second, "preset=smoke", "ppo.total_frames=64",
                          f"ckpt_path={first / 'checkpoints'}"), second)
     assert m2["updates"] == 4 and m2["frames"] == 64
     assert [r["update"] for r in m2["history"]] == [1, 2, 3, 4]
@@ -114,7 +114,7 @@ def test_resume_continues_from_the_newest_checkpoint(tmp_path):
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
     out = tmp_path / "run"
     with pytest.raises(NonFiniteLossError, match="update 1 .*update_1.pt"):
-        finetune(ft_cfg(out, "debug=smoke", "ppo.total_frames=48", "debug_nan_at_update=1"),
+        finetune(ft_cfg(out, "preset=smoke", "ppo.total_frames=48", "debug_nan_at_update=1"),
                  out)
     ckpts = sorted(p.name for p in (out / "checkpoints").glob("*.pt"))
     assert ckpts == ["best.pt", "update_1.pt"]  # nothing after update 1 (best: update 1's)
@@ -131,7 +131,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
 def test_bad_settings_fail_naming_the_field(tmp_path, overrides, message):
     out = tmp_path / "run"
     with pytest.raises((ValueError, FileNotFoundError), match=message.replace("[", r"\[")):
-        finetune(ft_cfg(out, "debug=smoke", *overrides), out)
+        finetune(ft_cfg(out, "preset=smoke", *overrides), out)
 
 
 def test_a_corrupt_checkpoint_and_a_misspelt_key_are_refused(tmp_path):
@@ -139,14 +139,14 @@ def test_a_corrupt_checkpoint_and_a_misspelt_key_are_refused(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     out = tmp_path / "run"
     with pytest.raises(ValueError, match="bad.ckpt: not a readable checkpoint"):
-        finetune(ft_cfg(out, "debug=smoke", f"bc_checkpoint={bad}"), out)
+        finetune(ft_cfg(out, "preset=smoke", f"bc_checkpoint={bad}"), out)
     with pytest.raises(ConfigCompositionException, match="num_env"):
-        ft_cfg(out, "debug=smoke", "ppo.num_env=3")
+        ft_cfg(out, "preset=smoke", "ppo.num_env=3")
 
 
 def test_finetune_from_a_bc_checkpoint_standalone(tmp_path, smoke_checkpoint):
     ft = tmp_path / "ft"
-    res = run_stage("finetune", ["debug=smoke", f"bc_checkpoint={smoke_checkpoint}",
+    res = run_stage("finetune", ["preset=smoke", f"bc_checkpoint={smoke_checkpoint}",
                                  f"hydra.run.dir={ft}"], tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     m = json.loads((ft / "metrics.json").read_text())
@@ -184,7 +184,7 @@ def test_gae_matches_a_hand_computation():
 
 
 def _tiny_agent():
-    cfg = ft_cfg(Path("/tmp"), "debug=smoke")
+    cfg = ft_cfg(Path("/tmp"), "preset=smoke")
     agent = build_agent(cfg.model).eval()
     agent.graph_encoders.fit(torch.randint(0, 255, (8, 64, 252, 3), dtype=torch.uint8),
                              torch.rand(8, 64, 252) * 5)
@@ -319,7 +319,7 @@ def test_ppo_raises_success_on_a_tiny_house_from_a_random_policy(tmp_path):
     episodes = every.save(tmp_path / "tiny1004.json")
     assert [round(e.geodesic_distance, 2) for e in every.episodes[:2]] == [1.91, 2.69]
     out = tmp_path / "run"
-    m = finetune(ft_cfg(out, "debug=smoke", f"env.episodes={episodes}", "env.episode_indices=[0,1]",
+    m = finetune(ft_cfg(out, "preset=smoke", f"env.episodes={episodes}", "env.episode_indices=[0,1]",
                         "env.max_steps=30", "env.success_distance=2.0", "ppo.num_steps=64",
                         "ppo.total_frames=8192", "ppo.lr=1e-3", "checkpoint.every_n_updates=50"),
                  out)

@@ -25,7 +25,7 @@ def _check(loc: dict, rows: int) -> None:
 
 def test_localization_stage_writes_both_variants(tmp_path):
     out = tmp_path / "loc"
-    res = run_stage("evaluate", ["debug=smoke", "localization=true", "max_episodes=2",
+    res = run_stage("evaluate", ["preset=smoke", "localization=true", "max_episodes=2",
                                  f"hydra.run.dir={out}"], tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
@@ -35,7 +35,7 @@ def test_localization_stage_writes_both_variants(tmp_path):
     assert "| with object nodes (TSGM) |" in md and "| without (image only, VGM) |" in md
     assert len((out / "localization.csv").read_text().splitlines()) == 3
     assert not (out / "results.md").exists()  # no agent evaluation in this mode
-    res = run_stage("evaluate", ["debug=smoke", "localization=true", "agent=random",
+    res = run_stage("evaluate", ["preset=smoke", "localization=true", "agent=random",
                                  f"hydra.run.dir={tmp_path / 'r'}"], tmp_path)
     assert res.returncode != 0 and "agent='random' is not used" in res.stderr
 
@@ -92,7 +92,7 @@ def test_a_trained_agent_can_drive_the_experiment(tmp_path, smoke_checkpoint):
     """agent=checkpoint: both graphs are built along the smoke agent's own trajectory (sampled,
     30 steps at most) and its own attention / current-node measure is reported beside them."""
     out = tmp_path / "agent"
-    res = run_stage("evaluate", ["debug=smoke", "localization=true", "agent=checkpoint",
+    res = run_stage("evaluate", ["preset=smoke", "localization=true", "agent=checkpoint",
                                  f"ckpt_path={smoke_checkpoint}", "max_episodes=1",
                                  "max_steps=30", "deterministic=false",
                                  f"hydra.run.dir={out}"], tmp_path)
@@ -108,7 +108,7 @@ def test_a_trained_agent_can_drive_the_experiment(tmp_path, smoke_checkpoint):
     assert int(row["loc_steps"]) == steps
     assert m["agent_localization"]["steps"] == steps
     assert "agent last.ckpt" in (out / "localization.md").read_text()
-    res = run_stage("evaluate", ["debug=smoke", "localization=true", "agent=checkpoint",
+    res = run_stage("evaluate", ["preset=smoke", "localization=true", "agent=checkpoint",
                                  f"ckpt_path={smoke_checkpoint}", "graph.return_trip=true",
                                  f"hydra.run.dir={tmp_path / 'bad'}"], tmp_path)
     assert res.returncode != 0 and "set graph.return_trip=false" in res.stderr

@@ -21,7 +21,7 @@ from tsgm.sim.actions import Action
 
 def collect(out: Path, *overrides: str) -> dict:
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("collect", overrides=["debug=smoke", f"out_dir={out}", "progress=false",
+        cfg = compose("collect", overrides=["preset=smoke", f"out_dir={out}", "progress=false",
                                             *overrides])
     return run_collection(cfg)
 
@@ -147,7 +147,7 @@ def test_bc_trains_on_multi_goal_data(three_goals, tmp_path):
     from tsgm.train.bc import run
 
     out = tmp_path / "bc"
-    cfg = compose_stage("train", out, "debug=smoke", f"data_dir={three_goals[0]}",
+    cfg = compose_stage("train", out, "preset=smoke", f"data_dir={three_goals[0]}",
                         "trainer.max_steps=3")
     m = run(cfg, out)
     assert m["train_episodes"] == 6 and m["steps"] == 3

@@ -43,26 +43,26 @@ def demo_root(tmp_path):
 
 
 def test_default_wiring_pretrained_encoders_and_measured_thresholds(demo_root):
-    cfg = compose_stage("pipeline", demo_root, "debug=demo")
+    cfg = compose_stage("pipeline", demo_root, "preset=demo")
     assert (cfg.encoders, cfg.thresholds, cfg.checkpoint) == ("pretrained", "measured", "last")
     first = data_and_encoder_steps(cfg, demo_root)
     assert [s.name for s in first] == ["collect", "pretrain_object", "pretrain_image"]
-    assert all(s.args[0] == "debug=demo" for s in first)
+    assert all(s.args[0] == "preset=demo" for s in first)
     # one shared backbone: the image stage trains its branch on the object stage's trunk
     obj, img = _args(first[1:])["pretrain_object"], _args(first[1:])["pretrain_image"]
     assert "model.arch=shared" in obj
     assert f"backbone_checkpoint={demo_root / 'pretrain_object' / 'object_encoder.pt'}" in img
-    sep = _args(data_and_encoder_steps(compose_stage("pipeline", demo_root, "debug=demo",
+    sep = _args(data_and_encoder_steps(compose_stage("pipeline", demo_root, "preset=demo",
                                                      "backbone=separate"), demo_root)[1:])
     assert "model.arch=object" in sep["pretrain_object"]
     assert not any(a.startswith("backbone_checkpoint") for a in sep["pretrain_image"])
     with pytest.raises(ValueError, match="backbone='both'"):
-        data_and_encoder_steps(compose_stage("pipeline", demo_root, "debug=demo",
+        data_and_encoder_steps(compose_stage("pipeline", demo_root, "preset=demo",
                                              "backbone=both"), demo_root)
     train = _args(train_steps(cfg, demo_root))
     assert list(train) == ["train_tsgm", "train_vgm", "train_rgbd_rl"]
     assert train["train_vgm"] == [
-        "debug=demo", "experiment=vgm", f"data_dir={demo_root / 'data'}", "seed=0",
+        "preset=demo", "experiment=vgm", f"data_dir={demo_root / 'data'}", "seed=0",
         f"model.memory.image_checkpoint={demo_root / 'pretrain_image' / 'image_encoder.pt'}",
         f"model.memory.object_checkpoint={demo_root / 'pretrain_object' / 'object_encoder.pt'}",
         "model.memory.image_threshold=0.6123", "model.memory.object_threshold=0.7000"]
@@ -78,7 +78,7 @@ def test_default_wiring_pretrained_encoders_and_measured_thresholds(demo_root):
 
 
 def test_best_checkpoints_paper_thresholds_and_descriptors(demo_root):
-    cfg = compose_stage("pipeline", demo_root, "debug=demo", "checkpoint=best",
+    cfg = compose_stage("pipeline", demo_root, "preset=demo", "checkpoint=best",
                         "thresholds=paper")
     train = _args(train_steps(cfg, demo_root))["train_tsgm"]
     assert not any("threshold" in a for a in train)  # the model config's 0.75 / 0.8
@@ -86,7 +86,7 @@ def test_best_checkpoints_paper_thresholds_and_descriptors(demo_root):
     assert _args(finetune_steps(cfg, demo_root))["finetune_tsgm"][1] == \
         "bc_checkpoint=/ck/train_tsgm/best"
     assert "ckpt_path=/ck/finetune_tsgm/best" in _args(eval_steps(cfg, demo_root))["eval_tsgm_ppo"]
-    cfg = compose_stage("pipeline", demo_root, "debug=demo", "encoders=descriptors")
+    cfg = compose_stage("pipeline", demo_root, "preset=demo", "encoders=descriptors")
     assert [s.name for s in data_and_encoder_steps(cfg, demo_root)] == ["collect"]
     assert not any("model.memory" in a for a in _args(train_steps(cfg, demo_root))["train_tsgm"])
 
@@ -94,7 +94,7 @@ def test_best_checkpoints_paper_thresholds_and_descriptors(demo_root):
 def test_encoders_from_a_checkpoint_skip_pretraining_and_reuse_its_thresholds(demo_root):
     """encoders=checkpoint: no pretraining steps; every agent trains on the exported shared
     file (object half null: the same backbone) with the tau the export recorded."""
-    cfg = compose_stage("pipeline", demo_root, "debug=demo", "encoders=checkpoint")
+    cfg = compose_stage("pipeline", demo_root, "preset=demo", "encoders=checkpoint")
     assert [s.name for s in data_and_encoder_steps(cfg, demo_root)] == ["collect"]
     _stub(demo_root, "encoders", tau_i=0.6335, tau_o=0.6417, source="x.ckpt")
     train = _args(train_steps(cfg, demo_root))["train_vgm"]
@@ -102,10 +102,10 @@ def test_encoders_from_a_checkpoint_skip_pretraining_and_reuse_its_thresholds(de
         f"model.memory.image_checkpoint={demo_root / 'encoders' / 'image_encoder.pt'}",
         "model.memory.object_checkpoint=null",
         "model.memory.image_threshold=0.6335", "model.memory.object_threshold=0.6417"]
-    paper = compose_stage("pipeline", demo_root, "debug=demo", "encoders=checkpoint",
+    paper = compose_stage("pipeline", demo_root, "preset=demo", "encoders=checkpoint",
                           "thresholds=paper")
     assert not any("threshold" in a for a in _args(train_steps(paper, demo_root))["train_tsgm"])
-    missing = compose_stage("pipeline", demo_root, "debug=demo", "encoders=checkpoint",
+    missing = compose_stage("pipeline", demo_root, "preset=demo", "encoders=checkpoint",
                             f"encoders_checkpoint={demo_root / 'nope.ckpt'}")
     with pytest.raises(FileNotFoundError, match="encoders_checkpoint=.*nope.ckpt"):
         export_checkpoint_encoders(missing, demo_root / "fresh")
@@ -114,12 +114,12 @@ def test_encoders_from_a_checkpoint_skip_pretraining_and_reuse_its_thresholds(de
 def test_extra_overrides_reach_their_step_kind_and_a_misspelt_kind_fails(demo_root):
     """Every step kind's ``extra`` list exists empty, so one is set without ``+``; a kind the
     pipeline has no steps of is refused naming it."""
-    cfg = compose_stage("pipeline", demo_root, "debug=demo",
+    cfg = compose_stage("pipeline", demo_root, "preset=demo",
                         'extra.collect=["episodes_per_house=52"]')
     assert data_and_encoder_steps(cfg, demo_root)[0].args[-1] == "episodes_per_house=52"
     assert _args(train_steps(cfg, demo_root))["train_tsgm"][-1] != "episodes_per_house=52"
     with pytest.raises(Exception, match="colect"):
-        compose_stage("pipeline", demo_root, "debug=demo", 'extra.colect=["a=1"]')
+        compose_stage("pipeline", demo_root, "preset=demo", 'extra.colect=["a=1"]')
 
 
 def test_the_released_agent_exports_its_encoders_and_thresholds(demo_root):
@@ -128,7 +128,7 @@ def test_the_released_agent_exports_its_encoders_and_thresholds(demo_root):
     from tsgm.models.encoders import load_encoder
     from tsgm.release import RELEASE_DIR
 
-    cfg = compose_stage("pipeline", demo_root, "debug=demo", "encoders=checkpoint",
+    cfg = compose_stage("pipeline", demo_root, "preset=demo", "encoders=checkpoint",
                         f"encoders_checkpoint={RELEASE_DIR / 'tsgm.ckpt'}")
     root = demo_root / "fresh"
     export_checkpoint_encoders(cfg, root)
@@ -143,11 +143,11 @@ def test_the_released_agent_exports_its_encoders_and_thresholds(demo_root):
 def test_dagger_rounds_roll_out_the_previous_round_and_train_on_the_aggregate(demo_root):
     """il_rounds=2, il_beta=0.5: round r rolls out round r-1's checkpoint with beta 0.5^r and
     trains on the oracle data plus rounds 1..r; PPO and evaluation take round 2's."""
-    cfg = compose_stage("pipeline", demo_root, "debug=demo", "agents=[tsgm]", "il_rounds=2")
+    cfg = compose_stage("pipeline", demo_root, "preset=demo", "agents=[tsgm]", "il_rounds=2")
     r1 = _args(dagger_steps(cfg, demo_root, 1))
     assert list(r1) == ["collect_tsgm_r1", "train_tsgm_r1"]
     assert r1["collect_tsgm_r1"][:8] == [
-        "debug=demo", f"out_dir={demo_root / 'data_tsgm_r1'}", "name=data_tsgm_r1",
+        "preset=demo", f"out_dir={demo_root / 'data_tsgm_r1'}", "name=data_tsgm_r1",
         "rollout.policy=dagger", "rollout.checkpoint=/ck/train_tsgm/last", "rollout.beta=0.5",
         "rollout.round=1", "env.max_steps=200"]
     assert f"extra_data_dirs=['{demo_root / 'data_tsgm_r1'}']" in r1["train_tsgm_r1"]
@@ -163,13 +163,13 @@ def test_dagger_rounds_roll_out_the_previous_round_and_train_on_the_aggregate(de
     _stub(demo_root, "train_tsgm_r2", checkpoint="/ck/r2/last")
     assert _args(finetune_steps(cfg, demo_root))["finetune_tsgm"][1] == "bc_checkpoint=/ck/r2/last"
     assert "ckpt_path=/ck/r2/last" in _args(eval_steps(cfg, demo_root))["eval_tsgm_bc"]
-    bad = compose_stage("pipeline", demo_root, "debug=demo", "il_beta=1.5")
+    bad = compose_stage("pipeline", demo_root, "preset=demo", "il_beta=1.5")
     with pytest.raises(ValueError, match="il_beta=1.5"):
         data_and_encoder_steps(bad, demo_root)
 
 
 def test_wiring_errors_name_the_file_and_key(demo_root):
-    cfg = compose_stage("pipeline", demo_root, "debug=demo", "checkpoint=best")
+    cfg = compose_stage("pipeline", demo_root, "preset=demo", "checkpoint=best")
     _stub(demo_root, "train_vgm", checkpoint="/ck/train_vgm/last", best_checkpoint=None)
     with pytest.raises(ValueError, match=r"checkpoint=best: .*train_vgm/metrics.json records no "
                                          r"best_checkpoint \(BC keeps"):
@@ -181,9 +181,9 @@ def test_wiring_errors_name_the_file_and_key(demo_root):
     with pytest.raises(ValueError, match=r"pretrain_object/metrics.json is not valid JSON"):
         train_steps(cfg, demo_root)
     with pytest.raises(FileNotFoundError, match=r"train_smt/metrics.json does not exist"):
-        finetune_steps(compose_stage("pipeline", demo_root, "debug=demo", "finetune=[smt]"),
+        finetune_steps(compose_stage("pipeline", demo_root, "preset=demo", "finetune=[smt]"),
                        demo_root)
-    bad = compose_stage("pipeline", demo_root, "debug=demo", "checkpoint=newest")
+    bad = compose_stage("pipeline", demo_root, "preset=demo", "checkpoint=newest")
     with pytest.raises(ValueError, match="checkpoint='newest': choose 'last' or 'best'"):
         data_and_encoder_steps(bad, demo_root)
 
@@ -191,7 +191,7 @@ def test_wiring_errors_name_the_file_and_key(demo_root):
 @pytest.mark.slow
 def test_smoke_pipeline_runs_reports_and_resumes(tmp_path):
     out = tmp_path / "pipe"
-    res = run_stage("pipeline", ["debug=smoke", f"hydra.run.dir={out}"], tmp_path, timeout=600)
+    res = run_stage("pipeline", ["preset=smoke", f"hydra.run.dir={out}"], tmp_path, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     record = json.loads((out / "pipeline.json").read_text())
     assert record["status"] == "completed"
@@ -213,17 +213,17 @@ def test_smoke_pipeline_runs_reports_and_resumes(tmp_path):
     ft = json.loads((out / "finetune_tsgm" / "metrics.json").read_text())
     assert ft["source"] == str(out / "train_tsgm_r1" / "checkpoints" / "last.ckpt")
     # a rerun of the same directory skips every finished step
-    res = run_stage("pipeline", ["debug=smoke", f"hydra.run.dir={out}"], tmp_path, timeout=600)
+    res = run_stage("pipeline", ["preset=smoke", f"hydra.run.dir={out}"], tmp_path, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     again = json.loads((out / "pipeline.json").read_text())["steps"]
     assert all(s["status"] == "skipped (done)" for s in again[:-1])
 
 
 def test_bad_pipeline_settings_fail_naming_them(tmp_path):
-    res = run_stage("pipeline", ["debug=smoke", "finetune=[vgm]",
+    res = run_stage("pipeline", ["preset=smoke", "finetune=[vgm]",
                                  f"hydra.run.dir={tmp_path / 'p'}"], tmp_path)
     assert res.returncode != 0 and "finetune=['vgm']: ['vgm'] not among agents" in res.stderr
-    res = run_stage("pipeline", ["debug=smoke", "encoders=learned",
+    res = run_stage("pipeline", ["preset=smoke", "encoders=learned",
                                  f"hydra.run.dir={tmp_path / 'q'}"], tmp_path)
     assert res.returncode != 0 and "encoders='learned'" in res.stderr
 
@@ -231,7 +231,7 @@ def test_bad_pipeline_settings_fail_naming_them(tmp_path):
 def test_reproduce_selects_by_success_and_plays_the_best_checkpoints(demo_root, tmp_path):
     """make reproduce: BC keeps the best navigator on val_mini (its args compose in tsgm-train,
     every key valid) and PPO and evaluation take best.ckpt."""
-    cfg = compose_stage("pipeline", demo_root, "debug=reproduce")
+    cfg = compose_stage("pipeline", demo_root, "preset=reproduce")
     assert cfg.checkpoint == "best"
     train = _args(train_steps(cfg, demo_root))["train_tsgm"]
     assert "selection.episodes=val_mini" in train and "selection.every_n_steps=400" in train
@@ -250,7 +250,7 @@ def test_budgets_train_each_agent_per_budget_and_tabulate_success_by_budget(demo
     scaling_table joins each training run with its evaluation."""
     from tsgm.pipeline import scaling_table
 
-    cfg = compose_stage("pipeline", demo_root, "debug=demo", "agents=[tsgm]",
+    cfg = compose_stage("pipeline", demo_root, "preset=demo", "agents=[tsgm]",
                         "budgets=[15,7.5]")
     train = _args(train_steps(cfg, demo_root))
     assert list(train) == ["train_tsgm_7p5min", "train_tsgm_15min"]  # ascending
@@ -276,15 +276,15 @@ def test_budgets_train_each_agent_per_budget_and_tabulate_success_by_budget(demo
     assert [(r["budget_minutes"], r["steps"], r["success_overall"], r["success_easy"])
             for r in rows] == [(7.5, 300, 0.1, 0.3), (15.0, 610, 0.2, None)]
     with pytest.raises(ValueError, match=r"budgets=\[0(\.0)?\]: give positive minutes"):
-        data_and_encoder_steps(compose_stage("pipeline", demo_root, "debug=demo",
+        data_and_encoder_steps(compose_stage("pipeline", demo_root, "preset=demo",
                                              "budgets=[0]"), demo_root)
     with pytest.raises(ValueError, match="il_rounds=1"):
-        data_and_encoder_steps(compose_stage("pipeline", demo_root, "debug=demo",
+        data_and_encoder_steps(compose_stage("pipeline", demo_root, "preset=demo",
                                              "budgets=[15]", "il_rounds=1"), demo_root)
 
 
 def test_the_scaling_preset_trains_tsgm_at_four_budgets_and_evaluates_on_val(demo_root):
-    cfg = compose_stage("pipeline", demo_root, "debug=scaling")
+    cfg = compose_stage("pipeline", demo_root, "preset=scaling")
     assert list(cfg.budgets) == [15, 30, 60, 120] and list(cfg.agents) == ["tsgm"]
     assert cfg.eval_episodes == "val" and cfg.eval_per_difficulty is None
     assert list(cfg.finetune) == [] and cfg.stage_preset == "cpu"

@@ -210,7 +210,7 @@ def test_pretrain_object_smoke_loss_falls_writes_metrics_and_checkpoint(tmp_path
     env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}
     env["WANDB_DISABLE_GIT"] = "true"
     # logger=wandb with no WANDB_MODE and no API key: must run offline, never prompt
-    res = run_stage("pretrain_object", ["debug=smoke", f"hydra.run.dir={out}",
+    res = run_stage("pretrain_object", ["preset=smoke", f"hydra.run.dir={out}",
                                         f"data.cache_dir={cache_dir}", "logger=wandb"],
                     tmp_path, env)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -241,7 +241,7 @@ def test_pretrain_object_smoke_loss_falls_writes_metrics_and_checkpoint(tmp_path
 
 def test_pretrain_image_smoke_loss_falls_writes_metrics_and_checkpoint(tmp_path, cache_dir):
     out = tmp_path / "run"
-    res = run_stage("pretrain_image", ["debug=smoke", f"hydra.run.dir={out}",
+    res = run_stage("pretrain_image", ["preset=smoke", f"hydra.run.dir={out}",
                                        f"data.cache_dir={cache_dir}"], tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
@@ -288,15 +288,15 @@ def test_presets_logger_configs_and_typed_schemas_compose(monkeypatch):
     monkeypatch.delenv("WANDB_MODE", raising=False)
     with initialize_config_dir(CONF_DIR, version_base="1.3"):
         for stage in ("pretrain_object", "pretrain_image"):
-            smoke = compose(stage, overrides=["debug=smoke"])
+            smoke = compose(stage, overrides=["preset=smoke"])
             assert smoke.model.width == 16 and smoke.trainer.accelerator == "cpu"
-            gpu = compose(stage, overrides=["debug=gpu"])
+            gpu = compose(stage, overrides=["preset=gpu"])
             assert gpu.trainer.accelerator == "gpu" and gpu.trainer.precision == "bf16-mixed"
-            cpu = compose(stage, overrides=["debug=cpu"])
+            cpu = compose(stage, overrides=["preset=cpu"])
             assert cpu.num_threads == 2 and cpu.trainer.max_time == "00:00:25:00"
             # cpu/demo: the chosen shared backbone, width 16, both stages on one trunk size;
             # gpu: the separate full-width ResNet18s
-            demo = compose(stage, overrides=["debug=demo"])
+            demo = compose(stage, overrides=["preset=demo"])
             assert cpu.model.width == demo.model.width == 16 and gpu.model.width == 64
             if stage == "pretrain_object":
                 assert cpu.model.arch == demo.model.arch == "shared"

@@ -52,7 +52,7 @@ def test_released_checkpoints_replay_their_recorded_success():
 
 
 def test_export_writes_a_weights_only_copy_that_replays(smoke_checkpoint, tmp_path):
-    entry = export_checkpoint(smoke_checkpoint, "smoke", "tsgm-train debug=smoke", tmp_path)
+    entry = export_checkpoint(smoke_checkpoint, "smoke", "tsgm-train preset=smoke", tmp_path)
     path = tmp_path / "smoke.ckpt"
     full, slim = smoke_checkpoint.stat().st_size, path.stat().st_size
     assert slim < full  # no optimizer, loop or lane state

@@ -21,7 +21,7 @@ def runs(tmp_path_factory):
                                  "progress=false", f"hydra.run.dir={root / 'eval_random'}"],
                     root.parent)
     assert res.returncode == 0, res.stderr[-2000:]
-    res = run_stage("finetune", ["debug=smoke", f"hydra.run.dir={root / 'ppo'}"], root.parent)
+    res = run_stage("finetune", ["preset=smoke", f"hydra.run.dir={root / 'ppo'}"], root.parent)
     assert res.returncode == 0, res.stderr[-2000:]
     return root
 

@@ -140,7 +140,7 @@ def test_image_stage_trains_its_branch_on_the_frozen_backbone(tmp_path, cache_di
     backbone = SharedEncoder(width=16, object_hidden=64, image_dim=0)
     b_path = save_encoder(backbone, tmp_path / "object_encoder.pt", {"tau_o": 0.6, "nmi": 0.5})
     out = tmp_path / "run"
-    res = run_stage("pretrain_image", ["debug=smoke", f"hydra.run.dir={out}",
+    res = run_stage("pretrain_image", ["preset=smoke", f"hydra.run.dir={out}",
                                        f"data.cache_dir={cache_dir}",
                                        f"backbone_checkpoint={b_path}"], tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -161,7 +161,7 @@ def test_image_stage_trains_its_branch_on_the_frozen_backbone(tmp_path, cache_di
 
     # a backbone whose trunk does not match the config: the error names both
     narrow = save_encoder(SharedEncoder(width=8, image_dim=0), tmp_path / "narrow.pt")
-    res = run_stage("pretrain_image", ["debug=smoke", f"hydra.run.dir={tmp_path / 'bad'}",
+    res = run_stage("pretrain_image", ["preset=smoke", f"hydra.run.dir={tmp_path / 'bad'}",
                                        f"data.cache_dir={cache_dir}",
                                        f"backbone_checkpoint={narrow}"], tmp_path)
     assert res.returncode != 0
@@ -179,7 +179,7 @@ def test_batched_act_over_envs_equals_one_env_at_a_time(tmp_path):
     path = save_encoder(SharedEncoder(**SMALL), tmp_path / "shared.pt")
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("train", overrides=[
-            "debug=smoke", "experiment=tsgm", f"model.memory.image_checkpoint={path}",
+            "preset=smoke", "experiment=tsgm", f"model.memory.image_checkpoint={path}",
             "model.memory.image_threshold=0.9999", "model.memory.object_threshold=0.9999"])
     agent = build_agent(cfg.model).eval()
     B, T = 3, 6

@@ -1,1 +1,2 @@
-# no debug preset (the default)
+# @package _global_
+# no debug mode (the default)

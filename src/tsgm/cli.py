@@ -8,13 +8,11 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
 
-import hydra
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
 
-from tsgm.config import CONF_DIR, plain_config, run_dir
+from tsgm.config import plain_config, run_dir, stage_main
 
 
 @dataclass
@@ -33,7 +31,6 @@ class ExploreConfig:
     num_episodes: int = 3
     seed: int = 0
     env: ExploreEnvConfig = field(default_factory=ExploreEnvConfig)
-    debug: Any = None
 
 
 ConfigStore.instance().store(name="explore_schema", node=ExploreConfig)
@@ -63,13 +60,12 @@ class DrawGraphConfig:
     gif_every: int = 2
     seed: int = 0
     memory: MemoryConfig = field(default_factory=MemoryConfig)
-    debug: Any = None
 
 
 ConfigStore.instance().store(name="draw_graph_schema", node=DrawGraphConfig)
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="explore")
+@stage_main("explore")
 def explore(cfg: DictConfig) -> dict:
     """Explore one house with the oracle: map, panoramas, metrics."""
     import gymnasium as gym
@@ -232,7 +228,7 @@ def _graph_encoders(cfg: DictConfig):
     raise ValueError(f"encoder={cfg.encoder!r}: choose 'descriptor' or 'checkpoint'")
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="draw_graph")
+@stage_main("draw_graph")
 def draw_graph(cfg: DictConfig) -> dict:
     """Build the graph memory along an oracle episode; draw it (PNG + GIF); metrics.json."""
     import gymnasium as gym

@@ -5,7 +5,7 @@ agent and the two bounds on a fixed episode set -> the report.
 Each step is one stage, run as its console script in a fresh process (as a user would), with
 its run directory ``<root>/<step>`` and its output in ``<root>/<step>.log``; a step whose run
 directory already holds ``metrics.json`` is skipped, so rerunning the same ``root`` after a
-kill resumes where it stopped. ``stage_preset`` is the ``debug=`` preset every training stage
+kill resumes where it stopped. ``stage_preset`` is the ``preset=`` scale every training stage
 runs with (``demo`` for ``make demo``, ``cpu`` for ``make reproduce``, ``gpu`` for the paper's
 scale). With pretrained encoders the graph thresholds tau_i / tau_o are the ones the
 pretraining stages measured on their encoders (``thresholds: measured``; ``paper``: 0.75 / 0.8),
@@ -21,7 +21,7 @@ every state) and trains again on the aggregate of the oracle data and every roun
 budget from scratch (``train_<agent>_<m>min``, ``trainer.max_time`` set to the budget, the
 cosine schedule fitted to it), each is evaluated (``eval_<agent>_bc_<m>min``), and
 ``<root>/scaling.json`` gathers success and SPL by budget for the report's scaling figure; PPO
-starts from the largest budget's run (``tsgm-pipeline debug=scaling``, docs/pipeline.md).
+starts from the largest budget's run (``tsgm-pipeline preset=scaling``, docs/pipeline.md).
 ``<root>/pipeline.json`` records every step's command, status and wall time.
 """
 
@@ -35,11 +35,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import hydra
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
-from tsgm.config import CONF_DIR, run_dir
+from tsgm.config import run_dir, stage_main
 
 __all__ = ["PipelineConfig", "Step", "budgets_of", "checkpoint_of", "dagger_steps",
            "data_and_encoder_steps", "eval_steps", "export_checkpoint_encoders",
@@ -62,7 +61,7 @@ EXPORTED_ENCODERS = "encoders"
 class PipelineConfig:
     """Typed schema of conf/pipeline.yaml."""
 
-    stage_preset: str = "demo"  # debug=<this> for collect, pretraining, BC and PPO
+    stage_preset: str = "demo"  # preset=<this> for collect, pretraining, BC and PPO
     #: pretrained (both pretraining stages) | descriptors (training-free) | checkpoint (the
     #: frozen encoders and tau_i / tau_o of the agent checkpoint ``encoders_checkpoint``)
     encoders: str = "pretrained"
@@ -96,7 +95,6 @@ class PipelineConfig:
     #: extra overrides per step kind (EXTRA_KINDS), each an empty list until given, so
     #: ``'extra.collect=["episodes_per_house=52"]'`` needs no ``+`` and a misspelt kind fails
     extra: dict[str, list[str]] = field(default_factory=lambda: {k: [] for k in EXTRA_KINDS})
-    debug: Any = None
 
 
 ConfigStore.instance().store(name="pipeline_schema", node=PipelineConfig)
@@ -136,7 +134,7 @@ def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
     if unknown:
         raise ValueError(f"finetune={list(cfg.finetune)}: {unknown} not among agents="
                          f"{list(cfg.agents)}")
-    p = f"debug={cfg.stage_preset}"
+    p = f"preset={cfg.stage_preset}"
     steps = [Step("collect", "collect", [p, f"out_dir={root / 'data'}", *_extra(cfg, "collect")])]
     if cfg.encoders == "pretrained":
         if cfg.backbone == "shared":
@@ -243,7 +241,7 @@ def train_steps(cfg: DictConfig, root: Path, il_round: int = 0) -> list[Step]:
         for budget in budgets_of(cfg):
             cap = [] if budget is None else [f"trainer.max_time={_hms(budget)}"]
             steps.append(Step(train_step(a, il_round, budget), "train", [
-                f"debug={cfg.stage_preset}", f"experiment={a}", f"data_dir={root / 'data'}",
+                f"preset={cfg.stage_preset}", f"experiment={a}", f"data_dir={root / 'data'}",
                 *aggregate, f"seed={cfg.seed}", *enc, *_extra(cfg, "train"), *cap]))
     return steps
 
@@ -287,7 +285,7 @@ def dagger_steps(cfg: DictConfig, root: Path, il_round: int) -> list[Step]:
     every state (after that previous round's training ran); then BC on the aggregate."""
     beta = float(cfg.il_beta) ** il_round
     collects = [Step(f"collect_{a}_r{il_round}", "collect", [
-        f"debug={cfg.stage_preset}", f"out_dir={root / dagger_data(a, il_round)}",
+        f"preset={cfg.stage_preset}", f"out_dir={root / dagger_data(a, il_round)}",
         f"name={dagger_data(a, il_round)}", "rollout.policy=dagger",
         f"rollout.checkpoint={checkpoint_of(root, train_step(a, il_round - 1), cfg.checkpoint)}",
         f"rollout.beta={beta:.6g}", f"rollout.round={il_round}",
@@ -299,7 +297,7 @@ def dagger_steps(cfg: DictConfig, root: Path, il_round: int) -> list[Step]:
 def finetune_steps(cfg: DictConfig, root: Path) -> list[Step]:
     """PPO of ``finetune``'s agents from their BC step's ``checkpoint`` (after BC ran)."""
     return [Step(f"finetune_{a}", "finetune",
-                 [f"debug={cfg.stage_preset}",
+                 [f"preset={cfg.stage_preset}",
                   f"bc_checkpoint={checkpoint_of(root, final_train_step(cfg, a), cfg.checkpoint)}",
                   f"seed={cfg.seed}", *_extra(cfg, "finetune")]) for a in cfg.finetune]
 
@@ -377,7 +375,7 @@ def run_step(step: Step, root: Path) -> dict[str, Any]:
     return record | {"status": "done", "seconds": seconds}
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="pipeline")
+@stage_main("pipeline")
 def main(cfg: DictConfig) -> dict[str, Any]:
     from tsgm.utils import write_metrics
 

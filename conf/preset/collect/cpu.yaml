@@ -1,5 +1,5 @@
 # @package _global_
-# the 2-core CPU set (debug=cpu): all 72 training houses x 13 episodes = 936 episodes (312 per
+# the 2-core CPU set (preset=cpu): all 72 training houses x 13 episodes = 936 episodes (312 per
 # difficulty), ~35k steps. Sized so that collection plus the one-off feature caching of BC fits
 # about 15 minutes on 2 cores, from rates measured on this machine (docs/data.md): collection
 # 154 steps/s with 2 workers (3.8 min), caching with the ResNet18 encoders ~52 steps/s

@@ -1,5 +1,5 @@
 # @package _global_
-# the paper's scale (debug=gpu; Appendix A): 72 training houses x 200 episodes = 14,400
+# the paper's scale (preset=gpu; Appendix A): 72 training houses x 200 episodes = 14,400
 # episodes, 4,800 per difficulty, ~0.5 M steps, ~3.2 GB. Same data as the defaults; 16 workers
 # for the 16-core GPU machines (rendering goes through the GPU's EGL there).
 name: paper

@@ -3,7 +3,7 @@
 # two groups stepped in turn (the learner acts for one while the other's processes step),
 # 2 learner threads in the update (the envs wait then), 64-step rollouts, up to 20k frames or
 # 20 minutes (benchmarks/ppo_fps.py; docs/rl.md). Start it from the CPU BC run:
-#   tsgm-finetune debug=cpu bc_checkpoint=outputs/train/<run>/checkpoints/last.ckpt
+#   tsgm-finetune preset=cpu bc_checkpoint=outputs/train/<run>/checkpoints/last.ckpt
 # (from scratch, the model is the BC CPU preset's: d = 64, small encoder).
 num_threads: 1
 update_threads: 2

@@ -1,7 +1,7 @@
 # @package _global_
 # the 2-core CPU preset (about 30 min): d = 64 with the default (small) panorama encoder, on the
-# debug=cpu collection (data/trajectories/small: 936 episodes, ~35k steps; make it with
-# `tsgm-collect debug=cpu`). The encoder is left to the model/encoder group.
+# preset=cpu collection (data/trajectories/small: 936 episodes, ~35k steps; make it with
+# `tsgm-collect preset=cpu`). The encoder is left to the model/encoder group.
 num_threads: 1
 data_dir: data/trajectories/small
 data:

@@ -53,12 +53,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import hydra
 import numpy as np
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-from tsgm.config import CONF_DIR, run_dir
+from tsgm.config import run_dir, stage_main
 from tsgm.data.shards import (
     STEP_FIELDS,
     VERIFY_MODES,
@@ -153,7 +152,6 @@ class CollectConfig:
     rollout: CollectRolloutConfig = field(default_factory=CollectRolloutConfig)
     env: CollectEnvConfig = field(default_factory=CollectEnvConfig)
     storage: CollectStorageConfig = field(default_factory=CollectStorageConfig)
-    debug: Any = None
 
 
 ConfigStore.instance().store(name="collect_schema", node=CollectConfig)
@@ -884,7 +882,7 @@ def _run_pool(
         drain(0.5)  # the last episodes' progress messages
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="collect")
+@stage_main("collect")
 def main(cfg: DictConfig) -> dict[str, Any]:
     """tsgm-collect: oracle trajectories in the training houses, as shards + manifest."""
     return run_collection(cfg, run_dir())

@@ -28,6 +28,7 @@ import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from importlib.resources import files
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +47,8 @@ DIFFICULTIES: dict[str, tuple[float, float]] = {
 PATH_TYPES = ("straight", "curved")
 STRAIGHT_RATIO = 1.2
 STRAIGHT_HEADING = math.radians(45.0)
-EPISODES_DIR = Path(__file__).resolve().parents[3] / "data" / "episodes"
+#: the committed sets: data/episodes of the checkout, installed as the package tsgm.episode_sets
+EPISODES_DIR = Path(str(files("tsgm.episode_sets")))
 
 
 class EpisodeFileError(ValueError):

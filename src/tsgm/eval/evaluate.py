@@ -35,12 +35,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import hydra
 import numpy as np
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
-from tsgm.config import CONF_DIR, plain_config, run_dir
+from tsgm.config import plain_config, run_dir, stage_main
 from tsgm.eval.localization import (
     REVISIT_MIN_AGE,
     REVISIT_RADIUS,
@@ -82,7 +81,6 @@ class EvaluateConfig:
     localization: bool = False
     graph: LocalizationGraphConfig = field(default_factory=LocalizationGraphConfig)
     progress: bool = True
-    debug: Any = None
 
 
 ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)
@@ -140,7 +138,7 @@ class BlindAgent:
 
         if not data_dir or not (Path(data_dir) / "manifest.json").is_file():
             raise FileNotFoundError(f"agent=blind: blind_data={data_dir} is not a tsgm-collect "
-                                    f"output (no manifest.json); e.g. tsgm-collect debug=cpu "
+                                    f"output (no manifest.json); e.g. tsgm-collect preset=cpu "
                                     f"writes data/trajectories/small")
         ds = TrajectoryDataset(data_dir, keys=["action", "executed"], goal_keys=[],
                                verify="size")
@@ -745,7 +743,7 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
             "config": plain_config(cfg)}
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="evaluate")
+@stage_main("evaluate")
 def main(cfg: DictConfig) -> dict[str, Any]:
     from tsgm.utils import write_metrics
 

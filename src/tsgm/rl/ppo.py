@@ -52,7 +52,7 @@ import torch.nn.functional as F
 from omegaconf import DictConfig
 from torch import Tensor, nn
 
-from tsgm.config import CONF_DIR, plain_config, run_dir
+from tsgm.config import plain_config, run_dir, stage_main
 from tsgm.models.agent import AgentState, TSGMAgent
 from tsgm.rl.envs import make_vector_env
 from tsgm.rl.losses import normalize_advantages, ppo_loss
@@ -530,7 +530,7 @@ def summarize_history(history: list[dict[str, Any]], fraction: float = 0.25) -> 
     }
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="finetune")
+@stage_main("finetune")
 def main(cfg: DictConfig) -> dict[str, Any]:
     out = run_dir()
     metrics = finetune(cfg, out)

@@ -105,7 +105,6 @@ class FinetuneConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     checkpoint: FinetuneCheckpointConfig = field(default_factory=FinetuneCheckpointConfig)
     logger: Any = None
-    debug: Any = None
 
 
 ConfigStore.instance().store(name="finetune_schema", node=FinetuneConfig)

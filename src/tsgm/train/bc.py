@@ -34,7 +34,7 @@ written once into ``<data_dir>/features/<encoder hash>/`` (:func:`tsgm.data.feat
 cache_features`; a later run, or a resume, with the same encoders reuses them) and the loaders
 join them into the batches, so ``build_memory`` reads them instead of running the encoders.
 
-With no ``data_dir`` (``debug=smoke``) the stage first collects the tiny collection of
+With no ``data_dir`` (``preset=smoke``) the stage first collects the tiny collection of
 ``conf/preset/collect/smoke.yaml`` (2 easy episodes) into ``<run dir>/data``.
 """
 
@@ -61,7 +61,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 from torch.utils.data import DataLoader
 
-from tsgm.config import CONF_DIR, plain_config, run_dir
+from tsgm.config import CONF_DIR, plain_config, run_dir, stage_main
 from tsgm.data.dataset import (
     IGNORE_ACTION,
     Augment,
@@ -843,8 +843,8 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         if not (r / "manifest.json").is_file():
             raise FileNotFoundError(
                 f"{name}={r}: no trajectory collection there (no manifest.json); "
-                f"make one with tsgm-collect (e.g. `tsgm-collect debug=cpu` writes "
-                f"data/trajectories/small), or run debug=smoke (the tiny smoke data: "
+                f"make one with tsgm-collect (e.g. `tsgm-collect preset=cpu` writes "
+                f"data/trajectories/small), or run preset=smoke (the tiny smoke data: "
                 f"data_dir=null, one house, data.val_fraction=0)"
             )
     ckpt_path = resolve_ckpt_path(cfg.ckpt_path)
@@ -985,7 +985,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     return metrics
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="train")
+@stage_main("train")
 def main(cfg: DictConfig) -> dict[str, Any]:
     """tsgm-train: behaviour cloning of the TSGM agent (or a baseline) on collected data."""
     return run(cfg, run_dir())

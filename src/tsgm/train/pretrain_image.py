@@ -47,7 +47,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import hydra
 import lightning.pytorch as L
 import numpy as np
 import torch
@@ -56,7 +55,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 from torchvision.ops import roi_align
 
-from tsgm.config import CONF_DIR, plain_config, run_dir
+from tsgm.config import plain_config, run_dir, stage_main
 from tsgm.data.panoramas import PanoramaDataConfig, PlacePanoramas, TrajectoryPanoramas
 from tsgm.models.encoders import (
     CheckpointError,
@@ -199,7 +198,6 @@ class PretrainImageConfig:
     eval: ImageEvalConfig = field(default_factory=ImageEvalConfig)
     trainer: Any = None
     logger: Any = None
-    debug: Any = None
 
 
 ConfigStore.instance().store(name="pretrain_image_schema", node=PretrainImageConfig)
@@ -490,7 +488,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     return metrics
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="pretrain_image")
+@stage_main("pretrain_image")
 def main(cfg: DictConfig) -> dict[str, Any]:
     """tsgm-pretrain-image: unsupervised image-similarity encoder (PCL-style)."""
     return run(cfg, run_dir())

@@ -39,7 +39,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import hydra
 import lightning.pytorch as L
 import numpy as np
 import torch
@@ -47,7 +46,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 
-from tsgm.config import CONF_DIR, plain_config, run_dir
+from tsgm.config import plain_config, run_dir, stage_main
 from tsgm.data.object_crops import ObjectDataConfig, ObjectViews, PlaceBatchSampler
 from tsgm.models.encoders import ObjectEncoder, SharedEncoder, save_encoder
 from tsgm.train import metrics as M
@@ -168,7 +167,6 @@ class PretrainObjectConfig:
     eval: ObjectEvalConfig = field(default_factory=ObjectEvalConfig)
     trainer: Any = None
     logger: Any = None
-    debug: Any = None
 
 
 ConfigStore.instance().store(name="pretrain_object_schema", node=PretrainObjectConfig)
@@ -397,7 +395,7 @@ def _identity(batch: Any) -> Any:
     return batch
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="pretrain_object")
+@stage_main("pretrain_object")
 def main(cfg: DictConfig) -> dict[str, Any]:
     """tsgm-pretrain-object: object encoder with Supervised Contrastive learning."""
     return run(cfg, run_dir())

@@ -279,7 +279,6 @@ class TrainConfig:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     trainer: Any = None
     logger: Any = None
-    debug: Any = None
 
 
 ConfigStore.instance().store(name="train_schema", node=TrainConfig)

@@ -28,13 +28,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import hydra
 import numpy as np
 import yaml
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
-from tsgm.config import CONF_DIR, run_dir
+from tsgm.config import run_dir, stage_main
 from tsgm.eval.evaluate import block_of, tables
 from tsgm.utils import read_json
 
@@ -59,7 +58,6 @@ class ReportConfig:
     runs: list[str] = field(default_factory=list)  # run directories
     root: str | None = None  # or: every run below this directory
     title: str = "tsgm report"
-    debug: Any = None
 
 
 ConfigStore.instance().store(name="report_schema", node=ReportConfig)
@@ -342,7 +340,7 @@ def build_report(runs: list[Run], out: Path, title: str = "tsgm report",
     return report
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="report")
+@stage_main("report")
 def main(cfg: DictConfig) -> dict[str, Any]:
     from tsgm.utils import write_metrics
 

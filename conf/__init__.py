@@ -1,0 +1,1 @@
+"""The stage configs (Hydra), installed as package data: see tsgm/config.py."""

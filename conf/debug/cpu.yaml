@@ -1,1 +1,0 @@
-# the 2-core CPU preset (about 30 min a stage): selects conf/preset/<stage>/cpu.yaml

@@ -1,1 +1,0 @@
-# tiny, fast, CPU: selects conf/preset/<stage>/smoke.yaml of the stage being run
