@@ -172,8 +172,9 @@ def test_tsgm_train_smoke_runs_standalone(smoke_train_run):
 
 def test_multirun_sweeps_and_groups_runs(tiny_data, tmp_path):
     sweep = tmp_path / "sweep"
-    res = run_stage("train", ["-m", "model/mixer=none,cross", "seed=0,1", "preset=smoke", "debug=fdr",
-                   f"data_dir={tiny_data}", f"hydra.sweep.dir={sweep}"], tmp_path)
+    res = run_stage("train", ["-m", "model/mixer=none,cross", "seed=0,1", "preset=smoke",
+                              "debug=fdr", f"data_dir={tiny_data}", f"hydra.sweep.dir={sweep}"],
+                    tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     runs = [json.loads((sweep / str(i) / "metrics.json").read_text()) for i in range(4)]
     updates = [r["config"]["model"]["mixer"]["update_type"] for r in runs]

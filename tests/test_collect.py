@@ -39,9 +39,8 @@ from tsgm.sim.actions import Action
 
 def smoke_cfg(out_dir: Path, *overrides: str):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose(
-            "collect", overrides=["preset=smoke", f"out_dir={out_dir}", "progress=false", *overrides]
-        )
+        return compose("collect", overrides=["preset=smoke", f"out_dir={out_dir}",
+                                             "progress=false", *overrides])
 
 
 @pytest.fixture(scope="module")

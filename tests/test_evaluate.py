@@ -48,7 +48,8 @@ def test_oracle_smoke_writes_tables_and_resumes(tmp_path):
     assert len((out / "results.csv").read_text().splitlines()) == 4  # header + 3 episodes
     # resume: 2 more episodes, the first 3 are not run again
     lines = (out / "episodes.jsonl").read_text().splitlines()
-    res = run_stage("evaluate", ["preset=smoke", "max_episodes=5", f"hydra.run.dir={out}"], tmp_path)
+    res = run_stage("evaluate", ["preset=smoke", "max_episodes=5", f"hydra.run.dir={out}"],
+                    tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["episodes"] == 5 and m["resumed"] == 3 and m["evaluated"] == 2

@@ -319,7 +319,8 @@ def test_ppo_raises_success_on_a_tiny_house_from_a_random_policy(tmp_path):
     episodes = every.save(tmp_path / "tiny1004.json")
     assert [round(e.geodesic_distance, 2) for e in every.episodes[:2]] == [1.91, 2.69]
     out = tmp_path / "run"
-    m = finetune(ft_cfg(out, "preset=smoke", f"env.episodes={episodes}", "env.episode_indices=[0,1]",
+    m = finetune(ft_cfg(out, "preset=smoke", f"env.episodes={episodes}",
+                        "env.episode_indices=[0,1]",
                         "env.max_steps=30", "env.success_distance=2.0", "ppo.num_steps=64",
                         "ppo.total_frames=8192", "ppo.lr=1e-3", "checkpoint.every_n_updates=50"),
                  out)

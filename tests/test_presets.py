@@ -119,3 +119,11 @@ def test_the_old_spelling_stops_a_real_entry_point(tmp_path):
     assert res.returncode != 0
     assert "preset=smoke" in res.stderr + res.stdout
     assert not (tmp_path / "run").exists()  # stopped before Hydra made a run directory
+
+
+def test_a_users_own_config_dir_joins_through_hydra_searchpath(tmp_path):
+    (tmp_path / "experiment").mkdir()
+    (tmp_path / "experiment" / "my_agent.yaml").write_text(
+        "# @package _global_\nseed: 123\nmodel:\n  dim: 48\n")
+    cfg = _compose("train", f"hydra.searchpath=[file://{tmp_path}]", "experiment=my_agent")
+    assert (cfg.seed, cfg.model.dim) == (123, 48)
