@@ -35,7 +35,8 @@ from tsgm.config import CONF_DIR
 from tsgm.data.dataset import EpisodeLaneBatchSampler, TrajectoryDataset, collate_windows
 from tsgm.data.features import cache_features
 from tsgm.models.agent import FEATURE_KEYS, MemoryBatch, MemoryView
-from tsgm.train.bc import EncodingCollate, bc_losses, build_agent, fit_graph_encoders
+from tsgm.models.descriptor_fit import fit_on_shards
+from tsgm.train.bc import EncodingCollate, bc_losses, build_agent
 
 
 def ensure_data(path: Path) -> Path:
@@ -85,7 +86,7 @@ def main() -> None:
         cfg = compose("train", overrides=[f"preset={args.preset}", *args.overrides])
     torch.manual_seed(0)
     agent = build_agent(cfg.model)
-    fit_graph_encoders(agent, root, cfg.model.memory.fit_frames, 0)
+    fit_on_shards(agent, root, cfg.model.memory.fit_frames, 0)
     agent.train()
     opt = torch.optim.AdamW([q for q in agent.parameters() if q.requires_grad], lr=1e-4)
 

@@ -15,12 +15,7 @@ fit_poses: 120             # descriptor: training-house poses its mean spectrum 
 gif: true
 gif_every: 2
 seed: 0
-memory:
-  max_image_nodes: 100
-  max_object_nodes: 500
-  image_threshold: 0.75
-  object_threshold: 0.8
-  co_threshold: 0.1
+memory:                    # + the graph rules (tsgm.memory.graph.GraphConfig's defaults)
   objects: true            # false: the image-only graph (VGM's; localisation by tau_i alone)
 
 hydra:

@@ -31,11 +31,7 @@ graph:                     # localization=true: frozen encoders and graph builde
   image_checkpoint: null   # encoder=checkpoint: tsgm-pretrain-image's encoder.pt
   object_checkpoint: null  # encoder=checkpoint: tsgm-pretrain-object's encoder.pt
   fit_poses: 120           # descriptor: training-house panoramas its mean spectrum is fitted on
-  max_image_nodes: 100
-  max_object_nodes: 500
-  image_threshold: 0.75
-  object_threshold: 0.8
-  co_threshold: 0.1
+  # + the graph rules (tsgm.memory.graph.GraphConfig's defaults: N, M, tau_i, tau_o, ...)
   return_trip: false       # the oracle also walks back to the start (revisits: loop closures)
   revisit_radius: 0.5      # revisit steps (tsgm.eval.localization.REVISIT_*): back within r m
   revisit_min_age: 20      #   of a place stood on >= k steps before (scored apart, chance beside)

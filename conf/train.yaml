@@ -53,11 +53,9 @@ model:
     image_checkpoint: null  # frozen image encoder (tsgm-pretrain-image); null: PanoramaDescriptor
     object_checkpoint: null # frozen object encoder (tsgm-pretrain-object); null: box statistics
     fit_frames: 256         # training-shard panoramas the descriptor is fitted on
-    max_image_nodes: 100
-    max_object_nodes: 500
-    image_threshold: 0.75   # tau_i (Appendix A)
-    object_threshold: 0.8   # tau_o
-    co_threshold: 0.1       # CO > 10 % (Appendix B)
+    # + the graph rules, defaults from tsgm.memory.graph.GraphConfig (docs/memory.md): e.g.
+    # max_image_nodes (N = 100), image_threshold (tau_i = 0.75, Appendix A), object_threshold
+    # (tau_o = 0.8), co_threshold (CO > 10 %, Appendix B)
     backend: auto           # graph step: auto (C on CPU where it applies) | torch | native
 loss:
   aux_weight: 1.0           # lambda

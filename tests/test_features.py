@@ -30,7 +30,8 @@ from tsgm.data.features import (
 )
 from tsgm.data.shards import ShardReader, feature_shard_path, open_shards, read_manifest
 from tsgm.models.agent import FEATURE_KEYS, GraphEncoders
-from tsgm.train.bc import build_agent, fit_graph_encoders, make_tiny_data, run
+from tsgm.models.descriptor_fit import fit_on_shards
+from tsgm.train.bc import build_agent, make_tiny_data, run
 
 torch.set_num_threads(1)
 
@@ -195,7 +196,7 @@ def smoke_agent(root, *overrides):
         cfg = compose("train", overrides=["preset=smoke", *overrides])
     torch.manual_seed(0)
     agent = build_agent(cfg.model)
-    fit_graph_encoders(agent, root, cfg.model.memory.fit_frames, 0)
+    fit_on_shards(agent, root, cfg.model.memory.fit_frames, 0)
     return agent.eval()
 
 

@@ -89,7 +89,7 @@ def _e(i: int, d: int = 8) -> torch.Tensor:
 
 def test_recorder_with_graph_builder_keeps_creation_position():
     """Walk x = 0, 1, 2 (new places), then back to x = 0.1 which re-localises to node 0."""
-    gb = GraphBuilder(1, 10, 20, 0.75, 0.8, image_dim=8, object_dim=8)
+    gb = GraphBuilder(1, max_image_nodes=10, max_object_nodes=20, image_dim=8, object_dim=8)
     rec = NodePositionRecorder(1, 10, position_dim=2)
     places = [(0.0, 0), (1.0, 1), (2.0, 2), (0.1, 0)]  # (x, place feature index)
     for x, p in places:

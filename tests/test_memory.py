@@ -64,7 +64,8 @@ def step(gb: GraphBuilder, img: torch.Tensor, dets: list[Det] = ()) -> GraphEven
 
 def builder(num_envs: int = 1, n: int = 10, m: int = 40, **kw) -> GraphBuilder:
     kw.setdefault("max_objects_per_node", 12)
-    return GraphBuilder(num_envs, n, m, 0.75, 0.8, image_dim=DI, object_dim=DO, **kw)
+    return GraphBuilder(num_envs, max_image_nodes=n, max_object_nodes=m, image_dim=DI,
+                        object_dim=DO, **kw)
 
 
 def obj(i: int) -> torch.Tensor:
@@ -844,7 +845,8 @@ def test_dtype_conversion_moves_the_graph():
 
 
 def test_non_positive_image_threshold_never_picks_empty_slots():
-    gb = GraphBuilder(1, 5, 10, -1.0, 0.8, image_dim=DI, object_dim=DO, empty_co_passes=True)
+    gb = GraphBuilder(1, max_image_nodes=5, max_object_nodes=10, image_threshold=-1.0,
+                      image_dim=DI, object_dim=DO, empty_co_passes=True)
     step(gb, e(0))
     assert step(gb, e(1)) == LOC  # sim 0 >= -1 and CO(empty, empty) passes: node 0 only
     assert gb.state.current_node.tolist() == [0] and gb.state.num_image_nodes.tolist() == [1]
@@ -889,3 +891,33 @@ def test_no_detections_tensor():
     ev = gb.update(e(0)[None], torch.zeros(1, 0, DO), torch.zeros(1, 0, dtype=torch.long),
                    torch.zeros(1, 0), torch.zeros(1, 0, dtype=torch.bool))
     assert ev.tolist() == [NEW] and gb.state.num_object_nodes.tolist() == [0]
+
+
+def test_graph_config_is_the_one_source_of_the_rules():
+    """The builder, the train schema's model.memory, the localisation experiment's graph node
+    and tsgm-draw-graph's memory node all take GraphConfig's defaults (the paper's N = 100,
+    M = 500, tau_i = 0.75, tau_o = 0.8, CO > 10 %); rules are overridden by name."""
+    from dataclasses import fields
+
+    from omegaconf import OmegaConf
+
+    from tsgm.eval.localization import LocalizationGraphConfig
+    from tsgm.memory import GraphConfig
+    from tsgm.train.schema import MemoryConfig
+    from tsgm.viz.draw_graph import DrawGraphMemoryConfig
+
+    paper = {"max_image_nodes": 100, "max_object_nodes": 500, "image_threshold": 0.75,
+             "object_threshold": 0.8, "co_threshold": 0.1}
+    assert {k: getattr(GraphBuilder(1).config, k) for k in paper} == paper
+    for schema in (MemoryConfig, LocalizationGraphConfig, DrawGraphMemoryConfig):
+        node = OmegaConf.structured(schema)
+        assert GraphConfig.from_node(node) == GraphConfig(), schema.__name__
+    built = GraphBuilder(1, GraphConfig(max_image_nodes=7), image_threshold=0.5).config
+    assert (built.max_image_nodes, built.image_threshold, built.object_threshold) == (7, 0.5, 0.8)
+    assert {f.name for f in fields(GraphConfig)} <= set(OmegaConf.structured(MemoryConfig))
+    with pytest.raises(TypeError, match="unknown graph rule"):
+        GraphBuilder(1, image_treshold=0.5)
+    with pytest.raises(TypeError, match="config must be a GraphConfig"):
+        GraphBuilder(1, 100)  # the old positional max_image_nodes
+    with pytest.raises(ValueError, match="co_mode"):
+        GraphBuilder(1, co_mode="memry")

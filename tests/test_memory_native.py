@@ -168,7 +168,8 @@ def test_native_ties_in_image_similarity_go_to_the_lower_node(num_candidates):
     """torch.topk leaves the order of equal similarities unspecified; the C step documents the
     lower node index (here 1 and 2 hold the same feature and the same object)."""
     for first, second in ((1, 2), (2, 1)):  # the tie wins by index, not by creation order
-        gb = GraphBuilder(1, 6, 10, 0.75, 0.8, image_dim=DI, object_dim=DO, backend="native",
+        gb = GraphBuilder(1, max_image_nodes=6, max_object_nodes=10, image_dim=DI, object_dim=DO,
+                          backend="native",
                           num_candidates=num_candidates)
         o = torch.zeros(DO)
         o[0] = 1.0

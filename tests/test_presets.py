@@ -20,9 +20,10 @@ CONF = Path(CONF_DIR)
 STAGES = sorted(p.stem for p in CONF.glob("*.yaml"))
 LIGHTNING_STAGES = ("pretrain_image", "pretrain_object", "train")
 #: where each root's typed schema is stored in Hydra's ConfigStore (on import)
-SCHEMA_MODULES = ("tsgm.cli", "tsgm.data.collect", "tsgm.eval.evaluate", "tsgm.pipeline",
+SCHEMA_MODULES = ("tsgm.data.collect", "tsgm.eval.evaluate", "tsgm.pipeline",
                   "tsgm.rl.schema", "tsgm.train.pretrain_image", "tsgm.train.pretrain_object",
-                  "tsgm.train.schema", "tsgm.viz.report")
+                  "tsgm.train.schema", "tsgm.viz.draw_graph", "tsgm.viz.explore",
+                  "tsgm.viz.report")
 
 
 @pytest.fixture(scope="module", autouse=True)

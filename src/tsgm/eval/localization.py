@@ -23,10 +23,11 @@ import csv
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
+
+from tsgm.memory.graph import GraphConfig
 
 #: a revisit (tsgm.memory.RevisitDetector): back within this many metres of a place stood on at
 #: least REVISIT_MIN_AGE steps earlier (20 steps: more than a half turn in place, 18 turns of
@@ -42,18 +43,14 @@ _DIFFICULTIES = ("easy", "medium", "hard")
 
 
 @dataclass
-class LocalizationGraphConfig:
-    """``graph:`` of conf/evaluate.yaml: encoders and graph builder of the experiment."""
+class LocalizationGraphConfig(GraphConfig):
+    """``graph:`` of conf/evaluate.yaml: encoders and the graph builder's rules (GraphConfig's
+    fields and defaults) of the experiment."""
 
     encoder: str = "descriptor"  # descriptor | checkpoint
     image_checkpoint: str | None = None
     object_checkpoint: str | None = None
     fit_poses: int = 120  # descriptor: training-house panoramas its mean spectrum is fitted on
-    max_image_nodes: int = 100
-    max_object_nodes: int = 500
-    image_threshold: float = 0.75
-    object_threshold: float = 0.8
-    co_threshold: float = 0.1
     return_trip: bool = False  # the oracle also walks back to the start, keeping the graph
     #: revisit steps (scored apart, with chance baselines): back within revisit_radius m of
     #: where the agent stood at least revisit_min_age steps earlier
@@ -160,11 +157,10 @@ def summarize_agent_localization(rows: list[dict[str, Any]]) -> dict[str, Any] |
 def _builders(g: Any) -> dict[str, Any]:
     from tsgm.memory import GraphBuilder
 
-    common = {"max_image_nodes": g.max_image_nodes, "image_threshold": g.image_threshold,
-              "object_threshold": g.object_threshold, "co_threshold": g.co_threshold}
-    return {"objects": GraphBuilder(1, max_object_nodes=g.max_object_nodes, **common),
+    rules = GraphConfig.from_node(g)
+    return {"objects": GraphBuilder(1, rules),
             # as TSGMAgent for objects=False: CO is undefined, localise on images alone
-            "no_objects": GraphBuilder(1, max_object_nodes=1, empty_co_passes=True, **common)}
+            "no_objects": GraphBuilder(1, rules, max_object_nodes=1, empty_co_passes=True)}
 
 
 def with_return_trips(episode_set):
@@ -348,9 +344,9 @@ def localization_experiment(cfg: Any, out: Path) -> dict[str, Any]:
     import torch
 
     import tsgm.env  # noqa: F401
-    from tsgm.cli import _graph_encoders
     from tsgm.config import plain_config
     from tsgm.env.episodes import load_episode_set, resolve_episode_file
+    from tsgm.models.descriptor_fit import graph_encoders
 
     if cfg.agent not in ("oracle", "checkpoint"):
         raise ValueError(f"localization=true is driven by the oracle or a trained agent; "
@@ -368,9 +364,8 @@ def localization_experiment(cfg: Any, out: Path) -> dict[str, Any]:
                          "graph.object_checkpoint unless the image checkpoint is a shared "
                          "backbone)")
     t0 = time.perf_counter()
-    image_fn, object_fn = _graph_encoders(SimpleNamespace(
-        encoder=g.encoder, image_checkpoint=g.image_checkpoint,
-        object_checkpoint=g.object_checkpoint, fit_poses=g.fit_poses, seed=cfg.seed))
+    image_fn, object_fn = graph_encoders(g.encoder, g.image_checkpoint, g.object_checkpoint,
+                                         g.fit_poses, cfg.seed)
     episode_set = load_episode_set(resolve_episode_file(cfg.episodes))
     n = len(episode_set)
     indices = list(range(n if cfg.max_episodes is None else min(n, cfg.max_episodes)))

@@ -25,6 +25,7 @@ and one C call (``tsgm.memory.native``, CPU float32; the default there). See "Ba
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import functools
 import warnings
@@ -38,11 +39,35 @@ from torch import Tensor, nn
 
 from tsgm.memory import native
 
-__all__ = ["BACKENDS", "GraphBuilder", "GraphConfig", "GraphEvent", "GraphState", "Stat"]
+__all__ = ["BACKENDS", "CapacityPolicy", "CoMode", "FeatureUpdate", "GraphBackend", "GraphBuilder",
+           "GraphConfig", "GraphEvent", "GraphState", "Stat"]
 
-CapacityPolicy = Literal["drop", "replace_lru"]
-FeatureUpdate = Literal["always", "other", "never"]
-CoMode = Literal["detections", "memory"]
+
+
+# The rules' choices as str Enums: Hydra schemas (which take GraphConfig as their node) check
+# them at composition; GraphConfig keeps their plain string values at run time.
+class CapacityPolicy(str, enum.Enum):
+    drop = "drop"
+    replace_lru = "replace_lru"
+
+
+class FeatureUpdate(str, enum.Enum):
+    always = "always"
+    other = "other"
+    never = "never"
+
+
+class CoMode(str, enum.Enum):
+    detections = "detections"
+    memory = "memory"
+
+
+class GraphBackend(str, enum.Enum):
+    auto = "auto"
+    torch = "torch"
+    native = "native"
+
+
 Backend = Literal["auto", "torch", "native"]
 BACKENDS: tuple[str, ...] = get_args(Backend)
 
@@ -250,27 +275,43 @@ class GraphState:
         return self.stats[..., int(which)]
 
 
-@dataclass(frozen=True)
+@dataclass
 class GraphConfig:
-    """Rules of Algorithm 1 and the choices where the paper is ambiguous (see GraphBuilder)."""
+    """Rules of Algorithm 1 and the choices where the paper is ambiguous (see GraphBuilder).
 
-    max_image_nodes: int = 100
-    max_object_nodes: int = 500
-    image_threshold: float = 0.75
-    object_threshold: float = 0.8
+    The one source of the graph's defaults: the stages' Hydra schemas derive their graph nodes
+    from it (``model.memory`` of tsgm-train and tsgm-finetune, ``graph`` of tsgm-evaluate,
+    ``memory`` of tsgm-draw-graph), and YAML holds overrides only."""
+
+    max_image_nodes: int = 100  # N
+    max_object_nodes: int = 500  # M
+    image_threshold: float = 0.75  # tau_i
+    object_threshold: float = 0.8  # tau_o
     max_objects_per_node: int = 32
     co_threshold: float = 0.1
-    co_mode: CoMode = "detections"
+    co_mode: CoMode = CoMode.detections
     empty_co_passes: bool = False
     num_candidates: int = 8
     neighbor_hops: int = 1
     max_neighbor_nodes: int = 8
     connect_matched_objects: bool = True
     relocalize_updates_current: bool = True
-    capacity_policy: CapacityPolicy = "drop"
-    relocalize_feature_update: FeatureUpdate = "other"
+    capacity_policy: CapacityPolicy = CapacityPolicy.drop
+    relocalize_feature_update: FeatureUpdate = FeatureUpdate.other
+
+    @classmethod
+    def from_node(cls, node: Any, **overrides: Any) -> GraphConfig:
+        """The rules out of any mapping or schema node that holds them (a config node such as
+        ``model.memory`` has more keys; they are ignored), with ``overrides`` on top."""
+        get = node.get if hasattr(node, "get") else (lambda k, d: getattr(node, k, d))
+        values = {f.name: get(f.name, f.default) for f in fields(cls)}
+        return cls(**{**values, **overrides})
 
     def __post_init__(self) -> None:
+        # plain strings at run time (an Enum member from a schema compares equal, but prints
+        # and hashes as its name in messages and lookups)
+        for name in ("co_mode", "capacity_policy", "relocalize_feature_update"):
+            setattr(self, name, getattr(getattr(self, name), "value", getattr(self, name)))
         if self.relocalize_feature_update not in ("always", "other", "never"):
             raise ValueError("relocalize_feature_update must be 'always', 'other' or 'never', "
                              f"got {self.relocalize_feature_update!r}")
@@ -461,56 +502,34 @@ class GraphBuilder(nn.Module):
     def __init__(
         self,
         num_envs: int,
-        max_image_nodes: int = 100,
-        max_object_nodes: int = 500,
-        image_threshold: float = 0.75,
-        object_threshold: float = 0.8,
+        config: GraphConfig | None = None,
         *,
         image_dim: int | None = None,
         object_dim: int | None = None,
-        max_objects_per_node: int = 32,
-        co_threshold: float = 0.1,
-        co_mode: CoMode = "detections",
-        empty_co_passes: bool = False,
-        num_candidates: int = 8,
-        neighbor_hops: int = 1,
-        max_neighbor_nodes: int = 8,
-        connect_matched_objects: bool = True,
-        relocalize_updates_current: bool = True,
-        capacity_policy: CapacityPolicy = "drop",
-        relocalize_feature_update: FeatureUpdate = "other",
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
-        backend: Backend = "auto",
+        backend: Backend | GraphBackend = "auto",
+        **rules: Any,
     ) -> None:
+        """``config``: the rules (GraphConfig's defaults when None); ``rules``: GraphConfig
+        fields on top of it (``GraphBuilder(2, max_image_nodes=10, image_threshold=0.6)``)."""
         super().__init__()
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        # choices may come as str Enums (Hydra schemas): keep their plain values
-        co_mode, capacity_policy, relocalize_feature_update, backend = (
-            getattr(x, "value", x)
-            for x in (co_mode, capacity_policy, relocalize_feature_update, backend))
+        if config is not None and not isinstance(config, GraphConfig):
+            raise TypeError(f"GraphBuilder(num_envs, config): config must be a GraphConfig (or "
+                            f"None), got {config!r}; give single rules by name, e.g. "
+                            "max_image_nodes=100")
+        unknown = sorted(set(rules) - {f.name for f in fields(GraphConfig)})
+        if unknown:
+            raise TypeError(f"GraphBuilder: unknown graph rule(s) {unknown}; the rules are "
+                            f"GraphConfig's fields: {[f.name for f in fields(GraphConfig)]}")
+        backend = getattr(backend, "value", backend)  # a schema's Enum member
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.num_envs = num_envs
         self.backend = backend
-        self.config = GraphConfig(
-            max_image_nodes=max_image_nodes,
-            max_object_nodes=max_object_nodes,
-            image_threshold=image_threshold,
-            object_threshold=object_threshold,
-            max_objects_per_node=max_objects_per_node,
-            co_threshold=co_threshold,
-            co_mode=co_mode,
-            empty_co_passes=empty_co_passes,
-            num_candidates=num_candidates,
-            neighbor_hops=neighbor_hops,
-            max_neighbor_nodes=max_neighbor_nodes,
-            connect_matched_objects=connect_matched_objects,
-            relocalize_updates_current=relocalize_updates_current,
-            relocalize_feature_update=relocalize_feature_update,
-            capacity_policy=capacity_policy,
-        )
+        self.config = dataclasses.replace(config or GraphConfig(), **rules)
         self.image_dim = image_dim
         self.object_dim = object_dim
         self.dtype = dtype

@@ -57,7 +57,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from tsgm.memory import GraphBuilder, GraphEvent, GraphState
+from tsgm.memory import GraphBuilder, GraphConfig, GraphEvent, GraphState
 from tsgm.models.attention import MemoryAttention
 from tsgm.models.descriptors import PanoramaDescriptor
 from tsgm.models.mixer import CrossGraphMixer
@@ -86,13 +86,9 @@ __all__ = [
 
 MEMORY_TYPES = ("graph", "none")
 FUSIONS = ("late", "early")  # how the panorama encoder meets the goal (TSGMAgent fusion)
-# GraphBuilder options a memory config may set (everything else in it is the agent's)
-BUILDER_KEYS = (
-    "max_image_nodes", "max_object_nodes", "image_threshold", "object_threshold",
-    "max_objects_per_node", "co_threshold", "co_mode", "empty_co_passes", "num_candidates",
-    "neighbor_hops", "max_neighbor_nodes", "connect_matched_objects",
-    "relocalize_updates_current", "capacity_policy", "relocalize_feature_update", "backend",
-)
+# GraphBuilder options a memory config may set: the rules and the backend (everything else in
+# it is the agent's)
+BUILDER_KEYS = (*(f.name for f in fields(GraphConfig)), "backend")
 STEP_OBS_KEYS = ("rgb", "depth", "det_boxes", "det_categories", "det_scores", "det_mask",
                  "collided")
 #: frozen features a batch may carry precomputed (GraphEncoders.encode_batch, e.g. in workers)

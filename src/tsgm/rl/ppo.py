@@ -41,7 +41,6 @@ import math
 import os
 import time
 from collections import defaultdict
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +53,7 @@ from torch import Tensor, nn
 
 from tsgm.config import plain_config, run_dir, stage_main
 from tsgm.models.agent import AgentState, TSGMAgent
+from tsgm.models.descriptor_fit import fit_on_env_walks
 from tsgm.rl.envs import make_vector_env
 from tsgm.rl.losses import normalize_advantages, ppo_loss
 from tsgm.rl.schema import FinetuneConfig  # noqa: F401  (registers finetune_schema)
@@ -148,28 +148,6 @@ def build_actor_critic(cfg: DictConfig) -> tuple[ActorCritic, dict[str, Any], st
     with torch.no_grad():
         ac.agent.policy.actor.bias[int(Action.STOP)] = float(cfg.ppo.stop_logit_bias)
     return ac, model_cfg, "scratch"
-
-
-def fit_descriptor_from_envs(agent: TSGMAgent, groups: Sequence[Any], frames: int,
-                             seed: int) -> int:
-    """From scratch, the panorama descriptor's mean comes from random-action panoramas of the
-    training envs (BC fits it on its shards instead): ``groups`` are the vector envs of the
-    env groups, in lane order (the same frames for any grouping). Returns the frames used."""
-    rng = np.random.default_rng(seed)
-    sizes = [envs.num_envs for envs in groups]
-    starts = np.cumsum([0, *sizes])
-    obs = [envs.reset(seed=seed + int(s))[0] for envs, s in zip(groups, starts[:-1], strict=True)]
-    rgbs, depths = [], []
-    while sum(len(r) for r in rgbs) < frames:
-        rgbs.append(np.concatenate([np.asarray(o["rgb"]) for o in obs]))
-        depths.append(np.concatenate([np.asarray(o["depth"]) for o in obs]))
-        actions = rng.integers(1, 4, size=sum(sizes))  # never STOP
-        obs = [envs.step(actions[a:a + n])[0]
-               for envs, a, n in zip(groups, starts[:-1], sizes, strict=True)]
-    rgb = torch.as_tensor(np.concatenate(rgbs)[:frames])
-    depth = torch.as_tensor(np.concatenate(depths)[:frames])
-    agent.graph_encoders.fit(rgb, depth)
-    return len(rgb)
 
 
 def _finished_episodes(info: dict[str, Any], done: np.ndarray) -> list[dict[str, float]]:
@@ -305,7 +283,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
                                    agent.initial_state(Bg)))
         fitted = 0
         if agent.graph_encoders is not None and not bool(agent.graph_encoders.fitted):
-            fitted = fit_descriptor_from_envs(agent, [g.envs for g in groups], cfg.fit_frames,
+            fitted = fit_on_env_walks(agent, [g.envs for g in groups], cfg.fit_frames,
                                               cfg.seed)
         for gi, g in enumerate(groups):  # env i of the run gets seed + i, whatever G
             g.reset(cfg.seed + 7919 * (start_update + 1) + gi * Bg)

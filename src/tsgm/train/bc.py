@@ -45,7 +45,7 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -67,12 +67,12 @@ from tsgm.data.dataset import (
     Augment,
     EpisodeLaneBatchSampler,
     TrajectoryDataModule,
-    TrajectoryDataset,
     collate_windows,
     validation_houses,
 )
 from tsgm.data.features import cache_features
 from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
+from tsgm.models.descriptor_fit import fit_on_shards
 from tsgm.models.encoders import CheckpointError  # one error type for unusable checkpoints
 from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS, Action
 from tsgm.train.blind import episode_actions, previous_action_ngram
@@ -720,23 +720,6 @@ def make_tiny_data(out: Path) -> Path:
     return out
 
 
-def fit_graph_encoders(agent: TSGMAgent, root: Path, frames: int, seed: int,
-                       held_out: Sequence[int] = ()) -> int:
-    """Fit the panorama descriptor on ``frames`` panoramas drawn (seeded) from the training
-    shards, none from the validation houses ``held_out``; returns the number used (0 when the
-    encoders need no fit)."""
-    ge = agent.graph_encoders
-    if ge is None or not ge.needs_fit or bool(ge.fitted):
-        return 0
-    held = set(held_out)
-    ds = TrajectoryDataset(root, seq_len=1, keys=("rgb", "depth"), goal_keys=(), verify="none",
-                           episode_filter=lambda m: m["house_seed"] not in held)
-    idx = np.random.default_rng(seed).permutation(len(ds))[:frames]
-    items = [ds[int(i)] for i in np.sort(idx)]  # sorted: shard-sequential reads
-    ge.fit(torch.cat([it["rgb"] for it in items]), torch.cat([it["depth"] for it in items]))
-    return len(items)
-
-
 def resolve_ckpt_path(path: str | None) -> str | None:
     """A checkpoint file, or the newest ``*.ckpt`` of a directory; errors name the path."""
     p = resolve_checkpoint(path, ".ckpt")
@@ -858,7 +841,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
             agent.graph_encoders.load_state_dict(
                 {k[len(prefix):]: v for k, v in saved.items() if k.startswith(prefix)})
     else:
-        fitted = fit_graph_encoders(agent, root, cfg.model.memory.fit_frames, cfg.seed,
+        fitted = fit_on_shards(agent, root, cfg.model.memory.fit_frames, cfg.seed,
                                     validation_houses(roots, cfg.data.val_fraction))
     augment = Augment(**OmegaConf.to_container(cfg.data.augment, resolve=True))
     if augment.active and cfg.data.cache_features and agent.graph_encoders is not None:

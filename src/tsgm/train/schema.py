@@ -16,6 +16,8 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
+from tsgm.memory.graph import GraphBackend, GraphConfig
+
 __all__ = [
     "AttentionConfig",
     "CheckpointConfig",
@@ -45,28 +47,6 @@ class Norm(str, Enum):
 class MemoryType(str, Enum):
     graph = "graph"
     none = "none"
-
-
-class CoMode(str, Enum):
-    detections = "detections"
-    memory = "memory"
-
-
-class CapacityPolicy(str, Enum):
-    drop = "drop"
-    replace_lru = "replace_lru"
-
-
-class FeatureUpdate(str, Enum):
-    always = "always"
-    other = "other"
-    never = "never"
-
-
-class GraphBackend(str, Enum):
-    auto = "auto"
-    torch = "torch"
-    native = "native"
 
 
 class Update(str, Enum):
@@ -108,29 +88,15 @@ class EncoderConfig:
 
 
 @dataclass
-class MemoryConfig:
-    """Graph memory: variant, frozen encoders and the GraphBuilder rules (docs/memory.md)."""
+class MemoryConfig(GraphConfig):
+    """Graph memory: variant, frozen encoders, and the GraphBuilder rules (its fields, with
+    their defaults, come from :class:`tsgm.memory.graph.GraphConfig`; docs/memory.md)."""
 
     type: MemoryType = MemoryType.graph
     objects: bool = True
     image_checkpoint: str | None = None  # tsgm-pretrain-image output; null: PanoramaDescriptor
     object_checkpoint: str | None = None  # tsgm-pretrain-object output; null: box statistics
     fit_frames: int = 256  # panoramas of the training shards the descriptor is fitted on
-    max_image_nodes: int = 100
-    max_object_nodes: int = 500
-    image_threshold: float = 0.75  # tau_i
-    object_threshold: float = 0.8  # tau_o
-    max_objects_per_node: int = 32
-    co_threshold: float = 0.1
-    co_mode: CoMode = CoMode.detections
-    empty_co_passes: bool = False
-    num_candidates: int = 8
-    neighbor_hops: int = 1
-    max_neighbor_nodes: int = 8
-    connect_matched_objects: bool = True
-    relocalize_updates_current: bool = True
-    capacity_policy: CapacityPolicy = CapacityPolicy.drop
-    relocalize_feature_update: FeatureUpdate = FeatureUpdate.other
     # how the step runs, not a rule: the C step on CPU where it applies (GraphBuilder Backends)
     backend: GraphBackend = GraphBackend.auto
 
