@@ -38,8 +38,7 @@ def make_agent(encoders: str, width: int, obs: dict):
     from hydra import compose, initialize_config_dir
 
     from tsgm.config import CONF_DIR
-    from tsgm.train.bc import build_agent
-    from tsgm.train.schema import model_kwargs
+    from tsgm.models.checkpoint import build_agent, model_kwargs
 
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("train", overrides=["preset=cpu"])

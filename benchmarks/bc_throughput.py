@@ -35,8 +35,9 @@ from tsgm.config import CONF_DIR
 from tsgm.data.dataset import EpisodeLaneBatchSampler, TrajectoryDataset, collate_windows
 from tsgm.data.features import cache_features
 from tsgm.models.agent import FEATURE_KEYS, MemoryBatch, MemoryView
-from tsgm.models.descriptor_fit import fit_on_shards
-from tsgm.train.bc import EncodingCollate, bc_losses, build_agent
+from tsgm.models.checkpoint import build_agent
+from tsgm.models.graph_encoders import fit_on_shards
+from tsgm.train.bc import EncodingCollate, bc_losses
 
 
 def ensure_data(path: Path) -> Path:

@@ -19,7 +19,8 @@ import tsgm.env  # noqa: F401  (registers the env)
 from stages import compose_stage, run_stage
 from tsgm.config import CONF_DIR
 from tsgm.data.dataset import EpisodeLaneBatchSampler, TrajectoryDataset
-from tsgm.train.bc import NonFiniteLossError, load_agent, make_tiny_data, run
+from tsgm.models.checkpoint import load_agent
+from tsgm.train.bc import NonFiniteLossError, make_tiny_data, run
 
 torch.set_num_threads(1)
 

@@ -19,9 +19,9 @@ from tsgm.data.collect import make_env, run_collection
 from tsgm.data.dataset import TrajectoryDataset
 from tsgm.data.shards import open_shards, read_manifest, sha256_file
 from tsgm.data.shards import tmp_path as shard_tmp
+from tsgm.models.checkpoint import CheckpointError
 from tsgm.sim.actions import Action
 from tsgm.sim.oracle import rollout_oracle
-from tsgm.train.bc import CheckpointError
 
 MOVES = {int(Action.MOVE_FORWARD), int(Action.TURN_LEFT), int(Action.TURN_RIGHT)}
 

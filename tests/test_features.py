@@ -30,8 +30,9 @@ from tsgm.data.features import (
 )
 from tsgm.data.shards import ShardReader, feature_shard_path, open_shards, read_manifest
 from tsgm.models.agent import FEATURE_KEYS, GraphEncoders
-from tsgm.models.descriptor_fit import fit_on_shards
-from tsgm.train.bc import build_agent, make_tiny_data, run
+from tsgm.models.checkpoint import build_agent
+from tsgm.models.graph_encoders import fit_on_shards
+from tsgm.train.bc import make_tiny_data, run
 
 torch.set_num_threads(1)
 

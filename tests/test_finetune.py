@@ -16,9 +16,9 @@ from hydra.errors import ConfigCompositionException
 
 import tsgm.env  # noqa: F401  (registers the env)
 from stages import compose_stage, run_stage
+from tsgm.models.checkpoint import build_agent, load_agent
 from tsgm.rl.ppo import NonFiniteLossError, finetune, window_success
 from tsgm.rl.storage import compute_gae
-from tsgm.train.bc import build_agent, load_agent
 
 torch.set_num_threads(1)
 

@@ -15,13 +15,13 @@ from tsgm.models.encoders import (
     CheckpointError,
     ImageEncoder,
     ObjectEncoder,
-    graph_encoders_from_checkpoints,
     load_image_encoder,
     load_object_encoder,
     load_shared_encoder,
     prepare_panorama,
     save_encoder,
 )
+from tsgm.models.graph_encoders import graph_encoders_from_checkpoints
 
 SMALL_OBJECT = dict(width=8, hidden_dim=16, embed_dim=8, category_hidden=8, category_dim=4)
 SMALL_IMAGE = dict(width=8, hidden_dim=16, embed_dim=12)

@@ -24,7 +24,7 @@ def _entries():
 
 
 def test_manifest_hashes_sizes_and_weights_only_loading():
-    from tsgm.train.bc import load_agent
+    from tsgm.models.checkpoint import load_agent
 
     entries = _entries()
     assert entries, "no released checkpoints"
@@ -62,7 +62,7 @@ def test_export_writes_a_weights_only_copy_that_replays(smoke_checkpoint, tmp_pa
     assert again["success"] == pytest.approx(entry["replay"]["success"])
     assert again["distance_to_goal"] == pytest.approx(entry["replay"]["distance_to_goal"])
     # the evaluator plays it as any checkpoint
-    from tsgm.train.bc import load_agent
+    from tsgm.models.checkpoint import load_agent
 
     a, b = load_agent(smoke_checkpoint), load_agent(path)
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(),
@@ -71,8 +71,8 @@ def test_export_writes_a_weights_only_copy_that_replays(smoke_checkpoint, tmp_pa
 
 def test_released_agent_encoders_export_to_a_file_that_gives_the_same_features(tmp_path):
     from tsgm.models.agent import GraphEncoders
+    from tsgm.models.checkpoint import load_agent
     from tsgm.release import export_encoders
-    from tsgm.train.bc import load_agent
 
     src = RELEASE_DIR / "tsgm.ckpt"
     out = export_encoders(src, tmp_path / "image_encoder.pt")

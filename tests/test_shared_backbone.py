@@ -173,7 +173,7 @@ def test_batched_act_over_envs_equals_one_env_at_a_time(tmp_path):
     from hydra import compose, initialize_config_dir
 
     from tsgm.config import CONF_DIR
-    from tsgm.train.bc import build_agent
+    from tsgm.models.checkpoint import build_agent
 
     torch.manual_seed(4)
     path = save_encoder(SharedEncoder(**SMALL), tmp_path / "shared.pt")

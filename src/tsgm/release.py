@@ -51,8 +51,7 @@ def replay(path: str | Path, stop_threshold: float | None = None) -> dict[str, A
     """Success and SPL of the checkpoint at ``path`` on the replay episodes (:data:`REPLAY`),
     with the stop rule it carries (or ``stop_threshold``)."""
     from tsgm.eval.evaluate import evaluate_in_memory
-    from tsgm.train.bc import agent_from_checkpoint, read_agent_checkpoint
-    from tsgm.train.selection import STOP_RULE_KEY
+    from tsgm.models.checkpoint import STOP_RULE_KEY, agent_from_checkpoint, read_agent_checkpoint
 
     ckpt = read_agent_checkpoint(path)
     if stop_threshold is None and ckpt.get(STOP_RULE_KEY):
@@ -79,8 +78,7 @@ def export_checkpoint(source: str | Path, name: str, command: str, root: str | P
     """Write ``<root>/<name>.ckpt`` (weights only) from ``source`` and its manifest entry;
     returns the entry. The run's ``metrics.json`` beside ``source``'s ``checkpoints/`` folder
     contributes its figures (``val``/``best_*``) when present."""
-    from tsgm.train.bc import read_agent_checkpoint
-    from tsgm.train.selection import STOP_RULE_KEY
+    from tsgm.models.checkpoint import STOP_RULE_KEY, read_agent_checkpoint
 
     source = Path(source)
     ckpt = read_agent_checkpoint(source)
@@ -131,8 +129,8 @@ def export_encoders(source: str | Path, out: str | Path) -> Path:
     writes: a new agent trains on them with ``model.memory.image_checkpoint=<out>`` and the
     thresholds recorded in its meta, without pretraining again. Only the shared backbone and
     trained separate encoders can be exported (descriptors are fitted per run)."""
+    from tsgm.models.checkpoint import agent_from_checkpoint, read_agent_checkpoint
     from tsgm.models.encoders import save_encoder
-    from tsgm.train.bc import agent_from_checkpoint, read_agent_checkpoint
 
     ckpt = read_agent_checkpoint(source)
     encoders = agent_from_checkpoint(ckpt, source).graph_encoders

@@ -335,7 +335,7 @@ class AgentDriver(OracleDriver):
     def __init__(self, checkpoint: str, beta: float, deterministic: bool) -> None:
         import torch
 
-        from tsgm.train.bc import load_agent
+        from tsgm.models.checkpoint import load_agent
 
         torch.set_num_threads(1)  # one env per worker process: no intra-op oversubscription
         self.agent = load_agent(checkpoint)
@@ -376,8 +376,8 @@ def check_checkpoint(rollout: dict[str, Any], env_cfg: dict[str, Any]) -> None:
     observation of the collection env."""
     if rollout["policy"] != "dagger":
         return
+    from tsgm.models.checkpoint import CheckpointError
     from tsgm.sim.splits import split_seeds
-    from tsgm.train.bc import CheckpointError
 
     try:
         driver = make_driver(rollout)

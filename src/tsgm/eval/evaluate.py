@@ -182,8 +182,11 @@ class CheckpointAgent:
         (``stop_rule`` records what was used)."""
         import torch
 
-        from tsgm.train.bc import agent_from_checkpoint, read_agent_checkpoint
-        from tsgm.train.selection import STOP_RULE_KEY
+        from tsgm.models.checkpoint import (
+            STOP_RULE_KEY,
+            agent_from_checkpoint,
+            read_agent_checkpoint,
+        )
 
         self.stop_rule = "config"
         if not isinstance(path, (str, Path)):
@@ -751,7 +754,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     if cfg.localization:
         from tsgm.eval.localization import localization_experiment
 
-        metrics = localization_experiment(cfg, out)
+        metrics = localization_experiment(cfg, out, lambda: make_agent(cfg, num_lanes=1))
         write_metrics(out, metrics)
         loc = metrics["localization"]
         print(f"localisation on {cfg.episodes} ({metrics['episodes']} episodes): with object "

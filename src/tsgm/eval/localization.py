@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import csv
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -337,16 +338,19 @@ def localization_markdown(summary: dict[str, Any], title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def localization_experiment(cfg: Any, out: Path) -> dict[str, Any]:
+def localization_experiment(cfg: Any, out: Path,
+                            make_driver: Callable[[], Any] | None = None) -> dict[str, Any]:
     """The stage's ``localization=true`` mode: ``localization.csv`` (per episode),
-    ``localization.md``; returns the metrics (written to metrics.json by the stage)."""
+    ``localization.md``; returns the metrics (written to metrics.json by the stage).
+    ``make_driver``: with ``agent=checkpoint``, builds the trained agent that drives (the
+    evaluator's one lane :class:`~tsgm.eval.evaluate.CheckpointAgent`)."""
     import gymnasium as gym
     import torch
 
     import tsgm.env  # noqa: F401
     from tsgm.config import plain_config
     from tsgm.env.episodes import load_episode_set, resolve_episode_file
-    from tsgm.models.descriptor_fit import graph_encoders
+    from tsgm.models.graph_encoders import graph_encoders
 
     if cfg.agent not in ("oracle", "checkpoint"):
         raise ValueError(f"localization=true is driven by the oracle or a trained agent; "
@@ -371,10 +375,9 @@ def localization_experiment(cfg: Any, out: Path) -> dict[str, Any]:
     indices = list(range(n if cfg.max_episodes is None else min(n, cfg.max_episodes)))
     driver = None
     if cfg.agent == "checkpoint":
-        from tsgm.eval.evaluate import CheckpointAgent
-
-        driver = CheckpointAgent(cfg.ckpt_path, cfg.deterministic, cfg.seed, 1, cfg.device,
-                                 cfg.stop_threshold, cfg.tuned_stop)
+        if make_driver is None:
+            raise ValueError("agent=checkpoint: localization_experiment needs make_driver")
+        driver = make_driver()
     env = gym.make("tsgm/ImageGoalNav-v0", detector=cfg.detector, max_steps=cfg.max_steps,
                    episodes=with_return_trips(episode_set) if g.return_trip else episode_set)
     try:

@@ -53,7 +53,6 @@ __all__ = [
     "ObjectEncoder",
     "ResNet18Trunk",
     "SharedEncoder",
-    "graph_encoders_from_checkpoints",
     "load_image_encoder",
     "load_object_encoder",
     "load_shared_encoder",
@@ -787,41 +786,3 @@ def check_backbone_pair(image_checkpoint: str | Path, object_checkpoint: str | P
         f"{str(recorded)[:12]}...): with a shared-backbone image checkpoint pass the same file "
         "as object_checkpoint, or null"
     )
-
-
-def graph_encoders_from_checkpoints(
-    image_checkpoint: str | Path,
-    object_checkpoint: str | Path | None,
-    map_location: torch.device | str = "cpu",
-) -> tuple[Any, Any]:
-    """Frozen encoders as the graph builder's two callables, straight from observations:
-
-    ``image_fn(rgb uint8 (B, H, W, 3), depth float (B, H, W) m) -> (B, Di)`` and
-    ``object_fn(rgb, boxes (B, K, 4) px, mask (B, K), depth=None) -> (B, K, Do)``,
-    L2-normalised (zero where masked), computed without gradients in float32 on the encoders'
-    device (:class:`tsgm.models.agent.GraphEncoders`: a shared-backbone checkpoint serves
-    both, ``object_checkpoint`` then null or the same file; the object function needs
-    ``depth`` when that encoder reads RGB-D).
-    """
-    from tsgm.models.agent import GraphEncoders
-
-    ge = GraphEncoders.from_paths(str(image_checkpoint),
-                                  None if object_checkpoint is None else str(object_checkpoint))
-    ge.to(map_location)
-
-    def image_fn(rgb: Tensor, depth: Tensor | None = None) -> Tensor:
-        dev = ge.device
-        r = torch.as_tensor(rgb, device=dev)
-        d = None if depth is None else torch.as_tensor(depth, device=dev)
-        return ge.encode_images(r, d)
-
-    def object_fn(rgb: Tensor, boxes: Tensor, mask: Tensor | None = None,
-                  depth: Tensor | None = None) -> Tensor:
-        dev = ge.device
-        b = torch.as_tensor(boxes, device=dev).float()
-        m = (torch.ones(b.shape[:2], dtype=torch.bool, device=dev) if mask is None
-             else torch.as_tensor(mask, device=dev).bool())
-        d = None if depth is None else torch.as_tensor(depth, device=dev)
-        return ge.encode_objects(torch.as_tensor(rgb, device=dev), b, m, d)
-
-    return image_fn, object_fn

@@ -53,13 +53,18 @@ from torch import Tensor, nn
 
 from tsgm.config import plain_config, run_dir, stage_main
 from tsgm.models.agent import AgentState, TSGMAgent
-from tsgm.models.descriptor_fit import fit_on_env_walks
+from tsgm.models.checkpoint import (
+    agent_from_checkpoint,
+    build_agent,
+    model_kwargs,
+    read_agent_checkpoint,
+)
+from tsgm.models.graph_encoders import fit_on_env_walks
 from tsgm.rl.envs import make_vector_env
 from tsgm.rl.losses import normalize_advantages, ppo_loss
 from tsgm.rl.schema import FinetuneConfig  # noqa: F401  (registers finetune_schema)
 from tsgm.rl.storage import RolloutStorage, compute_gae
 from tsgm.sim.actions import Action
-from tsgm.train.bc import agent_from_checkpoint, build_agent, read_agent_checkpoint
 from tsgm.train.common import (
     NonFiniteLossError,
     finish_logging,
@@ -68,7 +73,6 @@ from tsgm.train.common import (
     resolve_checkpoint,
     set_threads,
 )
-from tsgm.train.schema import model_kwargs
 from tsgm.utils import write_metrics
 
 __all__ = ["ActorCritic", "NonFiniteLossError", "finetune", "load_actor_critic", "main"]

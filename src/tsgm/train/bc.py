@@ -45,12 +45,10 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import hydra
 import lightning.pytorch as L
 import numpy as np
 import torch
@@ -72,103 +70,35 @@ from tsgm.data.dataset import (
 )
 from tsgm.data.features import cache_features
 from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
-from tsgm.models.descriptor_fit import fit_on_shards
-from tsgm.models.encoders import CheckpointError  # one error type for unusable checkpoints
+from tsgm.models.checkpoint import build_agent, model_kwargs
+from tsgm.models.graph_encoders import fit_on_shards
 from tsgm.sim.actions import ACTION_NAMES, NUM_ACTIONS, Action
 from tsgm.train.blind import episode_actions, previous_action_ngram
 from tsgm.train.common import (
     NonFiniteLossError,
     all_cores,
+    build_trainer,
     close_logger,
+    configure_adamw,
     flatten,
     newest_checkpoint,
     quiet_lightning,
     resolve_checkpoint,
 )
-from tsgm.train.schema import TrainConfig, model_kwargs
+from tsgm.train.schema import TrainConfig
 from tsgm.train.selection import SuccessSelection, TimeFittedSchedule
 
 __all__ = [
     "BCDataModule",
     "BCModule",
     "NonFiniteLossError",
-    "CheckpointError",
-    "agent_from_checkpoint",
     "bc_losses",
-    "build_agent",
-    "load_agent",
-    "read_agent_checkpoint",
     "main",
     "run",
 ]
 
 CKPT_KEY = "tsgm_bc"
 ACTION_KEYS = tuple(n.lower() for n in ACTION_NAMES)  # stop, move_forward, turn_left, turn_right
-
-
-# ------------------------------------------------------------------------------- the agent
-
-
-def build_agent(model: DictConfig | dict[str, Any],
-                graph_encoder_arch: dict[str, Any] | None = None) -> TSGMAgent:
-    """The agent of a ``model`` config node (``_target_`` + constructor arguments), through
-    ``hydra.utils.instantiate``. ``graph_encoder_arch``: rebuild recorded frozen encoders instead
-    of loading them from the configured paths (a saved agent)."""
-    kw = model_kwargs(model)
-    kw.setdefault("_target_", "tsgm.models.agent.TSGMAgent")
-    if graph_encoder_arch is not None:
-        kw["graph_encoder_arch"] = graph_encoder_arch
-    return hydra.utils.instantiate(kw, _convert_="all")
-
-
-def read_agent_checkpoint(path: str | Path, source: str | Path | None = None,
-                          map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """The dict of a ``tsgm-train`` / ``tsgm-finetune`` checkpoint file, checked: readable, with
-    ``hyper_parameters`` and ``state_dict``. ``source`` names it in errors (default: the path;
-    e.g. ``bc_checkpoint=<path>``)."""
-    path = Path(path)
-    source = path if source is None else source
-    if not path.is_file():
-        raise FileNotFoundError(f"{source}: no checkpoint there")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # torch raises pickle, zip and runtime errors for a bad file
-        raise CheckpointError(f"{source}: not a readable checkpoint "
-                              f"({type(e).__name__}: {e})") from None
-    missing = [k for k in ("hyper_parameters", "state_dict")
-               if not isinstance(ckpt, Mapping) or k not in ckpt]
-    if missing:
-        raise CheckpointError(f"{source}: not a tsgm-train / tsgm-finetune checkpoint "
-                              f"(no {' or '.join(missing)} field)")
-    return ckpt
-
-
-def load_agent(path: str | Path, map_location: str | torch.device = "cpu") -> TSGMAgent:
-    """The agent of a ``tsgm-train`` checkpoint, in eval mode (no data, no Lightning needed;
-    the frozen encoders' weights and the fitted descriptor are inside the checkpoint)."""
-    ckpt = read_agent_checkpoint(path, map_location=map_location)
-    return agent_from_checkpoint(ckpt, path).to(map_location).eval()
-
-
-def agent_from_checkpoint(ckpt: Mapping[str, Any], source: str | Path = "checkpoint"
-                          ) -> TSGMAgent:
-    """The agent of a checkpoint dict (:func:`read_agent_checkpoint`): its recorded model
-    config and frozen-encoder architecture, its ``agent.*`` weights. ``source`` names the file
-    in errors."""
-    hp = ckpt["hyper_parameters"]
-    if "model" not in hp:
-        raise CheckpointError(f"{source}: hyper_parameters.model missing (no model config)")
-    agent = build_agent(hp["model"], hp.get("graph_encoder_arch"))
-    try:
-        agent.load_state_dict({k[len("agent."):]: v for k, v in ckpt["state_dict"].items()
-                               if k.startswith("agent.")})
-    except RuntimeError as e:
-        detail = str(e).strip().splitlines()
-        raise CheckpointError(
-            f"{source}: state_dict does not fit the model that hyper_parameters.model describes "
-            f"(written by another code version?): {' '.join(d.strip() for d in detail[:3])}"
-        ) from None
-    return agent
 
 
 # ------------------------------------------------------------------------------- losses, metrics
@@ -685,24 +615,12 @@ class BCModule(L.LightningModule):
     # -- optimiser -----------------------------------------------------------------------------
 
     def configure_optimizers(self) -> dict[str, Any]:
-        cfg = self.optim_cfg
-        params = [p for p in self.parameters() if p.requires_grad]  # not the frozen encoders
-        opt = torch.optim.AdamW(params, lr=cfg["lr"], weight_decay=cfg["weight_decay"])
         max_steps = int(self.trainer.max_steps)
-        fixed = max_steps if max_steps > 0 else int(self.trainer.estimated_stepping_batches)
-        fixed = max(1, fixed)
-        warm = max(0, min(int(cfg["warmup_steps"]), fixed - 1))
-        floor = float(cfg["min_lr_ratio"])
-
-        def factor(step: int) -> float:
-            if step < warm:
-                return (step + 1) / warm
-            total = fixed if self.time_schedule is None else self.time_schedule.total
-            t = min(1.0, (step - warm) / max(1, total - warm))
-            return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * t))
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+        fixed = max(1, max_steps if max_steps > 0
+                    else int(self.trainer.estimated_stepping_batches))
+        # the not-frozen parameters; the time-fitted length (optim.fit_to_time) once measured
+        return configure_adamw(self, self.optim_cfg, steps=fixed, total_steps=lambda: (
+            fixed if self.time_schedule is None else self.time_schedule.total))
 
 
 # ------------------------------------------------------------------------------- the stage
@@ -739,20 +657,17 @@ def run_identity(cfg: DictConfig) -> dict[str, Any]:
             "multirun": str(hc.mode) == "RunMode.MULTIRUN", "choices": dict(hc.runtime.choices)}
 
 
-def build_trainer(cfg: DictConfig, out: Path, has_val: bool, identity: dict[str, Any]
-                  ) -> tuple[L.Trainer, Any]:
-    """Trainer of ``cfg.trainer`` with the ``cfg.logger`` logger, periodic checkpoints, and the
-    lane sampler in charge of DDP sharding (``use_distributed_sampler=False``)."""
-    logger = None
-    if cfg.get("logger"):
-        extra: dict[str, Any] = {}
-        if identity["group"] and "group" in cfg.logger and cfg.logger.group is None:
-            extra["group"] = identity["group"]
-            extra["name"] = identity["name"]
-        logger = hydra.utils.instantiate(cfg.logger, **extra)
-        params = plain_config(cfg)
-        params["run"] = {k: v for k, v in identity.items() if k != "choices"}
-        logger.log_hyperparams(flatten(params))
+def bc_trainer(cfg: DictConfig, out: Path, has_val: bool, identity: dict[str, Any]
+               ) -> tuple[L.Trainer, Any]:
+    """:func:`tsgm.train.common.build_trainer` with BC's callbacks (periodic checkpoints, the
+    best checkpoint by navigation or by validation loss), the run's logger group, and the lane
+    sampler in charge of DDP sharding (``use_distributed_sampler=False``)."""
+    logger_overrides: dict[str, Any] = {}
+    if (cfg.get("logger") and identity["group"] and "group" in cfg.logger
+            and cfg.logger.group is None):
+        logger_overrides = {"group": identity["group"], "name": identity["name"]}
+    params = plain_config(cfg)
+    params["run"] = {k: v for k, v in identity.items() if k != "choices"}
     callbacks: list[L.Callback] = [L.callbacks.ModelCheckpoint(
         dirpath=str(out / cfg.checkpoint.dirname), filename="step{step:06d}",
         every_n_train_steps=cfg.checkpoint.every_n_steps, save_top_k=cfg.checkpoint.save_top_k,
@@ -770,14 +685,10 @@ def build_trainer(cfg: DictConfig, out: Path, has_val: bool, identity: dict[str,
             dirpath=str(out / cfg.checkpoint.dirname), filename="best", monitor="val/loss",
             mode="min", save_top_k=1, auto_insert_metric_name=False,
             enable_version_counter=False, save_last=False))
-    if logger is not None:
-        callbacks.append(L.callbacks.LearningRateMonitor(logging_interval="step"))
     kwargs: dict[str, Any] = {"use_distributed_sampler": False}
     if not has_val:
         kwargs["limit_val_batches"] = 0
-    trainer = hydra.utils.instantiate(cfg.trainer, logger=logger or False, callbacks=callbacks,
-                                      **kwargs)
-    return trainer, logger
+    return build_trainer(cfg, callbacks, logger_overrides, params, **kwargs)
 
 
 def best_checkpoint(trainer: L.Trainer) -> dict[str, Any]:
@@ -876,7 +787,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
                       final_fraction=cfg.final_fraction, agent=agent)
     module.progress = progress
     setup_s = time.perf_counter() - t0
-    trainer, logger = build_trainer(cfg, out, data.val_set is not None, identity)
+    trainer, logger = bc_trainer(cfg, out, data.val_set is not None, identity)
     timer = any(isinstance(c, L.callbacks.Timer) for c in trainer.callbacks)
     if cfg.optim.fit_to_time and timer and int(trainer.max_steps) > 0:
         module.time_schedule = TimeFittedSchedule(int(trainer.max_steps))

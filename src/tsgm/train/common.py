@@ -8,7 +8,7 @@ import contextlib
 import math
 import os
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,17 +24,22 @@ from tsgm.config import plain_config
 
 @dataclass
 class OptimConfig:
-    """AdamW with linear warm-up then cosine decay to ``min_lr_ratio * lr`` (per step).
+    """``optim`` of every training stage (BC and both pretraining stages; each root's YAML sets
+    its own values): AdamW with linear warm-up then cosine decay to ``min_lr_ratio * lr`` (per
+    step, :func:`configure_adamw`).
 
-    ``time_aware``: when the trainer has a ``max_time`` cap, the cosine follows whichever of
-    the step budget and the time budget is further spent, so a run that the cap cuts short
-    (a slower or busier machine) still ends with a decayed learning rate."""
+    Two ways to end the decay inside a ``trainer.max_time`` cap, so a run that the cap cuts
+    short (a slower or busier machine) still ends with a decayed learning rate:
+    ``time_aware``, the cosine follows whichever of the step and time budgets is further spent;
+    ``fit_to_time`` (BC only: :class:`tsgm.train.selection.TimeFittedSchedule`), the schedule's
+    length is refitted from the measured step rate."""
 
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
+    lr: float = 5.0e-4
+    weight_decay: float = 1.0e-4
     warmup_steps: int = 100
-    min_lr_ratio: float = 0.01
-    time_aware: bool = True
+    min_lr_ratio: float = 0.1
+    time_aware: bool = False
+    fit_to_time: bool = False
 
 
 def _timer(trainer: L.Trainer) -> Any:
@@ -44,23 +49,36 @@ def _timer(trainer: L.Trainer) -> Any:
     return None
 
 
-def configure_adamw(module: L.LightningModule, cfg: Any) -> dict[str, Any]:
-    """AdamW + warm-up/cosine LambdaLR over ``trainer.estimated_stepping_batches`` (and the
-    ``max_time`` budget when ``cfg.time_aware``)."""
+def configure_adamw(module: L.LightningModule, cfg: Any, steps: int | None = None,
+                    total_steps: Callable[[], int] | None = None) -> dict[str, Any]:
+    """AdamW + warm-up/cosine LambdaLR of an ``optim`` node (:class:`OptimConfig`, or a plain
+    dict of it), the one schedule of every training stage. Warm-up over ``warmup_steps`` (at
+    most ``steps - 1``); the cosine over ``steps`` (default ``trainer.estimated_stepping_batches``)
+    or, when given, ``total_steps()`` read at every step (BC's time-fitted length), and with
+    ``time_aware`` over the ``max_time`` budget too."""
+
+    def get(key: str, default: Any = None) -> Any:
+        return cfg.get(key, default) if isinstance(cfg, Mapping) else getattr(cfg, key, default)
+
+    if get("fit_to_time", False) and total_steps is None:
+        raise ValueError("optim.fit_to_time=true: only tsgm-train fits the schedule to the time "
+                         "cap; this stage follows it with optim.time_aware=true")
     params = [p for p in module.parameters() if p.requires_grad]  # frozen parts stay out
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    total = max(1, int(module.trainer.estimated_stepping_batches))
-    warm = max(0, min(int(cfg.warmup_steps), total - 1))
-    timer = _timer(module.trainer) if cfg.time_aware else None
+    opt = torch.optim.AdamW(params, lr=get("lr"), weight_decay=get("weight_decay"))
+    steps = max(1, int(module.trainer.estimated_stepping_batches if steps is None else steps))
+    warm = max(0, min(int(get("warmup_steps")), steps - 1))
+    floor = float(get("min_lr_ratio"))
+    timer = _timer(module.trainer) if get("time_aware", False) else None
 
     def factor(step: int) -> float:
         if step < warm:
             return (step + 1) / warm
+        total = steps if total_steps is None else total_steps()
         t = min(1.0, (step - warm) / max(1, total - warm))
         if timer is not None:
             elapsed = timer.time_elapsed()
             t = max(t, min(1.0, elapsed / max(1e-9, elapsed + timer.time_remaining())))
-        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
+        return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * t))
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
     return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
@@ -85,15 +103,22 @@ def all_cores() -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def build_trainer(cfg: DictConfig, **overrides: Any) -> tuple[L.Trainer, Any]:
-    """The Lightning Trainer of ``cfg.trainer`` (plus ``overrides``) with the logger of
-    ``cfg.logger`` (either may be null: a default Trainer / no logger). Returns
+def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = (),
+                  logger_overrides: dict[str, Any] | None = None,
+                  hyperparams: dict[str, Any] | None = None,
+                  **overrides: Any) -> tuple[L.Trainer, Any]:
+    """The Lightning Trainer of every training stage: ``cfg.trainer`` (plus ``overrides``) with
+    the logger of ``cfg.logger`` (``logger_overrides`` on top; either may be null: a default
+    Trainer / no logger), the stage's ``callbacks`` and, with a logger, a learning-rate monitor;
+    the logger records ``hyperparams`` (default: the whole config). Returns
     ``(trainer, logger or None)``."""
-    logger = hydra.utils.instantiate(cfg.logger) if cfg.get("logger") else None
-    callbacks = []
+    logger = (hydra.utils.instantiate(cfg.logger, **(logger_overrides or {}))
+              if cfg.get("logger") else None)
+    callbacks = list(callbacks)
     if logger is not None:
         callbacks.append(L.callbacks.LearningRateMonitor(logging_interval="step"))
-        logger.log_hyperparams(flatten(plain_config(cfg)))
+        logger.log_hyperparams(flatten(plain_config(cfg) if hyperparams is None
+                                       else hyperparams))
     trainer_cfg = cfg.trainer if cfg.get("trainer") else {"_target_": "lightning.pytorch.Trainer"}
     trainer = hydra.utils.instantiate(trainer_cfg, logger=logger or False, callbacks=callbacks,
                                       **overrides)

@@ -3,8 +3,8 @@
 fails at composition, before anything runs, naming the key.
 
 Choices are ``str`` enums, so they compare equal to their names (``Update.cross == "cross"``) and
-the model code takes plain strings; :func:`model_kwargs` turns the ``model`` node into plain
-constructor arguments for :class:`tsgm.models.agent.TSGMAgent`.
+the model code takes plain strings; :func:`tsgm.models.checkpoint.model_kwargs` turns the
+``model`` node into plain constructor arguments for :class:`tsgm.models.agent.TSGMAgent`.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ from enum import Enum
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import DictConfig, OmegaConf
 
 from tsgm.memory.graph import GraphBackend, GraphConfig
+from tsgm.train.common import OptimConfig
 
 __all__ = [
     "AttentionConfig",
@@ -30,7 +30,6 @@ __all__ = [
     "OptimConfig",
     "PolicyConfig",
     "TrainConfig",
-    "model_kwargs",
 ]
 
 
@@ -189,17 +188,6 @@ class LossConfig:
 
 
 @dataclass
-class OptimConfig:
-    """AdamW, linear warm-up, cosine decay to ``min_lr_ratio * lr`` over ``trainer.max_steps``."""
-
-    lr: float = 5.0e-4
-    weight_decay: float = 1.0e-4
-    warmup_steps: int = 100
-    min_lr_ratio: float = 0.1
-    fit_to_time: bool = True  # with trainer.max_time: the schedule's length from the step rate
-
-
-@dataclass
 class SelectionConfig:
     """best.ckpt by navigation (tsgm.train.selection): ``episodes`` null = off (val loss)."""
 
@@ -248,10 +236,3 @@ class TrainConfig:
 
 
 ConfigStore.instance().store(name="train_schema", node=TrainConfig)
-
-
-def model_kwargs(model: DictConfig | dict[str, Any]) -> dict[str, Any]:
-    """The ``model`` node as plain Python values (enums as strings), ``_target_`` included."""
-    if isinstance(model, DictConfig):
-        return OmegaConf.to_container(model, resolve=True, enum_to_str=True)  # type: ignore
-    return dict(model)

@@ -35,9 +35,10 @@ from typing import Any
 import lightning.pytorch as L
 import numpy as np
 
-__all__ = ["STOP_RULE_KEY", "SuccessSelection", "TimeFittedSchedule", "better"]
+from tsgm.models.checkpoint import STOP_RULE_KEY
 
-STOP_RULE_KEY = "tsgm_stop_rule"  #: the tuned stop rule in a checkpoint
+__all__ = ["SuccessSelection", "TimeFittedSchedule", "better"]
+
 
 
 def better(a: dict[str, Any], b: dict[str, Any] | None) -> bool:
@@ -144,7 +145,7 @@ class SuccessSelection(L.Callback):
         rule is already scored), store the best in best.ckpt; returns what was stored."""
         import torch
 
-        from tsgm.train.bc import agent_from_checkpoint, read_agent_checkpoint
+        from tsgm.models.checkpoint import agent_from_checkpoint, read_agent_checkpoint
 
         t0 = time.perf_counter()
         own = self.evaluate.get("stop_threshold")

@@ -46,7 +46,7 @@ def main(cfg: DictConfig) -> dict:
 
     import tsgm.env  # noqa: F401
     from tsgm.memory import GraphBuilder
-    from tsgm.models.descriptor_fit import graph_encoders
+    from tsgm.models.graph_encoders import graph_encoders
     from tsgm.utils import write_metrics
     from tsgm.viz.graph_episode import build_graph_along_oracle, draw_graph_episode, save_graph_gif
 

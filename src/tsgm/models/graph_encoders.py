@@ -1,4 +1,5 @@
-"""The panorama descriptor's fit, in one place, from each stage's source of panoramas.
+"""The graph builder's frozen encoders outside an agent: the panorama descriptor's fit, in one
+place, from each stage's source of panoramas, and the pretrained encoders as two callables.
 
 :class:`~tsgm.models.descriptors.PanoramaDescriptor` (the training-free image encoder) centres
 its spectrum on a mean fitted on training panoramas, never on the evaluated houses. Where the
@@ -11,7 +12,8 @@ panoramas come from depends on what a stage has at hand:
 - :func:`fit_on_training_poses` — tsgm-draw-graph and the localisation experiment (no data, no
   envs): random navigable poses of the first training houses, rendered.
 
-:func:`graph_encoders` builds the (image, object) encoder pair of those two stages' configs.
+:func:`graph_encoders` builds the (image, object) encoder pair of those two stages' configs;
+:func:`graph_encoders_from_checkpoints` gives the pretrained encoders as two callables.
 """
 
 from __future__ import annotations
@@ -22,10 +24,13 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 
+from tsgm.models.agent import GraphEncoders
 from tsgm.models.descriptors import ObjectDescriptor, PanoramaDescriptor
 
-__all__ = ["fit_on_env_walks", "fit_on_shards", "fit_on_training_poses", "graph_encoders"]
+__all__ = ["fit_on_env_walks", "fit_on_shards", "fit_on_training_poses", "graph_encoders",
+           "graph_encoders_from_checkpoints"]
 
 
 def fit_on_shards(agent: Any, root: Path, frames: int, seed: int,
@@ -98,7 +103,41 @@ def graph_encoders(encoder: str, image_checkpoint: str | None = None,
     if encoder == "descriptor":
         return fit_on_training_poses(fit_poses, seed), ObjectDescriptor()
     if encoder == "checkpoint":
-        from tsgm.models.encoders import graph_encoders_from_checkpoints
-
         return graph_encoders_from_checkpoints(image_checkpoint, object_checkpoint)
     raise ValueError(f"encoder={encoder!r}: choose 'descriptor' or 'checkpoint'")
+
+
+def graph_encoders_from_checkpoints(
+    image_checkpoint: str | Path,
+    object_checkpoint: str | Path | None,
+    map_location: torch.device | str = "cpu",
+) -> tuple[Any, Any]:
+    """Frozen encoders as the graph builder's two callables, straight from observations:
+
+    ``image_fn(rgb uint8 (B, H, W, 3), depth float (B, H, W) m) -> (B, Di)`` and
+    ``object_fn(rgb, boxes (B, K, 4) px, mask (B, K), depth=None) -> (B, K, Do)``,
+    L2-normalised (zero where masked), computed without gradients in float32 on the encoders'
+    device (:class:`tsgm.models.agent.GraphEncoders`: a shared-backbone checkpoint serves
+    both, ``object_checkpoint`` then null or the same file; the object function needs
+    ``depth`` when that encoder reads RGB-D).
+    """
+    ge = GraphEncoders.from_paths(str(image_checkpoint),
+                                  None if object_checkpoint is None else str(object_checkpoint))
+    ge.to(map_location)
+
+    def image_fn(rgb: Tensor, depth: Tensor | None = None) -> Tensor:
+        dev = ge.device
+        r = torch.as_tensor(rgb, device=dev)
+        d = None if depth is None else torch.as_tensor(depth, device=dev)
+        return ge.encode_images(r, d)
+
+    def object_fn(rgb: Tensor, boxes: Tensor, mask: Tensor | None = None,
+                  depth: Tensor | None = None) -> Tensor:
+        dev = ge.device
+        b = torch.as_tensor(boxes, device=dev).float()
+        m = (torch.ones(b.shape[:2], dtype=torch.bool, device=dev) if mask is None
+             else torch.as_tensor(mask, device=dev).bool())
+        d = None if depth is None else torch.as_tensor(depth, device=dev)
+        return ge.encode_objects(torch.as_tensor(rgb, device=dev), b, m, d)
+
+    return image_fn, object_fn
