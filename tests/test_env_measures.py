@@ -231,3 +231,35 @@ def test_an_episode_ends_after_max_stuck_steps_blocked_steps_in_a_row():
     env.close()
     with pytest.raises(ValueError, match="max_stuck_steps"):
         make_env(ep, max_stuck_steps=0)
+
+
+def test_the_measure_classes_by_hand():
+    from tsgm.env.measures import MEASURE_NAMES, EpisodeMeasures, EpisodeProgress
+
+    m = EpisodeMeasures(success_distance=1.0)
+    start = EpisodeProgress(shortest=4.0, start_distance=4.0, distance=4.0, path_length=0.0,
+                            collided=False, stopped=False, done=False)
+    m.reset(start)
+    assert m.values() == {"distance_to_goal": 4.0, "success": False, "spl": 0.0,
+                          "soft_spl": 0.0, "collisions": 0}
+    walking = EpisodeProgress(4.0, 4.0, 2.0, 2.5, collided=True, stopped=False, done=False)
+    m.update(walking)
+    m.update(walking)
+    assert m["collisions"] == 2 and m["spl"] == 0.0  # SPL waits for the end
+    # STOP 0.5 m from the goal after 5 m walked on a 4 m shortest path:
+    # SPL = 4 / 5 = 0.8; soft SPL = (1 - 0.5 / 4) * 0.8 = 0.7
+    m.update(EpisodeProgress(4.0, 4.0, 0.5, 5.0, collided=False, stopped=True, done=True))
+    assert m["success"] is True and m["collisions"] == 2
+    assert (m["spl"], m["soft_spl"]) == pytest.approx((0.8, 0.7))
+    # STOP 1.1 m away: no success, SPL 0; soft SPL = (1 - 1.1 / 4) * 0.8 = 0.58
+    m.reset(start)
+    m.update(EpisodeProgress(4.0, 4.0, 1.1, 5.0, collided=False, stopped=True, done=True))
+    assert (m["success"], m["spl"], m["collisions"]) == (False, 0.0, 0)
+    assert m["soft_spl"] == pytest.approx(0.58)
+    # truncated 0.5 m away without STOP: not a success (STOP is the agent's call)
+    m.reset(start)
+    m.update(EpisodeProgress(4.0, 4.0, 0.5, 5.0, collided=False, stopped=False, done=True))
+    assert (m["success"], m["spl"]) == (False, 0.0) and m["soft_spl"] == pytest.approx(0.7)
+    assert set(m.values()) == set(MEASURE_NAMES)
+    with pytest.raises(KeyError, match="no measure named 'spll'"):
+        m["spll"]

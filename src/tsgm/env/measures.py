@@ -1,16 +1,26 @@
-"""The episode measures of image-goal navigation, one definition each (the env and the oracle's
-rollout both use these).
+"""The episode measures of image-goal navigation, one definition each, as small classes in the
+manner of habitat-lab's ``Measure``: the env updates them after every reset and step and puts
+their values in ``info``; the evaluator and PPO read those keys (:data:`MEASURE_NAMES`); the
+oracle's rollout uses the same formulas.
 
-* Success: STOP called within ``success_distance`` (1 m) of the goal, geodesic.
-* SPL (Anderson et al. 2018): ``S * l / max(p, l)``, ``l`` the shortest path length, ``p`` the
-  path the agent took.
-* Soft SPL (habitat-lab): ``(1 - d_T / d_0) * l / max(p, l)`` clipped at 0, ``d_T`` / ``d_0``
-  the final / initial geodesic distance to the goal: progress instead of success.
+* :class:`DistanceToGoal`: the geodesic distance to the goal now.
+* :class:`Success`: STOP called within ``success_distance`` (1 m) of the goal, geodesic.
+* :class:`SPL` (Anderson et al. 2018): ``S * l / max(p, l)``, ``l`` the shortest path length,
+  ``p`` the path the agent took; 0 until the episode ends.
+* :class:`SoftSPL` (habitat-lab): ``(1 - d_T / d_0) * l / max(p, l)`` clipped at 0, ``d_T`` /
+  ``d_0`` the final / initial geodesic distance to the goal: progress instead of success; 0
+  until the episode ends.
+* :class:`Collisions`: the steps that hit a wall so far.
 """
 
 from __future__ import annotations
 
-__all__ = ["efficiency", "soft_spl", "spl", "stop_succeeds"]
+from dataclasses import dataclass
+from typing import ClassVar
+
+__all__ = ["MEASURE_NAMES", "SPL", "Collisions", "DistanceToGoal", "EpisodeMeasures",
+           "EpisodeProgress", "Measure", "SoftSPL", "Success", "efficiency", "soft_spl", "spl",
+           "stop_succeeds"]
 
 
 def stop_succeeds(geodesic_to_goal: float, success_distance: float) -> bool:
@@ -32,3 +42,111 @@ def soft_spl(final_distance: float, start_distance: float, shortest: float,
              path_length: float) -> float:
     progress = max(0.0, 1.0 - final_distance / max(start_distance, 1e-9))
     return progress * efficiency(shortest, path_length)
+
+
+@dataclass(frozen=True)
+class EpisodeProgress:
+    """What the measures read: the episode's state after a reset or a step."""
+
+    shortest: float  # l: the episode's geodesic start-goal distance
+    start_distance: float  # d_0: geodesic distance to the goal at the start
+    distance: float  # geodesic distance to the goal now
+    path_length: float  # p: metres walked so far
+    collided: bool  # this step hit a wall
+    stopped: bool  # the agent called STOP (the episode is over)
+    done: bool  # the episode is over (STOP, the step limit or stuck)
+
+
+class Measure:
+    """One episode measure: ``reset`` at the start of an episode, ``update`` after each step;
+    ``value`` is its current value (the key :attr:`name` in the env's ``info``)."""
+
+    name: ClassVar[str]
+
+    def __init__(self) -> None:
+        self.value: float | bool | int = 0
+
+    def reset(self, p: EpisodeProgress) -> None:
+        self.update(p)
+
+    def update(self, p: EpisodeProgress) -> None:
+        raise NotImplementedError
+
+
+class DistanceToGoal(Measure):
+    name = "distance_to_goal"
+
+    def update(self, p: EpisodeProgress) -> None:
+        self.value = p.distance
+
+
+class Success(Measure):
+    name = "success"
+
+    def __init__(self, success_distance: float = 1.0) -> None:
+        super().__init__()
+        self.success_distance = float(success_distance)
+        self.value = False
+
+    def update(self, p: EpisodeProgress) -> None:
+        self.value = bool(p.stopped and stop_succeeds(p.distance, self.success_distance))
+
+
+class SPL(Measure):
+    name = "spl"
+
+    def __init__(self, success: Success) -> None:
+        super().__init__()
+        self.success = success  # updated before this one (EpisodeMeasures' order)
+
+    def update(self, p: EpisodeProgress) -> None:
+        self.value = spl(bool(self.success.value), p.shortest, p.path_length) if p.done else 0.0
+
+
+class SoftSPL(Measure):
+    name = "soft_spl"
+
+    def update(self, p: EpisodeProgress) -> None:
+        self.value = (soft_spl(p.distance, p.start_distance, p.shortest, p.path_length)
+                      if p.done else 0.0)
+
+
+class Collisions(Measure):
+    name = "collisions"
+
+    def reset(self, p: EpisodeProgress) -> None:
+        self.value = 0
+
+    def update(self, p: EpisodeProgress) -> None:
+        self.value = int(self.value) + int(p.collided)
+
+
+class EpisodeMeasures:
+    """The standard measures of one env, in dependency order (Success before SPL)."""
+
+    def __init__(self, success_distance: float = 1.0) -> None:
+        success = Success(success_distance)
+        self.measures: list[Measure] = [DistanceToGoal(), success, SPL(success), SoftSPL(),
+                                        Collisions()]
+
+    def reset(self, p: EpisodeProgress) -> None:
+        for m in self.measures:
+            m.reset(p)
+
+    def update(self, p: EpisodeProgress) -> None:
+        for m in self.measures:
+            m.update(p)
+
+    def __getitem__(self, name: str) -> float | bool | int:
+        for m in self.measures:
+            if m.name == name:
+                return m.value
+        raise KeyError(f"no measure named {name!r}; the measures are {list(MEASURE_NAMES)}")
+
+    def values(self) -> dict[str, float | bool | int]:
+        return {m.name: m.value for m in self.measures}
+
+
+#: the keys the standard measures put in the env's info (the evaluator's and PPO's metrics)
+MEASURE_NAMES: tuple[str, ...] = (DistanceToGoal.name, Success.name, SPL.name, SoftSPL.name,
+                                  Collisions.name)

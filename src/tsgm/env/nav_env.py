@@ -69,7 +69,7 @@ from tsgm.env.episodes import (
     resolve_episode_file,
     sample_episodes,
 )
-from tsgm.env.measures import soft_spl, spl, stop_succeeds
+from tsgm.env.measures import EpisodeMeasures, EpisodeProgress, spl
 from tsgm.sim.actions import NUM_ACTIONS, Action, parse_action
 from tsgm.sim.catalog import NUM_COCO_CLASSES
 from tsgm.sim.house import ALIASING, House
@@ -137,6 +137,7 @@ class ImageGoalNavEnv(gym.Env):
         self.max_steps = int(max_steps)
         self.success_distance = float(success_distance)
         self.success_reward = float(success_reward)
+        self.measures = EpisodeMeasures(self.success_distance)
         self.slack_reward = float(slack_reward)
         if reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
@@ -296,7 +297,6 @@ class ImageGoalNavEnv(gym.Env):
         self.position = np.array(ep.start_position, dtype=np.float64)
         self.heading = float(ep.start_heading)
         self.steps = 0
-        self.collisions = 0
         self.path_length = 0.0
         self.stopped = False
         self.stuck = False
@@ -304,7 +304,7 @@ class ImageGoalNavEnv(gym.Env):
         self._collided = False
         self._start_distance = float(self._field.distance(self.position))
         self._distance = self._start_distance
-        self._success = False
+        self.measures.reset(self._progress())
         obs = self._observe()
         return obs, self._info()
 
@@ -336,7 +336,6 @@ class ImageGoalNavEnv(gym.Env):
         self.path_length += result.distance  # a slide: to the wall, then along it
         self.position, self.heading = result.position, result.heading
         self._collided = result.collided
-        self.collisions += int(result.collided)
         if result.collided and moved < STUCK_DISTANCE:
             self._stuck_run += 1
         elif act == Action.MOVE_FORWARD:  # a free step, or a slide that got somewhere
@@ -348,16 +347,15 @@ class ImageGoalNavEnv(gym.Env):
             progress = PAPER_PROGRESS_SCALE * max(progress, 0.0)
         reward = progress + self.slack_reward
         terminated = act == Action.STOP
-        if terminated:
-            self.stopped = True
-            self._success = stop_succeeds(self._distance, self.success_distance)
-            if self._success:
-                bonus = 1.0
-                if self.reward == "paper":
-                    bonus = spl(True, self.episode.geodesic_distance, self.path_length)
-                reward += self.success_reward * bonus
+        self.stopped = terminated
         self.stuck = (not terminated and self.max_stuck_steps is not None
                       and self._stuck_run >= self.max_stuck_steps)
+        self.measures.update(self._progress())
+        if self.measures["success"]:
+            bonus = 1.0
+            if self.reward == "paper":
+                bonus = spl(True, self.episode.geodesic_distance, self.path_length)
+            reward += self.success_reward * bonus
         truncated = not terminated and (self.steps >= self.max_steps or self.stuck)
         obs = self._observe()
         return obs, float(reward), bool(terminated), bool(truncated), self._info()
@@ -375,26 +373,25 @@ class ImageGoalNavEnv(gym.Env):
         self._last_rgb = pano.rgb
         return obs
 
+    def _progress(self) -> EpisodeProgress:
+        return EpisodeProgress(
+            shortest=self.episode.geodesic_distance, start_distance=self._start_distance,
+            distance=self._distance, path_length=self.path_length, collided=self._collided,
+            stopped=self.stopped,
+            done=self.stopped or self.stuck or self.steps >= self.max_steps)
+
     def _info(self) -> dict[str, Any]:
         ep = self.episode
-        l_opt = ep.geodesic_distance
-        done = self.stopped or self.stuck or self.steps >= self.max_steps
-        success = self._success
         return {
             "episode_id": ep.episode_id,
             "house_seed": ep.house_seed,
             "difficulty": ep.difficulty,
             "path_type": ep.path_type,
-            "geodesic_distance": l_opt,
-            "distance_to_goal": self._distance,
-            "success": bool(success),
+            "geodesic_distance": ep.geodesic_distance,
+            # distance_to_goal, success, spl, soft_spl (0 until the episode ends), collisions
+            **self.measures.values(),
             "stopped": bool(self.stopped),  # the episode ended on STOP (else: truncated)
             "stuck": bool(self.stuck),  # truncated after max_stuck_steps blocked steps
-            # SPL and soft SPL are the finished episode's: 0 until it ends
-            "spl": spl(success, l_opt, self.path_length) if done else 0.0,
-            "soft_spl": soft_spl(self._distance, self._start_distance, l_opt, self.path_length)
-            if done else 0.0,
-            "collisions": self.collisions,
             "collided": self._collided,
             "path_length": self.path_length,
             "steps": self.steps,

@@ -40,6 +40,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
 from tsgm.config import plain_config, run_dir, stage_main
+from tsgm.env.measures import MEASURE_NAMES
 from tsgm.eval.localization import (
     REVISIT_MIN_AGE,
     REVISIT_RADIUS,
@@ -47,7 +48,8 @@ from tsgm.eval.localization import (
     summarize_agent_localization,
 )
 
-METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "steps", "collisions")
+#: an episode's figures: the env's measures (tsgm.env.measures) and its length
+METRICS = (*MEASURE_NAMES, "steps")
 ROW_KEYS = ("episode_id", "house_seed", "difficulty", "path_type", "geodesic_distance", *METRICS,
             "stopped")
 DIFFICULTIES = ("easy", "medium", "hard")

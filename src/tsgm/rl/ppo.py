@@ -1,6 +1,9 @@
 """``tsgm-finetune``: recurrent PPO fine-tuning of a BC agent (paper Section 3.6, Appendix A).
 
-Readable top to bottom in the manner of CleanRL's ``ppo_atari_lstm.py``; one update is
+Readable top to bottom in the manner of CleanRL's ``ppo_atari_lstm.py``: :func:`finetune` sets
+up a :class:`Learner` and the env groups, then loops ``rollout`` -> ``advantages`` ->
+``ppo_update`` -> ``log_row`` -> ``save_progress``, functions of this file that take the loop's
+state explicitly. One update is
 
 1. **rollout** (no gradient): ``num_steps`` steps of ``num_envs`` vectorised envs through
    ``TSGMAgent.act`` - the same code as evaluation - with the graph builder batched over the
@@ -26,13 +29,12 @@ terminal (no bootstrap), as in CleanRL.
 
 Checkpoints (``checkpoints/update_<n>.pt`` every ``checkpoint.every_n_updates``, ``last.pt``,
 and ``best.pt``: the one whose updates since the previous checkpoint had the highest rollout
-episode success, ``metrics.json``'s ``best_checkpoint``) hold the agent in the BC
-checkpoint's layout (``hyper_parameters`` +
-``state_dict`` with ``agent.`` keys: ``tsgm-evaluate agent=checkpoint`` and
-:func:`tsgm.train.bc.load_agent` read them), the critic, the optimiser, the update count and
-the RNG states; ``ckpt_path=`` resumes after a kill from the newest one (the envs start new
-episodes). A non-finite loss stops the run before the optimiser step, naming the update; the
-last good checkpoint stays.
+episode success, ``metrics.json``'s ``best_checkpoint``) hold the agent in the BC checkpoint's
+layout (``hyper_parameters`` + ``state_dict`` with ``agent.`` keys: ``tsgm-evaluate
+agent=checkpoint`` and :func:`tsgm.models.checkpoint.load_agent` read them), the critic, the
+optimiser, the update count and the RNG states; ``ckpt_path=`` resumes after a kill from the
+newest one (the envs start new episodes). A non-finite loss stops the run before the optimiser
+step, naming the update; the last good checkpoint stays.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ import math
 import os
 import time
 from collections import defaultdict
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +55,7 @@ from omegaconf import DictConfig
 from torch import Tensor, nn
 
 from tsgm.config import plain_config, run_dir, stage_main
+from tsgm.env.measures import MEASURE_NAMES
 from tsgm.models.agent import AgentState, TSGMAgent
 from tsgm.models.checkpoint import (
     agent_from_checkpoint,
@@ -159,12 +163,11 @@ def _finished_episodes(info: dict[str, Any], done: np.ndarray) -> list[dict[str,
     final = info.get("final_info", {})
     out = []
     for i in np.flatnonzero(done):
-        out.append({k: float(final[k][i]) for k in ("success", "spl", "soft_spl", "steps",
-                                                      "distance_to_goal") if k in final})
+        out.append({k: float(final[k][i]) for k in (*MEASURE_NAMES, "steps") if k in final})
     return out
 
 
-# ----------------------------------------------------------------------------- the loop
+# ----------------------------------------------------------------------------- env groups
 
 
 class EnvGroup:
@@ -196,9 +199,53 @@ class EnvGroup:
         return result if result is not None else self.envs.step_wait()
 
 
+# ----------------------------------------------------------------------------- the loop
+#
+# finetune() reads top to bottom as CleanRL's loop: set up the learner and the envs, then per
+# update rollout() -> advantages() -> ppo_update() -> log_row() -> save_progress(). What the
+# loop carries from one update to the next lives in a Learner, passed explicitly.
 
-def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
-    p = cfg.ppo
+
+@dataclass
+class Learner:
+    """The actor-critic, its optimiser and the loop's counters (CleanRL keeps these as locals)."""
+
+    ac: ActorCritic
+    model_cfg: dict[str, Any]
+    source: str  # what it started from: a BC checkpoint, a resumed run, or scratch
+    optimizer: torch.optim.Optimizer
+    params: list[Tensor]  # the trained parameters (the frozen encoders are not)
+    base_lr: float
+    device: torch.device
+    generator: torch.Generator  # actions and minibatches
+    update: int = 0  # updates done
+    global_step: int = 0  # env frames so far
+    history: list[dict[str, Any]] = field(default_factory=list)  # one row per update
+    #: best.pt's: the highest rollout episode success of the updates between two checkpoints
+    best_success: float | None = None
+    saved_rows: int = 0  # history rows already judged for best.pt
+
+    @property
+    def agent(self) -> TSGMAgent:
+        return self.ac.agent
+
+    def progress(self) -> dict[str, Any]:
+        """The loop state a checkpoint holds (with the weights, optimiser and RNG)."""
+        return {"update": self.update, "global_step": self.global_step,
+                "generator": self.generator.get_state(), "history": self.history,
+                "best_success": self.best_success}
+
+
+@dataclass
+class Rollout:
+    """One rollout's by-products (its observations and outcomes are in the storage)."""
+
+    start_state: AgentState  # every lane's state at the rollout's start, for the replay
+    episodes: list[dict[str, float]] = field(default_factory=list)  # finished in it
+    env_seconds: float = 0.0  # waiting for the envs
+
+
+def check_ppo_config(p: Any) -> None:
     if p.num_envs < 1 or p.num_steps < 1:
         raise ValueError(f"ppo.num_envs={p.num_envs} and ppo.num_steps={p.num_steps} must be "
                          ">= 1")
@@ -207,10 +254,12 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
                          f"ppo.num_envs={p.num_envs} (minibatches are whole envs)")
     if p.env_groups < 1 or p.num_envs % p.env_groups:
         raise ValueError(f"ppo.env_groups={p.env_groups} must divide ppo.num_envs={p.num_envs}")
-    set_threads(cfg.num_threads)
-    # while the envs wait for the update, the learner may use their cores too
-    rollout_threads = torch.get_num_threads()
-    update_threads = int(cfg.update_threads or rollout_threads)
+
+
+def make_learner(cfg: DictConfig) -> Learner:
+    """A fresh learner (from ``bc_checkpoint`` or scratch), or the one of ``ckpt_path`` with its
+    optimiser, RNG states and counters restored."""
+    p = cfg.ppo
     torch.manual_seed(cfg.seed)
     resume = resolve_checkpoint(cfg.ckpt_path, ".pt")
     if resume is not None:
@@ -222,257 +271,292 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
     device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available()
                           else "cpu" if cfg.device == "auto" else cfg.device)
     ac.to(device)
-    agent = ac.agent
-    params = [q for q in ac.parameters() if q.requires_grad]  # the frozen encoders are not
+    params = [q for q in ac.parameters() if q.requires_grad]
     base_lr = p.lr_from_bc if cfg.bc_checkpoint and p.lr_from_bc is not None else p.lr
-    optimizer = torch.optim.Adam(params, lr=base_lr, eps=p.adam_eps)
-    B, T = int(p.num_envs), int(p.num_steps)
-    num_updates = max(1, int(p.total_frames) // (B * T))
-    start_update, global_step, history = 0, 0, []
-    resumed_rows = 0
-    generator = torch.Generator(device=device).manual_seed(cfg.seed)  # actions, minibatches
+    learner = Learner(ac, model_cfg, source, torch.optim.Adam(params, lr=base_lr, eps=p.adam_eps),
+                      params, base_lr, device,
+                      torch.Generator(device=device).manual_seed(cfg.seed))
     if ckpt is not None:
-        optimizer.load_state_dict(ckpt["optimizer"])
+        learner.optimizer.load_state_dict(ckpt["optimizer"])
         torch.set_rng_state(ckpt["torch_rng"])
-        generator.set_state(ckpt["generator"])
-        start_update, global_step = int(ckpt["update"]), int(ckpt["global_step"])
-        history = list(ckpt.get("history", []))
-    resumed_rows = len(history)
-    # best.pt: the checkpoint whose updates since the previous one had the highest episode
-    # success in the rollouts (None until an update finishes an episode)
-    best_success = None if ckpt is None else ckpt.get("best_success")
-    saved_rows = resumed_rows
+        learner.generator.set_state(ckpt["generator"])
+        learner.update, learner.global_step = int(ckpt["update"]), int(ckpt["global_step"])
+        learner.history = list(ckpt.get("history", []))
+        learner.best_success = ckpt.get("best_success")
+    learner.saved_rows = len(learner.history)
+    return learner
+
+
+def act_group(learner: Learner, storage: RolloutStorage, g: EnvGroup, t: int) -> None:
+    """Store group ``g``'s step-``t`` observation, act on it, send the actions."""
+    agent = learner.agent
+    obs = {**g.obs, **agent.frozen_features(g.obs)}  # encoded once: kept for the replay
+    storage.insert_observation(t, obs, g.state.prev_action, g.starts, *g.aux, lanes=g.lanes)
+    with torch.no_grad():
+        action, g.state, o = agent.act(obs, g.state, generator=learner.generator)
+        logp = F.log_softmax(o.logits[:, 0].float(), -1)
+        logprob = logp.gather(1, action[:, None]).squeeze(1)
+        value = learner.ac.value(o.features[:, 0])
+    g.acted = (action, logprob, value)
+    g.send(action.cpu().numpy())
+
+
+def finish_group(learner: Learner, storage: RolloutStorage, ro: Rollout, g: EnvGroup,
+                 t: int) -> None:
+    """Wait for group ``g``'s step ``t``, store its outcome, reset finished lanes."""
+    te = time.perf_counter()
+    g.obs, reward, term, trunc, info = g.receive()
+    ro.env_seconds += time.perf_counter() - te
+    done = np.logical_or(term, trunc)
+    storage.insert_step(t, *g.acted, reward, done, lanes=g.lanes)
+    learner.global_step += g.envs.num_envs
+    g.starts = torch.as_tensor(done)
+    if done.any():
+        ro.episodes.extend(_finished_episodes(info, done))
+        g.state = learner.agent.reset_state(g.state, g.starts)
+    g.aux = (info["progress"], info["goal_sensor"])
+
+
+def rollout(learner: Learner, groups: list[EnvGroup], storage: RolloutStorage,
+            num_steps: int) -> Rollout:
+    """1. ``num_steps`` steps of every env, no gradient, into ``storage``."""
+    learner.ac.eval()
+    for g in groups:  # act's goal-embedding cache holds the previous parameters' values
+        g.state.goal = None
+    ro = Rollout(AgentState.cat([g.state for g in groups]))  # a copy: lanes in order
+    # After acting for group gi, wait for the group acted for before it (G > 1: its envs
+    # stepped while this one was acted for); G = 1: act, then wait.
+    G = len(groups)
+    for t in range(num_steps):
+        for gi, g in enumerate(groups):
+            act_group(learner, storage, g, t)
+            h = (gi + 1) % G
+            if h <= gi:
+                finish_group(learner, storage, ro, groups[h], t)
+            elif t > 0:
+                finish_group(learner, storage, ro, groups[h], t - 1)
+    for h in range(1, G):
+        finish_group(learner, storage, ro, groups[h], num_steps - 1)
+    return ro
+
+
+def advantages(learner: Learner, groups: list[EnvGroup], storage: RolloutStorage,
+               p: Any) -> tuple[Tensor, Tensor]:
+    """2. GAE over the rollout, bootstrapped from a cloned state (the next rollout's memory is
+    untouched)."""
+    agent = learner.agent
+    with torch.no_grad():
+        next_value = torch.cat([
+            learner.ac.value(agent.act(g.obs, g.state.clone(),
+                                       generator=torch.Generator(device=learner.device)
+                                       )[2].features[:, 0])
+            for g in groups])
+    return compute_gae(storage.rewards, storage.values, storage.dones, next_value.cpu(),
+                       p.gamma, p.gae_lambda)
+
+
+def ppo_update(learner: Learner, storage: RolloutStorage, ro: Rollout, adv: Tensor,
+               returns: Tensor, cfg: DictConfig, update: int,
+               ckpt_dir: Path) -> tuple[dict[str, list[float]], float | None]:
+    """3. replay the rollout's graphs once; 4. epochs x minibatches of whole envs. Returns the
+    per-minibatch statistics and the replay's log-probability error (before any step: ~0)."""
+    p, agent, ac, device = cfg.ppo, learner.agent, learner.ac, learner.device
+    ac.train()
+    batch = storage.batch(device)
+    with torch.no_grad():
+        mem = agent.build_memory(batch, ro.start_state.clone())
+    adv_bt, ret_bt = adv.T.to(device), returns.T.to(device)
+    old_logp, old_v = storage.logprobs.T.to(device), storage.values.T.to(device)
+    actions = storage.actions.T.to(device)
+    progress_t = storage.progress.T.to(device)
+    goal_t = storage.goal_sensor.T.to(device)
+    B = storage.B
+    per_mb = B // p.num_minibatches
+    stats: dict[str, list[float]] = defaultdict(list)
+    replay_error = None
+    for _epoch in range(p.update_epochs):
+        perm = torch.randperm(B, generator=learner.generator, device=device)
+        for s in range(0, B, per_mb):
+            lanes = perm[s:s + per_mb]
+            sub = {k: v[lanes] for k, v in batch.items()}
+            o, _ = agent.forward_memory(sub, mem.select(lanes), ro.start_state.select(lanes))
+            logp_all = F.log_softmax(o.logits.float(), -1)
+            newlogp = logp_all.gather(-1, actions[lanes][..., None]).squeeze(-1)
+            logratio = newlogp - old_logp[lanes]
+            ratio = logratio.exp()
+            with torch.no_grad():
+                if replay_error is None:  # before any step: must be ~0
+                    replay_error = float(logratio.abs().max())
+                stats["approx_kl"].append(float(((ratio - 1) - logratio).mean()))
+                stats["clipfrac"].append(float(((ratio - 1).abs() > p.clip_coef).float().mean()))
+            mb_adv = adv_bt[lanes]
+            if p.norm_adv:
+                mb_adv = normalize_advantages(mb_adv)
+            aux_loss = (F.mse_loss(o.progress.float(), progress_t[lanes])
+                        + F.mse_loss(o.goal_sensor.float(), goal_t[lanes]))
+            terms = ppo_loss(ratio=ratio, advantages=mb_adv, log_probs=logp_all,
+                             values=ac.value(o.features), old_values=old_v[lanes],
+                             returns=ret_bt[lanes], aux=aux_loss, clip_coef=p.clip_coef,
+                             clip_vloss=p.clip_vloss, vf_coef=p.vf_coef, ent_coef=p.ent_coef,
+                             aux_coef=p.aux_coef)
+            loss = terms.loss
+            if cfg.debug_nan_at_update is not None and update == cfg.debug_nan_at_update:
+                loss = loss * float("nan")
+            if not torch.isfinite(loss):
+                last = newest_checkpoint(ckpt_dir, ".pt") if ckpt_dir.is_dir() else None
+                raise NonFiniteLossError(
+                    f"non-finite PPO loss at update {update} (frame {learner.global_step}): "
+                    f"pg {terms.policy.item():.4g}, value {terms.value.item():.4g}, "
+                    f"aux {terms.aux.item():.4g}; stopped before the optimiser step. "
+                    f"Last good checkpoint: {last or 'none yet'}")
+            learner.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = nn.utils.clip_grad_norm_(learner.params, p.max_grad_norm)
+            learner.optimizer.step()
+            for key, val in (("loss", loss), ("pg_loss", terms.policy),
+                             ("value_loss", terms.value), ("entropy", terms.entropy),
+                             ("aux_loss", terms.aux), ("grad_norm", grad_norm)):
+                stats[key].append(float(val.detach()))
+        if p.target_kl is not None and stats["approx_kl"][-1] > p.target_kl:
+            break
+    return stats, replay_error
+
+
+def log_row(learner: Learner, storage: RolloutStorage, ro: Rollout, returns: Tensor,
+            stats: dict[str, list[float]], replay_error: float | None, lr: float,
+            seconds: float, rollout_seconds: float) -> dict[str, Any]:
+    """The update's row of ``history`` (metrics.json, the logger): speeds, losses, episodes."""
+    B, T = storage.B, storage.T
+    y, v = returns.flatten(), storage.values.flatten()
+    var_y = float(y.var())
+    explained = float("nan") if var_y == 0 else 1.0 - float((y - v).var()) / var_y
+    row: dict[str, Any] = {
+        "update": learner.update + 1, "frames": learner.global_step, "lr": lr,
+        "sps": B * T / seconds, "env_fraction": ro.env_seconds / seconds,
+        "env_seconds": ro.env_seconds, "act_seconds": rollout_seconds - ro.env_seconds,
+        "update_seconds": seconds - rollout_seconds,
+        "explained_variance": explained, "replay_logprob_error": replay_error,
+        "episodes": len(ro.episodes),
+        **{k: float(np.mean(vals)) for k, vals in stats.items()},
+    }
+    if ro.episodes:
+        for key in ("success", "spl", "soft_spl", "steps"):
+            row[f"episode_{key}"] = float(np.mean([e[key] for e in ro.episodes]))
+    return row
+
+
+def save_progress(learner: Learner, ckpt_dir: Path, cfg: DictConfig, final: bool) -> None:
+    """Every ``checkpoint.every_n_updates`` (and at the end): ``update_<n>.pt`` and, when the
+    updates since the previous one had the best episode success so far, ``best.pt``."""
+    if learner.update % cfg.checkpoint.every_n_updates and not final:
+        return
+    success = window_success(learner.history[learner.saved_rows:])
+    learner.saved_rows = len(learner.history)
+    better = success is not None and (learner.best_success is None
+                                      or success > learner.best_success)
+    if better:
+        learner.best_success = success
+    progress = learner.progress()
+    save_checkpoint(ckpt_dir / f"update_{learner.update}.pt", learner.ac, learner.model_cfg,
+                    learner.optimizer, progress)
+    if better:
+        save_checkpoint(ckpt_dir / "best.pt", learner.ac, learner.model_cfg, learner.optimizer,
+                        progress)
+    _prune(ckpt_dir, cfg.checkpoint.keep)
+
+
+def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
+    p = cfg.ppo
+    check_ppo_config(p)
+    set_threads(cfg.num_threads)
+    # while the envs wait for the update, the learner may use their cores too
+    rollout_threads = torch.get_num_threads()
+    update_threads = int(cfg.update_threads or rollout_threads)
+    learner = make_learner(cfg)
+    agent = learner.agent
+    B, T, G = int(p.num_envs), int(p.num_steps), int(p.env_groups)
+    num_updates = max(1, int(p.total_frames) // (B * T))
+    resumed_rows = len(learner.history)
     ckpt_dir = out / cfg.checkpoint.dirname
     logger = hydra.utils.instantiate(cfg.logger) if cfg.get("logger") else None
     if logger is not None:
         logger.log_hyperparams(flatten(plain_config(cfg)))
-
-    G = int(p.env_groups)
-    Bg = B // G
     groups: list[EnvGroup] = []
-    episodes: list[dict[str, float]] = []
-    env_seconds = 0.0
-
-    def act_group(g: EnvGroup, t: int) -> None:
-        """Store group ``g``'s step-``t`` observation, act on it, send the actions."""
-        obs = {**g.obs, **agent.frozen_features(g.obs)}  # encoded once: kept for the replay
-        storage.insert_observation(t, obs, g.state.prev_action, g.starts, *g.aux,
-                                   lanes=g.lanes)
-        with torch.no_grad():
-            action, g.state, o = agent.act(obs, g.state, generator=generator)
-            logp = F.log_softmax(o.logits[:, 0].float(), -1)
-            logprob = logp.gather(1, action[:, None]).squeeze(1)
-            value = ac.value(o.features[:, 0])
-        g.acted = (action, logprob, value)
-        g.send(action.cpu().numpy())
-
-    def finish_group(g: EnvGroup, t: int) -> None:
-        """Wait for group ``g``'s step ``t``, store its outcome, reset finished lanes."""
-        nonlocal env_seconds, global_step
-        te = time.perf_counter()
-        g.obs, reward, term, trunc, info = g.receive()
-        env_seconds += time.perf_counter() - te
-        done = np.logical_or(term, trunc)
-        storage.insert_step(t, *g.acted, reward, done, lanes=g.lanes)
-        global_step += Bg
-        g.starts = torch.as_tensor(done)
-        if done.any():
-            episodes.extend(_finished_episodes(info, done))
-            g.state = agent.reset_state(g.state, g.starts)
-        g.aux = (info["progress"], info["goal_sensor"])
-
     try:
         for gi in range(G):
-            groups.append(EnvGroup(make_vector_env(cfg.env, Bg), slice(gi * Bg, (gi + 1) * Bg),
-                                   agent.initial_state(Bg)))
+            groups.append(EnvGroup(make_vector_env(cfg.env, B // G),
+                                   slice(gi * B // G, (gi + 1) * B // G),
+                                   agent.initial_state(B // G)))
         fitted = 0
         if agent.graph_encoders is not None and not bool(agent.graph_encoders.fitted):
-            fitted = fit_on_env_walks(agent, [g.envs for g in groups], cfg.fit_frames,
-                                              cfg.seed)
+            fitted = fit_on_env_walks(agent, [g.envs for g in groups], cfg.fit_frames, cfg.seed)
         for gi, g in enumerate(groups):  # env i of the run gets seed + i, whatever G
-            g.reset(cfg.seed + 7919 * (start_update + 1) + gi * Bg)
+            g.reset(cfg.seed + 7919 * (learner.update + 1) + gi * B // G)
         storage = RolloutStorage(T, B)
         t_start = time.perf_counter()
         stop_reason = "total_frames"
-        progress = {"update": start_update, "global_step": global_step,
-                    "generator": generator.get_state(), "history": history}
         from tqdm import tqdm
 
-        bar = tqdm(total=num_updates, initial=start_update, disable=not cfg.progress,
+        bar = tqdm(total=num_updates, initial=learner.update, disable=not cfg.progress,
                    unit="update")
-        for update in range(start_update, num_updates):
+        for update in range(learner.update, num_updates):
             t0 = time.perf_counter()
-            lr = base_lr * (1.0 - update / num_updates) if p.anneal_lr else base_lr
-            for group in optimizer.param_groups:
+            lr = learner.base_lr * (1.0 - update / num_updates) if p.anneal_lr else learner.base_lr
+            for group in learner.optimizer.param_groups:
                 group["lr"] = lr
-
-            # 1. rollout ------------------------------------------------------------------
-            ac.eval()
-            for g in groups:  # act's goal-embedding cache holds the previous parameters' values
-                g.state.goal = None
-            start_state = AgentState.cat([g.state for g in groups])  # a copy: lanes in order
-            episodes.clear()
-            env_seconds = 0.0
-            # After acting for group gi, wait for the group acted for before it (G > 1: its
-            # envs stepped while this one was acted for); G = 1: act, then wait.
-            for t in range(T):
-                for gi, g in enumerate(groups):
-                    act_group(g, t)
-                    h = (gi + 1) % G
-                    if h <= gi:
-                        finish_group(groups[h], t)
-                    elif t > 0:
-                        finish_group(groups[h], t - 1)
-            for h in range(1, G):
-                finish_group(groups[h], T - 1)
-
+            ro = rollout(learner, groups, storage, T)
             rollout_seconds = time.perf_counter() - t0
-
-            # 2. advantages ------------------------------------------------------------------
-            with torch.no_grad():
-                next_value = torch.cat([
-                    ac.value(agent.act(g.obs, g.state.clone(),
-                                       generator=torch.Generator(device=device))[2].features[:, 0])
-                    for g in groups])
-            adv, returns = compute_gae(storage.rewards, storage.values, storage.dones,
-                                       next_value.cpu(), p.gamma, p.gae_lambda)
-
-            # 3. replay the rollout's graphs once; 4. epochs x minibatches ----------------
+            adv, returns = advantages(learner, groups, storage, p)
             if update_threads != rollout_threads:
                 torch.set_num_threads(update_threads)
-            ac.train()
-            batch = storage.batch(device)
-            with torch.no_grad():
-                mem = agent.build_memory(batch, start_state.clone())
-            adv_bt, ret_bt = adv.T.to(device), returns.T.to(device)
-            old_logp, old_v = storage.logprobs.T.to(device), storage.values.T.to(device)
-            actions = storage.actions.T.to(device)
-            progress_t = storage.progress.T.to(device)
-            goal_t = storage.goal_sensor.T.to(device)
-            per_mb = B // p.num_minibatches
-            stats: dict[str, list[float]] = defaultdict(list)
-            replay_error = None
-            for _epoch in range(p.update_epochs):
-                perm = torch.randperm(B, generator=generator, device=device)
-                for s in range(0, B, per_mb):
-                    lanes = perm[s:s + per_mb]
-                    sub = {k: v[lanes] for k, v in batch.items()}
-                    o, _ = agent.forward_memory(sub, mem.select(lanes), start_state.select(lanes))
-                    logp_all = F.log_softmax(o.logits.float(), -1)
-                    newlogp = logp_all.gather(-1, actions[lanes][..., None]).squeeze(-1)
-                    logratio = newlogp - old_logp[lanes]
-                    ratio = logratio.exp()
-                    with torch.no_grad():
-                        if replay_error is None:  # before any step: must be ~0
-                            replay_error = float(logratio.abs().max())
-                        stats["approx_kl"].append(float(((ratio - 1) - logratio).mean()))
-                        stats["clipfrac"].append(
-                            float(((ratio - 1).abs() > p.clip_coef).float().mean()))
-                    mb_adv = adv_bt[lanes]
-                    if p.norm_adv:
-                        mb_adv = normalize_advantages(mb_adv)
-                    aux_loss = (F.mse_loss(o.progress.float(), progress_t[lanes])
-                                + F.mse_loss(o.goal_sensor.float(), goal_t[lanes]))
-                    terms = ppo_loss(ratio=ratio, advantages=mb_adv, log_probs=logp_all,
-                                     values=ac.value(o.features), old_values=old_v[lanes],
-                                     returns=ret_bt[lanes], aux=aux_loss,
-                                     clip_coef=p.clip_coef, clip_vloss=p.clip_vloss,
-                                     vf_coef=p.vf_coef, ent_coef=p.ent_coef,
-                                     aux_coef=p.aux_coef)
-                    loss = terms.loss
-                    if cfg.debug_nan_at_update is not None and update == cfg.debug_nan_at_update:
-                        loss = loss * float("nan")
-                    if not torch.isfinite(loss):
-                        last = newest_checkpoint(ckpt_dir, ".pt") if ckpt_dir.is_dir() else None
-                        raise NonFiniteLossError(
-                            f"non-finite PPO loss at update {update} (frame {global_step}): "
-                            f"pg {terms.policy.item():.4g}, value {terms.value.item():.4g}, "
-                            f"aux {terms.aux.item():.4g}; stopped before the optimiser step. "
-                            f"Last good checkpoint: {last or 'none yet'}")
-                    optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    grad_norm = nn.utils.clip_grad_norm_(params, p.max_grad_norm)
-                    optimizer.step()
-                    for key, val in (("loss", loss), ("pg_loss", terms.policy),
-                                     ("value_loss", terms.value), ("entropy", terms.entropy),
-                                     ("aux_loss", terms.aux), ("grad_norm", grad_norm)):
-                        stats[key].append(float(val.detach()))
-                if p.target_kl is not None and stats["approx_kl"][-1] > p.target_kl:
-                    break
-
+            stats, replay_error = ppo_update(learner, storage, ro, adv, returns, cfg, update,
+                                             ckpt_dir)
             if update_threads != rollout_threads:
                 torch.set_num_threads(rollout_threads)
-
-            # logging, checkpoints --------------------------------------------------------
-            y, v = returns.flatten(), storage.values.flatten()
-            var_y = float(y.var())
-            explained = float("nan") if var_y == 0 else 1.0 - float((y - v).var()) / var_y
-            seconds = time.perf_counter() - t0
-            row: dict[str, Any] = {
-                "update": update + 1, "frames": global_step, "lr": lr,
-                "sps": B * T / seconds, "env_fraction": env_seconds / seconds,
-                "env_seconds": env_seconds, "act_seconds": rollout_seconds - env_seconds,
-                "update_seconds": seconds - rollout_seconds,
-                "explained_variance": explained, "replay_logprob_error": replay_error,
-                "episodes": len(episodes),
-                **{k: float(np.mean(vals)) for k, vals in stats.items()},
-            }
-            if episodes:
-                for key in ("success", "spl", "soft_spl", "steps"):
-                    row[f"episode_{key}"] = float(np.mean([e[key] for e in episodes]))
-            history.append(row)
-            if logger is not None and (update + 1) % cfg.log_every_n_updates == 0:
+            row = log_row(learner, storage, ro, returns, stats, replay_error, lr,
+                          time.perf_counter() - t0, rollout_seconds)
+            learner.history.append(row)
+            learner.update = update + 1
+            if logger is not None and learner.update % cfg.log_every_n_updates == 0:
                 logger.log_metrics({f"ppo/{k}": float(val) for k, val in row.items()
                                     if isinstance(val, (int, float)) and val is not None
-                                    and math.isfinite(float(val))}, step=global_step)
+                                    and math.isfinite(float(val))}, step=learner.global_step)
             bar.update(1)
             bar.set_postfix(sps=f"{row['sps']:.0f}",
                             success=f"{row.get('episode_success', float('nan')):.2f}")
-            last_update = update + 1 == num_updates
+            last_update = learner.update == num_updates
             timed_out = (cfg.max_minutes is not None
                          and time.perf_counter() - t_start > 60 * cfg.max_minutes)
-            saving = (update + 1) % cfg.checkpoint.every_n_updates == 0 or last_update or timed_out
-            better = False
-            if saving:
-                success = window_success(history[saved_rows:])
-                saved_rows = len(history)
-                better = success is not None and (best_success is None or success > best_success)
-                if better:
-                    best_success = success
-            progress = {"update": update + 1, "global_step": global_step,
-                        "generator": generator.get_state(), "history": history,
-                        "best_success": best_success}
-            if saving:
-                save_checkpoint(ckpt_dir / f"update_{update + 1}.pt", ac, model_cfg, optimizer,
-                                progress)
-                if better:
-                    save_checkpoint(ckpt_dir / "best.pt", ac, model_cfg, optimizer, progress)
-                _prune(ckpt_dir, cfg.checkpoint.keep)
+            save_progress(learner, ckpt_dir, cfg, final=last_update or timed_out)
             if timed_out and not last_update:
                 stop_reason = "max_minutes"
                 break
         bar.close()
-        save_checkpoint(ckpt_dir / "last.pt", ac, model_cfg, optimizer, progress)
+        save_checkpoint(ckpt_dir / "last.pt", learner.ac, learner.model_cfg, learner.optimizer,
+                        learner.progress())
     finally:
         for g in groups:
             g.envs.close()
 
     elapsed = time.perf_counter() - t_start
+    history = learner.history
     new_rows = history[resumed_rows:]  # this run's updates (a resumed run's SPS is its own)
     metrics = summarize_history(history)
     metrics.update({
-        "source": source, "updates": len(history), "frames": global_step,
+        "source": learner.source, "updates": len(history), "frames": learner.global_step,
         "num_envs": B, "env_groups": G, "num_steps": T, "stop_reason": stop_reason,
-        "device": str(device),
+        "device": str(learner.device),
         "sps": float(np.mean([r["sps"] for r in new_rows])) if new_rows else float("nan"),
-        "seconds": elapsed, "descriptor_fit_frames": fitted, "lr": base_lr,
+        "seconds": elapsed, "descriptor_fit_frames": fitted, "lr": learner.base_lr,
         "checkpoint": str(ckpt_dir / "last.pt"),
-        "best_checkpoint": str(ckpt_dir / "best.pt") if best_success is not None else None,
-        "best_success": best_success,
+        "best_checkpoint": (str(ckpt_dir / "best.pt") if learner.best_success is not None
+                            else None),
+        "best_success": learner.best_success,
         "history": history,
         "config": plain_config(cfg),
     })
-    finish_logging(logger, {k: v for k, v in metrics.items() if k != "history"}, global_step)
+    finish_logging(logger, {k: v for k, v in metrics.items() if k != "history"},
+                   learner.global_step)
     return metrics
 
 
