@@ -31,7 +31,10 @@ $(STAMP): pyproject.toml
 	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip 2>&1 | $(PIP_FILTER)
 	$(PY) -m pip install -q $(TORCH_PINS) 2>&1 | $(PIP_FILTER)
-	$(PY) -m pip install -q -e '.[dev]' 2>&1 | $(PIP_FILTER)
+	@# the build's own warnings (setuptools on the config folders it ships as data, the
+	@# experimental ext-modules table) go to a log, shown in full when the install fails
+	$(PY) -m pip install -q -e '.[dev]' > $(VENV)/pip-install.log 2>&1 \
+	  || { $(PIP_FILTER) < $(VENV)/pip-install.log; exit 1; }
 	@touch $(STAMP)
 
 install: $(STAMP)

@@ -10,6 +10,7 @@ multiple of 1/16 and exact in any summation order: the two backends must then ag
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import pytest
 import torch
@@ -226,6 +227,7 @@ def test_a_state_with_out_of_range_ids_is_refused():
 
 
 def test_without_a_compiler_auto_warns_and_runs_the_torch_path(monkeypatch, tmp_path):
+    monkeypatch.setenv("TSGM_NATIVE", "compile")  # not the step built at install
     monkeypatch.setenv("CC", "no-such-compiler-tsgm")
     monkeypatch.setenv("TSGM_NATIVE_CACHE", str(tmp_path))
     native.forget_library()
@@ -251,6 +253,7 @@ def test_a_failing_compile_is_reported_with_the_compiler_output(monkeypatch, tmp
     script.write_text(f"#!/bin/sh\necho x >> {calls}\necho 'bad-cc 1.0'\n"
                       "echo 'error: the compiler refused' >&2\nexit 1\n")
     script.chmod(0o755)
+    monkeypatch.setenv("TSGM_NATIVE", "compile")
     monkeypatch.setenv("CC", str(script))
     monkeypatch.setenv("TSGM_NATIVE_CACHE", str(tmp_path / "cache"))
     native.forget_library()
@@ -267,6 +270,7 @@ def test_a_failing_compile_is_reported_with_the_compiler_output(monkeypatch, tmp
 
 
 def test_compiled_library_is_cached_on_disk(monkeypatch, tmp_path):
+    monkeypatch.setenv("TSGM_NATIVE", "compile")
     monkeypatch.setenv("TSGM_NATIVE_CACHE", str(tmp_path))
     native.forget_library()
     try:
@@ -277,4 +281,50 @@ def test_compiled_library_is_cached_on_disk(monkeypatch, tmp_path):
         native.library()
         assert lib.stat().st_mtime_ns == mtime, "a second process reuses the compiled library"
     finally:
+        native.forget_library()
+
+
+def test_the_struct_layout_is_checked_on_load(monkeypatch):
+    """The C side reports sizeof / offsetof of its structs; a ctypes mirror that differs (a
+    field added on one side only) makes the library unusable, naming the field."""
+    lib = native.library()
+    native.check_layout(lib, "lib")  # the real mirror agrees
+    layout = native.ctypes_layout()
+    assert layout[0] == ("sizeof(Config)", 120)  # 7 int64, 2 float, 1 double, 10 int32/int64
+    assert dict(layout)["offsetof(Config, tau_i)"] == 56  # after the seven int64
+    assert dict(layout)["sizeof(State)"] == 14 * 8  # fourteen pointers
+    shifted = [(w, v + 4) if w == "offsetof(Config, tau_o)" else (w, v) for w, v in layout]
+    monkeypatch.setattr(native, "ctypes_layout", lambda: shifted)
+    with pytest.raises(native.NativeUnavailable, match=r"offsetof\(Config, tau_o\) is 60 in C "
+                       r"but 64 in the ctypes mirror"):
+        native.check_layout(lib, "lib")
+    monkeypatch.setattr(native, "ctypes_layout", lambda: layout[:-1])
+    with pytest.raises(native.NativeUnavailable, match="23 layout values, the ctypes mirror 22"):
+        native.check_layout(lib, "lib")
+
+
+def test_the_step_built_at_install_is_used_unless_stale(monkeypatch, tmp_path):
+    built = native.installed_library()
+    if built is None:
+        pytest.skip("this install built no extension (no compiler at install time)")
+    native.forget_library()
+    try:
+        assert native.library_path() == built
+        # an edited checkout (graph_step.c newer than the build) compiles its own
+        newer = tmp_path / "graph_step.c"
+        newer.write_bytes(native.SOURCE.read_bytes())
+        edited = built.stat().st_mtime + native.STALE_SLACK_S + 1
+        os.utime(newer, (edited, edited))
+        monkeypatch.setattr(native, "SOURCE", newer)
+        monkeypatch.setenv("TSGM_NATIVE_CACHE", str(tmp_path / "cache"))
+        assert native.installed_library() is None
+        native.forget_library()
+        assert native.library_path().parent == tmp_path / "cache"
+        monkeypatch.undo()
+        monkeypatch.setenv("TSGM_NATIVE", "compile")  # forced: the runtime compile
+        monkeypatch.setenv("TSGM_NATIVE_CACHE", str(tmp_path / "cache2"))
+        native.forget_library()
+        assert native.library_path().parent == tmp_path / "cache2"
+    finally:
+        monkeypatch.undo()
         native.forget_library()

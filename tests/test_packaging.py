@@ -103,3 +103,19 @@ def test_evaluate_and_train_run_from_the_wheel_outside_the_checkout(installed):
     metrics = json.loads((installed["cwd"] / "train" / "metrics.json").read_text())
     assert metrics["status"] == "completed" and metrics["steps"] == 12
     assert (installed["cwd"] / "train" / "checkpoints" / "last.ckpt").exists()
+
+
+def test_the_wheel_carries_the_native_step_built_at_install(installed):
+    """With a C compiler at build time the wheel holds the compiled graph step, and the
+    installed package loads it from the install, not from a runtime compile."""
+    if shutil.which(os.environ.get("CC", "cc")) is None:
+        pytest.skip("no C compiler: the wheel is built without the optional extension")
+    built = list((installed["site"] / "tsgm" / "memory" / "native").glob("_graph_step*.so"))
+    assert len(built) == 1
+    probe = ("from tsgm.memory import native\n"
+             "print(native.library_path())\n")
+    env = {k: v for k, v in installed["env"].items() if k != "TSGM_NATIVE"}
+    res = subprocess.run([sys.executable, "-c", probe], cwd=installed["cwd"], env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert Path(res.stdout.strip().splitlines()[-1]) == built[0]

@@ -2,12 +2,20 @@
 
 The torch path of ``GraphBuilder.update`` dispatches ~250 small aten ops per step, whose fixed
 cost (~4 us each on a busy 2-core CPU) is most of the step at the default sizes. The C step does
-the same work in one call. It is compiled on first use with the system C compiler (``$CC``, else
-``cc``) into a cache directory -- ``$TSGM_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/tsgm/native``,
-else ``~/.cache/tsgm/native`` -- keyed by the source, the flags and the compiler, and loaded with
-``ctypes``. No torch headers and no build step at install time: compiling takes well under a
-second. Where no compiler is found, ``library()`` raises ``NativeUnavailable`` saying why, and
-``GraphBuilder(backend="auto")`` falls back to the torch path (with one warning).
+the same work in one call, loaded with ``ctypes`` from one of two places:
+
+1. **built at install time**: ``pip install`` compiles it as the package's optional extension
+   ``tsgm.memory.native._graph_step`` where a C compiler is found (pyproject.toml); used unless
+   ``graph_step.c`` is newer than it (an edited checkout) or ``TSGM_NATIVE=compile``;
+2. **compiled on first use** (the fallback) with the system C compiler (``$CC``, else ``cc``)
+   into a cache directory -- ``$TSGM_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/tsgm/native``, else
+   ``~/.cache/tsgm/native`` -- keyed by the source, the flags and the compiler (well under a
+   second).
+
+Either way the library's ABI number and its struct layout (``tsgm_graph_layout``: sizes and
+offsets, against the ctypes mirror below) are checked on load. Where neither works,
+``library()`` raises ``NativeUnavailable`` saying why, and ``GraphBuilder(backend="auto")``
+falls back to the torch path (with one warning).
 """
 
 from __future__ import annotations
@@ -15,6 +23,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
+import importlib.machinery
 import os
 import platform
 import shutil
@@ -29,11 +38,12 @@ from torch import Tensor
 if TYPE_CHECKING:
     from tsgm.memory.graph import GraphConfig, GraphState
 
-__all__ = ["NativeUnavailable", "available", "cache_dir", "forget_library", "library",
-           "make_config", "step"]
+__all__ = ["NativeUnavailable", "available", "cache_dir", "check_layout", "forget_library",
+           "installed_library", "library", "library_path", "make_config", "step"]
 
 ABI = 2  # TSGM_GRAPH_ABI of graph_step.c: the layout of the structs below
 SOURCE = Path(__file__).with_name("graph_step.c")
+STALE_SLACK_S = 60.0  # graph_step.c this much newer than the installed build: it was edited
 # No -march=native: one cached library must run on any CPU of the architecture (a cache in a
 # shared home directory is used by several machines). No -ffast-math: comparisons with the
 # thresholds and NaN must behave as in torch.
@@ -146,7 +156,32 @@ def _load() -> ctypes.CDLL | NativeUnavailable:
         return err
 
 
+def installed_library() -> Path | None:
+    """The step built at install time (the package's extension), if there is one that is not
+    older than ``graph_step.c`` (an edited checkout). An installer writes the two files within
+    moments of each other in either order, hence the slack."""
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        path = Path(__file__).with_name(f"_graph_step{suffix}")
+        if path.is_file():
+            stale = (SOURCE.is_file()
+                     and SOURCE.stat().st_mtime > path.stat().st_mtime + STALE_SLACK_S)
+            return None if stale else path
+    return None
+
+
+def library_path() -> Path:
+    """The file the C step was loaded from (NativeUnavailable if it cannot be)."""
+    library()
+    return Path(_load().tsgm_path)
+
+
 def _load_library() -> ctypes.CDLL:
+    installed = None if os.environ.get("TSGM_NATIVE") == "compile" else installed_library()
+    if installed is not None:
+        try:
+            return _open(installed)
+        except NativeUnavailable:
+            pass  # e.g. built by another compiler version: compile our own below
     if not SOURCE.is_file():
         raise NativeUnavailable(f"{SOURCE} is missing from the installed package")
     cc, version = _compiler()
@@ -157,17 +192,52 @@ def _load_library() -> ctypes.CDLL:
         path = _build(cache_dir(), cc, name)
     except OSError:  # cache not writable: a per-user temporary directory
         path = _build(Path(tempfile.gettempdir()) / f"tsgm-native-{os.getuid()}", cc, name)
+    return _open(path)
+
+
+def _open(path: Path) -> ctypes.CDLL:
+    """Load a built step and check its ABI and struct layout."""
     try:
         lib = ctypes.CDLL(str(path))
     except OSError as err:
         raise NativeUnavailable(f"cannot load {path}: {err}") from err
+    lib.tsgm_path = str(path)
     lib.tsgm_graph_abi.restype = _i32
     if lib.tsgm_graph_abi() != ABI:
         raise NativeUnavailable(f"{path} has ABI {lib.tsgm_graph_abi()}, expected {ABI}")
+    check_layout(lib, path)
     lib.tsgm_graph_step.restype = _i32
     lib.tsgm_graph_step.argtypes = [ctypes.POINTER(Config), ctypes.POINTER(State),
                                     ctypes.POINTER(Inputs), _ptr, _ptr]
     return lib
+
+
+def ctypes_layout() -> list[tuple[str, int]]:
+    """The struct layout this side assumes, in the order of graph_step.c's
+    ``tsgm_graph_layout``: sizeof(Config), each Config field's offset, sizeof(State) and
+    sizeof(Inputs)."""
+    return ([("sizeof(Config)", ctypes.sizeof(Config))]
+            + [(f"offsetof(Config, {name})", getattr(Config, name).offset)
+               for name, _ in Config._fields_]
+            + [("sizeof(State)", ctypes.sizeof(State)), ("sizeof(Inputs)", ctypes.sizeof(Inputs))])
+
+
+def check_layout(lib: ctypes.CDLL, path: str | Path) -> None:
+    """NativeUnavailable when the library's structs are not laid out as the ctypes mirror
+    (a C struct changed without the Python side, or a compiler with another ABI), naming the
+    first field that differs."""
+    ours = ctypes_layout()
+    theirs = (_i64 * 64)()
+    lib.tsgm_graph_layout.restype = _i64
+    lib.tsgm_graph_layout.argtypes = [_ptr, _i64]
+    count = int(lib.tsgm_graph_layout(ctypes.addressof(theirs), len(theirs)))
+    if count != len(ours):
+        raise NativeUnavailable(f"{path}: its structs have {count} layout values, the ctypes "
+                                f"mirror {len(ours)} (Config's fields differ)")
+    for (what, expected), got in zip(ours, theirs[:count], strict=True):
+        if got != expected:
+            raise NativeUnavailable(f"{path}: {what} is {got} in C but {expected} in the ctypes "
+                                    "mirror (tsgm/memory/native/__init__.py): change both")
 
 
 def available() -> tuple[bool, str]:

@@ -14,12 +14,14 @@
  * matching, the lowest index for the LRU victims. Ties in image similarity (which torch.topk
  * leaves unspecified) go to the lower node index.
  *
- * Plain C11 with no dependency but libm, loaded through ctypes (tsgm/memory/native.py). The
+ * Plain C11 with no dependency but libm, loaded through ctypes (tsgm/memory/native/__init__.py),
+ * either built at install time as an extension of the package or compiled on first use. The
  * structs below mirror the ctypes Structures there: change both together and bump
- * TSGM_GRAPH_ABI.
+ * TSGM_GRAPH_ABI; tsgm_graph_layout lets the loader check that they agree.
  */
 #include <float.h>
 #include <math.h>
+#include <stddef.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -98,6 +100,26 @@ typedef struct {
 enum { F_MATCHED = 1, F_WINNER = 2, F_REPLACE = 4, F_NEW = 8, F_FITS = 16, F_EVICT = 32 };
 
 int32_t tsgm_graph_abi(void) { return TSGM_GRAPH_ABI; }
+
+/* The layout the ctypes side must mirror, checked on load (tsgm.memory.native.check_layout):
+ * sizeof(Config), then offsetof each Config field in declaration order, then sizeof(State) and
+ * sizeof(Inputs) (all their fields are pointers). Writes at most n values; returns how many
+ * there are. */
+#define TSGM_CONFIG_OFFSETS(X) X(B) X(N) X(M) X(Kn) X(Di) X(Do) X(K) X(tau_i) X(tau_o) \
+    X(tau_co) X(co_memory) X(co_in_double) X(empty_co_passes) X(neighbor_hops) \
+    X(num_candidates) X(max_neighbor_nodes) X(connect_matched_objects) \
+    X(relocalize_updates_current) X(replace_lru) X(feature_update)
+int64_t tsgm_graph_layout(int64_t *out, int64_t n) {
+    int64_t v[32], k = 0;
+    v[k++] = (int64_t)sizeof(Config);
+#define X(field) v[k++] = (int64_t)offsetof(Config, field);
+    TSGM_CONFIG_OFFSETS(X)
+#undef X
+    v[k++] = (int64_t)sizeof(State);
+    v[k++] = (int64_t)sizeof(Inputs);
+    for (int64_t i = 0; i < k && i < n; i++) out[i] = v[i];
+    return k;
+}
 
 /* Offer (key, id) to the `cap` largest keys kept so far in keys / ids, largest first, *n of
  * them. Among equal keys the one offered first stays first -- offered in slot order, that is
