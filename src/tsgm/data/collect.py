@@ -372,7 +372,7 @@ def make_driver(rollout: dict[str, Any]) -> OracleDriver:
 
 def check_checkpoint(rollout: dict[str, Any], env_cfg: dict[str, Any]) -> None:
     """Fail before any shard is written if a DAgger checkpoint cannot drive this env: it must
-    load (:func:`tsgm.train.bc.load_agent` names the file and what is wrong) and act on one
+    load (:func:`tsgm.models.checkpoint.load_agent` names the file and what is wrong) and act on one
     observation of the collection env."""
     if rollout["policy"] != "dagger":
         return
