@@ -719,8 +719,12 @@ class GraphBuilder(nn.Module):
         # Inference mode skips the autograd bookkeeping of every op (~10 % of the step). The
         # state's tensors stay normal tensors (updated in place); the returned codes are cloned
         # out of inference mode so that callers may use them in any way.
+        # Autocast off: under a bf16 autocast (Lightning's bf16-mixed, where BC builds its
+        # graphs) the similarity bmm would give bf16 cosines (~0.004 apart near 0.75) compared
+        # with tau_i / tau_o, so BC would train on other graphs than PPO and evaluation build,
+        # and the C step would read bf16 similarities as float32.
         step = self._native_step if self.uses_native() else self._step
-        with torch.inference_mode():
+        with torch.inference_mode(), torch.autocast(s.device.type, enabled=False):
             events = step(s, image_features, object_features, object_categories, object_scores,
                           object_mask, active)
         return events.clone()

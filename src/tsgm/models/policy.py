@@ -159,6 +159,16 @@ class RecurrentPolicy(nn.Module):
             parts += [heads["goal_direction"].softmax(-1), heads["path_direction"].softmax(-1)]
         return torch.cat(parts, -1)
 
+    def _recur(self, x: Tensor, state: RNNState) -> tuple[Tensor, RNNState]:
+        """The recurrence in the weights' dtype with autocast off. Autocast would run cuDNN's
+        RNN in fp16 under bf16-mixed (no loss scaling) and oneDNN's in bf16 on the CPU (where an
+        LSTM fails outright), and the rounding compounds over the BPTT window and the episode."""
+        dtype = self.rnn.weight_ih_l0.dtype  # float32 unless the whole model was cast
+        with torch.autocast(x.device.type, enabled=False):
+            state = (tuple(h.to(dtype) for h in state) if isinstance(state, tuple)
+                     else state.to(dtype))
+            return self.rnn(x.to(dtype), state)
+
     def forward(
         self,
         features: Tensor,
@@ -182,13 +192,13 @@ class RecurrentPolicy(nn.Module):
         if starts is not None:
             state = mask_state(state, ~starts[:, 0])
         if starts is None or not bool(starts[:, 1:].any()):
-            out, state = self.rnn(x, state)
+            out, state = self._recur(x, state)
         else:  # episode boundaries inside the sequence: step by step, resetting lanes
             outs = []
             for t in range(T):
                 if t > 0:
                     state = mask_state(state, ~starts[:, t])
-                o, state = self.rnn(x[:, t : t + 1], state)
+                o, state = self._recur(x[:, t : t + 1], state)
                 outs.append(o)
             out = torch.cat(outs, 1)
         actor_in = out

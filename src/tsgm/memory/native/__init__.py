@@ -275,7 +275,20 @@ def step(config: Config, state: GraphState, f: Tensor, sims: Tensor, det_feature
     ``STATE_FIELDS``, updated in place). The inputs must be contiguous CPU tensors: ``f`` (B, Di)
     and ``sims`` (B, N) float32, detections (B, K[, Do]) float32 / long / float32 / bool,
     ``active`` (B,) bool or None. Returns the (B,) long event codes."""
-    config.K = det_mask.shape[1]
+    B, K = det_mask.shape
+    expected = (("f", f, torch.float32, (B, config.Di)),
+                ("sims", sims, torch.float32, (B, config.N)),
+                ("det_features", det_features, torch.float32, (B, K, config.Do)),
+                ("det_categories", det_categories, torch.long, (B, K)),
+                ("det_scores", det_scores, torch.float32, (B, K)),
+                ("det_mask", det_mask, torch.bool, (B, K)))
+    if active is not None:
+        expected += (("active", active, torch.bool, (B,)),)
+    for name, x, dtype, shape in expected:  # the C side reads raw buffers of these sizes
+        if x.dtype != dtype or tuple(x.shape) != shape or not x.is_contiguous() or x.is_cuda:
+            raise ValueError(f"native.step: {name} must be a contiguous CPU {dtype} tensor of "
+                             f"shape {shape}, got {x.dtype} {tuple(x.shape)} on {x.device}")
+    config.K = K
     config.co_in_double = torch.get_default_dtype() == torch.float64
     cstate = State(*(getattr(state, name).data_ptr() for name, _ in STATE_FIELDS))
     inputs = Inputs(f.data_ptr(), sims.data_ptr(), det_features.data_ptr(),
