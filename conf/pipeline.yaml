@@ -22,6 +22,7 @@ il_max_steps: 200           # episode cap of the DAgger collections
 eval_episodes: test_mini
 eval_per_difficulty: 3      # a balanced subset; null: the whole set
 eval_num_envs: 2
+eval_device: cpu            # the evaluated agents': cpu | auto (CUDA when visible) | cuda
 eval_deterministic: false   # sampled actions (habitat-baselines' evaluation); true: argmax
 eval_figures: 2             # trajectory figures per learned agent (into the report)
 bounds: true                # oracle and random too

@@ -93,3 +93,97 @@ def test_the_recurrence_runs_in_float32_under_autocast(rnn):
                   else state.bfloat16())
     bf16, _ = bf16_rnn(x.bfloat16(), bf16_state)
     assert (bf16.float() - want).abs().max() > 1e-3
+
+
+def test_exact_float32_turns_off_autocast_and_tf32_and_restores_them():
+    from tsgm.models.precision import exact_float32
+
+    cudnn, matmul = torch.backends.cudnn, torch.backends.cuda.matmul
+    before = (cudnn.allow_tf32, matmul.allow_tf32)
+    matmul.allow_tf32 = True
+    try:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            with exact_float32("cpu"):
+                assert not torch.is_autocast_enabled("cpu")
+                assert cudnn.allow_tf32 is False and matmul.allow_tf32 is False
+                y = torch.randn(4, 8) @ torch.randn(8, 3)
+            assert y.dtype == torch.float32
+            assert torch.is_autocast_enabled("cpu") and matmul.allow_tf32 is True
+        assert cudnn.allow_tf32 == before[0]
+    finally:
+        matmul.allow_tf32 = before[1]
+
+
+def test_the_frozen_encoders_run_without_tf32_or_autocast():
+    """What the graph's thresholds meet is computed with neither: the encoder's forward sees
+    autocast off and TF32 off even when the caller runs under bf16 autocast with TF32 on."""
+    from tsgm.models.agent import GraphEncoders
+
+    seen = []
+
+    class Spy(torch.nn.Module):
+        embed_dim = 4
+
+        def prepare(self, rgb, depth):
+            return rgb.float()
+
+        def forward(self, x):
+            seen.append((torch.is_autocast_enabled("cpu"), torch.backends.cudnn.allow_tf32,
+                         torch.backends.cuda.matmul.allow_tf32))
+            return x.flatten(1)[:, :4]
+
+    encoders = GraphEncoders(Spy(), None, arch={})
+    matmul = torch.backends.cuda.matmul
+    before, matmul.allow_tf32 = matmul.allow_tf32, True
+    try:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = encoders.encode_images(torch.rand(2, 3, 4, 4), torch.rand(2, 1, 4, 4))
+    finally:
+        matmul.allow_tf32 = before
+    assert seen == [(False, False, False)] and out.dtype == torch.float32
+
+
+def test_roi_pooling_keeps_float32_boxes_and_batch_indices():
+    """A box on image 301 of a bf16 feature map pools image 301 (in bf16, 301 is 300), at
+    sub-pixel edges: the same values as float32 pooling outside autocast."""
+    from torchvision.ops import roi_align
+
+    from tsgm.models.encoders import _roi_embeddings
+
+    g = torch.Generator().manual_seed(0)
+    fmap = torch.randn(303, 4, 8, 8, generator=g).bfloat16()  # as a conv under autocast gives
+    rois = torch.tensor([[301.0, 1.3, 2.7, 6.1, 7.9], [5.0, 0.25, 0.75, 3.3, 4.1]])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = _roi_embeddings(fmap, rois, torch.nn.Identity(), roi_size=2, spatial_scale=1.0)
+    want = roi_align(fmap.float(), rois, output_size=2, spatial_scale=1.0, sampling_ratio=2,
+                     aligned=True).flatten(1)
+    torch.testing.assert_close(got, torch.nn.functional.normalize(want, dim=-1), rtol=0,
+                               atol=1e-6)
+    other = roi_align(fmap.float(), rois.bfloat16().float(), output_size=2, spatial_scale=1.0,
+                      sampling_ratio=2, aligned=True).flatten(1)
+    assert (other - want).abs().max() > 0.1  # what rounding the ROIs to bf16 would pool
+
+
+@pytest.mark.parametrize("which", ["supcon", "proto"])
+def test_contrastive_logits_are_float32_under_autocast(which):
+    """SupCon at t = 0.1 and ProtoNCE give the float32 loss under bf16 autocast (their
+    ``.float()`` alone was undone by autocast's matmul)."""
+    from tsgm.train.losses import Prototypes, proto_nce_loss, supcon_loss
+
+    g = torch.Generator().manual_seed(1)
+    z = torch.nn.functional.normalize(torch.randn(64, 32, generator=g), dim=1)
+    labels = torch.randint(0, 8, (64,), generator=g)
+    if which == "supcon":
+        def loss():
+            return supcon_loss(z, labels, 0.1)
+    else:
+        protos = [Prototypes(torch.nn.functional.normalize(torch.randn(8, 32, generator=g), dim=1),
+                             labels, torch.full((8,), 0.05))]
+
+        def loss():
+            return proto_nce_loss(z, torch.arange(64), protos)
+    want = loss()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = loss()
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-6)

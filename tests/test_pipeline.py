@@ -293,3 +293,19 @@ def test_the_scaling_preset_trains_tsgm_at_four_budgets_and_evaluates_on_val(dem
                      "train_tsgm_120min"]
     # the time cap, not the preset's 2,000 steps, ends every run
     assert all("trainer.max_steps=1000000" in s.args for s in train_steps(cfg, demo_root))
+
+
+def test_the_gpu_pipeline_evaluates_its_agents_on_the_gpu(demo_root):
+    """The gpu preset's evaluations pass device=auto (CUDA when visible), the default the
+    CPU; tsgm-evaluate has a gpu preset of its own that does the same."""
+    for step in ("train_smt", "finetune_vgm", "finetune_rgbd_rl", "finetune_smt"):
+        _stub(demo_root, step, checkpoint=f"/ck/{step}/last", best_checkpoint=f"/ck/{step}/best")
+    evals = _args(eval_steps(compose_stage("pipeline", demo_root, "preset=gpu"), demo_root))
+    assert len(evals) == 2 + 4 + 4  # the bounds, four agents after BC and after PPO
+    assert all("device=auto" in args for args in evals.values())
+    evals = _args(eval_steps(compose_stage("pipeline", demo_root), demo_root))
+    assert all("device=cpu" in args for args in evals.values())
+    import tsgm.eval.evaluate  # noqa: F401  (registers evaluate_schema)
+
+    cfg = compose_stage("evaluate", demo_root, "preset=gpu")
+    assert cfg.device == "auto" and cfg.num_envs == 16

@@ -86,6 +86,7 @@ class PipelineConfig:
     eval_episodes: str = "test_mini"
     eval_per_difficulty: int | None = 3  # a balanced subset of the set; null: all of it
     eval_num_envs: int = 2
+    eval_device: str = "cpu"  # the evaluated agents' device (tsgm-evaluate device=)
     #: sampled actions by default, as habitat-baselines evaluates: an argmax policy trained
     #: by imitation pushes into a wall until the step limit (the oracle data has no collisions)
     eval_deterministic: bool = False
@@ -306,6 +307,7 @@ def eval_steps(cfg: DictConfig, root: Path) -> list[Step]:
     """Evaluation of the bounds and of every trained agent's ``checkpoint`` (after training)."""
     episodes = str(root / "eval_episodes.json") if cfg.eval_per_difficulty else cfg.eval_episodes
     common = [f"episodes={episodes}", f"num_envs={cfg.eval_num_envs}", "progress=false",
+              f"device={cfg.eval_device}",
               f"deterministic={str(cfg.eval_deterministic).lower()}", f"seed={cfg.seed}",
               *_extra(cfg, "evaluate")]
     agents: list[tuple[str, list[str]]] = []

@@ -40,3 +40,23 @@ def write_metrics(run_dir: str | Path, metrics: dict[str, Any], name: str = "met
     tmp.write_text(json.dumps(_clean(metrics), indent=2, sort_keys=True) + "\n")
     tmp.replace(path)
     return path
+
+
+def resolve_device(name: str, field: str = "device") -> Any:
+    """A torch.device from a config value: ``auto`` (CUDA when one is visible, else the CPU),
+    ``cpu``, ``cuda`` or ``cuda:<index>``. Anything else, or CUDA where there is none, is a
+    ValueError naming ``field``."""
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"{field}={name!r}: not a device (auto | cpu | cuda | cuda:<n>)") from e
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"{field}={name!r}: not a device (auto | cpu | cuda | cuda:<n>)")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"{field}={name!r}: no CUDA device is visible here "
+                         "(device=auto picks the CPU)")
+    return device

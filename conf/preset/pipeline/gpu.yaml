@@ -7,4 +7,5 @@ finetune: [tsgm, vgm, rgbd_rl, smt]
 eval_episodes: test
 eval_per_difficulty: null
 eval_num_envs: 16
+eval_device: auto         # the agents act on the GPU (the envs stay CPU processes)
 backbone: separate          # the paper's two full ResNet18 encoders (the gpu stage presets)

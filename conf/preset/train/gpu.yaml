@@ -10,6 +10,7 @@ data:
   batch_size: 16
   num_workers: 4
   val_fraction: 0.05
+  cache_features: true      # the frozen features computed once on the GPU, read every epoch
 model:
   dim: 512
   encoder:

@@ -47,6 +47,7 @@ from tsgm.eval.localization import (
     LocalizationGraphConfig,
     summarize_agent_localization,
 )
+from tsgm.utils import resolve_device
 
 #: an episode's figures: the env's measures (tsgm.env.measures) and its length
 METRICS = (*MEASURE_NAMES, "steps")
@@ -73,7 +74,7 @@ class EvaluateConfig:
     tuned_stop: bool = True  # stop_threshold null: the rule tuned at training, if the ckpt has one
     blind_data: str | None = "data/trajectories/small"  # agent=blind: the n-gram's training data
     detector: str = "gt"
-    device: str = "cpu"
+    device: str = "cpu"  # the agent's: cpu | auto (CUDA when visible) | cuda | cuda:<n>
     seed: int = 0
     num_envs: int = 1
     vector: str = "async"  # async | sync
@@ -277,7 +278,8 @@ def make_agent(cfg: DictConfig, num_lanes: int = 1):
     if cfg.agent == "checkpoint":
         if not cfg.ckpt_path:
             raise ValueError("agent=checkpoint needs ckpt_path=<a tsgm-train .ckpt>")
-        return CheckpointAgent(cfg.ckpt_path, cfg.deterministic, cfg.seed, num_lanes, cfg.device,
+        device = str(resolve_device(cfg.device))
+        return CheckpointAgent(cfg.ckpt_path, cfg.deterministic, cfg.seed, num_lanes, device,
                                cfg.stop_threshold, cfg.tuned_stop)
     raise ValueError(f"agent={cfg.agent!r}: choose one of {', '.join(AGENTS)}")
 

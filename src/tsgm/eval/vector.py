@@ -21,7 +21,7 @@ from typing import Any
 import gymnasium as gym
 from gymnasium.vector import AutoresetMode
 
-from tsgm.rl.envs import make_env
+from tsgm.rl.envs import make_env, single_threaded_children
 
 __all__ = ["IDLE", "EvalEnv", "lane_info", "make_eval_vector_env"]
 
@@ -68,7 +68,9 @@ def make_eval_vector_env(num_envs: int, vector: str, **env_kwargs: Any) -> gym.v
     fns = [partial(EvalEnv, rank, **env_kwargs) for rank in range(num_envs)]
     if vector == "sync":
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.DISABLED)
-    return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=AutoresetMode.DISABLED)
+    with single_threaded_children():  # N env processes beside the agent's threads
+        return gym.vector.AsyncVectorEnv(fns, context="spawn",
+                                         autoreset_mode=AutoresetMode.DISABLED)
 
 
 def lane_info(infos: dict[str, Any], lane: int) -> dict[str, Any]:

@@ -63,6 +63,7 @@ from tsgm.models.descriptors import PanoramaDescriptor
 from tsgm.models.mixer import CrossGraphMixer
 from tsgm.models.panorama import PanoramaEncoder
 from tsgm.models.policy import RecurrentPolicy, RNNState, mask_state
+from tsgm.models.precision import exact_float32
 from tsgm.sim.actions import Action
 from tsgm.sim.catalog import NUM_COCO_CLASSES
 
@@ -165,8 +166,8 @@ class GraphEncoders(nn.Module):
 
     Build with :meth:`from_paths` (checkpoints, or the descriptors for a ``None`` path) or
     :meth:`from_arch` (the same architecture, untrained: for loading a saved agent, whose
-    state_dict holds the weights). Always in eval mode, never trained, run without autocast in
-    float32 (their similarities are compared against fixed thresholds)."""
+    state_dict holds the weights). Always in eval mode, never trained, run in exact float32
+    (no autocast, no TF32: their similarities are compared against fixed thresholds)."""
 
     def __init__(self, image: nn.Module | None, obj: nn.Module | None, arch: dict[str, Any],
                  shared: nn.Module | None = None, objects: bool = True) -> None:
@@ -289,7 +290,7 @@ class GraphEncoders(nn.Module):
         ``(F, K, Do)`` (None without an object encoder); a shared backbone runs once.
         ``depth`` may be None where nothing reads it (object features of an RGB encoder)."""
         self._check_fitted()
-        with torch.autocast(rgb.device.type, enabled=False):
+        with exact_float32(rgb.device.type):
             if self.shared is not None:
                 x = self.shared.prepare(rgb, None if depth is None else depth.float())
                 if not self.has_objects:
@@ -305,7 +306,7 @@ class GraphEncoders(nn.Module):
     @torch.no_grad()
     def encode_images(self, rgb: Tensor, depth: Tensor) -> Tensor:
         self._check_fitted()
-        with torch.autocast(rgb.device.type, enabled=False):
+        with exact_float32(rgb.device.type):
             if self.shared is not None:
                 return self.shared(self.shared.prepare(rgb, depth.float()))
             if isinstance(self.image, PanoramaDescriptor):
@@ -809,7 +810,8 @@ class TSGMAgent(nn.Module):
         feat_dim = (n_context + 2) * dim
         aux_dim = feat_dim if policy.get("aux_from") == "context" else 2 * dim
         self.policy = RecurrentPolicy(feat_dim, aux_dim, **policy)
-        self.encode_chunk = 32  # frames per frozen-encoder call (GraphEncoders.encode_batch)
+        #: frames per frozen-encoder call (GraphEncoders.encode_batch); None: by device
+        self.encode_chunk_size: int | None = None
         self._builders: dict[tuple[int, str], GraphBuilder] = {}
 
     # -- state ---------------------------------------------------------------------------------
@@ -817,6 +819,16 @@ class TSGMAgent(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.policy.actor.weight.device
+
+    @property
+    def encode_chunk(self) -> int:
+        """Frames per frozen-encoder call: 32 on the CPU (past that a call only waits on
+        memory), 256 on CUDA (a ResNet18 call of 32 frames leaves most of a GPU idle; 256
+        panoramas of 64 x 252 take well under 1 GiB of activations). ``encode_chunk_size``
+        overrides it."""
+        if self.encode_chunk_size is not None:
+            return self.encode_chunk_size
+        return 256 if self.device.type == "cuda" else 32
 
     @property
     def graph_encoder_arch(self) -> dict[str, Any] | None:

@@ -45,6 +45,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torchvision.ops import roi_align
 
+from tsgm.models.precision import exact_float32
+
 __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
@@ -555,12 +557,17 @@ def _category_network(num_categories: int, hidden: int, dim: int) -> nn.Module:
 
 def _roi_embeddings(fmap: Tensor, rois: Tensor, head: nn.Module, roi_size: int,
                     spatial_scale: float) -> Tensor:
-    """L2-normalised ``head`` embeddings (R, D) of ``rois`` (R, 5) ROI-aligned on ``fmap``."""
-    pooled = roi_align(
-        fmap, rois.to(fmap.dtype), output_size=roi_size, spatial_scale=spatial_scale,
-        sampling_ratio=2,
-        aligned=True,  # box edges are continuous pixel coordinates ([x0, x1) exclusive)
-    )
+    """L2-normalised ``head`` embeddings (R, D) of ``rois`` (R, 5) ROI-aligned on ``fmap``.
+
+    The pooling runs in float32 with autocast off whatever ``fmap``'s dtype: ROIs in bf16
+    would round box coordinates (8 mantissa bits: 0.5 px at 100) and batch indices above 256
+    (301 becomes 300, another image's feature map). The head may then run under autocast."""
+    with exact_float32(fmap.device.type):
+        pooled = roi_align(
+            fmap.float(), rois.float(), output_size=roi_size, spatial_scale=spatial_scale,
+            sampling_ratio=2,
+            aligned=True,  # box edges are continuous pixel coordinates ([x0, x1) exclusive)
+        )
     return F.normalize(head(pooled.flatten(1)), dim=-1)
 
 

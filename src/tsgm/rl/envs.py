@@ -9,6 +9,9 @@ last info is in ``info["final_info"]``).
 
 from __future__ import annotations
 
+import contextlib
+import os
+from collections.abc import Iterator
 from functools import partial
 from typing import Any
 
@@ -59,5 +62,27 @@ def make_vector_env(env_cfg: Any, num_envs: int) -> gym.vector.VectorEnv:
     fns = [partial(make_env, **env_kwargs(env_cfg)) for _ in range(num_envs)]
     if env_cfg.vector == "sync":
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
-    return gym.vector.AsyncVectorEnv(fns, context="spawn",
-                                     autoreset_mode=AutoresetMode.SAME_STEP)
+    with single_threaded_children():
+        return gym.vector.AsyncVectorEnv(fns, context="spawn",
+                                         autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+#: the thread-pool variables of the libraries an env process loads (OpenMP: torch and
+#: llvmpipe's helpers; OpenBLAS / MKL: numpy)
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def single_threaded_children() -> Iterator[None]:
+    """Processes spawned inside start with one thread per pool (unless the user set the
+    variable): N env processes would otherwise each start a pool of one thread per core
+    beside the learner's (16 x 16 threads on a 16-core node). Read once at their start."""
+    saved = {k: os.environ.get(k) for k in THREAD_VARS}
+    for k in THREAD_VARS:
+        os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)

@@ -77,7 +77,7 @@ from tsgm.train.common import (
     resolve_checkpoint,
     set_threads,
 )
-from tsgm.utils import write_metrics
+from tsgm.utils import resolve_device, write_metrics
 
 __all__ = ["ActorCritic", "NonFiniteLossError", "finetune", "load_actor_critic", "main"]
 
@@ -268,8 +268,7 @@ def make_learner(cfg: DictConfig) -> Learner:
     else:
         ac, model_cfg, source = build_actor_critic(cfg)
         ckpt = None
-    device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available()
-                          else "cpu" if cfg.device == "auto" else cfg.device)
+    device = resolve_device(cfg.device)
     ac.to(device)
     params = [q for q in ac.parameters() if q.requires_grad]
     base_lr = p.lr_from_bc if cfg.bc_checkpoint and p.lr_from_bc is not None else p.lr
@@ -492,7 +491,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
             fitted = fit_on_env_walks(agent, [g.envs for g in groups], cfg.fit_frames, cfg.seed)
         for gi, g in enumerate(groups):  # env i of the run gets seed + i, whatever G
             g.reset(cfg.seed + 7919 * (learner.update + 1) + gi * B // G)
-        storage = RolloutStorage(T, B)
+        storage = RolloutStorage(T, B, pin_memory=learner.device.type == "cuda")
         t_start = time.perf_counter()
         stop_reason = "total_frames"
         from tqdm import tqdm

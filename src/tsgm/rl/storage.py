@@ -28,10 +28,14 @@ OBS_KEYS = (*STEP_OBS_KEYS, *GOAL_OBS_KEYS)
 
 
 class RolloutStorage:
-    """(T, B) buffers on the CPU; :meth:`batch` hands them to the agent as (B, T, ...)."""
+    """(T, B) buffers on the CPU; :meth:`batch` hands them to the agent as (B, T, ...).
 
-    def __init__(self, num_steps: int, num_envs: int) -> None:
+    ``pin_memory`` (a CUDA learner): the observation buffers, the bulk of a rollout, are
+    allocated in page-locked memory, so :meth:`batch` copies them to the GPU asynchronously."""
+
+    def __init__(self, num_steps: int, num_envs: int, pin_memory: bool = False) -> None:
         self.T, self.B = num_steps, num_envs
+        self.pin_memory = pin_memory
         self.obs: dict[str, Tensor] = {}
         shape = (num_steps, num_envs)
         self.prev_action = torch.full(shape, -1, dtype=torch.long)
@@ -52,7 +56,8 @@ class RolloutStorage:
         for key in o:  # OBS_KEYS, and the frozen graph features when the loop computed them
             if key not in self.obs:  # allocated on first use: shapes come from the env
                 shape = (self.T, self.B, *o[key].shape[1:])
-                self.obs[key] = torch.zeros(shape, dtype=o[key].dtype)
+                self.obs[key] = torch.zeros(shape, dtype=o[key].dtype,
+                                            pin_memory=self.pin_memory)
             self.obs[key][t, lanes] = o[key]
         self.prev_action[t, lanes] = prev_action.cpu()
         self.starts[t, lanes] = starts.cpu()
@@ -70,7 +75,9 @@ class RolloutStorage:
     def batch(self, device: torch.device | str = "cpu") -> dict[str, Tensor]:
         """The rollout as the agent's (B, T, ...) batch: every step valid, lanes continue the
         state the rollout started from, ``episode_start`` where an env had just reset."""
-        out = {k: v.transpose(0, 1).to(device) for k, v in self.obs.items()}
+        # pinned buffers: asynchronous copies (the transpose is a view: it stays pinned)
+        out = {k: v.transpose(0, 1).to(device, non_blocking=self.pin_memory)
+               for k, v in self.obs.items()}
         ones = torch.ones(self.B, self.T, dtype=torch.bool, device=device)
         out.update(mask=ones, episode_start=self.starts.T.to(device), continues=ones[:, 0],
                    prev_action=self.prev_action.T.to(device))

@@ -764,10 +764,11 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     feature_s = 0.0
     if cfg.data.cache_features and agent.graph_encoders is not None:
         t1 = time.perf_counter()  # once per encoders: a rerun or a resume only checks the files
+        device = _feature_device(cfg)
+        chunk = agent.encode_chunk if device is None else 256  # sized for the GPU it runs on
         with all_cores():  # nothing else runs yet: num_threads is the training loop's cap
-            features = [cache_features(r, agent.graph_encoders, chunk=agent.encode_chunk,
-                                       progress=True, device=_feature_device(cfg),
-                                       verify=cfg.data.verify) for r in roots]
+            features = [cache_features(r, agent.graph_encoders, chunk=chunk, progress=True,
+                                       device=device, verify=cfg.data.verify) for r in roots]
         feature_s = time.perf_counter() - t1
     collate: Any = collate_windows
     if cfg.data.encode_in_workers and agent.graph_encoders is not None and features is None:

@@ -125,6 +125,19 @@ def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = (),
     return trainer, logger
 
 
+@contextlib.contextmanager
+def rank_zero_writes(trainer: L.Trainer, what: str = "outputs") -> Iterator[bool]:
+    """``with rank_zero_writes(trainer) as writer: if writer: <write files>``: every rank
+    waits at a barrier, only global rank zero writes, then all wait again, so no rank writes
+    the same ``*.tmp`` file as another (their renames would race) and none reads a file before
+    it is complete. One process: no barrier, ``writer`` is True."""
+    trainer.strategy.barrier(f"before {what}")
+    try:
+        yield trainer.is_global_zero
+    finally:
+        trainer.strategy.barrier(f"after {what}")
+
+
 class NonFiniteLossError(RuntimeError):
     """Training produced a NaN/inf loss or gradient; the run stops before any update with it
     (BC and PPO), keeping the last good checkpoint."""

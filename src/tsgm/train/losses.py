@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from tsgm.models.precision import exact_float32
+
 __all__ = [
     "Prototypes",
     "estimate_concentration",
@@ -48,11 +50,14 @@ def supcon_loss(features: Tensor, labels: Tensor, temperature: float = 0.1) -> T
             f"{tuple(labels.shape)}"
         )
     n = features.shape[0]
-    features = features.float()  # logits / small temperatures need float32 under autocast
-    logits = features @ features.T / temperature
-    self_mask = torch.eye(n, dtype=torch.bool, device=features.device)
-    logits = logits.masked_fill(self_mask, float("-inf"))  # a row is never its own contrast
-    log_prob = logits - torch.logsumexp(logits, dim=1, keepdim=True)
+    # the logits in float32 with autocast off: under autocast ``.float()`` alone does nothing
+    # (the matmul casts back to bf16), and at t = 0.1 a bf16 logit is ~0.04 off
+    with exact_float32(features.device.type):
+        features = features.float()
+        logits = features @ features.T / temperature
+        self_mask = torch.eye(n, dtype=torch.bool, device=features.device)
+        logits = logits.masked_fill(self_mask, float("-inf"))  # never a row's own contrast
+        log_prob = logits - torch.logsumexp(logits, dim=1, keepdim=True)
     pos = (labels[:, None] == labels[None, :]) & ~self_mask
     n_pos = pos.sum(1)
     has_pos = n_pos > 0
@@ -168,8 +173,9 @@ def proto_nce_loss(features: Tensor, indices: Tensor, prototypes: list[Prototype
         keep = target >= 0
         if not bool(keep.any()):
             continue
-        logits = features[keep].float() @ p.centroids.float().T / p.phi[None, :].float()
-        losses.append(F.cross_entropy(logits, target[keep]))
+        with exact_float32(features.device.type):  # float32 logits, as in supcon_loss
+            logits = features[keep].float() @ p.centroids.float().T / p.phi[None, :].float()
+            losses.append(F.cross_entropy(logits, target[keep]))
     if not losses:
         return features.sum() * 0.0
     return torch.stack(losses).mean()

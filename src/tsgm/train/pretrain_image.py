@@ -65,6 +65,7 @@ from tsgm.models.encoders import (
     prepare_panorama,
     save_encoder,
 )
+from tsgm.models.precision import exact_float32
 from tsgm.train import metrics as M
 from tsgm.train.common import (
     OptimConfig,
@@ -73,6 +74,7 @@ from tsgm.train.common import (
     finish_logging,
     loss_trend,
     quiet_lightning,
+    rank_zero_writes,
     set_threads,
 )
 from tsgm.train.losses import (
@@ -220,10 +222,12 @@ def augment_panoramas(x: Tensor, cfg: Any) -> Tensor:
         h, w = H * s, W * s
         y0 = (H - h) * torch.rand(B, device=dev)
         x0 = (W - w) * torch.rand(B, device=dev)
-        boxes = torch.stack([torch.arange(B, device=dev, dtype=x.dtype), x0, y0, x0 + w,
-                             y0 + h], 1)
-        x = roi_align(x, boxes, output_size=(H, W), spatial_scale=1.0, sampling_ratio=2,
-                      aligned=True)  # bilinear crop + resize of every sample at once
+        # float32 boxes: batch indices above 256 and sub-pixel edges do not survive bf16
+        boxes = torch.stack([torch.arange(B, device=dev, dtype=torch.float32), x0.float(),
+                             y0.float(), (x0 + w).float(), (y0 + h).float()], 1)
+        with exact_float32(dev.type):  # bilinear crop + resize of every sample at once
+            x = roi_align(x.float(), boxes, output_size=(H, W), spatial_scale=1.0,
+                          sampling_ratio=2, aligned=True).to(x.dtype)
     rgb = x[:, :3]
 
     def factor(strength: float) -> Tensor:
@@ -473,12 +477,15 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     meta = {"stage": "pretrain_image", **{k: metrics[k] for k in (
         "tau_i", "precision_at_1", "roc_auc") if k in metrics},
         "eval_split": data_cfg.eval_split, "steps": metrics["steps"], **module.backbone_meta}
-    ckpt = save_encoder(encoder, out / cfg.checkpoint, meta)
+    ckpt = out / cfg.checkpoint
     metrics["checkpoint"] = str(ckpt)
     metrics["config"] = plain_config(cfg)
-    write_metrics(out, metrics)
-    finish_logging(logger, {k: v for k, v in metrics.items() if k != "config"},
-                   trainer.global_step)
+    with rank_zero_writes(trainer, "the encoder checkpoint") as writer:
+        if writer:  # one writer under DDP: every rank holds the same weights
+            save_encoder(encoder, ckpt, meta)
+            write_metrics(out, metrics)
+            finish_logging(logger, {k: v for k, v in metrics.items() if k != "config"},
+                           trainer.global_step)
     at = metrics.get("at_paper_tau_i", {})
     print(f"P@1 {metrics['precision_at_1']:.3f} (chance {metrics['precision_at_1_chance']:.3f}); "
           f"near/far mean sim {result['near_similarity'].get('mean', float('nan')):.3f}/"

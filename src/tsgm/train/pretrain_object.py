@@ -57,6 +57,7 @@ from tsgm.train.common import (  # noqa: F401  (OptimConfig re-exported for call
     finish_logging,
     loss_trend,
     quiet_lightning,
+    rank_zero_writes,
     set_threads,
 )
 from tsgm.train.losses import supcon_loss
@@ -379,12 +380,15 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     meta = {"stage": "pretrain_object", **{k: metrics[k] for k in (
         "nmi", "purity", "tau_o", "tau_o_all_pairs", "eval_instances") if k in metrics},
         "eval_split": data_cfg.eval_split, "steps": metrics["steps"]}
-    ckpt = save_encoder(encoder, out / cfg.checkpoint, meta)
+    ckpt = out / cfg.checkpoint
     metrics["checkpoint"] = str(ckpt)
     metrics["config"] = plain_config(cfg)
-    write_metrics(out, metrics)
-    finish_logging(logger, {k: v for k, v in metrics.items() if k != "config"},
-                   trainer.global_step)
+    with rank_zero_writes(trainer, "the encoder checkpoint") as writer:
+        if writer:  # one writer under DDP: every rank holds the same weights
+            save_encoder(encoder, ckpt, meta)
+            write_metrics(out, metrics)
+            finish_logging(logger, {k: v for k, v in metrics.items() if k != "config"},
+                           trainer.global_step)
     print(f"NMI {metrics['nmi']:.3f} purity {metrics['purity']:.3f} tau_o "
           f"{metrics.get('tau_o', float('nan')):.3f} (paper 0.839 / 0.878 / 0.8); "
           f"wrote {ckpt} and {out}/metrics.json")
