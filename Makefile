@@ -33,7 +33,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q $(TORCH_PINS) 2>&1 | $(PIP_FILTER)
 	@# the build's own warnings (setuptools on the config folders it ships as data, the
 	@# experimental ext-modules table) go to a log, shown in full when the install fails
-	$(PY) -m pip install -q -e '.[dev]' > $(VENV)/pip-install.log 2>&1 \
+	$(PY) -m pip install -q -e '.[dev,launchers]' > $(VENV)/pip-install.log 2>&1 \
 	  || { $(PIP_FILTER) < $(VENV)/pip-install.log; exit 1; }
 	@touch $(STAMP)
 

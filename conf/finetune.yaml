@@ -2,6 +2,7 @@
 # tsgm-train checkpoint (bc_checkpoint=...; its model config is used) or from scratch (the
 # model groups below, e.g. experiment=rgbd_rl). docs/rl.md.
 # preset=smoke (tiny, from scratch, two updates), preset=cpu (2-core scale), preset=gpu.
+# DD-PPO: torchrun --nproc_per_node=N .venv/bin/tsgm-finetune hydra.run.dir=<one dir> ...
 defaults:
   - finetune_schema
   - model/encoder: small
@@ -24,6 +25,8 @@ max_minutes: null           # time cap (stops after the update that crosses it, 
 log_every_n_updates: 1
 progress: true
 debug_nan_at_update: null
+debug_kill_at_update: null  # test hook: SIGKILL worker debug_kill_rank after that update
+debug_kill_rank: 0
 model:
   _target_: tsgm.models.agent.TSGMAgent
   dim: 128
@@ -63,6 +66,11 @@ ppo:                        # habitat-baselines PPO defaults (src/tsgm/rl/schema
   vf_coef: 0.5
   aux_coef: 1.0
   max_grad_norm: 0.5
+  # DD-PPO (torchrun --nproc_per_node=N): num_envs and num_steps are per worker; once
+  # preempt_fraction of the workers finished their rollout, the rest stop theirs (after at
+  # least preempt_min_steps of num_steps); 1.0: no preemption
+  preempt_fraction: 0.6
+  preempt_min_steps: 0.25
 checkpoint:
   every_n_updates: 10
   keep: 2

@@ -93,6 +93,12 @@ class PipelineConfig:
     eval_figures: int = 2  # trajectory figures (map, path, graph nodes) per learned agent
     bounds: bool = True  # evaluate the oracle (upper) and a random agent (lower) too
     seed: int = 0
+    #: where each step's command runs: local (a subprocess here) | submitit_local |
+    #: submitit_slurm (one job per step, submitted when the step before it finished: the
+    #: pipeline process is the light driver of dependent jobs); launcher_params go to
+    #: submitit's update_parameters (timeout_min, slurm_partition, gpus_per_node, ...)
+    launcher: str = "local"
+    launcher_params: dict[str, Any] = field(default_factory=dict)
     #: extra overrides per step kind (EXTRA_KINDS), each an empty list until given, so
     #: ``'extra.collect=["episodes_per_house=52"]'`` needs no ``+`` and a misspelt kind fails
     extra: dict[str, list[str]] = field(default_factory=lambda: {k: [] for k in EXTRA_KINDS})
@@ -356,8 +362,38 @@ def _eval_subset(cfg: DictConfig, root: Path) -> None:
     sub.save(root / "eval_episodes.json")
 
 
-def run_step(step: Step, root: Path) -> dict[str, Any]:
-    """Run one step (skipped when its metrics.json exists); raises naming the step and log."""
+LAUNCHERS = ("local", "submitit_local", "submitit_slurm")
+
+
+def run_command(cmd: list[str], log: Path) -> int:
+    """One step's command with its output in ``log``: the exit status (a module-level
+    function, so a submitit job can run it)."""
+    with log.open("w") as f:
+        return subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+
+def make_launcher(cfg: DictConfig, root: Path) -> Any:
+    """None for ``launcher=local``, else a submitit executor (jobs' files in
+    ``<root>/submitit``) with ``launcher_params``."""
+    if cfg.launcher not in LAUNCHERS:
+        raise ValueError(f"launcher={cfg.launcher!r}: choose one of {', '.join(LAUNCHERS)}")
+    if cfg.launcher == "local":
+        return None
+    try:
+        import submitit
+    except ImportError as e:
+        raise RuntimeError(f"launcher={cfg.launcher} needs submitit: pip install "
+                           "'tsgm[launchers]'") from e
+    cluster = "local" if cfg.launcher == "submitit_local" else "slurm"
+    executor = submitit.AutoExecutor(folder=root / "submitit", cluster=cluster)
+    executor.update_parameters(name="tsgm-pipeline", **dict(cfg.launcher_params or {}))
+    return executor
+
+
+def run_step(step: Step, root: Path, launcher: Any = None) -> dict[str, Any]:
+    """Run one step (skipped when its metrics.json exists), here or as a job of ``launcher``
+    (waited for: the next step's arguments come from its outputs); raises naming the step and
+    its log."""
     out = root / step.name
     log = root / f"{step.name}.log"
     script = Path(sys.executable).parent / f"tsgm-{step.stage.replace('_', '-')}"
@@ -367,8 +403,13 @@ def run_step(step: Step, root: Path) -> dict[str, Any]:
         return record | {"status": "skipped (done)", "seconds": 0.0}
     print(f"[pipeline] {step.name}: {' '.join(cmd[1:])}", flush=True)
     t0 = time.perf_counter()
-    with log.open("w") as f:
-        rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    if launcher is None:
+        rc = run_command(cmd, log)
+    else:
+        job = launcher.submit(run_command, cmd, log)
+        record["job_id"] = str(job.job_id)
+        print(f"[pipeline] {step.name}: job {job.job_id}", flush=True)
+        rc = job.result()
     seconds = time.perf_counter() - t0
     if rc != 0:
         tail = "".join(log.read_text().splitlines(keepends=True)[-15:])
@@ -382,6 +423,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     from tsgm.utils import write_metrics
 
     root = run_dir()
+    launcher = make_launcher(cfg, root)  # a misspelt launcher fails before any step
     t0 = time.perf_counter()
     records: list[dict[str, Any]] = []
 
@@ -392,7 +434,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
 
     try:
         for step in data_and_encoder_steps(cfg, root):
-            records.append(run_step(step, root))
+            records.append(run_step(step, root, launcher))
             save("running")
         export_checkpoint_encoders(cfg, root)
         _eval_subset(cfg, root)
@@ -400,14 +442,14 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         builds += [lambda c, r, k=k: dagger_steps(c, r, k) for k in range(1, cfg.il_rounds + 1)]
         for build in (*builds, finetune_steps, eval_steps):
             for step in build(cfg, root):  # built once the steps before it ran
-                records.append(run_step(step, root))
+                records.append(run_step(step, root, launcher))
                 save("running")
         if cfg.budgets is not None:
             (root / "scaling.json").write_text(
                 json.dumps(scaling_table(cfg, root), indent=2) + "\n")
         records.append(run_step(Step("report", "report", [
             f"root={root}", f"title='tsgm pipeline, {cfg.stage_preset} preset'",
-            *_extra(cfg, "report")]), root))
+            *_extra(cfg, "report")]), root, launcher))
     except Exception:
         save("failed")
         raise

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -64,6 +65,8 @@ from tsgm.models.checkpoint import (
     read_agent_checkpoint,
 )
 from tsgm.models.graph_encoders import fit_on_env_walks
+from tsgm.rl import distributed
+from tsgm.rl.distributed import Workers
 from tsgm.rl.envs import make_vector_env
 from tsgm.rl.losses import normalize_advantages, ppo_loss
 from tsgm.rl.schema import FinetuneConfig  # noqa: F401  (registers finetune_schema)
@@ -96,6 +99,20 @@ class ActorCritic(nn.Module):
 
     def value(self, features: Tensor) -> Tensor:
         return self.critic(features.float()).squeeze(-1)
+
+
+class UpdateForward(nn.Module):
+    """What the PPO loss reads of a minibatch, in one ``forward``: the module DD-PPO wraps in
+    DistributedDataParallel, whose backward all-reduces (averages) the gradients."""
+
+    def __init__(self, ac: ActorCritic) -> None:
+        super().__init__()
+        self.ac = ac
+
+    def forward(self, batch: dict[str, Tensor], mem: Any, state: AgentState
+                ) -> tuple[Any, Tensor]:
+        o, _ = self.ac.agent.forward_memory(batch, mem, state)
+        return o, self.ac.value(o.features)
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -221,6 +238,9 @@ class Learner:
     update: int = 0  # updates done
     global_step: int = 0  # env frames so far
     history: list[dict[str, Any]] = field(default_factory=list)  # one row per update
+    workers: Workers = field(default_factory=Workers)  # this process among DD-PPO's workers
+    #: the minibatch forward: UpdateForward, wrapped in DDP when there are several workers
+    forward: nn.Module | None = None
     #: best.pt's: the highest rollout episode success of the updates between two checkpoints
     best_success: float | None = None
     saved_rows: int = 0  # history rows already judged for best.pt
@@ -230,10 +250,14 @@ class Learner:
         return self.ac.agent
 
     def progress(self) -> dict[str, Any]:
-        """The loop state a checkpoint holds (with the weights, optimiser and RNG)."""
+        """The loop state a checkpoint holds (with the weights, optimiser and RNG): every
+        worker's RNG states (``worker_rng``, in rank order; a collective: all workers call
+        it), rank zero's also as ``generator`` / ``torch_rng`` for a one-process resume."""
         return {"update": self.update, "global_step": self.global_step,
                 "generator": self.generator.get_state(), "history": self.history,
-                "best_success": self.best_success}
+                "best_success": self.best_success,
+                "worker_rng": self.workers.gather({"generator": self.generator.get_state(),
+                                                   "torch_rng": torch.get_rng_state()})}
 
 
 @dataclass
@@ -243,9 +267,11 @@ class Rollout:
     start_state: AgentState  # every lane's state at the rollout's start, for the replay
     episodes: list[dict[str, float]] = field(default_factory=list)  # finished in it
     env_seconds: float = 0.0  # waiting for the envs
+    steps: int = 0  # steps per env collected: num_steps, fewer if DD-PPO preempted it
+    planned: int = 0  # num_steps
 
 
-def check_ppo_config(p: Any) -> None:
+def check_ppo_config(p: Any, workers: Workers | None = None) -> None:
     if p.num_envs < 1 or p.num_steps < 1:
         raise ValueError(f"ppo.num_envs={p.num_envs} and ppo.num_steps={p.num_steps} must be "
                          ">= 1")
@@ -254,13 +280,31 @@ def check_ppo_config(p: Any) -> None:
                          f"ppo.num_envs={p.num_envs} (minibatches are whole envs)")
     if p.env_groups < 1 or p.num_envs % p.env_groups:
         raise ValueError(f"ppo.env_groups={p.env_groups} must divide ppo.num_envs={p.num_envs}")
+    if not 0.0 < p.preempt_fraction <= 1.0 or not 0.0 < p.preempt_min_steps <= 1.0:
+        raise ValueError(f"ppo.preempt_fraction={p.preempt_fraction} and ppo.preempt_min_steps="
+                         f"{p.preempt_min_steps} must be in (0, 1]")
+    if (workers is not None and workers.distributed and p.preempt_fraction < 1.0
+            and p.env_groups > 1):
+        raise ValueError("ppo.env_groups > 1 with straggler preemption (ppo.preempt_fraction < "
+                         "1) is not supported: set one of them back (env_groups=1 or "
+                         "preempt_fraction=1.0)")
 
 
-def make_learner(cfg: DictConfig) -> Learner:
+def learner_device(cfg: DictConfig) -> torch.device:
+    """The learner's device; under torchrun a CUDA learner takes its ``LOCAL_RANK``'s GPU."""
+    device = resolve_device(cfg.device)
+    if device.type == "cuda" and device.index is None and "LOCAL_RANK" in os.environ:
+        device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+    return device
+
+
+def make_learner(cfg: DictConfig, workers: Workers | None = None,
+                 device: torch.device | None = None) -> Learner:
     """A fresh learner (from ``bc_checkpoint`` or scratch), or the one of ``ckpt_path`` with its
-    optimiser, RNG states and counters restored."""
+    optimiser, RNG states and counters restored (each DD-PPO worker its own RNG states)."""
     p = cfg.ppo
-    torch.manual_seed(cfg.seed)
+    workers = workers or Workers()
+    torch.manual_seed(cfg.seed)  # the same initial weights on every worker
     resume = resolve_checkpoint(cfg.ckpt_path, ".pt")
     if resume is not None:
         ac, model_cfg, ckpt = load_actor_critic(resume)
@@ -268,17 +312,26 @@ def make_learner(cfg: DictConfig) -> Learner:
     else:
         ac, model_cfg, source = build_actor_critic(cfg)
         ckpt = None
-    device = resolve_device(cfg.device)
+    device = device or learner_device(cfg)
     ac.to(device)
     params = [q for q in ac.parameters() if q.requires_grad]
     base_lr = p.lr_from_bc if cfg.bc_checkpoint and p.lr_from_bc is not None else p.lr
     learner = Learner(ac, model_cfg, source, torch.optim.Adam(params, lr=base_lr, eps=p.adam_eps),
                       params, base_lr, device,
-                      torch.Generator(device=device).manual_seed(cfg.seed))
+                      # each worker samples its own actions (rank 0: the one-process stream)
+                      torch.Generator(device=device).manual_seed(cfg.seed + 1_000_003
+                                                                 * workers.rank),
+                      workers=workers)
     if ckpt is not None:
         learner.optimizer.load_state_dict(ckpt["optimizer"])
-        torch.set_rng_state(ckpt["torch_rng"])
-        learner.generator.set_state(ckpt["generator"])
+        rng = ckpt.get("worker_rng") or []
+        mine = (rng[workers.rank] if len(rng) == workers.world_size
+                else {"torch_rng": ckpt["torch_rng"], "generator": ckpt["generator"]})
+        if len(rng) != workers.world_size and workers.distributed:
+            # another worker count than the checkpoint's: fresh streams per worker
+            mine = {"torch_rng": torch.get_rng_state(), "generator": learner.generator.get_state()}
+        torch.set_rng_state(mine["torch_rng"])
+        learner.generator.set_state(mine["generator"])
         learner.update, learner.global_step = int(ckpt["update"]), int(ckpt["global_step"])
         learner.history = list(ckpt.get("history", []))
         learner.best_success = ckpt.get("best_success")
@@ -308,7 +361,6 @@ def finish_group(learner: Learner, storage: RolloutStorage, ro: Rollout, g: EnvG
     ro.env_seconds += time.perf_counter() - te
     done = np.logical_or(term, trunc)
     storage.insert_step(t, *g.acted, reward, done, lanes=g.lanes)
-    learner.global_step += g.envs.num_envs
     g.starts = torch.as_tensor(done)
     if done.any():
         ro.episodes.extend(_finished_episodes(info, done))
@@ -317,15 +369,18 @@ def finish_group(learner: Learner, storage: RolloutStorage, ro: Rollout, g: EnvG
 
 
 def rollout(learner: Learner, groups: list[EnvGroup], storage: RolloutStorage,
-            num_steps: int) -> Rollout:
-    """1. ``num_steps`` steps of every env, no gradient, into ``storage``."""
+            num_steps: int, p: Any) -> Rollout:
+    """1. ``num_steps`` steps of every env, no gradient, into ``storage``; under DD-PPO fewer
+    when this worker is a straggler (``ppo.preempt_fraction`` of the workers finished and it
+    did ``ppo.preempt_min_steps`` of its steps: one env group only)."""
     learner.ac.eval()
     for g in groups:  # act's goal-embedding cache holds the previous parameters' values
         g.state.goal = None
-    ro = Rollout(AgentState.cat([g.state for g in groups]))  # a copy: lanes in order
+    ro = Rollout(AgentState.cat([g.state for g in groups]), planned=num_steps)  # a copy
     # After acting for group gi, wait for the group acted for before it (G > 1: its envs
     # stepped while this one was acted for); G = 1: act, then wait.
     G = len(groups)
+    workers, update = learner.workers, learner.update
     for t in range(num_steps):
         for gi, g in enumerate(groups):
             act_group(learner, storage, g, t)
@@ -334,8 +389,14 @@ def rollout(learner: Learner, groups: list[EnvGroup], storage: RolloutStorage,
                 finish_group(learner, storage, ro, groups[h], t)
             elif t > 0:
                 finish_group(learner, storage, ro, groups[h], t - 1)
+        ro.steps = t + 1
+        if G == 1 and workers.preempted(update, t, num_steps, p.preempt_fraction,
+                                        p.preempt_min_steps):
+            break
     for h in range(1, G):
         finish_group(learner, storage, ro, groups[h], num_steps - 1)
+    if ro.steps == num_steps:
+        workers.finished_rollout(update)
     return ro
 
 
@@ -360,6 +421,7 @@ def ppo_update(learner: Learner, storage: RolloutStorage, ro: Rollout, adv: Tens
     """3. replay the rollout's graphs once; 4. epochs x minibatches of whole envs. Returns the
     per-minibatch statistics and the replay's log-probability error (before any step: ~0)."""
     p, agent, ac, device = cfg.ppo, learner.agent, learner.ac, learner.device
+    workers, forward = learner.workers, learner.forward or UpdateForward(ac)
     ac.train()
     batch = storage.batch(device)
     with torch.no_grad():
@@ -378,7 +440,7 @@ def ppo_update(learner: Learner, storage: RolloutStorage, ro: Rollout, adv: Tens
         for s in range(0, B, per_mb):
             lanes = perm[s:s + per_mb]
             sub = {k: v[lanes] for k, v in batch.items()}
-            o, _ = agent.forward_memory(sub, mem.select(lanes), ro.start_state.select(lanes))
+            o, values = forward(sub, mem.select(lanes), ro.start_state.select(lanes))
             logp_all = F.log_softmax(o.logits.float(), -1)
             newlogp = logp_all.gather(-1, actions[lanes][..., None]).squeeze(-1)
             logratio = newlogp - old_logp[lanes]
@@ -389,22 +451,29 @@ def ppo_update(learner: Learner, storage: RolloutStorage, ro: Rollout, adv: Tens
                 stats["approx_kl"].append(float(((ratio - 1) - logratio).mean()))
                 stats["clipfrac"].append(float(((ratio - 1).abs() > p.clip_coef).float().mean()))
             mb_adv = adv_bt[lanes]
-            if p.norm_adv:
+            if p.norm_adv and not workers.distributed:
                 mb_adv = normalize_advantages(mb_adv)
+            elif p.norm_adv:  # over the workers' minibatches together, as one process would
+                mean, var = workers.mean_and_var(mb_adv)
+                mb_adv = (mb_adv - mean) / (var.sqrt() + 1e-8)
             aux_loss = (F.mse_loss(o.progress.float(), progress_t[lanes])
                         + F.mse_loss(o.goal_sensor.float(), goal_t[lanes]))
             terms = ppo_loss(ratio=ratio, advantages=mb_adv, log_probs=logp_all,
-                             values=ac.value(o.features), old_values=old_v[lanes],
+                             values=values, old_values=old_v[lanes],
                              returns=ret_bt[lanes], aux=aux_loss, clip_coef=p.clip_coef,
                              clip_vloss=p.clip_vloss, vf_coef=p.vf_coef, ent_coef=p.ent_coef,
                              aux_coef=p.aux_coef)
             loss = terms.loss
             if cfg.debug_nan_at_update is not None and update == cfg.debug_nan_at_update:
                 loss = loss * float("nan")
-            if not torch.isfinite(loss):
+            # a collective: every worker stops at the same minibatch, none waits on the others
+            if workers.sum(0.0 if bool(torch.isfinite(loss)) else 1.0) > 0:
                 last = newest_checkpoint(ckpt_dir, ".pt") if ckpt_dir.is_dir() else None
+                where = (f", on one of {workers.world_size} workers"
+                         if workers.distributed else "")
                 raise NonFiniteLossError(
-                    f"non-finite PPO loss at update {update} (frame {learner.global_step}): "
+                    f"non-finite PPO loss at update {update} (frame {learner.global_step}"
+                    f"{where}): "
                     f"pg {terms.policy.item():.4g}, value {terms.value.item():.4g}, "
                     f"aux {terms.aux.item():.4g}; stopped before the optimiser step. "
                     f"Last good checkpoint: {last or 'none yet'}")
@@ -416,7 +485,8 @@ def ppo_update(learner: Learner, storage: RolloutStorage, ro: Rollout, adv: Tens
                              ("value_loss", terms.value), ("entropy", terms.entropy),
                              ("aux_loss", terms.aux), ("grad_norm", grad_norm)):
                 stats[key].append(float(val.detach()))
-        if p.target_kl is not None and stats["approx_kl"][-1] > p.target_kl:
+        # every worker must stop together (each backward is a collective): the mean KL decides
+        if p.target_kl is not None and workers.mean(stats["approx_kl"][-1]) > p.target_kl:
             break
     return stats, replay_error
 
@@ -424,20 +494,27 @@ def ppo_update(learner: Learner, storage: RolloutStorage, ro: Rollout, adv: Tens
 def log_row(learner: Learner, storage: RolloutStorage, ro: Rollout, returns: Tensor,
             stats: dict[str, list[float]], replay_error: float | None, lr: float,
             seconds: float, rollout_seconds: float) -> dict[str, Any]:
-    """The update's row of ``history`` (metrics.json, the logger): speeds, losses, episodes."""
-    B, T = storage.B, storage.T
+    """The update's row of ``history`` (metrics.json, the logger): speeds, losses, episodes
+    (``ro.episodes``: every worker's); every worker computes it (its figures are collectives)."""
+    B, T, workers = storage.B, storage.T, learner.workers
+    frames = workers.sum(B * T)  # this update's, over the workers
     y, v = returns.flatten(), storage.values.flatten()
     var_y = float(y.var())
     explained = float("nan") if var_y == 0 else 1.0 - float((y - v).var()) / var_y
     row: dict[str, Any] = {
         "update": learner.update + 1, "frames": learner.global_step, "lr": lr,
-        "sps": B * T / seconds, "env_fraction": ro.env_seconds / seconds,
+        "sps": frames / seconds, "env_fraction": ro.env_seconds / seconds,
         "env_seconds": ro.env_seconds, "act_seconds": rollout_seconds - ro.env_seconds,
         "update_seconds": seconds - rollout_seconds,
         "explained_variance": explained, "replay_logprob_error": replay_error,
         "episodes": len(ro.episodes),
         **{k: float(np.mean(vals)) for k, vals in stats.items()},
     }
+    if workers.distributed:
+        row.update(workers=workers.world_size,
+                   preempted_workers=int(workers.sum(float(ro.steps < ro.planned))),
+                   rollout_steps_mean=workers.mean(ro.steps),
+                   weight_spread=workers.weight_spread(learner.params))
     if ro.episodes:
         for key in ("success", "spl", "soft_spl", "steps"):
             row[f"episode_{key}"] = float(np.mean([e[key] for e in ro.episodes]))
@@ -455,7 +532,9 @@ def save_progress(learner: Learner, ckpt_dir: Path, cfg: DictConfig, final: bool
                                       or success > learner.best_success)
     if better:
         learner.best_success = success
-    progress = learner.progress()
+    progress = learner.progress()  # every worker's RNG: a collective
+    if not learner.workers.is_main:  # rank zero writes (the workers hold the same weights)
+        return
     save_checkpoint(ckpt_dir / f"update_{learner.update}.pt", learner.ac, learner.model_cfg,
                     learner.optimizer, progress)
     if better:
@@ -464,20 +543,41 @@ def save_progress(learner: Learner, ckpt_dir: Path, cfg: DictConfig, final: bool
     _prune(ckpt_dir, cfg.checkpoint.keep)
 
 
+def wrap_for_update(learner: Learner) -> nn.Module:
+    """The minibatch forward: DDP over :class:`UpdateForward` with several workers (its
+    backward averages the gradients; its construction broadcasts rank zero's weights), the
+    plain module with one."""
+    module = UpdateForward(learner.ac)
+    if not learner.workers.distributed:
+        return module
+    from torch.nn.parallel import DistributedDataParallel
+
+    cuda = learner.device.type == "cuda"
+    # static_graph: the same parameters take part in every minibatch (an agent variant that
+    # leaves one out of the loss is handled without a graph traversal per step); buffers (the
+    # frozen encoders') are synced at construction and never trained
+    return DistributedDataParallel(module, device_ids=[learner.device.index] if cuda else None,
+                                   static_graph=True, forward_sync_buffers=False)
+
+
 def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
     p = cfg.ppo
-    check_ppo_config(p)
+    device = learner_device(cfg)
+    workers = distributed.init(device)  # one process without torchrun
+    check_ppo_config(p, workers)
+    out = Path(workers.gather(str(out))[0])  # rank zero's run directory for every worker
     set_threads(cfg.num_threads)
     # while the envs wait for the update, the learner may use their cores too
     rollout_threads = torch.get_num_threads()
     update_threads = int(cfg.update_threads or rollout_threads)
-    learner = make_learner(cfg)
+    learner = make_learner(cfg, workers, device)
     agent = learner.agent
-    B, T, G = int(p.num_envs), int(p.num_steps), int(p.env_groups)
-    num_updates = max(1, int(p.total_frames) // (B * T))
+    B, T, G = int(p.num_envs), int(p.num_steps), int(p.env_groups)  # B: per worker
+    num_updates = max(1, int(p.total_frames) // (B * T * workers.world_size))
     resumed_rows = len(learner.history)
     ckpt_dir = out / cfg.checkpoint.dirname
-    logger = hydra.utils.instantiate(cfg.logger) if cfg.get("logger") else None
+    logger = (hydra.utils.instantiate(cfg.logger) if cfg.get("logger") and workers.is_main
+              else None)
     if logger is not None:
         logger.log_hyperparams(flatten(plain_config(cfg)))
     groups: list[EnvGroup] = []
@@ -489,30 +589,36 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
         fitted = 0
         if agent.graph_encoders is not None and not bool(agent.graph_encoders.fitted):
             fitted = fit_on_env_walks(agent, [g.envs for g in groups], cfg.fit_frames, cfg.seed)
-        for gi, g in enumerate(groups):  # env i of the run gets seed + i, whatever G
-            g.reset(cfg.seed + 7919 * (learner.update + 1) + gi * B // G)
+        workers.broadcast_module(learner.ac)  # rank zero's fit and weights everywhere
+        learner.forward = wrap_for_update(learner)
+        first_env = workers.rank * B  # env i of the run (over all workers) gets seed + i
+        for gi, g in enumerate(groups):
+            g.reset(cfg.seed + 7919 * (learner.update + 1) + first_env + gi * B // G)
         storage = RolloutStorage(T, B, pin_memory=learner.device.type == "cuda")
         t_start = time.perf_counter()
         stop_reason = "total_frames"
         from tqdm import tqdm
 
-        bar = tqdm(total=num_updates, initial=learner.update, disable=not cfg.progress,
-                   unit="update")
+        bar = tqdm(total=num_updates, initial=learner.update,
+                   disable=not (cfg.progress and workers.is_main), unit="update")
         for update in range(learner.update, num_updates):
             t0 = time.perf_counter()
             lr = learner.base_lr * (1.0 - update / num_updates) if p.anneal_lr else learner.base_lr
             for group in learner.optimizer.param_groups:
                 group["lr"] = lr
-            ro = rollout(learner, groups, storage, T)
+            ro = rollout(learner, groups, storage, T, p)
+            used = storage.truncated(ro.steps)
+            ro.episodes = [e for mine in workers.gather(ro.episodes) for e in mine]
+            learner.global_step += int(workers.sum(B * ro.steps))
             rollout_seconds = time.perf_counter() - t0
-            adv, returns = advantages(learner, groups, storage, p)
+            adv, returns = advantages(learner, groups, used, p)
             if update_threads != rollout_threads:
                 torch.set_num_threads(update_threads)
-            stats, replay_error = ppo_update(learner, storage, ro, adv, returns, cfg, update,
+            stats, replay_error = ppo_update(learner, used, ro, adv, returns, cfg, update,
                                              ckpt_dir)
             if update_threads != rollout_threads:
                 torch.set_num_threads(rollout_threads)
-            row = log_row(learner, storage, ro, returns, stats, replay_error, lr,
+            row = log_row(learner, used, ro, returns, stats, replay_error, lr,
                           time.perf_counter() - t0, rollout_seconds)
             learner.history.append(row)
             learner.update = update + 1
@@ -524,15 +630,23 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
             bar.set_postfix(sps=f"{row['sps']:.0f}",
                             success=f"{row.get('episode_success', float('nan')):.2f}")
             last_update = learner.update == num_updates
-            timed_out = (cfg.max_minutes is not None
-                         and time.perf_counter() - t_start > 60 * cfg.max_minutes)
+            # rank zero's clock decides, so every worker stops after the same update
+            timed_out = bool(workers.gather(cfg.max_minutes is not None and time.perf_counter()
+                                            - t_start > 60 * cfg.max_minutes)[0])
             save_progress(learner, ckpt_dir, cfg, final=last_update or timed_out)
+            if cfg.debug_kill_at_update == learner.update:  # a killed worker (tests a resume)
+                workers.barrier()  # rank zero's checkpoint of this update is on disk
+                if workers.rank == cfg.debug_kill_rank:
+                    os.kill(os.getpid(), signal.SIGKILL)
             if timed_out and not last_update:
                 stop_reason = "max_minutes"
                 break
         bar.close()
-        save_checkpoint(ckpt_dir / "last.pt", learner.ac, learner.model_cfg, learner.optimizer,
-                        learner.progress())
+        progress = learner.progress()
+        if workers.is_main:
+            save_checkpoint(ckpt_dir / "last.pt", learner.ac, learner.model_cfg,
+                            learner.optimizer, progress)
+        workers.barrier()
     finally:
         for g in groups:
             g.envs.close()
@@ -544,7 +658,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
     metrics.update({
         "source": learner.source, "updates": len(history), "frames": learner.global_step,
         "num_envs": B, "env_groups": G, "num_steps": T, "stop_reason": stop_reason,
-        "device": str(learner.device),
+        "workers": workers.world_size, "device": str(learner.device),
         "sps": float(np.mean([r["sps"] for r in new_rows])) if new_rows else float("nan"),
         "seconds": elapsed, "descriptor_fit_frames": fitted, "lr": learner.base_lr,
         "checkpoint": str(ckpt_dir / "last.pt"),
@@ -556,6 +670,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
     })
     finish_logging(logger, {k: v for k, v in metrics.items() if k != "history"},
                    learner.global_step)
+    distributed.shutdown(workers)
     return metrics
 
 
@@ -599,6 +714,9 @@ def summarize_history(history: list[dict[str, Any]], fraction: float = 0.25) -> 
 def main(cfg: DictConfig) -> dict[str, Any]:
     out = run_dir()
     metrics = finetune(cfg, out)
+    if int(os.environ.get("RANK", "0")) != 0:  # DD-PPO: rank zero writes metrics.json
+        return metrics
+    out = Path(metrics["checkpoint"]).parent.parent  # rank zero's run directory
     write_metrics(out, metrics)
     print(f"tsgm-finetune: {metrics['updates']} updates, {metrics['frames']} frames, "
           f"{metrics['sps']:.1f} frames/s; success {metrics.get('success_first', float('nan')):.2f}"

@@ -75,6 +75,11 @@ class PPOConfig:
     #: random episodes end after ~4 steps, almost never near the goal, and PPO's first lesson
     #: is to stop at once; -3 (STOP ~1.6 %) lets random episodes wander and find the goal
     stop_logit_bias: float = 0.0
+    #: DD-PPO (torchrun): once this fraction of the workers finished their rollout, the others
+    #: stop theirs early (stragglers preempted; 1.0: never). num_envs is per worker
+    preempt_fraction: float = 0.6
+    #: ... but only after this fraction of num_steps (DD-PPO's 0.25)
+    preempt_min_steps: float = 0.25
 
 
 @dataclass
@@ -100,6 +105,9 @@ class FinetuneConfig:
     log_every_n_updates: int = 1
     progress: bool = True
     debug_nan_at_update: int | None = None  # test hook: NaN loss at this update
+    #: test hook: SIGKILL worker ``debug_kill_rank`` after update N's checkpoint (a killed job)
+    debug_kill_at_update: int | None = None
+    debug_kill_rank: int = 0
     model: ModelConfig = field(default_factory=ModelConfig)  # used from scratch only
     env: FinetuneEnvConfig = field(default_factory=FinetuneEnvConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)

@@ -13,6 +13,7 @@ tensors of every step without storing one copy per step.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping
 from typing import Any
 
@@ -47,6 +48,27 @@ class RolloutStorage:
         self.dones = torch.zeros(shape, dtype=torch.bool)  # the episode ended after step t
         self.progress = torch.zeros(shape)
         self.goal_sensor = torch.zeros(shape)
+
+    _STEP_FIELDS = ("prev_action", "starts", "actions", "logprobs", "values", "rewards",
+                    "dones", "progress", "goal_sensor")
+
+    def _view(self, index: tuple[slice | Tensor, ...], steps: int, envs: int) -> RolloutStorage:
+        out = copy.copy(self)
+        out.T, out.B = steps, envs
+        out.obs = {k: v[index] for k, v in self.obs.items()}
+        for name in self._STEP_FIELDS:
+            setattr(out, name, getattr(self, name)[index])
+        return out
+
+    def truncated(self, steps: int) -> RolloutStorage:
+        """The first ``steps`` steps (a DD-PPO worker preempted before ``T``), as views."""
+        if not 1 <= steps <= self.T:
+            raise ValueError(f"steps={steps} outside 1..{self.T}")
+        return self if steps == self.T else self._view((slice(0, steps),), steps, self.B)
+
+    def select(self, lanes: slice) -> RolloutStorage:
+        """The envs ``lanes`` only (views): one worker's share of a rollout."""
+        return self._view((slice(None), lanes), self.T, len(range(self.B)[lanes]))
 
     def insert_observation(self, t: int, obs: Mapping[str, Any], prev_action: Tensor,
                            starts: Tensor, progress: np.ndarray, goal_sensor: np.ndarray,

@@ -432,6 +432,7 @@ class BCModule(L.LightningModule):
         # run would otherwise carry its whole history in every checkpoint); totals over all
         self.history: list[dict[str, Any]] = []
         self.totals = {"steps": 0, "samples": 0, "seconds": 0.0, "memory_seconds": 0.0}
+        self.episodes_seen: set[int] = set()  # this rank's training episodes (this run)
         self._keep = 1000
         self._lanes: AgentState | None = None
         self._pending_lanes: dict[str, Any] | None = None
@@ -497,16 +498,23 @@ class BCModule(L.LightningModule):
             )
         counts = step_counts(out, batch)
         n = max(counts["n"], 1)
+        keys = batch["episode_key"]
+        self.episodes_seen.update(int(k) for k in keys[keys >= 0].tolist())
         record = {**counts, **{k: float(v.detach()) for k, v in losses.items()},
                   "step": int(self.global_step), "epoch": int(self.current_epoch),
                   "episodes": batch["episode_key"].tolist(), "memory_seconds": t1 - t0,
                   "model_seconds": time.perf_counter() - t1}
+        if self.trainer.world_size > 1:  # the loss DDP's averaged gradient descends: all ranks'
+            record["loss_rank"] = record["loss"]
+            record["loss"] = float(self.trainer.strategy.reduce(losses["loss"].detach(),
+                                                                reduce_op="mean"))
         self.history.append(record)
         if len(self.history) > 2 * self._keep:
             del self.history[self._keep]  # keep the first and the last `_keep` records
         self.totals["steps"] += 1
         self.totals["samples"] += counts["n"]
-        self.log("train/loss", losses["loss"], prog_bar=True, batch_size=n)
+        self.log("train/loss", losses["loss"], prog_bar=True, batch_size=n,
+                 sync_dist=self.trainer.world_size > 1)
         for k in ("loss_action", "loss_progress", "loss_goal_sensor", "loss_goal_direction",
                   "loss_path_direction", "loss_distance"):
             if k in losses:
@@ -718,6 +726,23 @@ def _feature_device(cfg: DictConfig) -> str | None:
     return None
 
 
+def rank_episodes(trainer: L.Trainer, seen: set[int]) -> dict[str, Any]:
+    """How the ranks shared the training episodes (every rank calls it): how many each
+    played, and how many more than one rank played (0: the lane sampler's disjoint shards)."""
+    per_rank = [sorted(seen)]
+    if trainer.world_size > 1:
+        import torch.distributed as dist
+
+        per_rank = [None] * trainer.world_size
+        dist.all_gather_object(per_rank, sorted(seen))
+    counts: dict[int, int] = {}
+    for episodes in per_rank:
+        for e in episodes:
+            counts[e] = counts.get(e, 0) + 1
+    return {"world_size": trainer.world_size, "episodes": [len(e) for e in per_rank],
+            "shared_episodes": sum(1 for c in counts.values() if c > 1)}
+
+
 def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     """The stage: data, agent, training, checkpoints, ``metrics.json`` (returned)."""
     from tsgm.utils import write_metrics
@@ -854,6 +879,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         "schedule_steps": None if module.time_schedule is None else module.time_schedule.total,
         **chosen,
     }
+    metrics["ranks"] = rank_episodes(trainer, module.episodes_seen)  # a collective
     if trainer.is_global_zero:  # one metrics.json (DDP: rank 0's lanes and figures)
         write_metrics(out, metrics)
     if logger is not None:
