@@ -28,7 +28,7 @@ eval_figures: 2             # trajectory figures per learned agent (into the rep
 bounds: true                # oracle and random too
 seed: 0
 launcher: local             # local | submitit_local | submitit_slurm: each step one job, submitted when the one before finished
-launcher_params: {}         # submitit's: timeout_min, slurm_partition, gpus_per_node, cpus_per_task, mem_gb, ...
+launcher_params: null       # a mapping of submitit's: timeout_min, slurm_partition, gpus_per_node, cpus_per_task, mem_gb, ...
 # extra overrides per step kind (collect, pretrain_object, pretrain_image, train, finetune,
 # evaluate, report), each [] in the schema; on a shell: 'extra.train=["trainer.max_steps=50"]'
 

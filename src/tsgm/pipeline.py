@@ -98,7 +98,7 @@ class PipelineConfig:
     #: pipeline process is the light driver of dependent jobs); launcher_params go to
     #: submitit's update_parameters (timeout_min, slurm_partition, gpus_per_node, ...)
     launcher: str = "local"
-    launcher_params: dict[str, Any] = field(default_factory=dict)
+    launcher_params: Any = None  # a mapping (untyped: 'launcher_params={...}' replaces it)
     #: extra overrides per step kind (EXTRA_KINDS), each an empty list until given, so
     #: ``'extra.collect=["episodes_per_house=52"]'`` needs no ``+`` and a misspelt kind fails
     extra: dict[str, list[str]] = field(default_factory=lambda: {k: [] for k in EXTRA_KINDS})

@@ -340,7 +340,7 @@ class GraphEncoders(nn.Module):
         idx = mask.flatten().nonzero().squeeze(1).to(dev)
         rgb, depth = batch["rgb"].flatten(0, 1), batch["depth"].flatten(0, 1)
         boxes, dmask = batch["det_boxes"].flatten(0, 1), batch["det_mask"].flatten(0, 1)
-        for c in idx.split(chunk):
+        for c in idx.split(chunk) if idx.numel() else ():  # a batch of idle lanes: no frame
             ci = c.to(rgb.device)
             fi, fo = self.encode_frames(rgb[ci].to(dev), depth[ci].to(dev), boxes[ci].to(dev),
                                         dmask[ci].to(dev))

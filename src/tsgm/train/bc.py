@@ -889,8 +889,11 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         close_logger(logger)
     tr = metrics["train"]
     if tr and trainer.is_global_zero:
-        print(f"step {metrics['steps']}: loss {tr['loss']:.4f} (first "
-              f"{metrics['train_first']['loss']:.4f}), action accuracy "
+        def fmt(x: float | None) -> str:  # None: the last steps' lanes held no sample
+            return "n/a" if x is None else f"{x:.4f}"
+
+        print(f"step {metrics['steps']}: loss {fmt(tr['loss'])} (first "
+              f"{fmt(metrics['train_first']['loss'])}), action accuracy "
               f"{tr['action_accuracy']:.3f}, {metrics['samples_per_second'] or 0:.1f} samples/s; "
               f"wrote {out}/metrics.json")
     va, bl = metrics["val"], base["val_baselines"]
