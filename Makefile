@@ -54,14 +54,18 @@ explore: install
 	$(VENV)/bin/tsgm-explore
 	$(VENV)/bin/tsgm-draw-graph
 
+# one pytest-xdist worker per core (most tests are single-threaded stage runs); a test file's
+# tests stay on one worker (--dist loadfile), so module fixtures such as the wheel build run once
+PYTEST := $(VENV)/bin/pytest -n auto --dist loadfile -q
+
 test: install
-	$(VENV)/bin/pytest -m "not slow" -q
+	$(PYTEST) -m "not slow"
 
 test-slow: install
-	$(VENV)/bin/pytest -m slow -q
+	$(PYTEST) -m slow
 
 test-all: install
-	$(VENV)/bin/pytest -q
+	$(PYTEST)
 
 lint: install
 	$(VENV)/bin/ruff check src tests benchmarks

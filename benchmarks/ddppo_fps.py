@@ -1,7 +1,8 @@
 """DD-PPO frames/s at 1 and 2 workers (torchrun, gloo on the CPU), one env per worker.
 
 Each worker steps its own env in its own process (``env.vector=sync``: the env lives in the
-worker, so N workers use N cores) and runs its own learner; DDP averages the gradients. The
+worker, so N workers use N cores, one torch thread each) and runs its own learner; DDP
+averages the gradients. The
 figure is the whole job's frames per wall second over its updates (``metrics.json``'s
 ``sps``, frames summed over the workers), and the scaling ratio is 2 workers' over 1's (2.0
 at perfect scaling). Machines are noisy: compare within one run.
@@ -27,8 +28,10 @@ def run(workers: int, preset: str, steps: int, updates: int, out: Path) -> dict:
     frames = workers * steps * updates  # one env per worker
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone",
            f"--nproc_per_node={workers}", FINETUNE, f"preset={preset}", "ppo.num_envs=1",
-           "ppo.num_minibatches=1", f"ppo.num_steps={steps}", f"ppo.total_frames={frames}",
-           "env.vector=sync", "num_threads=1", "progress=false", "ppo.preempt_fraction=1.0",
+           "ppo.num_minibatches=1", "ppo.env_groups=1", f"ppo.num_steps={steps}",
+           f"ppo.total_frames={frames}",
+           "env.vector=sync", "num_threads=1", "update_threads=1", "progress=false",
+           "ppo.preempt_fraction=1.0",
            "checkpoint.every_n_updates=1000", f"hydra.run.dir={out}"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     res = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -40,7 +43,6 @@ def run(workers: int, preset: str, steps: int, updates: int, out: Path) -> dict:
     seconds = sum(per_update / r["sps"] for r in rows)  # each row's sps: all workers' frames
     sps = per_update * len(rows) / seconds
     return {"workers": workers, "frames": m["frames"], "sps": sps,
-            "env_fraction": sum(r["env_fraction"] for r in rows) / len(rows),
             "weight_spread": max(r.get("weight_spread", 0.0) for r in m["history"])}
 
 
@@ -58,11 +60,11 @@ def main() -> None:
     base = results[0]["sps"]
     print(f"DD-PPO, preset={args.preset}, 1 env per worker, {args.steps} steps x "
           f"{args.updates} updates (the first update left out)\n")
-    print("| workers | frames | frames/s | vs 1 worker | env fraction | weight spread |")
-    print("|---|---|---|---|---|---|")
+    print("| workers | frames | frames/s | vs 1 worker | weight spread |")
+    print("|---|---|---|---|---|")
     for r in results:
         print(f"| {r['workers']} | {r['frames']} | {r['sps']:.1f} | {r['sps'] / base:.2f}x | "
-              f"{r['env_fraction']:.2f} | {r['weight_spread']:.1e} |")
+              f"{r['weight_spread']:.1e} |")
 
 
 if __name__ == "__main__":
