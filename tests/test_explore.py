@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from stages import run_stage
@@ -33,6 +34,7 @@ def test_config_typo_fails_before_running_and_names_the_key(tmp_path):
     assert res.returncode != 0 and "num_episodes" in res.stderr
 
 
+@pytest.mark.slow  # ~23 s of rendering
 def test_explore_an_aliased_house_draws_its_look_alike_rooms(tmp_path):
     """aliasing=high: house 1000's bathrooms 0 and 1 at the same pose are the same picture
     without objects (mean |RGB difference| < 1 of 255) and differ with them (> 3)."""

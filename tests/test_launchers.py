@@ -1,6 +1,6 @@
 """Hydra's launchers (the ``launchers`` extra): a 2-job joblib multirun of local parallel jobs;
-(slow) a submitit_local multirun, as submitit_slurm runs on a cluster; and ``tsgm-pipeline
-launcher=...`` handing a step's command to submitit as a job."""
+(slow) a submitit_local multirun, as submitit_slurm runs on a cluster; and (slow)
+``tsgm-pipeline launcher=...`` handing a step's command to submitit as a job."""
 
 from __future__ import annotations
 
@@ -44,6 +44,7 @@ def test_a_submitit_local_multirun_completes(tmp_path):
     assert (tmp_path / "sweep" / ".submitit").is_dir()  # the jobs' submitit files
 
 
+@pytest.mark.slow  # ~25 s: two submitit jobs
 def test_the_pipeline_hands_a_step_to_a_submitit_job(tmp_path):
     pytest.importorskip("submitit")
     cfg = compose_stage("pipeline", tmp_path, "launcher=submitit_local",

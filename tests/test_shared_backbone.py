@@ -134,6 +134,7 @@ def cache_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("shared_cache")
 
 
+@pytest.mark.slow  # ~28 s: a whole pretraining stage
 def test_image_stage_trains_its_branch_on_the_frozen_backbone(tmp_path, cache_dir):
     torch.manual_seed(3)
     # the smoke preset's trunk: width 16, RGB-D, GroupNorm
