@@ -171,6 +171,7 @@ def test_tsgm_train_smoke_runs_standalone(smoke_train_run):
     assert m["train"]["loss"] < m["train_first"]["loss"]  # it learns something on 2 episodes
 
 
+@pytest.mark.slow  # ~19 s: a 4-job multirun
 def test_multirun_sweeps_and_groups_runs(tiny_data, tmp_path):
     sweep = tmp_path / "sweep"
     res = run_stage("train", ["-m", "model/mixer=none,cross", "seed=0,1", "preset=smoke",

@@ -81,7 +81,7 @@ def test_two_updates_replay_exact_diagnostics_and_checkpoint(tmp_path):
     env.close()
 
 
-@pytest.mark.parametrize("vector", ["sync", "async"])
+@pytest.mark.parametrize("vector", ["sync", pytest.param("async", marks=pytest.mark.slow)])
 def test_env_groups_stepped_in_turn_give_the_same_run(tmp_path, vector):
     """ppo.env_groups=2: two vector envs of one env each, the learner acting for one while the
     other steps (async processes), give the run of one vector env of two: same episodes and

@@ -7,6 +7,7 @@ import csv
 import json
 
 import numpy as np
+import pytest
 
 from stages import run_stage
 
@@ -23,6 +24,7 @@ def _check(loc: dict, rows: int) -> None:
     assert loc["no_objects"]["object_nodes"] == 0  # ... the image-only one none
 
 
+@pytest.mark.slow  # ~20 s: the experiment end to end
 def test_localization_stage_writes_both_variants(tmp_path):
     out = tmp_path / "loc"
     res = run_stage("evaluate", ["preset=smoke", "localization=true", "max_episodes=2",
@@ -88,6 +90,7 @@ def test_return_trip_revisits_places():
         assert s["revisit_newest_node"] < s["revisit_accuracy"], (v, s)
 
 
+@pytest.mark.slow  # ~18 s: the experiment end to end
 def test_a_trained_agent_can_drive_the_experiment(tmp_path, smoke_checkpoint):
     """agent=checkpoint: both graphs are built along the smoke agent's own trajectory (sampled,
     30 steps at most) and its own attention / current-node measure is reported beside them."""

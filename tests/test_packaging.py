@@ -93,6 +93,7 @@ def test_the_readme_environment_example_runs_from_the_wheel(installed):
     assert shape == [64, 252, 3] and terminated is False  # one step of a test_mini episode
 
 
+@pytest.mark.slow  # ~20 s: two stages from the wheel
 def test_evaluate_and_train_run_from_the_wheel_outside_the_checkout(installed):
     bin_dir = installed["site"] / "bin"
     _run(installed, [str(bin_dir / "tsgm-evaluate"), "agent=oracle", "episodes=test_mini",
