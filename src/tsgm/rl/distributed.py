@@ -53,20 +53,20 @@ class Workers:
     def mean(self, value: float) -> float:
         return self.sum(value) / self.world_size
 
-    def mean_and_var(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean and (unbiased) variance of ``x`` pooled over every worker's elements, as one
-        process holding all of them would compute (habitat's ``distributed_var_mean``)."""
-        n = torch.tensor([x.numel()], dtype=torch.float64, device=x.device)
-        s = x.double().sum().reshape(1)
-        if self.distributed:
-            stats = torch.cat([n, s])
-            dist.all_reduce(stats)
-            n, s = stats[:1], stats[1:]
-        mean = s / n
-        sq = ((x.double() - mean) ** 2).sum().reshape(1)
-        if self.distributed:
-            dist.all_reduce(sq)
-        return mean.to(x.dtype).squeeze(0), (sq / (n - 1).clamp(min=1)).to(x.dtype).squeeze(0)
+    def mean_and_std(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and (sample) std of ``x`` pooled over every worker's elements, as one process
+        holding all of them would compute (habitat's ``distributed_var_mean``); one process:
+        ``x.mean()``, ``x.std()``."""
+        if not self.distributed:
+            return x.mean(), x.std()
+        stats = torch.stack([torch.tensor(float(x.numel()), dtype=torch.float64,
+                                          device=x.device), x.double().sum()])
+        dist.all_reduce(stats)
+        n, mean = stats[0], stats[1] / stats[0]
+        sq = ((x.double() - mean) ** 2).sum()
+        dist.all_reduce(sq)
+        std = (sq / (n - 1).clamp(min=1)).sqrt()
+        return mean.to(x.dtype), std.to(x.dtype)
 
     def gather(self, obj: Any) -> list[Any]:
         """Every worker's ``obj``, in rank order (pickled; small things: episode records,

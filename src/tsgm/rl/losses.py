@@ -22,9 +22,13 @@ __all__ = [
 ]
 
 
-def normalize_advantages(advantages: Tensor) -> Tensor:
-    """Zero mean, unit (sample) std over the minibatch."""
-    return (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+def normalize_advantages(advantages: Tensor, mean: Tensor | None = None,
+                         std: Tensor | None = None) -> Tensor:
+    """Zero mean, unit (sample) std over the minibatch; ``mean`` / ``std``: statistics taken
+    elsewhere (DD-PPO: over every worker's minibatch)."""
+    mean = advantages.mean() if mean is None else mean
+    std = advantages.std() if std is None else std
+    return (advantages - mean) / (std + 1e-8)
 
 
 def clipped_surrogate_loss(ratio: Tensor, advantages: Tensor, clip_coef: float) -> Tensor:

@@ -269,6 +269,7 @@ class Rollout:
     env_seconds: float = 0.0  # waiting for the envs
     steps: int = 0  # steps per env collected: num_steps, fewer if DD-PPO preempted it
     planned: int = 0  # num_steps
+    frames: int = 0  # every worker's env steps in it (set once the workers have reported)
 
 
 def check_ppo_config(p: Any, workers: Workers | None = None) -> None:
@@ -325,13 +326,15 @@ def make_learner(cfg: DictConfig, workers: Workers | None = None,
     if ckpt is not None:
         learner.optimizer.load_state_dict(ckpt["optimizer"])
         rng = ckpt.get("worker_rng") or []
-        mine = (rng[workers.rank] if len(rng) == workers.world_size
-                else {"torch_rng": ckpt["torch_rng"], "generator": ckpt["generator"]})
-        if len(rng) != workers.world_size and workers.distributed:
-            # another worker count than the checkpoint's: fresh streams per worker
-            mine = {"torch_rng": torch.get_rng_state(), "generator": learner.generator.get_state()}
-        torch.set_rng_state(mine["torch_rng"])
-        learner.generator.set_state(mine["generator"])
+        if len(rng) == workers.world_size:
+            mine = rng[workers.rank]
+        elif not workers.distributed:  # a checkpoint from before worker_rng existed
+            mine = {"torch_rng": ckpt["torch_rng"], "generator": ckpt["generator"]}
+        else:  # another worker count than the checkpoint's: keep the fresh per-worker streams
+            mine = None
+        if mine is not None:
+            torch.set_rng_state(mine["torch_rng"])
+            learner.generator.set_state(mine["generator"])
         learner.update, learner.global_step = int(ckpt["update"]), int(ckpt["global_step"])
         learner.history = list(ckpt.get("history", []))
         learner.best_success = ckpt.get("best_success")
@@ -451,11 +454,8 @@ def ppo_update(learner: Learner, storage: RolloutStorage, ro: Rollout, adv: Tens
                 stats["approx_kl"].append(float(((ratio - 1) - logratio).mean()))
                 stats["clipfrac"].append(float(((ratio - 1).abs() > p.clip_coef).float().mean()))
             mb_adv = adv_bt[lanes]
-            if p.norm_adv and not workers.distributed:
-                mb_adv = normalize_advantages(mb_adv)
-            elif p.norm_adv:  # over the workers' minibatches together, as one process would
-                mean, var = workers.mean_and_var(mb_adv)
-                mb_adv = (mb_adv - mean) / (var.sqrt() + 1e-8)
+            if p.norm_adv:  # over the workers' minibatches together, as one process would
+                mb_adv = normalize_advantages(mb_adv, *workers.mean_and_std(mb_adv))
             aux_loss = (F.mse_loss(o.progress.float(), progress_t[lanes])
                         + F.mse_loss(o.goal_sensor.float(), goal_t[lanes]))
             terms = ppo_loss(ratio=ratio, advantages=mb_adv, log_probs=logp_all,
@@ -496,14 +496,13 @@ def log_row(learner: Learner, storage: RolloutStorage, ro: Rollout, returns: Ten
             seconds: float, rollout_seconds: float) -> dict[str, Any]:
     """The update's row of ``history`` (metrics.json, the logger): speeds, losses, episodes
     (``ro.episodes``: every worker's); every worker computes it (its figures are collectives)."""
-    B, T, workers = storage.B, storage.T, learner.workers
-    frames = workers.sum(B * T)  # this update's, over the workers
+    workers = learner.workers
     y, v = returns.flatten(), storage.values.flatten()
     var_y = float(y.var())
     explained = float("nan") if var_y == 0 else 1.0 - float((y - v).var()) / var_y
     row: dict[str, Any] = {
         "update": learner.update + 1, "frames": learner.global_step, "lr": lr,
-        "sps": frames / seconds, "env_fraction": ro.env_seconds / seconds,
+        "sps": ro.frames / seconds, "env_fraction": ro.env_seconds / seconds,
         "env_seconds": ro.env_seconds, "act_seconds": rollout_seconds - ro.env_seconds,
         "update_seconds": seconds - rollout_seconds,
         "explained_variance": explained, "replay_logprob_error": replay_error,
@@ -609,7 +608,8 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
             ro = rollout(learner, groups, storage, T, p)
             used = storage.truncated(ro.steps)
             ro.episodes = [e for mine in workers.gather(ro.episodes) for e in mine]
-            learner.global_step += int(workers.sum(B * ro.steps))
+            ro.frames = int(workers.sum(B * ro.steps))
+            learner.global_step += ro.frames
             rollout_seconds = time.perf_counter() - t0
             adv, returns = advantages(learner, groups, used, p)
             if update_threads != rollout_threads:
@@ -716,7 +716,6 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     metrics = finetune(cfg, out)
     if int(os.environ.get("RANK", "0")) != 0:  # DD-PPO: rank zero writes metrics.json
         return metrics
-    out = Path(metrics["checkpoint"]).parent.parent  # rank zero's run directory
     write_metrics(out, metrics)
     print(f"tsgm-finetune: {metrics['updates']} updates, {metrics['frames']} frames, "
           f"{metrics['sps']:.1f} frames/s; success {metrics.get('success_first', float('nan')):.2f}"

@@ -138,6 +138,27 @@ def rank_zero_writes(trainer: L.Trainer, what: str = "outputs") -> Iterator[bool
         trainer.strategy.barrier(f"after {what}")
 
 
+def write_encoder_stage(trainer: L.Trainer, logger: Any, cfg: DictConfig, out: Path,
+                        encoder: Any, meta: Mapping[str, Any], metrics: dict[str, Any]) -> Path:
+    """A pretraining stage's outputs: the encoder checkpoint ``out / cfg.checkpoint`` (with
+    ``meta``) and ``metrics.json`` (given the checkpoint's path and the config), written by
+    rank zero alone between barriers (every rank holds the same weights under DDP), and the
+    logger's final figures. Returns the checkpoint's path."""
+    from tsgm.models.encoders import save_encoder
+    from tsgm.utils import write_metrics
+
+    ckpt = out / cfg.checkpoint
+    metrics["checkpoint"] = str(ckpt)
+    metrics["config"] = plain_config(cfg)
+    with rank_zero_writes(trainer, "the encoder checkpoint") as writer:
+        if writer:
+            save_encoder(encoder, ckpt, meta)
+            write_metrics(out, metrics)
+            finish_logging(logger, {k: v for k, v in metrics.items() if k != "config"},
+                           trainer.global_step)
+    return ckpt
+
+
 class NonFiniteLossError(RuntimeError):
     """Training produced a NaN/inf loss or gradient; the run stops before any update with it
     (BC and PPO), keeping the last good checkpoint."""

@@ -55,7 +55,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 from torchvision.ops import roi_align
 
-from tsgm.config import plain_config, run_dir, stage_main
+from tsgm.config import run_dir, stage_main
 from tsgm.data.panoramas import PanoramaDataConfig, PlacePanoramas, TrajectoryPanoramas
 from tsgm.models.encoders import (
     CheckpointError,
@@ -63,7 +63,6 @@ from tsgm.models.encoders import (
     SharedEncoder,
     load_shared_encoder,
     prepare_panorama,
-    save_encoder,
 )
 from tsgm.models.precision import exact_float32
 from tsgm.train import metrics as M
@@ -71,11 +70,10 @@ from tsgm.train.common import (
     OptimConfig,
     build_trainer,
     configure_adamw,
-    finish_logging,
     loss_trend,
     quiet_lightning,
-    rank_zero_writes,
     set_threads,
+    write_encoder_stage,
 )
 from tsgm.train.losses import (
     Prototypes,
@@ -417,7 +415,6 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         build_trajectory_panoramas,
         collate_identity,
     )
-    from tsgm.utils import write_metrics
 
     quiet_lightning()
     set_threads(cfg.num_threads)
@@ -477,15 +474,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     meta = {"stage": "pretrain_image", **{k: metrics[k] for k in (
         "tau_i", "precision_at_1", "roc_auc") if k in metrics},
         "eval_split": data_cfg.eval_split, "steps": metrics["steps"], **module.backbone_meta}
-    ckpt = out / cfg.checkpoint
-    metrics["checkpoint"] = str(ckpt)
-    metrics["config"] = plain_config(cfg)
-    with rank_zero_writes(trainer, "the encoder checkpoint") as writer:
-        if writer:  # one writer under DDP: every rank holds the same weights
-            save_encoder(encoder, ckpt, meta)
-            write_metrics(out, metrics)
-            finish_logging(logger, {k: v for k, v in metrics.items() if k != "config"},
-                           trainer.global_step)
+    ckpt = write_encoder_stage(trainer, logger, cfg, out, encoder, meta, metrics)
     at = metrics.get("at_paper_tau_i", {})
     print(f"P@1 {metrics['precision_at_1']:.3f} (chance {metrics['precision_at_1_chance']:.3f}); "
           f"near/far mean sim {result['near_similarity'].get('mean', float('nan')):.3f}/"

@@ -46,19 +46,18 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 
-from tsgm.config import plain_config, run_dir, stage_main
+from tsgm.config import run_dir, stage_main
 from tsgm.data.object_crops import ObjectDataConfig, ObjectViews, PlaceBatchSampler
-from tsgm.models.encoders import ObjectEncoder, SharedEncoder, save_encoder
+from tsgm.models.encoders import ObjectEncoder, SharedEncoder
 from tsgm.train import metrics as M
 from tsgm.train.common import (  # noqa: F401  (OptimConfig re-exported for callers)
     OptimConfig,
     build_trainer,
     configure_adamw,
-    finish_logging,
     loss_trend,
     quiet_lightning,
-    rank_zero_writes,
     set_threads,
+    write_encoder_stage,
 )
 from tsgm.train.losses import supcon_loss
 
@@ -325,7 +324,6 @@ def evaluate_object_encoder(
 def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     """The stage: data, training, checkpoint, evaluation, metrics.json (returned)."""
     from tsgm.data.object_crops import build_object_views
-    from tsgm.utils import write_metrics
 
     quiet_lightning()
     set_threads(cfg.num_threads)
@@ -380,15 +378,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     meta = {"stage": "pretrain_object", **{k: metrics[k] for k in (
         "nmi", "purity", "tau_o", "tau_o_all_pairs", "eval_instances") if k in metrics},
         "eval_split": data_cfg.eval_split, "steps": metrics["steps"]}
-    ckpt = out / cfg.checkpoint
-    metrics["checkpoint"] = str(ckpt)
-    metrics["config"] = plain_config(cfg)
-    with rank_zero_writes(trainer, "the encoder checkpoint") as writer:
-        if writer:  # one writer under DDP: every rank holds the same weights
-            save_encoder(encoder, ckpt, meta)
-            write_metrics(out, metrics)
-            finish_logging(logger, {k: v for k, v in metrics.items() if k != "config"},
-                           trainer.global_step)
+    ckpt = write_encoder_stage(trainer, logger, cfg, out, encoder, meta, metrics)
     print(f"NMI {metrics['nmi']:.3f} purity {metrics['purity']:.3f} tau_o "
           f"{metrics.get('tau_o', float('nan')):.3f} (paper 0.839 / 0.878 / 0.8); "
           f"wrote {ckpt} and {out}/metrics.json")
