@@ -5,7 +5,7 @@
 - ``torchrun --nproc_per_node=2 tsgm-finetune``: the workers hold identical weights after
   every update, rank zero alone writes metrics.json and checkpoints, which the evaluator loads;
 - (slow) a job whose worker is killed resumes from the newest checkpoint, every worker with
-  its own RNG state;
+  its own RNG state, envs and lane memories, and ends as the job never killed does;
 - straggler preemption: a worker stops its rollout once enough others finished.
 """
 
@@ -127,19 +127,30 @@ def test_torchrun_two_workers_identical_weights_one_writer(tmp_path):
 @pytest.mark.slow
 def test_a_killed_worker_resumes_from_the_newest_checkpoint(tmp_path):
     """Worker 1 is SIGKILLed after update 2's checkpoint: torchrun stops the job; the same
-    command with ckpt_path resumes at update 2 with both workers' RNG states and runs to 3."""
+    command with ckpt_path resumes at update 2 with both workers' RNG states, envs mid-episode
+    and lane memories, and runs to 3 as the job that was never killed does."""
+    whole = tmp_path / "whole"
+    _torchrun(whole, "ppo.total_frames=48")
     out = tmp_path / "run"
     res = _torchrun(out, "ppo.total_frames=48", "debug_kill_at_update=2", "debug_kill_rank=1",
                     check=False)
     assert res.returncode != 0 and not (out / "metrics.json").exists()
     saved = torch.load(out / "checkpoints" / "update_2.pt", weights_only=False)
     assert saved["update"] == 2 and len(saved["worker_rng"]) == 2
+    assert [len(groups) for groups in saved["worker_envs"]] == [1, 1]  # each worker's group
     _torchrun(out, "ppo.total_frames=48", f"ckpt_path={out / 'checkpoints'}")
     m = json.loads((out / "metrics.json").read_text())
     assert m["updates"] == 3 and m["frames"] == 48
     assert m["history"][:2] == saved["history"]  # the first two updates are the killed run's
     assert m["history"][2]["weight_spread"] == 0.0
     assert m["source"].endswith("update_2.pt")
+    timing = ("sps", "env_fraction", "env_seconds", "act_seconds", "update_seconds")
+    expected = json.loads((whole / "metrics.json").read_text())["history"]
+    assert ([{k: v for k, v in row.items() if k not in timing} for row in m["history"]]
+            == [{k: v for k, v in row.items() if k not in timing} for row in expected])
+    a = torch.load(whole / "checkpoints" / "last.pt", weights_only=True)["state_dict"]
+    b = torch.load(out / "checkpoints" / "last.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 class _Store:

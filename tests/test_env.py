@@ -268,3 +268,60 @@ def test_import_tsgm_registers_the_env_without_torch_or_mujoco(tmp_path):
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=300, cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
+
+
+def _play(env, actions):
+    """(observations, rewards, infos) of ``actions``, resetting (unseeded) after an episode."""
+    out = []
+    for a in actions:
+        obs, reward, term, trunc, info = env.step(a)
+        out.append((obs, reward, info))
+        if term or trunc:
+            obs, info = env.reset()
+            out.append((obs, 0.0, info))
+    return out
+
+
+def _same(a, b) -> bool:
+    (oa, ra, ia), (ob, rb, ib) = a, b
+    return (oa.keys() == ob.keys() and all(np.array_equal(oa[k], ob[k]) for k in oa)
+            and ra == rb and ia == ib)
+
+
+@pytest.mark.parametrize("source", ["sampler", "fixed"])
+def test_env_state_continues_an_episode_exactly(source):
+    """An env given another's ``env_state`` mid-episode plays on as the original does: the
+    same observations (noisy detections and actuation noise draw from the restored RNG),
+    rewards and measures, through the episode's end and the next unseeded reset."""
+    kw = dict(detector="noisy", actuation_noise={"forward_std": 0.02, "turn_std": 0.02},
+              max_steps=14)
+    kw.update({"house_seed": [1004, 1005], "difficulty": ["easy", "medium"],
+               "episodes_per_house": 2} if source == "sampler" else {"split": "test_mini"})
+    a = gym.make("tsgm/ImageGoalNav-v0", **kw)
+    b = gym.make("tsgm/ImageGoalNav-v0", **kw)
+    a.reset(seed=5)
+    moves = [Action.MOVE_FORWARD, Action.TURN_LEFT, Action.MOVE_FORWARD, Action.TURN_RIGHT] * 3
+    _play(a, moves[:6])  # 6 of the episode's 14 steps
+    b.reset(seed=77)  # another episode, another RNG stream
+    b.unwrapped.env_state = a.unwrapped.env_state
+    assert b.unwrapped.episode == a.unwrapped.episode and b.unwrapped.steps == 6
+    rest = moves * 2  # past the truncation at step 14 into the next episodes
+    played_a, played_b = _play(a, rest), _play(b, rest)
+    assert len(played_a) == len(played_b) == len(rest) + 2
+    assert all(_same(x, y) for x, y in zip(played_a, played_b, strict=True))
+    a.close(), b.close()
+
+
+def test_env_state_refuses_another_source_and_a_foreign_dict():
+    sampler = gym.make("tsgm/ImageGoalNav-v0", house_seed=1004, difficulty="easy")
+    fixed = gym.make("tsgm/ImageGoalNav-v0", split="test_mini")
+    with pytest.raises(RuntimeError, match="env_state before reset"):
+        sampler.unwrapped.env_state  # noqa: B018
+    sampler.reset(seed=0)
+    fixed.reset(seed=0)
+    with pytest.raises(ValueError, match="episodes come from the sampler, this env's from a "
+                                         "fixed set"):
+        fixed.unwrapped.env_state = sampler.unwrapped.env_state
+    with pytest.raises(ValueError, match="not an env state of format 1"):
+        fixed.unwrapped.env_state = {"position": [0, 0]}
+    sampler.close(), fixed.close()

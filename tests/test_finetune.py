@@ -111,6 +111,62 @@ def test_resume_continues_from_the_newest_checkpoint(tmp_path):
     assert ckpt["update"] == 4 and ckpt["global_step"] == 64
 
 
+TIMING = ("sps", "env_fraction", "env_seconds", "act_seconds", "update_seconds")
+
+
+def test_a_resumed_run_plays_on_as_the_uninterrupted_one(tmp_path):
+    """Two updates, then a resume to four, equal four updates in one go: the same rollouts
+    (the envs continue their episodes mid-way: the smoke episodes last up to 40 steps, an
+    update is 8), the same losses, the same final weights. Without the envs' and lanes' state
+    in the checkpoint the resumed run starts new episodes and its rows differ."""
+    flat = ("ppo.anneal_lr=false",)  # the learning rate does not depend on the update count
+    whole = tmp_path / "whole"
+    m = finetune(ft_cfg(whole, "preset=smoke", "ppo.total_frames=64", *flat), whole)
+    first = tmp_path / "first"
+    finetune(ft_cfg(first, "preset=smoke", "ppo.total_frames=32", *flat), first)
+    saved = torch.load(first / "checkpoints" / "last.pt", weights_only=True)
+    (groups,) = saved["worker_envs"]  # one worker, one env group of 2 envs
+    assert [len(g["envs"]) for g in groups] == [2]
+    assert [s["steps"] for s in groups[0]["envs"]] != [0, 0]  # mid-episode at the save
+    second = tmp_path / "second"
+    r = finetune(ft_cfg(second, "preset=smoke", "ppo.total_frames=64", *flat,
+                        f"ckpt_path={first / 'checkpoints'}"), second)
+
+    def figures(rows):
+        return [{k: v for k, v in row.items() if k not in TIMING} for row in rows]
+
+    assert figures(r["history"]) == figures(m["history"])
+    assert sum(row["episodes"] for row in m["history"]) >= 1  # an episode ended in between
+    a = torch.load(whole / "checkpoints" / "last.pt", weights_only=True)
+    b = torch.load(second / "checkpoints" / "last.pt", weights_only=True)
+    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
+
+
+def test_env_states_cross_the_process_boundary_of_async_envs(tmp_path):
+    """``get_env_states`` / ``set_env_states`` over env processes: a second async vector env
+    given the first's states mid-episode steps on with the same observations and rewards."""
+    from tsgm.rl.envs import get_env_states, make_vector_env, set_env_states
+
+    cfg = ft_cfg(tmp_path / "run", "preset=smoke", "env.vector=async", "env.detector=noisy")
+    first, second = make_vector_env(cfg.env, 2), make_vector_env(cfg.env, 2)
+    try:
+        first.reset(seed=3)
+        second.reset(seed=11)
+        for _ in range(3):
+            first.step(np.array([1, 2]))
+        states = get_env_states(first)
+        assert all(isinstance(s["position"], torch.Tensor) for s in states)  # weights_only
+        set_env_states(second, states)
+        for actions in ([1, 1], [3, 1], [1, 2]):
+            a, b = first.step(np.array(actions)), second.step(np.array(actions))
+            assert all(np.array_equal(a[0][k], b[0][k]) for k in a[0])
+            assert np.array_equal(a[1], b[1])
+        with pytest.raises(ValueError, match="1 env states for 2 envs"):
+            set_env_states(second, states[:1])
+    finally:
+        first.close(), second.close()
+
+
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
     out = tmp_path / "run"
     with pytest.raises(NonFiniteLossError, match="update 1 .*update_1.pt"):

@@ -146,6 +146,14 @@ class EpisodeMeasures:
     def values(self) -> dict[str, float | bool | int]:
         return {m.name: m.value for m in self.measures}
 
+    def set_values(self, values: dict[str, float | bool | int]) -> None:
+        """Restore what :meth:`values` returned (an env resumed mid-episode)."""
+        missing = [m.name for m in self.measures if m.name not in values]
+        if missing:
+            raise ValueError(f"measure values lack {missing}")
+        for m in self.measures:
+            m.value = values[m.name]
+
 
 #: the keys the standard measures put in the env's info (the evaluator's and PPO's metrics)
 MEASURE_NAMES: tuple[str, ...] = (DistanceToGoal.name, Success.name, SPL.name, SoftSPL.name,

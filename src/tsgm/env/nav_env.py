@@ -80,9 +80,10 @@ from tsgm.sim.simulator import Simulator
 
 MAX_INSTANCE_ID = 10_000
 STUCK_DISTANCE = 0.01
+"""Metres: a blocked forward step that moves less than this is a stuck step."""
 REWARDS = ("progress", "paper")
 PAPER_PROGRESS_SCALE = 0.2  # the reference's weight on geodesic progress (reward="paper")
-"""Metres: a blocked forward step that moves less than this is a stuck step."""
+ENV_STATE_FORMAT = 1  # ImageGoalNavEnv.env_state's layout
 
 
 class ImageGoalNavEnv(gym.Env):
@@ -361,6 +362,72 @@ class ImageGoalNavEnv(gym.Env):
         return obs, float(reward), bool(terminated), bool(truncated), self._info()
 
     # ------------------------------------------------------------------------------------
+    @property
+    def env_state(self) -> dict[str, Any]:
+        """What the next step depends on, as plain values and numpy arrays (a PPO checkpoint
+        holds one per env): the RNG, where the episode source is (a fixed set's cursor, the
+        sampler's house and its count), the episode, the pose and counters, the measures, and
+        the goal observation, kept rather than re-rendered because its detections drew from
+        the RNG. Setting it on an env built with the same arguments continues the episode
+        exactly (the current observation is the caller's to keep: its detections drew from
+        the RNG too)."""
+        if self.episode is None:
+            raise RuntimeError("env_state before reset()")
+        return {
+            "format": ENV_STATE_FORMAT,
+            "np_random": self.np_random.bit_generator.state,
+            "source": ({"cursor": self._cursor} if self.episode_set is not None else
+                       {"house_seed": self.house_seed,
+                        "episodes_in_house": self._episodes_in_house}),
+            "episode": self.episode.to_json(),
+            "goal_obs": {k: v.copy() for k, v in self._goal_obs.items()},
+            "position": self.position.copy(), "heading": self.heading, "steps": self.steps,
+            "path_length": self.path_length, "stopped": self.stopped, "stuck": self.stuck,
+            "stuck_run": self._stuck_run, "collided": self._collided,
+            "start_distance": self._start_distance, "distance": self._distance,
+            "measures": self.measures.values(),
+        }
+
+    @env_state.setter
+    def env_state(self, state: dict[str, Any]) -> None:
+        if not isinstance(state, dict) or state.get("format") != ENV_STATE_FORMAT:
+            raise ValueError(f"env_state: not an env state of format {ENV_STATE_FORMAT} "
+                             f"(got {type(state).__name__} with format "
+                             f"{state.get('format') if isinstance(state, dict) else None!r})")
+        d = dict(state["episode"])
+        ep = Episode(**{**d, "start_position": tuple(d["start_position"]),
+                        "goal_position": tuple(d["goal_position"])})
+        source = state["source"]
+        if (self.episode_set is not None) != ("cursor" in source):
+            raise ValueError(f"env_state: its episodes come from "
+                             f"{'a fixed set' if 'cursor' in source else 'the sampler'}, this "
+                             f"env's from {'a fixed set' if self.episode_set else 'the sampler'}")
+        if self.episode_set is not None:
+            self._cursor = int(source["cursor"])
+        else:
+            self.house_seed = int(source["house_seed"])
+            self._episodes_in_house = int(source["episodes_in_house"])
+        self.np_random.bit_generator.state = state["np_random"]
+        house = self.sim.load_house(ep.house_seed)
+        check_episode_in_house(ep, house)
+        self.detector.set_house(house)
+        self.episode = ep
+        self._field = self._goal_field(house, ep.goal_position)
+        self._oracle = None
+        self._goal_obs = {k: np.array(v) for k, v in state["goal_obs"].items()}
+        self.position = np.array(state["position"], dtype=np.float64)
+        self.heading = float(state["heading"])
+        self.steps = int(state["steps"])
+        self.path_length = float(state["path_length"])
+        self.stopped, self.stuck = bool(state["stopped"]), bool(state["stuck"])
+        self._stuck_run = int(state["stuck_run"])
+        self._collided = bool(state["collided"])
+        self._start_distance = float(state["start_distance"])
+        self._distance = float(state["distance"])
+        self.measures.set_values(state["measures"])
+        self._last_rgb = self.sim.render_at(self.position[0], self.position[1],
+                                            self.heading).rgb  # no RNG: render() as before
+
     def _observe(self) -> dict[str, np.ndarray]:
         pano = self.sim.render_at(self.position[0], self.position[1], self.heading)
         det = self.detector(pano.instance, rng=self.np_random)

@@ -77,6 +77,15 @@ class Workers:
         dist.all_gather_object(out, obj)
         return out
 
+    def gather_to_main(self, obj: Any) -> list[Any] | None:
+        """Every worker's ``obj`` on rank zero, in rank order (None elsewhere): for things
+        only rank zero writes, too big to send to every worker (the envs' resume state)."""
+        if not self.distributed:
+            return [obj]
+        out: list[Any] | None = [None] * self.world_size if self.is_main else None
+        dist.gather_object(obj, out, dst=0)
+        return out
+
     def broadcast_module(self, module: torch.nn.Module) -> None:
         """Rank zero's parameters and buffers into every worker's ``module`` (in place)."""
         if self.distributed:

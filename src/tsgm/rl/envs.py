@@ -16,11 +16,14 @@ from functools import partial
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
+import torch
 from gymnasium.vector import AutoresetMode
 
 from tsgm.sim.splits import split_seeds
 
-__all__ = ["env_kwargs", "make_env", "make_vector_env"]
+__all__ = ["arrays_of", "env_kwargs", "get_env_states", "make_env", "make_vector_env",
+           "set_env_states", "tensors_of"]
 
 
 def make_env(**kwargs: Any) -> gym.Env:
@@ -86,3 +89,45 @@ def single_threaded_children() -> Iterator[None]:
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
+
+
+# ----------------------------------------------------------------------------- resume state
+# A checkpoint is read with torch.load(weights_only=True), which takes tensors and plain
+# containers but no numpy objects: the envs' states travel as tensors and Python scalars.
+
+
+def tensors_of(x: Any) -> Any:
+    """``x`` with every numpy array a tensor and every numpy scalar a Python one."""
+    if isinstance(x, np.ndarray):
+        return torch.from_numpy(x.copy())
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, dict):
+        return {k: tensors_of(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [tensors_of(v) for v in x]
+    return x
+
+
+def arrays_of(x: Any) -> Any:
+    """The inverse of :func:`tensors_of` (tensors back to numpy arrays)."""
+    if isinstance(x, torch.Tensor):
+        return x.numpy()
+    if isinstance(x, dict):
+        return {k: arrays_of(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [arrays_of(v) for v in x]
+    return x
+
+
+def get_env_states(envs: gym.vector.VectorEnv) -> list[dict[str, Any]]:
+    """Each env's ``ImageGoalNavEnv.env_state``, as tensors (between two steps)."""
+    return [tensors_of(s) for s in envs.get_attr("env_state")]
+
+
+def set_env_states(envs: gym.vector.VectorEnv, states: list[dict[str, Any]]) -> None:
+    """Continue each env's episode from ``states`` (of :func:`get_env_states`); the envs
+    must have been reset once (their RNG exists)."""
+    if len(states) != envs.num_envs:
+        raise ValueError(f"{len(states)} env states for {envs.num_envs} envs")
+    envs.set_attr("env_state", [arrays_of(s) for s in states])

@@ -32,9 +32,12 @@ and ``best.pt``: the one whose updates since the previous checkpoint had the hig
 episode success, ``metrics.json``'s ``best_checkpoint``) hold the agent in the BC checkpoint's
 layout (``hyper_parameters`` + ``state_dict`` with ``agent.`` keys: ``tsgm-evaluate
 agent=checkpoint`` and :func:`tsgm.models.checkpoint.load_agent` read them), the critic, the
-optimiser, the update count and the RNG states; ``ckpt_path=`` resumes after a kill from the
-newest one (the envs start new episodes). A non-finite loss stops the run before the optimiser
-step, naming the update; the last good checkpoint stays.
+optimiser, the update count, the RNG states and the env groups mid-episode (every env's
+``env_state``, the lanes' graph memories and RNN states, their latest observations);
+``ckpt_path=`` resumes after a kill from the newest one and plays on as the run that was
+killed would have (another env count or worker count: the envs start new episodes). A
+non-finite loss stops the run before the optimiser step, naming the update; the last good
+checkpoint stays.
 """
 
 from __future__ import annotations
@@ -67,7 +70,7 @@ from tsgm.models.checkpoint import (
 from tsgm.models.graph_encoders import fit_on_env_walks
 from tsgm.rl import distributed
 from tsgm.rl.distributed import Workers
-from tsgm.rl.envs import make_vector_env
+from tsgm.rl.envs import arrays_of, get_env_states, make_vector_env, set_env_states, tensors_of
 from tsgm.rl.losses import normalize_advantages, ppo_loss
 from tsgm.rl.schema import FinetuneConfig  # noqa: F401  (registers finetune_schema)
 from tsgm.rl.storage import RolloutStorage, compute_gae
@@ -215,6 +218,22 @@ class EnvGroup:
         result, self._result = self._result, None
         return result if result is not None else self.envs.step_wait()
 
+    def state_dict(self) -> dict[str, Any]:
+        """The group between two rollouts, for a checkpoint: every env's episode state, the
+        lanes' agent state (graph memory, RNN, previous action), their latest observations
+        with the aux labels, and the episode-start flags."""
+        return {"envs": get_env_states(self.envs), "agent": self.state.state_dict(),
+                "obs": tensors_of(self.obs), "aux": tensors_of(list(self.aux)),
+                "starts": self.starts.clone()}
+
+    def load_state_dict(self, d: dict[str, Any], device: torch.device) -> None:
+        """Continue mid-episode from :meth:`state_dict` (the envs reset once before)."""
+        set_env_states(self.envs, d["envs"])
+        self.state = AgentState.from_state_dict(d["agent"], device)
+        self.obs = arrays_of(d["obs"])
+        self.aux = tuple(arrays_of(d["aux"]))
+        self.starts = d["starts"].clone()
+
 
 # ----------------------------------------------------------------------------- the loop
 #
@@ -244,20 +263,25 @@ class Learner:
     #: best.pt's: the highest rollout episode success of the updates between two checkpoints
     best_success: float | None = None
     saved_rows: int = 0  # history rows already judged for best.pt
+    #: a resumed run's env groups (this worker's, from the checkpoint): restored once the envs
+    #: exist; None: the envs start fresh episodes, reseeded from the update count
+    env_resume: list[dict[str, Any]] | None = None
 
     @property
     def agent(self) -> TSGMAgent:
         return self.ac.agent
 
-    def progress(self) -> dict[str, Any]:
-        """The loop state a checkpoint holds (with the weights, optimiser and RNG): every
-        worker's RNG states (``worker_rng``, in rank order; a collective: all workers call
-        it), rank zero's also as ``generator`` / ``torch_rng`` for a one-process resume."""
+    def progress(self, groups: list[EnvGroup]) -> dict[str, Any]:
+        """The loop state a checkpoint holds (with the weights, optimiser and RNG), a
+        collective (all workers call it): every worker's RNG states (``worker_rng``, in rank
+        order), rank zero's also as ``generator`` / ``torch_rng`` for a one-process resume,
+        and every worker's env groups mid-episode (``worker_envs``, rank zero's list only)."""
         return {"update": self.update, "global_step": self.global_step,
                 "generator": self.generator.get_state(), "history": self.history,
                 "best_success": self.best_success,
                 "worker_rng": self.workers.gather({"generator": self.generator.get_state(),
-                                                   "torch_rng": torch.get_rng_state()})}
+                                                   "torch_rng": torch.get_rng_state()}),
+                "worker_envs": self.workers.gather_to_main([g.state_dict() for g in groups])}
 
 
 @dataclass
@@ -338,6 +362,9 @@ def make_learner(cfg: DictConfig, workers: Workers | None = None,
         learner.update, learner.global_step = int(ckpt["update"]), int(ckpt["global_step"])
         learner.history = list(ckpt.get("history", []))
         learner.best_success = ckpt.get("best_success")
+        envs = ckpt.get("worker_envs") or []
+        if len(envs) == workers.world_size:  # else: another worker count, fresh episodes
+            learner.env_resume = envs[workers.rank]
     learner.saved_rows = len(learner.history)
     return learner
 
@@ -520,7 +547,8 @@ def log_row(learner: Learner, storage: RolloutStorage, ro: Rollout, returns: Ten
     return row
 
 
-def save_progress(learner: Learner, ckpt_dir: Path, cfg: DictConfig, final: bool) -> None:
+def save_progress(learner: Learner, groups: list[EnvGroup], ckpt_dir: Path, cfg: DictConfig,
+                  final: bool) -> None:
     """Every ``checkpoint.every_n_updates`` (and at the end): ``update_<n>.pt`` and, when the
     updates since the previous one had the best episode success so far, ``best.pt``."""
     if learner.update % cfg.checkpoint.every_n_updates and not final:
@@ -531,7 +559,7 @@ def save_progress(learner: Learner, ckpt_dir: Path, cfg: DictConfig, final: bool
                                       or success > learner.best_success)
     if better:
         learner.best_success = success
-    progress = learner.progress()  # every worker's RNG: a collective
+    progress = learner.progress(groups)  # every worker's RNG and envs: a collective
     if not learner.workers.is_main:  # rank zero writes (the workers hold the same weights)
         return
     save_checkpoint(ckpt_dir / f"update_{learner.update}.pt", learner.ac, learner.model_cfg,
@@ -540,6 +568,22 @@ def save_progress(learner: Learner, ckpt_dir: Path, cfg: DictConfig, final: bool
         save_checkpoint(ckpt_dir / "best.pt", learner.ac, learner.model_cfg, learner.optimizer,
                         progress)
     _prune(ckpt_dir, cfg.checkpoint.keep)
+
+
+def resume_envs(learner: Learner, groups: list[EnvGroup]) -> None:
+    """A resumed run continues its envs' episodes and its lanes' memories where the
+    checkpoint left them, when it has as many env groups of as many envs as the run that
+    wrote it (else they keep the fresh, reseeded episodes, as a run started over would)."""
+    saved, learner.env_resume = learner.env_resume, None
+    if saved is None:
+        return
+    shape = [len(d["envs"]) for d in saved]
+    if shape != [g.envs.num_envs for g in groups]:
+        print(f"tsgm-finetune: the checkpoint's env groups hold {shape} envs, this run's "
+              f"{[g.envs.num_envs for g in groups]}: its episodes start afresh")
+        return
+    for g, d in zip(groups, saved, strict=True):
+        g.load_state_dict(d, learner.device)
 
 
 def wrap_for_update(learner: Learner) -> nn.Module:
@@ -593,6 +637,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
         first_env = workers.rank * B  # env i of the run (over all workers) gets seed + i
         for gi, g in enumerate(groups):
             g.reset(cfg.seed + 7919 * (learner.update + 1) + first_env + gi * B // G)
+        resume_envs(learner, groups)
         storage = RolloutStorage(T, B, pin_memory=learner.device.type == "cuda")
         t_start = time.perf_counter()
         stop_reason = "total_frames"
@@ -633,7 +678,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
             # rank zero's clock decides, so every worker stops after the same update
             timed_out = bool(workers.gather(cfg.max_minutes is not None and time.perf_counter()
                                             - t_start > 60 * cfg.max_minutes)[0])
-            save_progress(learner, ckpt_dir, cfg, final=last_update or timed_out)
+            save_progress(learner, groups, ckpt_dir, cfg, final=last_update or timed_out)
             if cfg.debug_kill_at_update == learner.update:  # a killed worker (tests a resume)
                 workers.barrier()  # rank zero's checkpoint of this update is on disk
                 if workers.rank == cfg.debug_kill_rank:
@@ -642,7 +687,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
                 stop_reason = "max_minutes"
                 break
         bar.close()
-        progress = learner.progress()
+        progress = learner.progress(groups)
         if workers.is_main:
             save_checkpoint(ckpt_dir / "last.pt", learner.ac, learner.model_cfg,
                             learner.optimizer, progress)
