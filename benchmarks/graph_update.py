@@ -111,9 +111,11 @@ def median_ms(fn, reps: int) -> float:
 BACKENDS = ("torch", "native")
 
 
-def builder(n_images: int, num_envs: int, backend: str) -> GraphBuilder:
-    return GraphBuilder(num_envs, n_images, 5 * n_images, 0.75, 0.8, image_dim=IMAGE_DIM,
-                        object_dim=OBJECT_DIM, backend=backend)
+def builder(n_images: int, num_envs: int, backend: str,
+            device: torch.device | str | None = None) -> GraphBuilder:
+    return GraphBuilder(num_envs, max_image_nodes=n_images, max_object_nodes=5 * n_images,
+                        image_threshold=0.75, object_threshold=0.8, image_dim=IMAGE_DIM,
+                        object_dim=OBJECT_DIM, backend=backend, device=device)
 
 
 def run(
