@@ -35,6 +35,8 @@ COMMITTED_SHA256 = {
     "test_300": "dbbd5ab2acda26c38a14b82fd44f84fd81268e82f52c8cbaadc82074b027f66e",
     "test_alias": "3ccc9279c6b817b0741fb797f746789c4b4132bad1f88041ee72b342f6890f0e",
     "val_alias": "1cfd7edcec23bd55d533ce5248adb52bafdb7b423d15cbd651cd5ccd01485caa",
+    "test_alias_loop": "015a5139e588871d9d52d7424f87b3a51100537d6552f6396f0f5c2a716eb25b",
+    "val_alias_loop": "f80ded9f144d6cc281347892fa1225b1aeb021c98e94f8f89b359abc8adcc092",
 }
 
 
@@ -186,6 +188,31 @@ def test_alias_sets_are_made_in_look_alike_houses_and_hold_their_geodesics():
     assert moved and any(abs(float(free.navgrid.geodesic_field(np.asarray(e.goal_position))
                                    .distance(np.asarray(e.start_position)))
                              - e.geodesic_distance) > 0.05 for e in moved)
+
+
+def test_loop_sets_run_from_a_room_to_its_look_alike_twin():
+    """test_alias_loop / val_alias_loop (issue 17's loop episodes): hard episodes whose start
+    and goal lie in two different rooms of one type (not the corridor), in every house of the
+    split, solved by the oracle; a house without twins is refused by name."""
+    from tsgm.env.episodes_cli import check_episode_set
+
+    for name, split, n in (("test_alias_loop", "test", 100), ("val_alias_loop", "val", 30)):
+        s = load_episode_set(EPISODES_DIR / f"{name}.json")
+        assert s.aliasing == "high" and s.split == split and len(s) == n
+        assert {e.difficulty for e in s.episodes} == {"hard"}
+        assert {e.house_seed for e in s.episodes} == set(SPLITS[split])
+        houses = {h: s.house(h) for h in SPLITS[split]}
+        for e in s.episodes:
+            a = houses[e.house_seed].room_at(*e.start_position)
+            b = houses[e.house_seed].room_at(*e.goal_position)
+            assert a is not None and b is not None
+            assert a.type == b.type != "corridor" and a.index != b.index, e.episode_id
+    report = check_episode_set("val_alias_loop")
+    assert report["geodesic_mismatches"] == 0 and report["oracle_success"] == 1.0
+    free_plan = generate_house(2000)  # aliasing=none: one room of each type
+    assert len({r.type for r in free_plan.rooms}) == len(free_plan.rooms)
+    with pytest.raises(RuntimeError, match="house 2000: no two rooms of one type"):
+        sample_episodes(free_plan, 1, "hard", np.random.default_rng(0), twin_rooms=True)
 
 
 def test_the_aliasing_setting_round_trips_and_one_set_holds_one_setting(tmp_path):

@@ -103,12 +103,18 @@ def sample_episodes(
     id_prefix: str = "ep",
     first_index: int = 0,
     max_goals: int | None = None,
+    twin_rooms: bool = False,
 ) -> list[Episode]:
     """Sample ``count`` episodes of ``difficulty`` in ``house`` (its reachable free space).
 
     A goal is drawn uniformly over free space, its geodesic field computed once, and up to
     ``starts_per_goal`` starts drawn among the cells in the difficulty's distance band.
     Coordinates are rounded to mm and re-checked against the field after rounding.
+
+    ``twin_rooms``: the goal lies in a room that has a twin (another room of its type, the
+    corridor excepted) and the start in a twin: in an ``aliasing="high"`` house the goal image
+    shows a room whose shell is the start room's, and only the objects tell them apart (the
+    loop sets: there and back, the way home leads out of the look-alike room).
     """
     if difficulty not in DIFFICULTIES:
         raise ValueError(f"unknown difficulty {difficulty!r}; choose one of {list(DIFFICULTIES)}")
@@ -118,6 +124,9 @@ def sample_episodes(
     rows, cols = grid.shape
     centres_y = grid.origin[1] + (np.arange(rows) + 0.5) * grid.resolution
     centres_x = grid.origin[0] + (np.arange(cols) + 0.5) * grid.resolution
+    twins = _twin_room_cells(house, centres_x, centres_y) if twin_rooms else None
+    if twins is not None and not twins:
+        raise RuntimeError(f"house {house.seed}: no two rooms of one type (twin_rooms=True)")
     episodes: list[Episode] = []
     goals_tried = 0
     max_goals = max_goals if max_goals is not None else 50 * count + 100
@@ -131,8 +140,14 @@ def sample_episodes(
         goal = np.round(grid.sample_navigable(rng, component=free), 3)
         if not grid.is_navigable(goal):
             continue
+        start_region = free
+        if twins is not None:
+            room = house.room_at(*goal)
+            if room is None or room.index not in twins:
+                continue
+            start_region = free & twins[room.index]
         field = grid.geodesic_field(goal)
-        band = free & (field.distances >= lo + 0.05) & (field.distances < hi - 0.05)
+        band = start_region & (field.distances >= lo + 0.05) & (field.distances < hi - 0.05)
         cells = np.flatnonzero(band)
         if cells.size == 0:
             continue
@@ -231,24 +246,47 @@ def area_quotas(areas: Sequence[float], total: int) -> list[int]:
     return quota.tolist()
 
 
+def _twin_room_cells(house: House, xs: np.ndarray, ys: np.ndarray) -> dict[int, np.ndarray]:
+    """For each room with a twin (another room of its type; not the corridor), the grid cells
+    (rows x cols, bool) of its twins."""
+    gx, gy = np.meshgrid(xs, ys)
+    inside = {r.index: (gx >= r.x0) & (gx <= r.x1) & (gy >= r.y0) & (gy <= r.y1)
+              for r in house.rooms}
+    out: dict[int, np.ndarray] = {}
+    for r in house.rooms:
+        others = [o.index for o in house.rooms
+                  if o.type == r.type and o.index != r.index and r.type != "corridor"]
+        if others:
+            out[r.index] = np.logical_or.reduce([inside[i] for i in others])
+    return out
+
+
 def generate_episode_set(
-    houses: Sequence[House], per_difficulty: int, seed: int, name: str, split: str | None = None
+    houses: Sequence[House], per_difficulty: int, seed: int, name: str, split: str | None = None,
+    difficulties: Sequence[str] = tuple(DIFFICULTIES), twin_rooms: bool = False,
 ) -> EpisodeSet:
-    """``per_difficulty`` episodes of each difficulty over ``houses``, in proportion to area.
-    The houses share one ``aliasing`` setting, which the set records."""
+    """``per_difficulty`` episodes of each of ``difficulties`` over ``houses``, in proportion to
+    area (``twin_rooms``: from a room to its look-alike twin, :func:`sample_episodes`). The
+    houses share one ``aliasing`` setting, which the set records."""
     settings = sorted({h.aliasing for h in houses})
     if len(settings) != 1:
         raise ValueError(f"episode set {name!r}: houses with different aliasing settings "
                          f"{settings}; one set holds houses of one setting")
     quotas = area_quotas([h.navgrid.navigable_area() for h in houses], per_difficulty)
     episodes: list[Episode] = []
-    for d_index, difficulty in enumerate(DIFFICULTIES):
+    unknown = [d for d in difficulties if d not in DIFFICULTIES]
+    if unknown or not difficulties:
+        raise ValueError(f"episode set {name!r}: difficulties {list(difficulties)}; choose "
+                         f"among {list(DIFFICULTIES)}")
+    for difficulty in difficulties:
+        d_index = list(DIFFICULTIES).index(difficulty)
         for house, q in zip(houses, quotas, strict=True):
             if q == 0:
                 continue
             rng = np.random.default_rng([seed, house.seed, d_index])
             episodes += sample_episodes(
-                house, q, difficulty, rng, id_prefix=name, first_index=len(episodes)
+                house, q, difficulty, rng, id_prefix=name, first_index=len(episodes),
+                twin_rooms=twin_rooms,
             )
     return EpisodeSet(
         name=name,

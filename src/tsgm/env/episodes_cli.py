@@ -5,6 +5,8 @@ tsgm-episodes subset data/episodes/test.json --per-difficulty 10 --name test_min
 tsgm-episodes inspect test_mini
 tsgm-episodes generate-all      # the committed sets in data/episodes/ (--only NAME ...)
 tsgm-episodes generate --split val --per-difficulty 30 --aliasing high --out my_alias.json
+tsgm-episodes generate --split val --per-difficulty 30 --aliasing high --difficulties hard \
+    --twin-rooms --out my_loop.json   # from a room to its look-alike twin
 tsgm-episodes check test        # geodesics re-derived, and the oracle run on every episode
 """
 
@@ -27,21 +29,30 @@ from tsgm.env.episodes import (
 from tsgm.sim.house import ALIASING, generate_house
 from tsgm.sim.splits import split_seeds
 
-# The committed sets: (name, split, episodes per difficulty, sampling seed, house aliasing);
-# minis are subsets. The *_alias sets are the same splits' houses built with aliasing=high
-# (look-alike room shells, objects the only cue: issue 17, docs/environment.md).
-COMMITTED_SETS = [("test", "test", 1007, 0, "none"), ("val", "val", 100, 1, "none"),
-                  ("test_alias", "test", 100, 2, "high"), ("val_alias", "val", 30, 3, "high")]
+# The committed sets: (name, split, episodes per difficulty, sampling seed, house aliasing,
+# difficulties, twin rooms); minis are subsets. The *_alias sets are the same splits' houses
+# built with aliasing=high (look-alike room shells, objects the only cue: issue 17,
+# docs/environment.md); the *_alias_loop sets run from a room to its look-alike twin (hard:
+# twins are seldom nearer than 5 m), played there and back by the localisation protocol.
+ALL = ("easy", "medium", "hard")
+COMMITTED_SETS = [("test", "test", 1007, 0, "none", ALL, False),
+                  ("val", "val", 100, 1, "none", ALL, False),
+                  ("test_alias", "test", 100, 2, "high", ALL, False),
+                  ("val_alias", "val", 30, 3, "high", ALL, False),
+                  ("test_alias_loop", "test", 100, 4, "high", ("hard",), True),
+                  ("val_alias_loop", "val", 30, 5, "high", ("hard",), True)]
 # test_300: a balanced 300-episode test subset, the size of val, for evaluations between the
 # 30-episode mini and the full 3,021-episode test set.
 COMMITTED_MINIS = [("test_mini", "test", 10), ("val_mini", "val", 10), ("test_300", "test", 100)]
 
 
 def _generate(split: str, per_difficulty: int, seed: int, name: str, out: Path,
-              aliasing: str = "none") -> None:
+              aliasing: str = "none", difficulties: tuple[str, ...] = ALL,
+              twin_rooms: bool = False) -> None:
     t0 = time.perf_counter()
     houses = [generate_house(s, aliasing=aliasing) for s in split_seeds(split)]
-    eps = generate_episode_set(houses, per_difficulty, seed=seed, name=name, split=split)
+    eps = generate_episode_set(houses, per_difficulty, seed=seed, name=name, split=split,
+                               difficulties=difficulties, twin_rooms=twin_rooms)
     eps.save(out)
     print(f"{out}: {len(eps)} episodes in {time.perf_counter() - t0:.1f} s")
     print(json.dumps(eps.summary(), indent=2))
@@ -62,6 +73,9 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--out", type=Path, required=True)
     g.add_argument("--aliasing", choices=ALIASING, default="none",
                    help="the houses' perceptual aliasing (tsgm.sim.house.generate_house)")
+    g.add_argument("--difficulties", nargs="+", choices=ALL, default=list(ALL))
+    g.add_argument("--twin-rooms", action="store_true",
+                   help="start in a room, goal in another room of its type (loop sets)")
     s = sub.add_parser("subset", help="first N per difficulty, round-robin over houses")
     s.add_argument("source")
     s.add_argument("--per-difficulty", type=int, required=True)
@@ -80,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.cmd == "generate":
         _generate(args.split, args.per_difficulty, args.seed, args.name or args.split, args.out,
-                  args.aliasing)
+                  args.aliasing, tuple(args.difficulties), args.twin_rooms)
     elif args.cmd == "subset":
         src = load_episode_set(resolve_episode_file(args.source))
         sub_set = src.subset(args.per_difficulty, args.name)
@@ -92,9 +106,10 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(eps.summary(), indent=2))
     elif args.cmd == "generate-all":
         only = set(args.only or [])
-        for name, split, n, seed, aliasing in COMMITTED_SETS:
+        for name, split, n, seed, aliasing, difficulties, twins in COMMITTED_SETS:
             if not only or name in only:
-                _generate(split, n, seed, name, EPISODES_DIR / f"{name}.json", aliasing)
+                _generate(split, n, seed, name, EPISODES_DIR / f"{name}.json", aliasing,
+                          difficulties, twins)
         for name, source, n in COMMITTED_MINIS:
             if only and name not in only:
                 continue
