@@ -47,6 +47,7 @@ model:
   fusion: late              # late: observation and goal encoded apart (the paper) | early: the goal's channels stacked onto each observation's (FGPrompt)
   goal_objects: false       # the goal image's detected objects query the object memory too (the reference's; TSGM only)
   node_age: false           # an embedding of each image node's age (the current node its own): a "where am I" cue
+  goal_similarity: false    # the cosine of the observation's and the goal's frozen image features, fed to the policy and aux heads: a "this looks like the goal" cue (graph variants)
   memory:
     type: graph             # graph | none (rgbd_rl)
     objects: true           # object nodes (TSGM); false: image graph only (VGM)

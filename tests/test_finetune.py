@@ -28,12 +28,13 @@ def ft_cfg(out: Path, *overrides: str):
 
 
 def test_goal_directed_options_replay_exactly_in_ppo(tmp_path):
-    """The rollout's act (goal embeddings and goal objects cached per lane) and the update's
-    replay (per-step goals, one per episode segment) agree with the goal-object queries, early
-    fusion, the node-age cue and fed-back aux heads on."""
+    """The rollout's act (goal embeddings, goal objects and frozen goal features cached per
+    lane) and the update's replay (per-step goals, one per episode segment) agree with the
+    goal-object queries, early fusion, the node-age and goal-similarity cues and fed-back aux
+    heads on."""
     out = tmp_path / "run"
     m = finetune(ft_cfg(out, "preset=smoke", "seed=1", "model.goal_objects=true",
-                        "model.fusion=early", "model.node_age=true",
+                        "model.fusion=early", "model.node_age=true", "model.goal_similarity=true",
                         "model.policy.aux_from=context", "model.policy.feed_aux=true"), out)
     assert m["updates"] == 2
     for row in m["history"]:

@@ -8,6 +8,8 @@ with the state carried."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -390,6 +392,7 @@ def test_forward_sequence_equals_act_step_by_step():
     dict(policy=dict(aux_from="recurrent", direction_bins=12, feed_aux=True)),
     dict(fusion="early"),
     dict(goal_objects=True),
+    dict(goal_similarity=True),
 ])
 def test_goal_directed_options_keep_sequence_and_act_equal(over):
     """The node-age cue and the aux heads' sources through forward_sequence == act() step by
@@ -424,6 +427,41 @@ def test_goal_directed_options_keep_sequence_and_act_equal(over):
                                   atol=1e-4)
         with pytest.raises(ValueError, match="goal_objects=True needs object nodes"):
             small_agent(goal_objects=True, memory=dict(objects=False))
+    if agent.goal_similarity is not None:  # the cue reads the goal: another goal, other logits
+        # (the goal embedding and the cue both change; the cue alone is tested below)
+        with pytest.raises(ValueError, match="goal_similarity=True needs the frozen graph"):
+            small_agent(goal_similarity=True, memory=dict(type="none"))
+
+
+def test_goal_similarity_cue_by_hand():
+    """The encoding puts a full bump on its centre (-0.2 and 1.0 are the end centres) and
+    exp(-1) one width away; the agent's cue is the cosine of the frozen observation and goal
+    features: the same panorama as observation and goal gives cosine 1, and replacing only the
+    cue's input (not the goal embedding) changes the logits."""
+    enc = agent_mod.SimilarityEncoding()
+    phi = enc(torch.tensor([-0.2, 1.0, 1.0 - 0.08]))
+    assert phi.shape == (3, 16)
+    assert phi[0, 0] == 1.0 and phi[1, -1] == 1.0
+    assert phi[2, -1] == pytest.approx(math.exp(-1.0), rel=1e-5)
+    batch = synthetic_batch(B=2, T=4)
+    agent = fitted(small_agent(goal_similarity=True), batch)
+    same = {**batch, "goal_rgb": batch["rgb"][:, 0], "goal_depth": batch["depth"][:, 0]}
+    mem = agent.build_memory(same, agent.initial_state(2))
+    sim = torch.nn.functional.cosine_similarity(mem.image_features[:, 0],
+                                                mem.goal_features, dim=-1)
+    assert torch.allclose(sim, torch.ones(2), atol=1e-5)
+    seen = []
+    cue = agent.goal_similarity
+    hook = cue.register_forward_hook(lambda m, args, out: seen.append(args[0]))
+    out, _ = agent.forward_memory(same, mem, agent.initial_state(2))
+    hook.remove()
+    (cosines,) = seen  # the cue's input: step 0 sees the goal's own panorama
+    assert torch.allclose(cosines.view(2, 4)[:, 0], torch.ones(2), atol=1e-5)
+    with torch.no_grad():  # the cue reaches the actions: silenced, the logits move
+        cue[1].weight.zero_()
+        cue[1].bias.fill_(-1.0)
+    assert not torch.allclose(agent.forward_memory(same, mem, agent.initial_state(2))[0].logits,
+                              out.logits, atol=1e-4)
 
 
 def test_early_fusion_sees_the_goal_in_every_frame():

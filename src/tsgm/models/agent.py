@@ -542,7 +542,9 @@ class AgentState:
     embedding (B, d) (None: none yet); ``goal_stale`` (B,) bool: the lanes whose cached goal
     is out of date (a reset marks its lanes; ``act`` re-encodes only those goals), None: all
     current; ``goal_objects``: the cache of the embedded goal-image objects ``((B, K, d), mask
-    (B, K))`` of an agent with goal-object queries, stale with ``goal``."""
+    (B, K))`` of an agent with goal-object queries, stale with ``goal``; ``goal_frozen``: the
+    cache of the goals' frozen image features (B, Di) of an agent with the goal-similarity
+    cue, stale with ``goal``."""
 
     rnn: RNNState
     graph: GraphState | None
@@ -550,6 +552,7 @@ class AgentState:
     goal: Tensor | None = None
     goal_stale: Tensor | None = None
     goal_objects: tuple[Tensor, Tensor] | None = None
+    goal_frozen: Tensor | None = None
 
     def stale_goal_lanes(self) -> Tensor | None:
         """Indices of the lanes whose goal ``act`` must encode; None: every lane (no cache)."""
@@ -565,7 +568,7 @@ class AgentState:
         goal = None if self.goal is None else self.goal.detach()
         objects = (None if self.goal_objects is None
                    else (self.goal_objects[0].detach(), self.goal_objects[1]))
-        return replace(self, rnn=rnn, goal=goal, goal_objects=objects)
+        return replace(self, rnn=rnn, goal=goal, goal_objects=objects)  # goal_frozen: frozen
 
     def clone(self) -> AgentState:
         rnn = (tuple(h.clone() for h in self.rnn) if isinstance(self.rnn, tuple)
@@ -575,7 +578,8 @@ class AgentState:
                           None if self.goal is None else self.goal.clone(),
                           None if self.goal_stale is None else self.goal_stale.clone(),
                           None if self.goal_objects is None
-                          else tuple(t.clone() for t in self.goal_objects))
+                          else tuple(t.clone() for t in self.goal_objects),
+                          None if self.goal_frozen is None else self.goal_frozen.clone())
 
     def select(self, lanes: Tensor) -> AgentState:
         """The state of the lanes ``lanes`` (RNN, previous action, goal cache; the graph is
@@ -586,7 +590,8 @@ class AgentState:
                           None if self.goal is None else self.goal[lanes],
                           None if self.goal_stale is None else self.goal_stale[lanes],
                           None if self.goal_objects is None
-                          else tuple(t[lanes] for t in self.goal_objects))
+                          else tuple(t[lanes] for t in self.goal_objects),
+                          None if self.goal_frozen is None else self.goal_frozen[lanes])
 
     @staticmethod
     def cat(states: Sequence[AgentState]) -> AgentState:
@@ -704,6 +709,22 @@ def node_age_buckets(view: MemoryView, src: Tensor, graph_step: Tensor) -> Tenso
     return torch.where(current, torch.zeros_like(bucket), bucket)
 
 
+class SimilarityEncoding(nn.Module):
+    """A cosine in [-1, 1] as ``centers`` Gaussian bumps (width ``width``) over [-0.2, 1]: a
+    scalar the policy can threshold anywhere without learning the scale (the bumps are
+    dense where the goal-similarity separates "at the goal", 0.8-1)."""
+
+    centers = 16
+    width = 0.08
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("mu", torch.linspace(-0.2, 1.0, self.centers), persistent=False)
+
+    def forward(self, s: Tensor) -> Tensor:
+        return torch.exp(-(((s[..., None] - self.mu) / self.width) ** 2))
+
+
 class TSGMAgent(nn.Module):
     """TSGM (or a baseline) for image-goal navigation; see the module docstring.
 
@@ -730,6 +751,11 @@ class TSGMAgent(nn.Module):
             mixer (the reference's node-time embedding): the current node gets its own row,
             the others one per log2 bucket of the steps since their last visit (1, 2-3, 4-7,
             ..., >= 256): a "where am I, where have I been" cue.
+        goal_similarity: feed the policy (and the aux heads) the cosine between the frozen image
+            features of the observation and of the goal, as a radial-basis encoding
+            (:class:`SimilarityEncoding`): "does this look like the goal?", the cue a STOP
+            needs (on val_mini's oracle steps it separates "within 1 m" from the rest with
+            AUC 0.94, docs/imitation.md). Graph variants only (it reads their encoder).
         graph_encoders: ready frozen encoders (default: built from ``memory``'s paths).
         graph_encoder_arch: build the frozen encoders untrained from this recorded
             architecture instead (a saved agent: its state_dict holds their weights).
@@ -746,6 +772,7 @@ class TSGMAgent(nn.Module):
         category_dim: int = 32,
         node_age: bool = False,
         goal_objects: bool = False,
+        goal_similarity: bool = False,
         fusion: str = "late",
         graph_encoders: GraphEncoders | None = None,
         graph_encoder_arch: Mapping[str, Any] | None = None,
@@ -806,9 +833,20 @@ class TSGMAgent(nn.Module):
                                  "memory.objects=true): VGM and RGBD+RL have none")
             self.goal_object_attention = MemoryAttention(dim, **dict(attention or {}))
             n_context += 1
+        self.goal_similarity: nn.Module | None = None
+        if goal_similarity:
+            if not self.has_graph:
+                raise ValueError("goal_similarity=True needs the frozen graph image encoder "
+                                 "(memory.type=graph): RGBD+RL has none")
+            self.goal_similarity = nn.Sequential(SimilarityEncoding(),
+                                                 nn.Linear(SimilarityEncoding.centers, dim),
+                                                 nn.ReLU(inplace=True))
+            n_context += 1
         policy = dict(policy or {})
         feat_dim = (n_context + 2) * dim
         aux_dim = feat_dim if policy.get("aux_from") == "context" else 2 * dim
+        if self.goal_similarity is not None and policy.get("aux_from") != "context":
+            aux_dim += dim  # the goal sensor reads the cue too
         self.policy = RecurrentPolicy(feat_dim, aux_dim, **policy)
         #: frames per frozen-encoder call (GraphEncoders.encode_batch); None: by device
         self.encode_chunk_size: int | None = None
@@ -1067,6 +1105,10 @@ class TSGMAgent(nn.Module):
                 goal = goal.index_copy(0, stale, self._observation(goal_pano, frozen_goal)
                                        .to(goal.dtype))
             g = goal.repeat_interleave(T, 0)  # (B T, d)
+        goal_frozen = None  # (B T, Di) per (lane, step); the lanes' (B, Di) for act's cache
+        if self.goal_similarity is not None:
+            goal_frozen, lane_goal_frozen = self._frozen_goals(mem, state, use_goal_cache, stale,
+                                                               batch["goal_rgb"].dim() == 5)
         goal_objects = None  # (B T, K, d), (B T, K) per (lane, step); cache: (B, K, d), (B, K)
         if self.goal_objects:
             goal_objects, cache = self._goal_object_queries(mem, state, use_goal_cache, stale,
@@ -1103,20 +1145,45 @@ class TSGMAgent(nn.Module):
                 cg, _ = self.goal_object_attention(q, mo[src], v.object_mask[src])
                 w = q_mask.to(cg.dtype)[..., None]
                 parts.append((cg * w).sum(1) / w.sum(1).clamp(min=1.0))  # zeros: no objects
+        cue: list[Tensor] = []
+        if goal_frozen is not None:  # cos(F^i(obs), F^i(goal)); 0 on padded steps
+            sim = F.cosine_similarity(frozen.float(), goal_frozen.float(), dim=-1)
+            cue.append(self.goal_similarity(sim).to(x_t.dtype))
+            parts += cue
         feats = torch.cat([*parts, x_t, g], -1).view(B, T, -1)
-        aux = feats if self.policy.aux_from == "context" else torch.cat([x_t, g], -1).view(B, T, -1)
+        aux = (feats if self.policy.aux_from == "context"
+               else torch.cat([x_t, g, *cue], -1).view(B, T, -1))
         out, rnn = self.policy(feats, batch["prev_action"], batch["collided"], aux, state.rnn,
                                mem.starts)
         new_state = AgentState(rnn, state.graph, state.prev_action,
                                goal.detach() if use_goal_cache else None,
                                goal_objects=(cache if use_goal_cache and self.goal_objects
-                                             else None))
+                                             else None),
+                               goal_frozen=(lane_goal_frozen if use_goal_cache
+                                            and goal_frozen is not None else None))
         return (
             AgentOutput(out.logits, out.progress, out.goal_sensor, out.features, attention,
                         mem.events, mem.num_image_nodes, mem.num_object_nodes,
                         out.goal_direction, out.path_direction, out.distance),
             new_state,
         )
+
+    def _frozen_goals(self, mem: MemoryBatch, state: AgentState, use_goal_cache: bool,
+                      stale: Tensor | None, per_step: bool) -> tuple[Tensor, Tensor]:
+        """The goal's frozen image feature of every (lane, step) (B T, Di) and the lanes'
+        (B, Di), for :meth:`act`'s cache (kept with ``state.goal``, stale with it)."""
+        T = mem.T
+        if per_step:  # (B, T, Di): each step's episode's goal
+            return mem.goal_features.flatten(0, 1), mem.goal_features[:, -1]
+        # the cache is as current as the goal embedding's (None there: every goal again)
+        cache = state.goal_frozen if use_goal_cache and state.goal is not None else None
+        if cache is None:
+            lanes = mem.goal_features
+        elif stale is not None and stale.numel():
+            lanes = cache.index_copy(0, stale, mem.goal_features[stale].to(cache.dtype))
+        else:
+            lanes = cache
+        return lanes.repeat_interleave(T, 0), lanes
 
     def _goal_object_queries(self, mem: MemoryBatch, state: AgentState, use_goal_cache: bool,
                              stale: Tensor | None, per_step: bool

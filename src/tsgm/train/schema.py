@@ -139,6 +139,7 @@ class ModelConfig:
     category_dim: int = 32
     node_age: bool = False  # an embedding of each image node's age (current node: its own)
     goal_objects: bool = False  # the goal image's objects query the object memory (TSGM only)
+    goal_similarity: bool = False  # cos(frozen obs, frozen goal) into the policy (graph only)
     fusion: Fusion = Fusion.late  # late (the paper) | early (goal channels stacked, FGPrompt)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
