@@ -188,6 +188,20 @@ def test_stop_rule_through_the_evaluator(tmp_path, trained_ckpt):
     assert m["overall"]["steps"] == 1
 
 
+def test_goal_sensor_stop_rule_through_the_evaluator(tmp_path, trained_ckpt):
+    """goal_sensor_threshold: STOP as soon as the goal sensor's estimate (a sigmoid: > 0)
+    reaches it; 1e-9 stops at the first step, and the run records the rule."""
+    from tsgm.eval.evaluate import evaluate
+
+    out = tmp_path / "ev"
+    out.mkdir()
+    m = evaluate(_cfg(agent="checkpoint", ckpt_path=str(trained_ckpt), max_episodes=1,
+                      max_steps=20, deterministic=True, goal_sensor_threshold=1e-9), out)
+    (row,) = _rows(out)
+    assert row["stopped"] == "True" and int(row["steps"]) == 1, row
+    assert m["goal_sensor_threshold"] == 1e-9
+
+
 def test_bad_settings_name_the_field(tmp_path):
     res = run_stage("evaluate", ["num_env=2", f"hydra.run.dir={tmp_path / 'a'}"], tmp_path)
     assert res.returncode != 0 and "num_env" in res.stderr  # the typed schema rejects it
@@ -197,6 +211,9 @@ def test_bad_settings_name_the_field(tmp_path):
     res = run_stage("evaluate", ["preset=smoke", "stop_threshold=0",
                                  f"hydra.run.dir={tmp_path / 'c'}"], tmp_path)
     assert res.returncode != 0 and "stop_threshold=0" in res.stderr
+    res = run_stage("evaluate", ["preset=smoke", "goal_sensor_threshold=2",
+                                 f"hydra.run.dir={tmp_path / 'd'}"], tmp_path)
+    assert res.returncode != 0 and "goal_sensor_threshold=2" in res.stderr
 
 
 @pytest.mark.parametrize("agent", ["oracle", "random", "checkpoint"])

@@ -305,3 +305,15 @@ def test_stop_rule_by_hand():
     assert float((draws[:, 1] == 2).float().mean()) == pytest.approx(0.6 / 0.9, abs=0.03)
     with pytest.raises(ValueError, match="stop_threshold must be in"):
         choose_actions(logits, True, stop_threshold=0.0)
+    # the goal-sensor rule: lane 1's sensor .9 >= .8 -> STOP though p(STOP) is .1; lane 0's
+    # .2 does not pass -> its best move (STOP excluded), not the STOP argmax would not take
+    sensor = torch.tensor([0.2, 0.9])
+    assert choose_actions(logits, True, goal_sensor=sensor,
+                          goal_sensor_threshold=0.8).tolist() == [1, 0]
+    # both rules: either passing stops (lane 0 by p(STOP) .3 >= .25, lane 1 by its sensor)
+    assert choose_actions(logits, True, stop_threshold=0.25, goal_sensor=sensor,
+                          goal_sensor_threshold=0.8).tolist() == [0, 0]
+    with pytest.raises(ValueError, match="goal_sensor_threshold must be in"):
+        choose_actions(logits, True, goal_sensor=sensor, goal_sensor_threshold=1.5)
+    with pytest.raises(ValueError, match="needs the goal sensor"):
+        choose_actions(logits, True, goal_sensor_threshold=0.5)

@@ -71,6 +71,7 @@ class EvaluateConfig:
     max_stuck_steps: int | None = None  # end an episode after N blocked steps in a row
     deterministic: bool = True
     stop_threshold: float | None = None  # checkpoint agent: STOP iff p(STOP) >= this
+    goal_sensor_threshold: float | None = None  # checkpoint agent: STOP iff goal sensor >= this
     tuned_stop: bool = True  # stop_threshold null: the rule tuned at training, if the ckpt has one
     blind_data: str | None = "data/trajectories/small"  # agent=blind: the n-gram's training data
     detector: str = "gt"
@@ -178,11 +179,12 @@ class CheckpointAgent:
 
     def __init__(self, path: str | Any, deterministic: bool, seed: int, num_lanes: int,
                  device: str = "cpu", stop_threshold: float | None = None,
-                 tuned_stop: bool = False) -> None:
+                 tuned_stop: bool = False, goal_sensor_threshold: float | None = None) -> None:
         """``path``: a ``tsgm-train`` checkpoint, or a ``TSGMAgent`` already in memory (the
         training-time selection evaluates the module's own agent). ``tuned_stop``: with
         ``stop_threshold`` None, the stop rule the checkpoint's selection tuned, if any
-        (``stop_rule`` records what was used)."""
+        (``stop_rule`` records what was used). ``goal_sensor_threshold``: STOP also (or,
+        alone, only) where the goal sensor's estimate reaches it."""
         import torch
 
         from tsgm.models.checkpoint import (
@@ -206,6 +208,7 @@ class CheckpointAgent:
                 self.stop_rule = "tuned"
         self.deterministic = deterministic
         self.stop_threshold = stop_threshold
+        self.goal_sensor_threshold = goal_sensor_threshold
         self.generator = torch.Generator(device=device).manual_seed(seed)
         self.num_lanes = num_lanes
         self.state = None
@@ -234,7 +237,8 @@ class CheckpointAgent:
         with torch.inference_mode():  # evaluation never trains: no autograd bookkeeping
             actions, self.state, self.out = self.agent.act(
                 obs, self.state, self.deterministic, generator=self.generator,
-                stop_threshold=self.stop_threshold)
+                stop_threshold=self.stop_threshold,
+                goal_sensor_threshold=self.goal_sensor_threshold)
         graph, out = self.state.graph, self.out
         if graph is not None and out.image_attention is not None:
             if self.localization is None:
@@ -280,7 +284,7 @@ def make_agent(cfg: DictConfig, num_lanes: int = 1):
             raise ValueError("agent=checkpoint needs ckpt_path=<a tsgm-train .ckpt>")
         device = str(resolve_device(cfg.device))
         return CheckpointAgent(cfg.ckpt_path, cfg.deterministic, cfg.seed, num_lanes, device,
-                               cfg.stop_threshold, cfg.tuned_stop)
+                               cfg.stop_threshold, cfg.tuned_stop, cfg.goal_sensor_threshold)
     raise ValueError(f"agent={cfg.agent!r}: choose one of {', '.join(AGENTS)}")
 
 
@@ -494,7 +498,8 @@ def run_vector(envs, agent, todo: Sequence[int], seed: int,
 def evaluate_in_memory(agent: Any, episodes: str, *, indices: Sequence[int] | None = None,
                        num_envs: int = 2, vector: str = "sync", seed: int = 0,
                        deterministic: bool = False, stop_threshold: float | None = None,
-                       max_steps: int = 500, detector: str = "gt", sliding: bool = True
+                       goal_sensor_threshold: float | None = None, max_steps: int = 500,
+                       detector: str = "gt", sliding: bool = True
                        ) -> list[dict[str, Any]]:
     """The rows of a ``TSGMAgent`` (in memory, any mode: it is switched to eval and back) on
     the episodes ``indices`` (None: all) of the set ``episodes``, exactly as ``tsgm-evaluate
@@ -512,7 +517,8 @@ def evaluate_in_memory(agent: Any, episodes: str, *, indices: Sequence[int] | No
                                 max_steps=max_steps, sliding=sliding)
     try:
         player = CheckpointAgent(agent, deterministic, seed, num_envs,
-                                 stop_threshold=stop_threshold)
+                                 stop_threshold=stop_threshold,
+                                 goal_sensor_threshold=goal_sensor_threshold)
         run_vector(envs, player, todo, seed, rows.append)
     finally:
         envs.close()
@@ -639,6 +645,9 @@ def _check(cfg: DictConfig) -> None:
     if cfg.stop_threshold is not None and not 0.0 < cfg.stop_threshold <= 1.0:
         raise ValueError(f"stop_threshold={cfg.stop_threshold}: must be in (0, 1] (or null: "
                          "STOP sampled like any action)")
+    if cfg.goal_sensor_threshold is not None and not 0.0 < cfg.goal_sensor_threshold <= 1.0:
+        raise ValueError(f"goal_sensor_threshold={cfg.goal_sensor_threshold}: must be in (0, 1] "
+                         "(or null: no goal-sensor stop)")
 
 
 def _read_log(log: Path, episode_set) -> list[dict]:
@@ -746,6 +755,7 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
             **({} if localization is None else {"localization": localization}),
             "stop_profile": stop_rows,
             "stop_threshold": getattr(agent, "stop_threshold", None),
+            "goal_sensor_threshold": getattr(agent, "goal_sensor_threshold", None),
             "stop_rule": getattr(agent, "stop_rule", None),
             "config": plain_config(cfg)}
 

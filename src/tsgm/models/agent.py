@@ -669,26 +669,38 @@ def batch_observations(obs: Mapping[str, Any], device: torch.device | str | None
 
 def choose_actions(logits: Tensor, deterministic: bool = False,
                    generator: torch.Generator | None = None,
-                   stop_threshold: float | None = None) -> Tensor:
+                   stop_threshold: float | None = None, goal_sensor: Tensor | None = None,
+                   goal_sensor_threshold: float | None = None) -> Tensor:
     """Actions (B,) from policy logits (B, A): sampled from the softmax, or its argmax
-    (``deterministic``). With ``stop_threshold`` τ, STOP is a decision rather than a per-step
-    draw: STOP where p(STOP) >= τ, otherwise a move sampled (or argmax-ed) from the moves'
-    renormalised probabilities, so an agent far from the goal never stops by chance."""
+    (``deterministic``). With a stop rule, STOP is a decision rather than a per-step draw:
+    STOP where p(STOP) >= ``stop_threshold`` or the goal sensor ``goal_sensor`` (B,) >=
+    ``goal_sensor_threshold`` (either rule alone when only one is given), otherwise a move
+    sampled (or argmax-ed) from the moves' renormalised probabilities, so an agent far from
+    the goal never stops by chance."""
     probs = logits.float().softmax(-1)
     stop = int(Action.STOP)
-    if stop_threshold is None:
+    if stop_threshold is None and goal_sensor_threshold is None:
         if deterministic:
             return probs.argmax(-1)
         return torch.multinomial(probs, 1, generator=generator).squeeze(1)
-    if not 0.0 < stop_threshold <= 1.0:
-        raise ValueError(f"stop_threshold must be in (0, 1], got {stop_threshold}")
+    for name, tau in (("stop_threshold", stop_threshold),
+                      ("goal_sensor_threshold", goal_sensor_threshold)):
+        if tau is not None and not 0.0 < tau <= 1.0:
+            raise ValueError(f"{name} must be in (0, 1], got {tau}")
+    decide = torch.zeros(probs.shape[0], dtype=torch.bool, device=probs.device)
+    if stop_threshold is not None:
+        decide |= probs[:, stop] >= stop_threshold
+    if goal_sensor_threshold is not None:
+        if goal_sensor is None:
+            raise ValueError("goal_sensor_threshold needs the goal sensor's estimates")
+        decide |= goal_sensor.float() >= goal_sensor_threshold
     moves = probs.clone()
     moves[:, stop] = 0.0
     if deterministic:
         move = moves.argmax(-1)
     else:
         move = torch.multinomial(moves, 1, generator=generator).squeeze(1)
-    return torch.where(probs[:, stop] >= stop_threshold, torch.full_like(move, stop), move)
+    return torch.where(decide, torch.full_like(move, stop), move)
 
 
 NODE_AGE_BUCKETS = 10  #: the current node, then ages 1, 2-3, 4-7, ..., >= 256 steps
@@ -1235,13 +1247,13 @@ class TSGMAgent(nn.Module):
     @torch.no_grad()
     def act(self, obs: Mapping[str, Any], state: AgentState | None = None,
             deterministic: bool = False, generator: torch.Generator | None = None,
-            stop_threshold: float | None = None
+            stop_threshold: float | None = None, goal_sensor_threshold: float | None = None
             ) -> tuple[Tensor, AgentState, AgentOutput]:
         """One env step for B envs: ``obs`` as the env returns it (one env, or a vector env's
         batch), ``state`` from the previous call (None: new episodes; after an env reset call
         :meth:`reset_state`). Returns ``(actions (B,), state, outputs (B, 1, ...))``; actions
-        are sampled (``deterministic``: argmax), or with ``stop_threshold`` chosen by the stop
-        rule (:func:`choose_actions`)."""
+        are sampled (``deterministic``: argmax), or with ``stop_threshold`` /
+        ``goal_sensor_threshold`` chosen by the stop rule (:func:`choose_actions`)."""
         o = batch_observations(obs, self.device)
         B = o["rgb"].shape[0]
         state = self.initial_state(B) if state is None else state
@@ -1255,6 +1267,7 @@ class TSGMAgent(nn.Module):
         mem = self.build_memory(batch, state, goal=stale is None or bool(stale.numel()),
                                 goal_lanes=stale)
         out, state = self.forward_memory(batch, mem, state, use_goal_cache=True)
-        action = choose_actions(out.logits[:, 0], deterministic, generator, stop_threshold)
+        action = choose_actions(out.logits[:, 0], deterministic, generator, stop_threshold,
+                                out.goal_sensor[:, 0], goal_sensor_threshold)
         state.prev_action = action
         return action, state, out
