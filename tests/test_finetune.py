@@ -143,6 +143,7 @@ def test_a_resumed_run_plays_on_as_the_uninterrupted_one(tmp_path):
     assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
 
 
+@pytest.mark.slow  # four env processes spawned: ~30 s
 def test_env_states_cross_the_process_boundary_of_async_envs(tmp_path):
     """``get_env_states`` / ``set_env_states`` over env processes: a second async vector env
     given the first's states mid-episode steps on with the same observations and rewards."""
