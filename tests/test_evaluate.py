@@ -173,33 +173,22 @@ def test_agent_localization_scores_revisit_steps_beside_the_chance_choices():
                    "newest_node": 0.0, "steps": 1}
 
 
-def test_stop_rule_through_the_evaluator(tmp_path, trained_ckpt):
-    """stop_threshold: STOP as soon as p(STOP) reaches it. A threshold no probability misses
-    (1e-9) stops at the first step; the same agent without the rule never stops in 20 steps
+@pytest.mark.parametrize("rule", ["stop_threshold", "goal_sensor_threshold"])
+def test_stop_rule_through_the_evaluator(tmp_path, trained_ckpt, rule):
+    """stop_threshold / goal_sensor_threshold: STOP as soon as p(STOP) / the goal sensor's
+    estimate (both > 0) reaches it. A threshold no estimate misses (1e-9) stops at the first
+    step, and the run records the rule; the same agent without a rule never stops in 20 steps
     (the test above)."""
     from tsgm.eval.evaluate import evaluate
 
     out = tmp_path / "ev"
     out.mkdir()
     m = evaluate(_cfg(agent="checkpoint", ckpt_path=str(trained_ckpt), max_episodes=1,
-                      max_steps=20, deterministic=True, stop_threshold=1e-9), out)
+                      max_steps=20, deterministic=True, **{rule: 1e-9}), out)
     (row,) = _rows(out)
     assert row["stopped"] == "True" and int(row["steps"]) == 1, row
     assert m["overall"]["steps"] == 1
-
-
-def test_goal_sensor_stop_rule_through_the_evaluator(tmp_path, trained_ckpt):
-    """goal_sensor_threshold: STOP as soon as the goal sensor's estimate (a sigmoid: > 0)
-    reaches it; 1e-9 stops at the first step, and the run records the rule."""
-    from tsgm.eval.evaluate import evaluate
-
-    out = tmp_path / "ev"
-    out.mkdir()
-    m = evaluate(_cfg(agent="checkpoint", ckpt_path=str(trained_ckpt), max_episodes=1,
-                      max_steps=20, deterministic=True, goal_sensor_threshold=1e-9), out)
-    (row,) = _rows(out)
-    assert row["stopped"] == "True" and int(row["steps"]) == 1, row
-    assert m["goal_sensor_threshold"] == 1e-9
+    assert m[rule] == 1e-9
 
 
 def test_bad_settings_name_the_field(tmp_path):

@@ -74,6 +74,12 @@ class Episode:
         d["goal_position"] = list(self.goal_position)
         return d
 
+    @classmethod
+    def from_json(cls, raw: object, source: str = "episode") -> Episode:
+        """The inverse of :meth:`to_json`, checked as an episode file's entries are (errors
+        name ``source`` and the field)."""
+        return _parse_episode(source, 0, raw)
+
 
 def difficulty_of(geodesic: float) -> str | None:
     for name, (lo, hi) in DIFFICULTIES.items():

@@ -280,12 +280,7 @@ class ImageGoalNavEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         ep = self._next_episode(seed, options)
-        house = self.sim.load_house(ep.house_seed)
-        check_episode_in_house(ep, house)
-        self.detector.set_house(house)
-        self.episode = ep
-        self._field = self._goal_field(house, ep.goal_position)
-        self._oracle: ShortestPathFollower | None = None
+        self._enter_episode(ep)
         # goal observation, rendered once at the goal pose
         gx, gy = ep.goal_position
         goal_pano = self.sim.render_at(gx, gy, ep.goal_heading)
@@ -394,9 +389,7 @@ class ImageGoalNavEnv(gym.Env):
             raise ValueError(f"env_state: not an env state of format {ENV_STATE_FORMAT} "
                              f"(got {type(state).__name__} with format "
                              f"{state.get('format') if isinstance(state, dict) else None!r})")
-        d = dict(state["episode"])
-        ep = Episode(**{**d, "start_position": tuple(d["start_position"]),
-                        "goal_position": tuple(d["goal_position"])})
+        ep = Episode.from_json(state["episode"], "env_state")
         source = state["source"]
         if (self.episode_set is not None) != ("cursor" in source):
             raise ValueError(f"env_state: its episodes come from "
@@ -408,12 +401,7 @@ class ImageGoalNavEnv(gym.Env):
             self.house_seed = int(source["house_seed"])
             self._episodes_in_house = int(source["episodes_in_house"])
         self.np_random.bit_generator.state = state["np_random"]
-        house = self.sim.load_house(ep.house_seed)
-        check_episode_in_house(ep, house)
-        self.detector.set_house(house)
-        self.episode = ep
-        self._field = self._goal_field(house, ep.goal_position)
-        self._oracle = None
+        self._enter_episode(ep)
         self._goal_obs = {k: np.array(v) for k, v in state["goal_obs"].items()}
         self.position = np.array(state["position"], dtype=np.float64)
         self.heading = float(state["heading"])
@@ -427,6 +415,16 @@ class ImageGoalNavEnv(gym.Env):
         self.measures.set_values(state["measures"])
         self._last_rgb = self.sim.render_at(self.position[0], self.position[1],
                                             self.heading).rgb  # no RNG: render() as before
+
+    def _enter_episode(self, ep: Episode) -> None:
+        """Make ``ep`` the current episode: its house loaded and checked, the detector and the
+        goal's geodesic field on it, no oracle yet (a reset, or a resumed env state)."""
+        house = self.sim.load_house(ep.house_seed)
+        check_episode_in_house(ep, house)
+        self.detector.set_house(house)
+        self.episode = ep
+        self._field = self._goal_field(house, ep.goal_position)
+        self._oracle: ShortestPathFollower | None = None
 
     def _observe(self) -> dict[str, np.ndarray]:
         pano = self.sim.render_at(self.position[0], self.position[1], self.heading)

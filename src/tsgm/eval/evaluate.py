@@ -642,12 +642,11 @@ def _check(cfg: DictConfig) -> None:
         raise ValueError(f"max_steps={cfg.max_steps}: must be >= 1")
     if cfg.max_episodes is not None and cfg.max_episodes < 1:
         raise ValueError(f"max_episodes={cfg.max_episodes}: must be >= 1 (or null: all)")
-    if cfg.stop_threshold is not None and not 0.0 < cfg.stop_threshold <= 1.0:
-        raise ValueError(f"stop_threshold={cfg.stop_threshold}: must be in (0, 1] (or null: "
-                         "STOP sampled like any action)")
-    if cfg.goal_sensor_threshold is not None and not 0.0 < cfg.goal_sensor_threshold <= 1.0:
-        raise ValueError(f"goal_sensor_threshold={cfg.goal_sensor_threshold}: must be in (0, 1] "
-                         "(or null: no goal-sensor stop)")
+    for name, off in (("stop_threshold", "STOP sampled like any action"),
+                      ("goal_sensor_threshold", "no goal-sensor stop")):
+        tau = cfg[name]
+        if tau is not None and not 0.0 < tau <= 1.0:
+            raise ValueError(f"{name}={tau}: must be in (0, 1] (or null: {off})")
 
 
 def _read_log(log: Path, episode_set) -> list[dict]:
