@@ -34,6 +34,8 @@ data:
   encode_in_workers: false  # run the frozen graph encoders in the workers' collate (CPU)
   cache_features: false     # compute the frozen features once into <data_dir>/features/<hash>/
                             # and read them (then encode_in_workers is not needed)
+  cache_threads: null       # torch threads of that one-off pass; null = every core (set your
+                            # share when other runs use the machine: they thrash otherwise)
   val_fraction: 0.05        # houses held out whole (stable hash) for validation
   verify: size              # shard check on opening: none | size | sha256
   successful_only: true

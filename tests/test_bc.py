@@ -277,6 +277,12 @@ def test_feature_caching_phase_uses_every_core_then_restores_the_cap():
         with pytest.raises(KeyError), all_cores():
             raise KeyError("a failed phase restores the cap too")
         assert torch.get_num_threads() == 1
+        torch.set_num_threads(2)
+        with all_cores(1):  # data.cache_threads: a run sharing the machine takes its share
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+        with pytest.raises(ValueError, match="data.cache_threads=0"), all_cores(0):
+            pass
     finally:
         torch.set_num_threads(before)
 

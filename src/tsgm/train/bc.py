@@ -791,7 +791,8 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         t1 = time.perf_counter()  # once per encoders: a rerun or a resume only checks the files
         device = _feature_device(cfg)
         chunk = agent.encode_chunk if device is None else 256  # sized for the GPU it runs on
-        with all_cores():  # nothing else runs yet: num_threads is the training loop's cap
+        # nothing else of this run runs yet: num_threads is the training loop's cap
+        with all_cores(cfg.data.cache_threads):
             features = [cache_features(r, agent.graph_encoders, chunk=chunk, progress=True,
                                        device=device, verify=cfg.data.verify) for r in roots]
         feature_s = time.perf_counter() - t1

@@ -91,12 +91,17 @@ def set_threads(num_threads: int | None) -> None:
 
 
 @contextlib.contextmanager
-def all_cores() -> Iterator[None]:
-    """Torch intra-op threads = the machine's cores for the block, then the previous count: for
-    a one-off phase nothing else runs beside (the feature cache before BC's loader and
-    trainer start), where a stage capped at fewer threads would leave cores idle."""
+def all_cores(threads: int | None = None) -> Iterator[None]:
+    """Torch intra-op threads = the machine's cores (or ``threads``) for the block, then the
+    previous count: for a one-off phase nothing else runs beside (the feature cache before BC's
+    loader and trainer start), where a stage capped at fewer threads would leave cores idle.
+    Where other jobs share the cores, pass their share: two runs each taking every core of a
+    2-core machine cache ~6x slower together than one alone (380 against 2 x 33 frames/s)."""
     before = torch.get_num_threads()
-    torch.set_num_threads(max(before, len(os.sched_getaffinity(0))))
+    if threads is not None and int(threads) < 1:
+        raise ValueError(f"data.cache_threads={threads}: must be >= 1 (or null: every core)")
+    want = int(threads) if threads is not None else max(before, len(os.sched_getaffinity(0)))
+    torch.set_num_threads(want)
     try:
         yield
     finally:

@@ -165,6 +165,7 @@ class DataConfig:
     num_workers: int = 0
     encode_in_workers: bool = False  # frozen graph encoders in the loader's collate (workers)
     cache_features: bool = False  # frozen features cached beside the shards (features/<hash>/)
+    cache_threads: int | None = None  # torch threads of the one-off caching (None: every core)
     val_fraction: float = 0.05  # of the houses, held out whole
     verify: str = "size"  # none | size | sha256 (the shards' check when opening)
     successful_only: bool = True
