@@ -281,10 +281,25 @@ def test_feature_caching_phase_uses_every_core_then_restores_the_cap():
         with all_cores(1):  # data.cache_threads: a run sharing the machine takes its share
             assert torch.get_num_threads() == 1
         assert torch.get_num_threads() == 2
-        with pytest.raises(ValueError, match="data.cache_threads=0"), all_cores(0):
+        with pytest.raises(ValueError, match="threads=0"), all_cores(0):
             pass
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_bad_cache_thread_count_is_refused_at_launch_before_any_work(tiny_data, tmp_path,
+                                                                       monkeypatch):
+    import tsgm.train.bc as bc
+
+    def fit_must_not_run(*args, **kwargs):
+        raise AssertionError("the descriptor fit ran before data.cache_threads was checked")
+
+    monkeypatch.setattr(bc, "fit_on_shards", fit_must_not_run)
+    out = tmp_path / "t"
+    with pytest.raises(ValueError, match="data.cache_threads=0"):
+        run(train_cfg(out, "preset=smoke", f"data_dir={tiny_data}", "data.cache_features=true",
+                      "data.cache_threads=0"), out)
+    assert not list(out.rglob("*.ckpt")) and not (out / "metrics.json").exists()
 
 
 def test_weighted_loss_options_train_and_report_and_bad_values_are_refused(tiny_data, tmp_path):

@@ -753,6 +753,9 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     out = Path(out)
     identity = run_identity(cfg)
+    threads = cfg.data.cache_threads  # checked here, not after the minutes of descriptor fit
+    if threads is not None and int(threads) < 1:
+        raise ValueError(f"data.cache_threads={threads}: must be >= 1 (or null: every core)")
 
     root = (make_tiny_data(out / "data") if cfg.data_dir is None
             else Path(cfg.data_dir).expanduser())

@@ -99,7 +99,7 @@ def all_cores(threads: int | None = None) -> Iterator[None]:
     2-core machine cache ~6x slower together than one alone (380 against 2 x 33 frames/s)."""
     before = torch.get_num_threads()
     if threads is not None and int(threads) < 1:
-        raise ValueError(f"data.cache_threads={threads}: must be >= 1 (or null: every core)")
+        raise ValueError(f"threads={threads}: must be >= 1 (or None: every core)")
     want = int(threads) if threads is not None else max(before, len(os.sched_getaffinity(0)))
     torch.set_num_threads(want)
     try:
