@@ -17,6 +17,8 @@ max_stuck_steps: null      # end an episode after N blocked steps in a row (habi
 deterministic: true        # checkpoint agent: argmax actions (false: sample)
 stop_threshold: null       # checkpoint agent: STOP iff p(STOP) >= this, else a move (sampled or argmax); null: STOP like any action
 goal_sensor_threshold: null  # checkpoint agent: STOP also where the goal sensor's estimate >= this (alone: the only STOP); null: off
+goal_similarity_threshold: null  # checkpoint agent (model.goal_similarity=true): STOP also where cos(frozen observation, frozen goal) >= this; null: off
+goal_similarity_gate: null  # checkpoint agent (model.goal_similarity=true): never STOP where that cosine is below this (a veto on every STOP, the policy's own draw included); null: off
 tuned_stop: true           # stop_threshold null: use the rule the training's selection tuned and stored in the checkpoint (selection.stop_thresholds), if any
 detector: gt               # gt | noisy (the paper tests with a real detector)
 device: cpu                # checkpoint agent: where it runs (cpu | cuda)

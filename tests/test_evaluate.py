@@ -191,6 +191,16 @@ def test_stop_rule_through_the_evaluator(tmp_path, trained_ckpt, rule):
     assert m[rule] == 1e-9
 
 
+def test_a_goal_similarity_rule_needs_an_agent_with_the_cue(tmp_path, trained_ckpt):
+    from tsgm.eval.evaluate import evaluate
+
+    with pytest.raises(ValueError, match="goal_similarity_gate=0.5: the agent of .* has no "
+                                         "goal similarity"):
+        evaluate(_cfg(agent="checkpoint", ckpt_path=str(trained_ckpt), max_episodes=1,
+                      goal_similarity_gate=0.5), tmp_path)
+    assert not (tmp_path / "episodes.jsonl").exists()
+
+
 def test_bad_settings_name_the_field(tmp_path):
     res = run_stage("evaluate", ["num_env=2", f"hydra.run.dir={tmp_path / 'a'}"], tmp_path)
     assert res.returncode != 0 and "num_env" in res.stderr  # the typed schema rejects it
@@ -203,6 +213,9 @@ def test_bad_settings_name_the_field(tmp_path):
     res = run_stage("evaluate", ["preset=smoke", "goal_sensor_threshold=2",
                                  f"hydra.run.dir={tmp_path / 'd'}"], tmp_path)
     assert res.returncode != 0 and "goal_sensor_threshold=2" in res.stderr
+    res = run_stage("evaluate", ["preset=smoke", "goal_similarity_gate=-2",
+                                 f"hydra.run.dir={tmp_path / 'e'}"], tmp_path)
+    assert res.returncode != 0 and "goal_similarity_gate=-2" in res.stderr
 
 
 @pytest.mark.parametrize("agent", ["oracle", "random", "checkpoint"])
@@ -317,5 +330,16 @@ def test_stop_profile_bins_by_hand():
     assert rows["1-2 m"]["p_stop"] == pytest.approx(0.25)
     assert rows["2-4 m"]["p_stop"] > 0.99  # lane 2 at 2.0 m: the 2-4 m bin (edges left-closed)
     assert rows["4-inf m"]["steps"] == 1 and rows["4-inf m"]["p_stop_at_least_half"] == 0.0
+    assert rows["1-2 m"]["goal_similarity"] is None  # an agent without the cue
     assert StopProfile().summary() is None
     prof.add(SimpleNamespace(out=None), np.array([1.0]))  # agents without outputs: nothing
+    cue = StopProfile()  # with the cue: the mean cosine per bin (0.3 m: (0.9 + 0.7) / 2)
+    out = SimpleNamespace(logits=logits[:2], goal_sensor=torch.tensor([[0.9], [0.2]]),
+                          goal_similarity=torch.tensor([[0.9], [0.1]]))
+    cue.add(SimpleNamespace(out=out), np.array([0.3, 5.0]))
+    out = SimpleNamespace(**{**vars(out), "goal_similarity": torch.tensor([[0.7], [-0.3]])})
+    cue.add(SimpleNamespace(out=out), np.array([0.4, 6.0]))
+    rows = {r["distance"]: r for r in cue.summary()}
+    assert rows["0-0.5 m"]["goal_similarity"] == pytest.approx(0.8)
+    assert rows["4-inf m"]["goal_similarity"] == pytest.approx(-0.1)
+    assert rows["1-2 m"]["goal_similarity"] is None  # no step there

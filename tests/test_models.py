@@ -457,6 +457,19 @@ def test_goal_similarity_cue_by_hand():
     hook.remove()
     (cosines,) = seen  # the cue's input: step 0 sees the goal's own panorama
     assert torch.allclose(cosines.view(2, 4)[:, 0], torch.ones(2), atol=1e-5)
+    # act reports the cosine, and the stop rules read it: the goal's own panorama (cos 1)
+    # passes a 0.99 rule and gate, another place's does not
+    obs = {k: same[k][:, 0].numpy() for k in agent_mod.STEP_OBS_KEYS}
+    obs.update({k: same[k].numpy() for k in (*agent_mod.GOAL_OBS_KEYS,
+                                              *agent_mod.GOAL_OBJECT_KEYS)})
+    a, _, o = agent.act(obs, deterministic=True, goal_similarity_threshold=0.99)
+    assert torch.allclose(o.goal_similarity[:, 0], torch.ones(2), atol=1e-5)
+    assert (a == 0).all()
+    away = {**obs, "goal_rgb": batch["rgb"][:, 3].flip(0).numpy(),
+            "goal_depth": batch["depth"][:, 3].flip(0).numpy()}
+    a, _, o = agent.act(away, deterministic=True, stop_threshold=1e-9,
+                        goal_similarity_gate=0.99)
+    assert (o.goal_similarity[:, 0] < 0.99).all() and (a != 0).all()  # vetoed though p >= 1e-9
     with torch.no_grad():  # the cue reaches the actions: silenced, the logits move
         cue[1].weight.zero_()
         cue[1].bias.fill_(-1.0)

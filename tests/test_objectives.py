@@ -317,3 +317,38 @@ def test_stop_rule_by_hand():
         choose_actions(logits, True, goal_sensor=sensor, goal_sensor_threshold=1.5)
     with pytest.raises(ValueError, match="needs the goal sensor"):
         choose_actions(logits, True, goal_sensor_threshold=0.5)
+
+
+def test_goal_similarity_stop_rule_and_gate_by_hand():
+    from tsgm.models.agent import choose_actions
+
+    # lane 0: p = (STOP .6, FWD .3, LEFT .05, RIGHT .05): argmax STOPs; lane 1: (.1, .2, .6, .1)
+    logits = torch.tensor([[0.6, 0.3, 0.05, 0.05], [0.1, 0.2, 0.6, 0.1]]).log()
+    sim = torch.tensor([0.3, 0.95])  # cos(observation, goal): lane 1 looks like the goal
+    # the rule: lane 1's .95 >= .9 -> STOP; lane 0's .3 does not -> its best move, FWD
+    assert choose_actions(logits, True, similarity=sim,
+                          goal_similarity_threshold=0.9).tolist() == [1, 0]
+    # the gate alone vetoes the policy's own STOP where the cosine is low: lane 0's argmax
+    # STOP at cos .3 < .5 becomes FWD; lane 1 keeps its LEFT (the gate forces nothing)
+    assert choose_actions(logits, True, similarity=sim,
+                          goal_similarity_gate=0.5).tolist() == [1, 2]
+    assert choose_actions(logits, True, similarity=sim,
+                          goal_similarity_gate=0.2).tolist() == [0, 2]
+    # the gate over another rule: p(STOP) >= .05 stops both lanes, the gate keeps lane 1's
+    assert choose_actions(logits, True, stop_threshold=0.05, similarity=sim,
+                          goal_similarity_gate=0.5).tolist() == [1, 0]
+    # sampled with the gate closed on lane 0: never STOP, and the moves keep the policy's odds
+    # (FWD .3 / .4 = .75); lane 1 (gate open) draws STOP at the policy's .1
+    g = torch.Generator().manual_seed(0)
+    draws = torch.stack([choose_actions(logits, False, g, similarity=sim,
+                                        goal_similarity_gate=0.5) for _ in range(4000)])
+    assert (draws[:, 0] != 0).all()
+    assert float((draws[:, 0] == 1).float().mean()) == pytest.approx(0.75, abs=0.025)
+    assert float((draws[:, 1] == 0).float().mean()) == pytest.approx(0.1, abs=0.015)
+    assert float((draws[:, 1] == 2).float().mean()) == pytest.approx(0.6, abs=0.025)
+    with pytest.raises(ValueError, match="goal_similarity_gate must be in"):
+        choose_actions(logits, True, similarity=sim, goal_similarity_gate=1.5)
+    with pytest.raises(ValueError, match="goal_similarity_threshold must be in"):
+        choose_actions(logits, True, similarity=sim, goal_similarity_threshold=0.0)
+    with pytest.raises(ValueError, match="model.goal_similarity=true"):
+        choose_actions(logits, True, goal_similarity_gate=0.5)

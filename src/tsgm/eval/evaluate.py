@@ -72,6 +72,8 @@ class EvaluateConfig:
     deterministic: bool = True
     stop_threshold: float | None = None  # checkpoint agent: STOP iff p(STOP) >= this
     goal_sensor_threshold: float | None = None  # checkpoint agent: STOP iff goal sensor >= this
+    goal_similarity_threshold: float | None = None  # ... or iff cos(frozen obs, goal) >= this
+    goal_similarity_gate: float | None = None  # ... and never where that cosine is below this
     tuned_stop: bool = True  # stop_threshold null: the rule tuned at training, if the ckpt has one
     blind_data: str | None = "data/trajectories/small"  # agent=blind: the n-gram's training data
     detector: str = "gt"
@@ -88,6 +90,14 @@ class EvaluateConfig:
 
 
 ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)
+
+#: the stop rules beside ``stop_threshold`` (``TSGMAgent.act``'s keywords; null: off), each
+#: with the range it must lie in and what null means
+STOP_RULES = {
+    "goal_sensor_threshold": ((0.0, 1.0), "no goal-sensor stop"),
+    "goal_similarity_threshold": ((0.0, 1.0), "no goal-similarity stop"),
+    "goal_similarity_gate": ((-1.0, 1.0), "no veto on STOP"),
+}
 
 #: per lane, the oracle's next action (only the oracle agent asks: a round trip to the envs)
 OracleFn = Callable[[], Sequence[int]]
@@ -179,12 +189,14 @@ class CheckpointAgent:
 
     def __init__(self, path: str | Any, deterministic: bool, seed: int, num_lanes: int,
                  device: str = "cpu", stop_threshold: float | None = None,
-                 tuned_stop: bool = False, goal_sensor_threshold: float | None = None) -> None:
+                 tuned_stop: bool = False, **rules: float | None) -> None:
         """``path``: a ``tsgm-train`` checkpoint, or a ``TSGMAgent`` already in memory (the
         training-time selection evaluates the module's own agent). ``tuned_stop``: with
         ``stop_threshold`` None, the stop rule the checkpoint's selection tuned, if any
-        (``stop_rule`` records what was used). ``goal_sensor_threshold``: STOP also (or,
-        alone, only) where the goal sensor's estimate reaches it."""
+        (``stop_rule`` records what was used). ``rules``: the other stop rules of
+        :data:`STOP_RULES` (:func:`~tsgm.models.agent.choose_actions`), e.g.
+        ``goal_sensor_threshold``: STOP also (or, alone, only) where the goal sensor's
+        estimate reaches it."""
         import torch
 
         from tsgm.models.checkpoint import (
@@ -208,7 +220,16 @@ class CheckpointAgent:
                 self.stop_rule = "tuned"
         self.deterministic = deterministic
         self.stop_threshold = stop_threshold
-        self.goal_sensor_threshold = goal_sensor_threshold
+        unknown = set(rules) - set(STOP_RULES)
+        if unknown:
+            raise TypeError(f"unknown stop rules {sorted(unknown)}: choose from "
+                            f"{', '.join(STOP_RULES)}")
+        self.rules = {name: rules.get(name) for name in STOP_RULES}
+        for name in ("goal_similarity_threshold", "goal_similarity_gate"):
+            if self.rules[name] is not None and getattr(self.agent, "goal_similarity",
+                                                        None) is None:
+                raise ValueError(f"{name}={self.rules[name]}: the agent of {path} has no goal "
+                                 "similarity (trained without model.goal_similarity=true)")
         self.generator = torch.Generator(device=device).manual_seed(seed)
         self.num_lanes = num_lanes
         self.state = None
@@ -237,8 +258,7 @@ class CheckpointAgent:
         with torch.inference_mode():  # evaluation never trains: no autograd bookkeeping
             actions, self.state, self.out = self.agent.act(
                 obs, self.state, self.deterministic, generator=self.generator,
-                stop_threshold=self.stop_threshold,
-                goal_sensor_threshold=self.goal_sensor_threshold)
+                stop_threshold=self.stop_threshold, **self.rules)
         graph, out = self.state.graph, self.out
         if graph is not None and out.image_attention is not None:
             if self.localization is None:
@@ -284,7 +304,8 @@ def make_agent(cfg: DictConfig, num_lanes: int = 1):
             raise ValueError("agent=checkpoint needs ckpt_path=<a tsgm-train .ckpt>")
         device = str(resolve_device(cfg.device))
         return CheckpointAgent(cfg.ckpt_path, cfg.deterministic, cfg.seed, num_lanes, device,
-                               cfg.stop_threshold, cfg.tuned_stop, cfg.goal_sensor_threshold)
+                               cfg.stop_threshold, cfg.tuned_stop,
+                               **{name: cfg[name] for name in STOP_RULES})
     raise ValueError(f"agent={cfg.agent!r}: choose one of {', '.join(AGENTS)}")
 
 
@@ -352,8 +373,10 @@ STOP_PROFILE_BINS = (0.0, 0.5, 1.0, 2.0, 4.0, math.inf)  #: geodesic metres to t
 class StopProfile:
     """A learned agent's p(STOP) and goal-sensor estimate s^ against the geodesic distance to
     the goal at the step it acted (bins :data:`STOP_PROFILE_BINS`): STOP should be likely
-    within the 1 m success radius and rare beyond it, and s^ should follow. Agents without
-    outputs (oracle, random) record nothing."""
+    within the 1 m success radius and rare beyond it, and s^ should follow. With the
+    goal-similarity cue, also the mean cosine of frozen observation and goal (what
+    ``goal_similarity_threshold`` / ``_gate`` are set against). Agents without outputs
+    (oracle, random) record nothing."""
 
     def __init__(self) -> None:
         n = len(STOP_PROFILE_BINS) - 1
@@ -361,6 +384,7 @@ class StopProfile:
         self.p_stop = np.zeros(n)
         self.goal_sensor = np.zeros(n)
         self.stop_likely = np.zeros(n, np.int64)  # steps with p(STOP) >= 0.5
+        self.similarity: np.ndarray | None = None  # sums of the cosine (agents with the cue)
 
     def add(self, agent: Any, distances: np.ndarray) -> None:
         out = getattr(agent, "out", None)
@@ -374,6 +398,10 @@ class StopProfile:
         np.add.at(self.p_stop, b, p[ok])
         np.add.at(self.goal_sensor, b, s[ok])
         np.add.at(self.stop_likely, b, (p[ok] >= 0.5).astype(np.int64))
+        if getattr(out, "goal_similarity", None) is not None:
+            if self.similarity is None:
+                self.similarity = np.zeros_like(self.p_stop)
+            np.add.at(self.similarity, b, out.goal_similarity[:, 0].float().cpu().numpy()[ok])
 
     def summary(self) -> list[dict[str, Any]] | None:
         if not self.steps.any():
@@ -382,12 +410,15 @@ class StopProfile:
         return [{"distance": f"{edges[i]:g}-{edges[i + 1]:g} m", "steps": int(n),
                  "p_stop": float(self.p_stop[i] / n) if n else None,
                  "goal_sensor": float(self.goal_sensor[i] / n) if n else None,
-                 "p_stop_at_least_half": float(self.stop_likely[i] / n) if n else None}
+                 "p_stop_at_least_half": float(self.stop_likely[i] / n) if n else None,
+                 "goal_similarity": (float(self.similarity[i] / n)
+                                     if n and self.similarity is not None else None)}
                 for i, n in enumerate(self.steps)]
 
 
 def stop_profile_figure(rows: list[dict[str, Any]], out_png: Path, title: str) -> Path:
-    """Bars of mean p(STOP) and s^ per distance bin, the 1 m success radius marked."""
+    """Bars of mean p(STOP), s^ (and the goal similarity, where recorded) per distance bin,
+    the 1 m success radius marked."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -395,9 +426,13 @@ def stop_profile_figure(rows: list[dict[str, Any]], out_png: Path, title: str) -
 
     fig, ax = plt.subplots(figsize=(5.0, 2.8))
     x = np.arange(len(rows))
-    for k, (key, label) in enumerate((("p_stop", "mean p(STOP)"),
-                                      ("goal_sensor", "mean goal sensor")), ):
-        ax.bar(x + (k - 0.5) * 0.38, [r[key] or 0.0 for r in rows], 0.38, label=label)
+    series = [("p_stop", "mean p(STOP)"), ("goal_sensor", "mean goal sensor")]
+    if any(r.get("goal_similarity") is not None for r in rows):
+        series.append(("goal_similarity", "mean cos(observation, goal)"))
+    width = 0.76 / len(series)
+    for k, (key, label) in enumerate(series):
+        ax.bar(x + (k - (len(series) - 1) / 2) * width, [r.get(key) or 0.0 for r in rows],
+               width, label=label)
     ax.axvline(1.5, color="k", ls=":", lw=1)  # between the 0.5-1 and 1-2 m bins
     ax.set_xticks(x, [f"{r['distance']}\n({r['steps']})" for r in rows], fontsize=7)
     ax.set_ylim(0, 1)
@@ -498,12 +533,12 @@ def run_vector(envs, agent, todo: Sequence[int], seed: int,
 def evaluate_in_memory(agent: Any, episodes: str, *, indices: Sequence[int] | None = None,
                        num_envs: int = 2, vector: str = "sync", seed: int = 0,
                        deterministic: bool = False, stop_threshold: float | None = None,
-                       goal_sensor_threshold: float | None = None, max_steps: int = 500,
-                       detector: str = "gt", sliding: bool = True
-                       ) -> list[dict[str, Any]]:
+                       max_steps: int = 500, detector: str = "gt", sliding: bool = True,
+                       **rules: float | None) -> list[dict[str, Any]]:
     """The rows of a ``TSGMAgent`` (in memory, any mode: it is switched to eval and back) on
     the episodes ``indices`` (None: all) of the set ``episodes``, exactly as ``tsgm-evaluate
-    agent=checkpoint`` plays them (same seeds ``seed + index``, same loop)."""
+    agent=checkpoint`` plays them (same seeds ``seed + index``, same loop); ``rules``: the
+    stop rules of :data:`STOP_RULES`."""
     from tsgm.env.episodes import load_episode_set, resolve_episode_file
     from tsgm.eval.vector import make_eval_vector_env
 
@@ -517,8 +552,7 @@ def evaluate_in_memory(agent: Any, episodes: str, *, indices: Sequence[int] | No
                                 max_steps=max_steps, sliding=sliding)
     try:
         player = CheckpointAgent(agent, deterministic, seed, num_envs,
-                                 stop_threshold=stop_threshold,
-                                 goal_sensor_threshold=goal_sensor_threshold)
+                                 stop_threshold=stop_threshold, **rules)
         run_vector(envs, player, todo, seed, rows.append)
     finally:
         envs.close()
@@ -642,11 +676,13 @@ def _check(cfg: DictConfig) -> None:
         raise ValueError(f"max_steps={cfg.max_steps}: must be >= 1")
     if cfg.max_episodes is not None and cfg.max_episodes < 1:
         raise ValueError(f"max_episodes={cfg.max_episodes}: must be >= 1 (or null: all)")
-    for name, off in (("stop_threshold", "STOP sampled like any action"),
-                      ("goal_sensor_threshold", "no goal-sensor stop")):
+    for name, ((lo, hi), off) in {"stop_threshold": ((0.0, 1.0),
+                                                      "STOP sampled like any action"),
+                                   **STOP_RULES}.items():
         tau = cfg[name]
-        if tau is not None and not 0.0 < tau <= 1.0:
-            raise ValueError(f"{name}={tau}: must be in (0, 1] (or null: {off})")
+        if tau is not None and not (lo < tau <= hi if lo == 0.0 else lo <= tau <= hi):
+            bounds = f"({lo:g}, {hi:g}]" if lo == 0.0 else f"[{lo:g}, {hi:g}]"
+            raise ValueError(f"{name}={tau}: must be in {bounds} (or null: {off})")
 
 
 def _read_log(log: Path, episode_set) -> list[dict]:
@@ -741,10 +777,12 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
     if stop_rows is not None:
         stop_profile_figure(stop_rows, out / "stop_profile.png", f"{name}: STOP by distance")
         page += "\n## p(STOP) and the goal sensor by distance to the goal\n\n" + "\n".join(
-            ["| distance | steps | mean p(STOP) | p(STOP) >= 0.5 | mean goal sensor |",
-             "| --- | ---: | ---: | ---: | ---: |"]
+            ["| distance | steps | mean p(STOP) | p(STOP) >= 0.5 | mean goal sensor | "
+             "mean cos(observation, goal) |",
+             "| --- | ---: | ---: | ---: | ---: | ---: |"]
             + [f"| {r['distance']} | {r['steps']} | {_fmt_p(r['p_stop'])} | "
-               f"{_fmt_p(r['p_stop_at_least_half'])} | {_fmt_p(r['goal_sensor'])} |"
+               f"{_fmt_p(r['p_stop_at_least_half'])} | {_fmt_p(r['goal_sensor'])} | "
+               f"{_fmt_p(r['goal_similarity'])} |"
                for r in stop_rows]) + "\n\n![](stop_profile.png)\n"
     (out / "results.md").write_text(page)
     return {"agent": cfg.agent, "name": name, "episodes": len(rows), "resumed": len(finished),
@@ -754,7 +792,7 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
             **({} if localization is None else {"localization": localization}),
             "stop_profile": stop_rows,
             "stop_threshold": getattr(agent, "stop_threshold", None),
-            "goal_sensor_threshold": getattr(agent, "goal_sensor_threshold", None),
+            **{name: getattr(agent, "rules", {}).get(name) for name in STOP_RULES},
             "stop_rule": getattr(agent, "stop_rule", None),
             "config": plain_config(cfg)}
 

@@ -638,6 +638,8 @@ class AgentOutput(NamedTuple):
     goal_direction: Tensor | None = None  #: (B, T, bins) logits (policy.direction_bins > 0)
     path_direction: Tensor | None = None  #: (B, T, bins) logits
     distance: Tensor | None = None  #: (B, T) metres to the goal
+    #: (B, T) cos(frozen observation, frozen goal) image features (``model.goal_similarity``)
+    goal_similarity: Tensor | None = None
 
 
 def batch_observations(obs: Mapping[str, Any], device: torch.device | str | None = None
@@ -670,36 +672,63 @@ def batch_observations(obs: Mapping[str, Any], device: torch.device | str | None
 def choose_actions(logits: Tensor, deterministic: bool = False,
                    generator: torch.Generator | None = None,
                    stop_threshold: float | None = None, goal_sensor: Tensor | None = None,
-                   goal_sensor_threshold: float | None = None) -> Tensor:
+                   goal_sensor_threshold: float | None = None,
+                   similarity: Tensor | None = None,
+                   goal_similarity_threshold: float | None = None,
+                   goal_similarity_gate: float | None = None) -> Tensor:
     """Actions (B,) from policy logits (B, A): sampled from the softmax, or its argmax
     (``deterministic``). With a stop rule, STOP is a decision rather than a per-step draw:
-    STOP where p(STOP) >= ``stop_threshold`` or the goal sensor ``goal_sensor`` (B,) >=
-    ``goal_sensor_threshold`` (either rule alone when only one is given), otherwise a move
-    sampled (or argmax-ed) from the moves' renormalised probabilities, so an agent far from
-    the goal never stops by chance."""
+    STOP where p(STOP) >= ``stop_threshold``, the goal sensor ``goal_sensor`` (B,) >=
+    ``goal_sensor_threshold`` or the goal similarity ``similarity`` (B,) (the cosine between
+    the frozen features of observation and goal) >= ``goal_similarity_threshold`` (any rule
+    given), otherwise a move sampled (or argmax-ed) from the moves' renormalised
+    probabilities, so an agent far from the goal never stops by chance.
+    ``goal_similarity_gate`` vetoes STOP where the similarity is below it, whichever way STOP
+    came (with no rule: the policy's own draw; a vetoed STOP becomes a move drawn from the
+    renormalised moves, so the moves keep the policy's odds)."""
     probs = logits.float().softmax(-1)
     stop = int(Action.STOP)
-    if stop_threshold is None and goal_sensor_threshold is None:
+    rules = (stop_threshold, goal_sensor_threshold, goal_similarity_threshold)
+    if all(tau is None for tau in rules) and goal_similarity_gate is None:
         if deterministic:
             return probs.argmax(-1)
         return torch.multinomial(probs, 1, generator=generator).squeeze(1)
-    for name, tau in (("stop_threshold", stop_threshold),
-                      ("goal_sensor_threshold", goal_sensor_threshold)):
+    for name, tau in zip(("stop_threshold", "goal_sensor_threshold",
+                          "goal_similarity_threshold"), rules, strict=True):
         if tau is not None and not 0.0 < tau <= 1.0:
             raise ValueError(f"{name} must be in (0, 1], got {tau}")
-    decide = torch.zeros(probs.shape[0], dtype=torch.bool, device=probs.device)
+    if goal_similarity_gate is not None and not -1.0 <= goal_similarity_gate <= 1.0:
+        raise ValueError(f"goal_similarity_gate must be in [-1, 1] (a cosine), "
+                         f"got {goal_similarity_gate}")
+    if similarity is None and (goal_similarity_threshold is not None
+                               or goal_similarity_gate is not None):
+        raise ValueError("goal_similarity_threshold / goal_similarity_gate need the goal "
+                         "similarity (an agent trained with model.goal_similarity=true)")
+    drawn = None  # no rule: the policy's own draw decides STOP, and keeps its moves
+    if all(tau is None for tau in rules):
+        drawn = (probs.argmax(-1) if deterministic
+                 else torch.multinomial(probs, 1, generator=generator).squeeze(1))
+        decide = drawn == stop
+    else:
+        decide = torch.zeros(probs.shape[0], dtype=torch.bool, device=probs.device)
     if stop_threshold is not None:
         decide |= probs[:, stop] >= stop_threshold
     if goal_sensor_threshold is not None:
         if goal_sensor is None:
             raise ValueError("goal_sensor_threshold needs the goal sensor's estimates")
         decide |= goal_sensor.float() >= goal_sensor_threshold
+    if goal_similarity_threshold is not None:
+        decide |= similarity.float() >= goal_similarity_threshold
+    if goal_similarity_gate is not None:
+        decide &= similarity.float() >= goal_similarity_gate
     moves = probs.clone()
     moves[:, stop] = 0.0
     if deterministic:
         move = moves.argmax(-1)
     else:
         move = torch.multinomial(moves, 1, generator=generator).squeeze(1)
+    if drawn is not None:
+        move = torch.where(drawn == stop, move, drawn)
     return torch.where(decide, torch.full_like(move, stop), move)
 
 
@@ -1158,6 +1187,7 @@ class TSGMAgent(nn.Module):
                 w = q_mask.to(cg.dtype)[..., None]
                 parts.append((cg * w).sum(1) / w.sum(1).clamp(min=1.0))  # zeros: no objects
         cue: list[Tensor] = []
+        sim = None
         if goal_frozen is not None:  # cos(F^i(obs), F^i(goal)); 0 on padded steps
             sim = F.cosine_similarity(frozen.float(), goal_frozen.float(), dim=-1)
             cue.append(self.goal_similarity(sim).to(x_t.dtype))
@@ -1176,7 +1206,8 @@ class TSGMAgent(nn.Module):
         return (
             AgentOutput(out.logits, out.progress, out.goal_sensor, out.features, attention,
                         mem.events, mem.num_image_nodes, mem.num_object_nodes,
-                        out.goal_direction, out.path_direction, out.distance),
+                        out.goal_direction, out.path_direction, out.distance,
+                        None if sim is None else sim.view(B, T)),
             new_state,
         )
 
@@ -1247,13 +1278,16 @@ class TSGMAgent(nn.Module):
     @torch.no_grad()
     def act(self, obs: Mapping[str, Any], state: AgentState | None = None,
             deterministic: bool = False, generator: torch.Generator | None = None,
-            stop_threshold: float | None = None, goal_sensor_threshold: float | None = None
+            stop_threshold: float | None = None, goal_sensor_threshold: float | None = None,
+            goal_similarity_threshold: float | None = None,
+            goal_similarity_gate: float | None = None
             ) -> tuple[Tensor, AgentState, AgentOutput]:
         """One env step for B envs: ``obs`` as the env returns it (one env, or a vector env's
         batch), ``state`` from the previous call (None: new episodes; after an env reset call
         :meth:`reset_state`). Returns ``(actions (B,), state, outputs (B, 1, ...))``; actions
         are sampled (``deterministic``: argmax), or with ``stop_threshold`` /
-        ``goal_sensor_threshold`` chosen by the stop rule (:func:`choose_actions`)."""
+        ``goal_sensor_threshold`` / ``goal_similarity_threshold`` /
+        ``goal_similarity_gate`` chosen by the stop rule (:func:`choose_actions`)."""
         o = batch_observations(obs, self.device)
         B = o["rgb"].shape[0]
         state = self.initial_state(B) if state is None else state
@@ -1267,7 +1301,9 @@ class TSGMAgent(nn.Module):
         mem = self.build_memory(batch, state, goal=stale is None or bool(stale.numel()),
                                 goal_lanes=stale)
         out, state = self.forward_memory(batch, mem, state, use_goal_cache=True)
+        similarity = None if out.goal_similarity is None else out.goal_similarity[:, 0]
         action = choose_actions(out.logits[:, 0], deterministic, generator, stop_threshold,
-                                out.goal_sensor[:, 0], goal_sensor_threshold)
+                                out.goal_sensor[:, 0], goal_sensor_threshold, similarity,
+                                goal_similarity_threshold, goal_similarity_gate)
         state.prev_action = action
         return action, state, out
