@@ -241,7 +241,8 @@ def test_the_measure_classes_by_hand():
                             collided=False, stopped=False, done=False)
     m.reset(start)
     assert m.values() == {"distance_to_goal": 4.0, "success": False, "spl": 0.0,
-                          "soft_spl": 0.0, "collisions": 0}
+                          "soft_spl": 0.0, "collisions": 0, "closest_distance_to_goal": 4.0,
+                          "reached": False}
     walking = EpisodeProgress(4.0, 4.0, 2.0, 2.5, collided=True, stopped=False, done=False)
     m.update(walking)
     m.update(walking)
@@ -263,3 +264,34 @@ def test_the_measure_classes_by_hand():
     assert set(m.values()) == set(MEASURE_NAMES)
     with pytest.raises(KeyError, match="no measure named 'spll'"):
         m["spll"]
+
+
+def test_closest_distance_and_reached_by_hand():
+    """Walk 4 -> 0.8 -> 3 m from the goal, truncated without STOP: no success, but the path came
+    within the 1 m radius (a perfect stop rule's success); a path that stays at 1.2 m does not."""
+    from tsgm.env.measures import EpisodeMeasures, EpisodeProgress
+
+    def at(d: float, done: bool = False) -> EpisodeProgress:
+        return EpisodeProgress(4.0, 4.0, d, 1.0, collided=False, stopped=False, done=done)
+
+    m = EpisodeMeasures(success_distance=1.0)
+    m.reset(at(4.0))
+    for d in (2.0, 0.8, 3.0):
+        m.update(at(d))
+    m.update(at(3.0, done=True))
+    assert (m["success"], m["reached"], m["closest_distance_to_goal"]) == (False, True, 0.8)
+    m.reset(at(4.0))
+    for d in (1.2, 2.5):
+        m.update(at(d))
+    assert (m["reached"], m["closest_distance_to_goal"]) == (False, 1.2)
+    assert EpisodeMeasures(success_distance=1.5).measures[-1].success_distance == 1.5
+    # an env state saved before these measures existed: restored from the saved step's distance
+    old = {k: v for k, v in m.values().items() if k not in EpisodeMeasures.ADDED_LATER}
+    r = EpisodeMeasures()
+    r.set_values(old, at(0.9))
+    assert (r["closest_distance_to_goal"], r["reached"], r["collisions"]) == (0.9, True, 0)
+    with pytest.raises(ValueError, match="lack"):
+        EpisodeMeasures().set_values(old)  # without the step, nothing to restore them from
+    with pytest.raises(ValueError, match=r"lack \['collisions'\]"):
+        EpisodeMeasures().set_values({k: v for k, v in m.values().items()
+                                      if k != "collisions"}, at(0.9))

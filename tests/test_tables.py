@@ -112,3 +112,25 @@ def test_mean_and_sample_std_over_two_runs(tmp_path):
     assert overall["std"] == pytest.approx((1 / 6) / math.sqrt(2))
     saved = json.loads((tmp_path / "multirun" / "aggregate.json").read_text())
     assert saved["runs"] == 2
+
+
+def test_where_the_episodes_ended_by_hand():
+    """Success beside 'reached' (the path came within 1 m): episode 1 reached the goal without
+    stopping there, so easy reaches 3 of 3 while succeeding 2 of 3; rows from a run older than
+    the measure give '-'."""
+    from tsgm.eval.evaluate import outcome_table
+
+    new = [{**r, "reached": bool(r["success"]) or i == 1,
+            "closest_distance_to_goal": 0.5 if r["success"] or i == 1 else 2.0}
+           for i, r in enumerate(rows())]
+    table = {cells[0]: cells[1:] for cells in
+             ([c.strip() for c in line.strip("|").split("|")]
+              for line in outcome_table(summarize(new)).splitlines() if line.startswith("| "))}
+    # columns: easy (episodes 0, 1, 3), medium (2), hard (4, 5), overall
+    assert table["success (%)"] == ["66.7", "100.0", "50.0", "66.7"]
+    assert table["reached the 1 m radius (%)"] == ["100.0", "100.0", "50.0", "83.3"]
+    assert table["closest distance (m)"] == ["0.50", "0.50", "1.25", "0.75"]
+    assert table["final distance (m)"] == ["1.17", "0.50", "1.50", "1.17"]
+    assert table["steps"] == ["176.7", "60.0", "295.0", "196.7"]
+    old = outcome_table(summarize(rows()))
+    assert "| reached the 1 m radius (%) | - | - | - | - |" in old

@@ -11,6 +11,10 @@ oracle's rollout uses the same formulas.
   ``d_0`` the final / initial geodesic distance to the goal: progress instead of success; 0
   until the episode ends.
 * :class:`Collisions`: the steps that hit a wall so far.
+* :class:`ClosestDistance`: the least geodesic distance to the goal so far; :class:`Reached`:
+  whether that came within ``success_distance``, i.e. the success a perfect stop rule would
+  have had on the same path (habitat's "oracle success"): what separates an agent that never
+  got to the goal from one that got there and did not stop.
 """
 
 from __future__ import annotations
@@ -18,9 +22,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
-__all__ = ["MEASURE_NAMES", "SPL", "Collisions", "DistanceToGoal", "EpisodeMeasures",
-           "EpisodeProgress", "Measure", "SoftSPL", "Success", "efficiency", "soft_spl", "spl",
-           "stop_succeeds"]
+__all__ = ["MEASURE_NAMES", "SPL", "ClosestDistance", "Collisions", "DistanceToGoal",
+           "EpisodeMeasures", "EpisodeProgress", "Measure", "Reached", "SoftSPL", "Success",
+           "efficiency", "soft_spl", "spl", "stop_succeeds"]
 
 
 def stop_succeeds(geodesic_to_goal: float, success_distance: float) -> bool:
@@ -121,13 +125,43 @@ class Collisions(Measure):
         self.value = int(self.value) + int(p.collided)
 
 
+class ClosestDistance(Measure):
+    name = "closest_distance_to_goal"
+
+    def reset(self, p: EpisodeProgress) -> None:
+        self.value = p.distance
+
+    def update(self, p: EpisodeProgress) -> None:
+        self.value = min(float(self.value), p.distance)
+
+
+class Reached(Measure):
+    name = "reached"
+
+    def __init__(self, closest: ClosestDistance, success_distance: float = 1.0) -> None:
+        super().__init__()
+        self.closest = closest  # updated before this one (EpisodeMeasures' order)
+        self.success_distance = float(success_distance)
+        self.value = False
+
+    def update(self, p: EpisodeProgress) -> None:
+        self.value = stop_succeeds(float(self.closest.value), self.success_distance)
+
+
 class EpisodeMeasures:
-    """The standard measures of one env, in dependency order (Success before SPL)."""
+    """The standard measures of one env, in dependency order (Success before SPL, the closest
+    distance before Reached)."""
+
+    #: measures added after env states were first saved: a state without them restores them
+    #: from the step it was saved at (the closest distance becomes the distance then)
+    ADDED_LATER = ("closest_distance_to_goal", "reached")
 
     def __init__(self, success_distance: float = 1.0) -> None:
         success = Success(success_distance)
+        closest = ClosestDistance()
         self.measures: list[Measure] = [DistanceToGoal(), success, SPL(success), SoftSPL(),
-                                        Collisions()]
+                                        Collisions(), closest,
+                                        Reached(closest, success_distance)]
 
     def reset(self, p: EpisodeProgress) -> None:
         for m in self.measures:
@@ -146,15 +180,21 @@ class EpisodeMeasures:
     def values(self) -> dict[str, float | bool | int]:
         return {m.name: m.value for m in self.measures}
 
-    def set_values(self, values: dict[str, float | bool | int]) -> None:
-        """Restore what :meth:`values` returned (an env resumed mid-episode)."""
-        missing = [m.name for m in self.measures if m.name not in values]
+    def set_values(self, values: dict[str, float | bool | int],
+                   progress: EpisodeProgress | None = None) -> None:
+        """Restore what :meth:`values` returned (an env resumed mid-episode); measures of
+        :attr:`ADDED_LATER` it lacks are reset from ``progress`` (the saved step's)."""
+        missing = [m.name for m in self.measures if m.name not in values
+                   and (progress is None or m.name not in self.ADDED_LATER)]
         if missing:
             raise ValueError(f"measure values lack {missing}")
         for m in self.measures:
-            m.value = values[m.name]
+            if m.name in values:
+                m.value = values[m.name]
+            else:
+                m.reset(progress)
 
 
 #: the keys the standard measures put in the env's info (the evaluator's and PPO's metrics)
 MEASURE_NAMES: tuple[str, ...] = (DistanceToGoal.name, Success.name, SPL.name, SoftSPL.name,
-                                  Collisions.name)
+                                  Collisions.name, ClosestDistance.name, Reached.name)

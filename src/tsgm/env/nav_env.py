@@ -412,7 +412,7 @@ class ImageGoalNavEnv(gym.Env):
         self._collided = bool(state["collided"])
         self._start_distance = float(state["start_distance"])
         self._distance = float(state["distance"])
-        self.measures.set_values(state["measures"])
+        self.measures.set_values(state["measures"], self._progress())
         self._last_rgb = self.sim.render_at(self.position[0], self.position[1],
                                             self.heading).rgb  # no RNG: render() as before
 

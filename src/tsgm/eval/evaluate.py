@@ -564,7 +564,9 @@ def evaluate_in_memory(agent: Any, episodes: str, *, indices: Sequence[int] | No
 
 
 def _mean(rows: list[dict], key: str) -> float:
-    return float(np.mean([float(r[key]) for r in rows])) if rows else float("nan")
+    """NaN over no rows (rows of a resumed run older than a measure lack its key)."""
+    vals = [float(r[key]) for r in rows if key in r]
+    return float(np.mean(vals)) if vals else float("nan")
 
 
 def summarize(rows: list[dict]) -> dict[str, Any]:
@@ -630,7 +632,30 @@ def tables(methods: Sequence[tuple[str, Cell]], episodes: Sequence[Any] | None =
 
 
 def markdown_tables(summary: dict[str, Any], name: str) -> str:
-    return tables([(name, lambda path, m: _pct(block_of(summary, path)[m]))])
+    return tables([(name, lambda path, m: _pct(block_of(summary, path)[m]))]) + \
+        "\n" + outcome_table(summary)
+
+
+def outcome_table(summary: dict[str, Any]) -> str:
+    """Where the episodes ended, per difficulty: success beside *reached* (the path came within
+    the success radius: a perfect stop rule's success), the closest and final distances, steps
+    and collisions, so a stopping failure shows apart from a navigation failure."""
+    cols = [*DIFFICULTIES, "overall"]
+
+    def num(x: float, fmt: str) -> str:
+        return "-" if not np.isfinite(x) else format(x, fmt)
+
+    rows = [("success (%)", "success", _pct), ("reached the 1 m radius (%)", "reached", _pct),
+            ("closest distance (m)", "closest_distance_to_goal", lambda x: num(x, ".2f")),
+            ("final distance (m)", "distance_to_goal", lambda x: num(x, ".2f")),
+            ("steps", "steps", lambda x: num(x, ".1f")),
+            ("collisions", "collisions", lambda x: num(x, ".1f"))]
+    lines = ["## Where the episodes ended", "",
+             "| | " + " | ".join(c.title() for c in cols) + " |",
+             "| --- |" + " ---: |" * len(cols)]
+    lines += [f"| {label} | " + " | ".join(fmt(summary[c][key]) for c in cols) + " |"
+              for label, key, fmt in rows]
+    return "\n".join(lines) + "\n"
 
 
 def localization_table(loc: dict[str, Any]) -> str:
