@@ -477,6 +477,34 @@ def test_goal_similarity_cue_by_hand():
                               out.logits, atol=1e-4)
 
 
+def test_goal_similarity_stays_right_in_the_lanes_another_lanes_reset_passes_by():
+    """The evaluator resets one lane while the others play on: each lane's cue must stay
+    cos(its observation, its own goal) (a dropped cache once left the other lanes' goal rows
+    at zero, cosine 0, until their own reset)."""
+    batch = synthetic_batch(B=2, T=4)
+    agent = fitted(small_agent(goal_similarity=True), batch)
+    enc = agent.graph_encoders
+
+    def obs_at(t: int, goal_rgb, goal_depth) -> dict:
+        o = {k: batch[k][:, t].numpy() for k in agent_mod.STEP_OBS_KEYS}
+        o.update({k: batch[k].numpy() for k in agent_mod.GOAL_OBJECT_KEYS})
+        return {**o, "goal_rgb": goal_rgb.numpy(), "goal_depth": goal_depth.numpy()}
+
+    def expected(t: int, goal_rgb, goal_depth) -> torch.Tensor:
+        f = enc.encode_images(batch["rgb"][:, t], batch["depth"][:, t])
+        return torch.nn.functional.cosine_similarity(f, enc.encode_images(goal_rgb, goal_depth))
+
+    goal_rgb, goal_depth = batch["goal_rgb"].clone(), batch["goal_depth"].clone()
+    _, s, o = agent.act(obs_at(0, goal_rgb, goal_depth))
+    assert torch.allclose(o.goal_similarity[:, 0], expected(0, goal_rgb, goal_depth), atol=1e-5)
+    s = agent.reset_state(s, torch.tensor([True, False]))  # lane 0: a new episode, new goal
+    goal_rgb[0], goal_depth[0] = batch["rgb"][0, 3], batch["depth"][0, 3]
+    for t in (1, 2):
+        _, s, o = agent.act(obs_at(t, goal_rgb, goal_depth), s)
+        assert torch.allclose(o.goal_similarity[:, 0], expected(t, goal_rgb, goal_depth),
+                              atol=1e-5), t
+
+
 def test_early_fusion_sees_the_goal_in_every_frame():
     """fusion=early: the panorama encoder takes observation and goal stacked (8 channels), so
     a frame's embedding changes with the goal; late fusion's does not."""

@@ -947,8 +947,10 @@ class TSGMAgent(nn.Module):
         stale = None
         if state.goal is not None:
             stale = mask if state.goal_stale is None else state.goal_stale | mask
+        # every cache goes along: the goal caches of the lanes not reset stay valid (dropping
+        # one would leave those lanes' rows as the zeros a partial goal encode leaves there)
         return AgentState(mask_state(state.rnn, ~mask), state.graph, prev, state.goal, stale,
-                          state.goal_objects)
+                          state.goal_objects, state.goal_frozen)
 
     # -- frozen part ---------------------------------------------------------------------------
 
