@@ -97,3 +97,61 @@ def test_exporting_encoders_of_a_descriptor_agent_is_refused_naming_the_file(smo
     with pytest.raises(ValueError, match=str(smoke_checkpoint)):
         export_encoders(smoke_checkpoint, tmp_path / "x.pt")
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_a_stop_rule_given_at_release_is_stored_and_played_by_default(smoke_checkpoint,
+                                                                       tmp_path):
+    """--stop-rule stop_threshold=1e-9: every p(STOP) passes, so each replay episode stops at
+    its first step (the smoke agent's own rule would walk on); tsgm-evaluate plays the stored
+    rule unless told otherwise."""
+    from tsgm.eval.evaluate import CheckpointAgent
+    from tsgm.release import parse_stop_rules
+
+    entry = export_checkpoint(smoke_checkpoint, "smoke", "tsgm-train preset=smoke", tmp_path,
+                              stop_rules=parse_stop_rules(["stop_threshold=1e-9"]))
+    assert entry["replay"]["stop_threshold"] == 1e-9
+    path = tmp_path / "smoke.ckpt"
+    rule = torch.load(path, weights_only=True)["tsgm_stop_rule"]
+    assert rule["stop_threshold"] == 1e-9 and rule["set_by"] == "tsgm-release --stop-rule"
+    from tsgm.eval.evaluate import evaluate_in_memory
+    from tsgm.models.checkpoint import load_agent
+
+    rows = evaluate_in_memory(load_agent(path), "test_mini", indices=[0, 1], stop_threshold=1e-9)
+    assert [r["steps"] for r in rows] == [1, 1]
+    assert CheckpointAgent(str(path), False, 0, 1, tuned_stop=True).stop_threshold == 1e-9
+    assert CheckpointAgent(str(path), False, 0, 1, tuned_stop=False).stop_threshold is None
+    with pytest.raises(ValueError, match="no goal similarity"):
+        export_checkpoint(smoke_checkpoint, "x", "c", tmp_path,
+                          stop_rules={"goal_similarity_gate": 0.5})
+
+
+def test_stored_goal_similarity_rules_reach_the_evaluator(tmp_path):
+    """A gate stored in the released cue agent's file is played unless the call sets its own;
+    tuned_stop=false plays none."""
+    from tsgm.eval.evaluate import CheckpointAgent
+
+    ckpt = torch.load(RELEASE_DIR / "tsgm.ckpt", weights_only=True)
+    ckpt["tsgm_stop_rule"] = {"stop_threshold": None, "goal_similarity_gate": 0.4}
+    path = tmp_path / "gated.ckpt"
+    torch.save(ckpt, path)
+    stored = CheckpointAgent(str(path), False, 0, 1, tuned_stop=True)
+    assert stored.rules["goal_similarity_gate"] == 0.4 and stored.stop_rule == "tuned"
+    own = CheckpointAgent(str(path), False, 0, 1, tuned_stop=True, goal_similarity_gate=0.6)
+    assert own.rules["goal_similarity_gate"] == 0.6
+    off = CheckpointAgent(str(path), False, 0, 1, tuned_stop=False)
+    assert off.rules["goal_similarity_gate"] is None and off.stop_rule == "config"
+
+
+@pytest.mark.parametrize("item, message", [
+    ("goal_similarity_gate", "give NAME=VALUE"), ("gate=0.5", "give NAME=VALUE"),
+    ("goal_similarity_gate=high", "not a number"),
+    ("goal_similarity_gate=1.5", r"must lie in \[-1, 1\]"),
+    ("stop_threshold=0", r"must lie in \(0, 1\]"),
+])
+def test_bad_stop_rules_at_release_are_refused_by_name(item, message):
+    from tsgm.release import parse_stop_rules
+
+    with pytest.raises(ValueError, match=message):
+        parse_stop_rules([item])
+    assert parse_stop_rules(["goal_similarity_gate=-0.2", "stop_threshold=0.3"]) == {
+        "goal_similarity_gate": -0.2, "stop_threshold": 0.3}

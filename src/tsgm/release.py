@@ -30,7 +30,7 @@ from tsgm.data.shards import sha256_file
 from tsgm.utils import read_json
 
 __all__ = ["MANIFEST", "RELEASE_DIR", "REPLAY", "export_checkpoint", "export_encoders", "main",
-           "read_manifest", "replay"]
+           "parse_stop_rules", "read_manifest", "replay", "stored_rules"]
 
 RELEASE_DIR = Path(__file__).resolve().parents[2] / "data" / "checkpoints"
 MANIFEST = "manifest.json"
@@ -47,21 +47,32 @@ def read_manifest(root: str | Path = RELEASE_DIR) -> dict[str, Any]:
     return read_json(path, f"{path}: no release manifest")
 
 
+def stored_rules(ckpt: dict[str, Any]) -> dict[str, float | None]:
+    """The stop rules a checkpoint carries (``stop_threshold`` and :data:`STOP_RULES`; None:
+    off), as ``tsgm-evaluate`` plays them by default (``tuned_stop``)."""
+    from tsgm.eval.evaluate import STOP_RULES
+    from tsgm.models.checkpoint import STOP_RULE_KEY
+
+    stored = ckpt.get(STOP_RULE_KEY) or {}
+    return {k: stored.get(k) for k in ("stop_threshold", *STOP_RULES)}
+
+
 def replay(path: str | Path, stop_threshold: float | None = None) -> dict[str, Any]:
     """Success and SPL of the checkpoint at ``path`` on the replay episodes (:data:`REPLAY`),
-    with the stop rule it carries (or ``stop_threshold``)."""
+    with the stop rules it carries (``stop_threshold`` given: that one instead of its own)."""
     from tsgm.eval.evaluate import evaluate_in_memory
-    from tsgm.models.checkpoint import STOP_RULE_KEY, agent_from_checkpoint, read_agent_checkpoint
+    from tsgm.models.checkpoint import agent_from_checkpoint, read_agent_checkpoint
 
     ckpt = read_agent_checkpoint(path)
-    if stop_threshold is None and ckpt.get(STOP_RULE_KEY):
-        stop_threshold = ckpt[STOP_RULE_KEY]["stop_threshold"]
+    rules = stored_rules(ckpt)
+    if stop_threshold is not None:
+        rules["stop_threshold"] = stop_threshold
     agent = agent_from_checkpoint(ckpt, path).eval()
-    rows = evaluate_in_memory(agent, stop_threshold=stop_threshold, **REPLAY)
+    rows = evaluate_in_memory(agent, **rules, **REPLAY)
     return {"episodes": len(rows), "success": float(np.mean([r["success"] for r in rows])),
             "spl": float(np.mean([r["spl"] for r in rows])),
             "distance_to_goal": float(np.mean([r["distance_to_goal"] for r in rows])),
-            "stop_threshold": stop_threshold}
+            **{k: v for k, v in rules.items() if v is not None or k == "stop_threshold"}}
 
 
 def _commit() -> str | None:
@@ -73,11 +84,39 @@ def _commit() -> str | None:
         return None
 
 
+def parse_stop_rules(items: Sequence[str]) -> dict[str, float]:
+    """``["goal_similarity_gate=0.5", ...]`` -> ``{name: value}``; a name outside
+    ``stop_threshold`` and :data:`~tsgm.eval.evaluate.STOP_RULES`, or a value out of its range,
+    is refused by name."""
+    from tsgm.eval.evaluate import STOP_RULES
+
+    ranges = {"stop_threshold": (0.0, 1.0), **{k: r for k, (r, _) in STOP_RULES.items()}}
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in ranges:
+            raise ValueError(f"--stop-rule {item!r}: give NAME=VALUE with NAME one of "
+                             f"{', '.join(ranges)}")
+        try:
+            v = float(value)
+        except ValueError:
+            raise ValueError(f"--stop-rule {item!r}: {value!r} is not a number") from None
+        lo, hi = ranges[name]
+        if not (lo < v <= hi if lo == 0.0 else lo <= v <= hi):
+            raise ValueError(f"--stop-rule {item!r}: {name} must lie in "
+                             f"{'(' if lo == 0.0 else '['}{lo:g}, {hi:g}]")
+        out[name] = v
+    return out
+
+
 def export_checkpoint(source: str | Path, name: str, command: str, root: str | Path = RELEASE_DIR,
-                      notes: str | None = None) -> dict[str, Any]:
+                      notes: str | None = None,
+                      stop_rules: dict[str, float] | None = None) -> dict[str, Any]:
     """Write ``<root>/<name>.ckpt`` (weights only) from ``source`` and its manifest entry;
     returns the entry. The run's ``metrics.json`` beside ``source``'s ``checkpoints/`` folder
-    contributes its figures (``val``/``best_*``) when present."""
+    contributes its figures (``val``/``best_*``) when present. ``stop_rules`` (e.g.
+    ``{"goal_similarity_gate": 0.5}``, chosen on validation) are stored over the rule the
+    checkpoint carries, so ``tsgm-evaluate`` and the replay play them by default."""
     from tsgm.models.checkpoint import STOP_RULE_KEY, read_agent_checkpoint
 
     source = Path(source)
@@ -88,6 +127,15 @@ def export_checkpoint(source: str | Path, name: str, command: str, root: str | P
     out = {"hyper_parameters": ckpt["hyper_parameters"], "state_dict": agent_weights}
     if ckpt.get(STOP_RULE_KEY):
         out[STOP_RULE_KEY] = ckpt[STOP_RULE_KEY]
+    if stop_rules:
+        from tsgm.models.checkpoint import agent_from_checkpoint
+
+        similarity = [k for k in stop_rules if k.startswith("goal_similarity")]
+        if similarity and agent_from_checkpoint(ckpt, source).goal_similarity is None:
+            raise ValueError(f"--stop-rule {similarity[0]}: the agent of {source} has no goal "
+                             "similarity (trained without model.goal_similarity=true)")
+        out[STOP_RULE_KEY] = {"stop_threshold": None, **out.get(STOP_RULE_KEY, {}),
+                              **stop_rules, "set_by": "tsgm-release --stop-rule"}
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     dst = root / f"{name}.ckpt"
@@ -152,6 +200,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--name", help="released as data/checkpoints/<name>.ckpt")
     ap.add_argument("--command", help="the command that trained it")
     ap.add_argument("--notes", default=None)
+    ap.add_argument("--stop-rule", action="append", default=[], metavar="NAME=VALUE",
+                    help="a stop rule stored with the weights and played by default, e.g. "
+                         "goal_similarity_gate=0.5 (repeatable; tsgm-evaluate's names)")
     ap.add_argument("--root", default=str(RELEASE_DIR))
     ap.add_argument("--encoders-out", default=None, metavar="PATH",
                     help="only write the checkpoint's frozen graph encoders to PATH (an encoder "
@@ -162,7 +213,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     if not (a.name and a.command):
         ap.error("--name and --command are required to release an agent checkpoint")
-    entry = export_checkpoint(a.checkpoint, a.name, a.command, a.root, a.notes)
+    try:
+        rules = parse_stop_rules(a.stop_rule)
+    except ValueError as e:
+        ap.error(str(e))
+    entry = export_checkpoint(a.checkpoint, a.name, a.command, a.root, a.notes, rules)
     r = entry["replay"]
     print(f"released {a.name}: {entry['bytes'] / 2**20:.1f} MB, sha256 {entry['sha256'][:12]}, "
           f"replay on {r['episodes']} test_mini episodes: success {100 * r['success']:.1f} %, "

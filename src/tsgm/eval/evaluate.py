@@ -191,9 +191,10 @@ class CheckpointAgent:
                  device: str = "cpu", stop_threshold: float | None = None,
                  tuned_stop: bool = False, **rules: float | None) -> None:
         """``path``: a ``tsgm-train`` checkpoint, or a ``TSGMAgent`` already in memory (the
-        training-time selection evaluates the module's own agent). ``tuned_stop``: with
-        ``stop_threshold`` None, the stop rule the checkpoint's selection tuned, if any
-        (``stop_rule`` records what was used). ``rules``: the other stop rules of
+        training-time selection evaluates the module's own agent). ``tuned_stop``: the stop
+        rule the checkpoint carries, if any (its selection's ``stop_threshold``, or the rules
+        ``tsgm-release --stop-rule`` stored), for each rule given here as None (``stop_rule``
+        records whether one was used). ``rules``: the other stop rules of
         :data:`STOP_RULES` (:func:`~tsgm.models.agent.choose_actions`), e.g.
         ``goal_sensor_threshold``: STOP also (or, alone, only) where the goal sensor's
         estimate reaches it."""
@@ -215,9 +216,14 @@ class CheckpointAgent:
             ckpt = read_agent_checkpoint(path, map_location=device)
             self.agent = agent_from_checkpoint(ckpt, path).to(device).eval()
             tuned = ckpt.get(STOP_RULE_KEY)
-            if tuned_stop and stop_threshold is None and tuned is not None:
-                stop_threshold = tuned["stop_threshold"]
-                self.stop_rule = "tuned"
+            if tuned_stop and tuned is not None:  # what the call leaves None, the ckpt gives
+                taken = {k: tuned[k] for k in STOP_RULES
+                         if tuned.get(k) is not None and rules.get(k) is None}
+                rules = {**rules, **taken}
+                if stop_threshold is None or taken:
+                    self.stop_rule = "tuned"
+                if stop_threshold is None:
+                    stop_threshold = tuned.get("stop_threshold")
         self.deterministic = deterministic
         self.stop_threshold = stop_threshold
         unknown = set(rules) - set(STOP_RULES)
