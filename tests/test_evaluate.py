@@ -42,8 +42,12 @@ def test_oracle_smoke_writes_tables_and_resumes(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["episodes"] == 3 and m["overall"]["success"] == 1.0 and m["overall"]["spl"] > 0.95
     assert m["easy"]["episodes"] == 3  # test_mini starts with its easy episodes
+    # the oracle stops inside the radius it reached: reached = success, closest <= final
+    assert m["overall"]["reached"] == 1.0
+    assert m["overall"]["closest_distance_to_goal"] <= m["overall"]["distance_to_goal"] <= 1.0
     md = (out / "results.md").read_text()
     assert "Table 1" in md and "| oracle | 100.0 | 100.0 |" in md
+    assert "| reached the 1 m radius (%) | 100.0 | - | - | 100.0 |" in md
     assert "| straight | oracle |" in md and "| curved | oracle |" in md
     assert len((out / "results.csv").read_text().splitlines()) == 4  # header + 3 episodes
     # resume: 2 more episodes, the first 3 are not run again
