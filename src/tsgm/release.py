@@ -88,23 +88,21 @@ def parse_stop_rules(items: Sequence[str]) -> dict[str, float]:
     """``["goal_similarity_gate=0.5", ...]`` -> ``{name: value}``; a name outside
     ``stop_threshold`` and :data:`~tsgm.eval.evaluate.STOP_RULES`, or a value out of its range,
     is refused by name."""
-    from tsgm.eval.evaluate import STOP_RULES
+    from tsgm.eval.evaluate import RULE_RANGES, rule_out_of_range
 
-    ranges = {"stop_threshold": (0.0, 1.0), **{k: r for k, (r, _) in STOP_RULES.items()}}
     out: dict[str, float] = {}
     for item in items:
         name, sep, value = item.partition("=")
-        if not sep or name not in ranges:
+        if not sep or name not in RULE_RANGES:
             raise ValueError(f"--stop-rule {item!r}: give NAME=VALUE with NAME one of "
-                             f"{', '.join(ranges)}")
+                             f"{', '.join(RULE_RANGES)}")
         try:
             v = float(value)
         except ValueError:
             raise ValueError(f"--stop-rule {item!r}: {value!r} is not a number") from None
-        lo, hi = ranges[name]
-        if not (lo < v <= hi if lo == 0.0 else lo <= v <= hi):
-            raise ValueError(f"--stop-rule {item!r}: {name} must lie in "
-                             f"{'(' if lo == 0.0 else '['}{lo:g}, {hi:g}]")
+        bounds = rule_out_of_range(name, v)
+        if bounds:
+            raise ValueError(f"--stop-rule {item!r}: {name} must lie in {bounds}")
         out[name] = v
     return out
 
@@ -128,12 +126,10 @@ def export_checkpoint(source: str | Path, name: str, command: str, root: str | P
     if ckpt.get(STOP_RULE_KEY):
         out[STOP_RULE_KEY] = ckpt[STOP_RULE_KEY]
     if stop_rules:
+        from tsgm.eval.evaluate import check_rules_fit
         from tsgm.models.checkpoint import agent_from_checkpoint
 
-        similarity = [k for k in stop_rules if k.startswith("goal_similarity")]
-        if similarity and agent_from_checkpoint(ckpt, source).goal_similarity is None:
-            raise ValueError(f"--stop-rule {similarity[0]}: the agent of {source} has no goal "
-                             "similarity (trained without model.goal_similarity=true)")
+        check_rules_fit(agent_from_checkpoint(ckpt, source), stop_rules, source)
         out[STOP_RULE_KEY] = {"stop_threshold": None, **out.get(STOP_RULE_KEY, {}),
                               **stop_rules, "set_by": "tsgm-release --stop-rule"}
     root = Path(root)

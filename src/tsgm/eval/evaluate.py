@@ -99,6 +99,28 @@ STOP_RULES = {
     "goal_similarity_gate": ((-1.0, 1.0), "no veto on STOP"),
 }
 
+#: every stop rule's range: (lo, hi] for the thresholds (lo = 0), [lo, hi] for the gate (a cosine)
+RULE_RANGES = {"stop_threshold": (0.0, 1.0), **{k: r for k, (r, _) in STOP_RULES.items()}}
+
+
+def rule_out_of_range(name: str, value: float) -> str | None:
+    """The interval ``value`` of the stop rule ``name`` should lie in, where it does not
+    (``"(0, 1]"``); None where it does."""
+    lo, hi = RULE_RANGES[name]
+    if lo < value <= hi if lo == 0.0 else lo <= value <= hi:
+        return None
+    return f"({lo:g}, {hi:g}]" if lo == 0.0 else f"[{lo:g}, {hi:g}]"
+
+
+def check_rules_fit(agent: Any, rules: dict[str, float | None], source: Any) -> None:
+    """Refuse, by name, a goal-similarity rule for an agent without the cue (``source``: where
+    the agent came from, for the message)."""
+    for name in ("goal_similarity_threshold", "goal_similarity_gate"):
+        if rules.get(name) is not None and getattr(agent, "goal_similarity", None) is None:
+            raise ValueError(f"{name}={rules[name]}: the agent of {source} has no goal "
+                             "similarity (trained without model.goal_similarity=true)")
+
+
 #: per lane, the oracle's next action (only the oracle agent asks: a round trip to the envs)
 OracleFn = Callable[[], Sequence[int]]
 
@@ -231,11 +253,7 @@ class CheckpointAgent:
             raise TypeError(f"unknown stop rules {sorted(unknown)}: choose from "
                             f"{', '.join(STOP_RULES)}")
         self.rules = {name: rules.get(name) for name in STOP_RULES}
-        for name in ("goal_similarity_threshold", "goal_similarity_gate"):
-            if self.rules[name] is not None and getattr(self.agent, "goal_similarity",
-                                                        None) is None:
-                raise ValueError(f"{name}={self.rules[name]}: the agent of {path} has no goal "
-                                 "similarity (trained without model.goal_similarity=true)")
+        check_rules_fit(self.agent, self.rules, path)
         self.generator = torch.Generator(device=device).manual_seed(seed)
         self.num_lanes = num_lanes
         self.state = None
@@ -707,12 +725,12 @@ def _check(cfg: DictConfig) -> None:
         raise ValueError(f"max_steps={cfg.max_steps}: must be >= 1")
     if cfg.max_episodes is not None and cfg.max_episodes < 1:
         raise ValueError(f"max_episodes={cfg.max_episodes}: must be >= 1 (or null: all)")
-    for name, ((lo, hi), off) in {"stop_threshold": ((0.0, 1.0),
-                                                      "STOP sampled like any action"),
-                                   **STOP_RULES}.items():
+    offs = {"stop_threshold": "STOP sampled like any action",
+            **{k: off for k, (_, off) in STOP_RULES.items()}}
+    for name, off in offs.items():
         tau = cfg[name]
-        if tau is not None and not (lo < tau <= hi if lo == 0.0 else lo <= tau <= hi):
-            bounds = f"({lo:g}, {hi:g}]" if lo == 0.0 else f"[{lo:g}, {hi:g}]"
+        bounds = None if tau is None else rule_out_of_range(name, tau)
+        if bounds:
             raise ValueError(f"{name}={tau}: must be in {bounds} (or null: {off})")
 
 
