@@ -46,6 +46,7 @@ env:
   success_reward: 10.0
   slack_reward: -0.001      # per step (the reference's; -0.01 with reward=progress before)
   reward: paper             # paper: 0.2 max(progress, 0) + slack + 10 SPL on success | progress: d_{t-1} - d_t + slack + 10
+  collision_reward: 0.0     # added on every blocked move (slides too); negative: a penalty (0: the paper's)
   detector: gt
   sliding: true             # blocked forward steps slide along walls (false: stay put)
   max_stuck_steps: null     # truncate an episode after N blocked steps in a row

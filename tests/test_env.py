@@ -131,6 +131,28 @@ def test_paper_reward_by_hand():
     e.close()
 
 
+def test_collision_reward_on_blocked_moves_only():
+    """collision_reward is added on exactly the steps whose move was blocked: walking straight
+    ahead until the wall, a free step earns the paper's reward alone and a blocked one (a
+    slide included) that plus the penalty, by hand from the measured distances."""
+    e = gym.make("tsgm/ImageGoalNav-v0", split="test_mini", reward="paper",
+                 slack_reward=-0.001, collision_reward=-0.05, max_steps=200)
+    _, info = e.reset(options={"episode_index": 0})
+    d, free, blocked = info["distance_to_goal"], 0, 0
+    for _ in range(60):
+        obs, r, term, trunc, info = e.step(Action.MOVE_FORWARD)
+        paper = 0.2 * max(d - info["distance_to_goal"], 0.0) - 0.001
+        d = info["distance_to_goal"]
+        if obs["collided"]:
+            blocked += 1
+            assert r == pytest.approx(paper - 0.05, abs=1e-9)
+        else:
+            free += 1
+            assert r == pytest.approx(paper, abs=1e-9)
+    assert free >= 1 and blocked >= 10  # 60 steps of 0.25 m: the wall comes within 15 m
+    e.close()
+
+
 def test_stop_far_from_goal_fails():
     e = gym.make("tsgm/ImageGoalNav-v0", split="test_mini")
     e.reset(options={"episode_index": 25})  # a hard episode: start is >= 5 m away

@@ -18,6 +18,7 @@ from omegaconf import OmegaConf
 import tsgm.env  # noqa: F401  (registers the env)
 from stages import compose_stage, run_stage
 from tsgm.models.checkpoint import build_agent, load_agent
+from tsgm.rl.envs import env_kwargs, make_env
 from tsgm.rl.ppo import (
     NonFiniteLossError,
     finetune,
@@ -436,6 +437,16 @@ def test_env_draws_houses_and_difficulties_from_lists():
         gym.make("tsgm/ImageGoalNav-v0", house_seed=[1004], difficulty=["easy", "hardest"])
     with pytest.raises(ValueError, match="house_seed must be an int or a list of ints"):
         gym.make("tsgm/ImageGoalNav-v0", house_seed=["1004"])
+
+
+def test_the_collision_penalty_reaches_the_training_envs(tmp_path):
+    """env.collision_reward on the command line is what the training envs are built with; the
+    default is the paper's reward (no collision term)."""
+    assert env_kwargs(ft_cfg(tmp_path, "preset=smoke").env)["collision_reward"] == 0.0
+    cfg = ft_cfg(tmp_path, "preset=smoke", "env.collision_reward=-0.02")
+    env = make_env(**env_kwargs(cfg.env))
+    assert env.unwrapped.collision_reward == pytest.approx(-0.02)
+    env.close()
 
 
 @pytest.mark.slow

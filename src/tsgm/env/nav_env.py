@@ -38,7 +38,9 @@ Reward (used by PPO), ``reward``: ``"progress"``, geodesic progress ``d_{t-1} - 
 small per-step ``slack_reward``, plus ``success_reward`` (10) on a successful stop; or
 ``"paper"``, the authors' image-goal reward (their ``env_utils/imagegoal_env.py``):
 ``0.2 * max(d_{t-1} - d_t, 0)`` plus the slack (-0.001 in their config) plus ``success_reward *
-SPL`` on a successful stop. Success = STOP within
+SPL`` on a successful stop. ``collision_reward`` (0, the paper's, by default; a negative value
+is a penalty) is added on every step whose move was blocked (``info["collided"]``, slides
+included). Success = STOP within
 ``success_distance`` (1 m, geodesic). SPL = S * l / max(p, l). Soft SPL (habitat) =
 (1 - d_T / d_0) * l / max(p, l) (:mod:`tsgm.env.measures`; both 0 until the episode ends). The
 episode ends on STOP, or is truncated after ``max_steps`` (a STOP on the last allowed step
@@ -109,6 +111,7 @@ class ImageGoalNavEnv(gym.Env):
         success_reward: float = 10.0,
         slack_reward: float = -0.01,
         reward: str = "progress",
+        collision_reward: float = 0.0,
         forward_step: float = 0.25,
         turn_angle_deg: float = 10.0,
         actuation_noise: ActuationNoise | dict | None = None,
@@ -143,6 +146,7 @@ class ImageGoalNavEnv(gym.Env):
         if reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
         self.reward = reward
+        self.collision_reward = float(collision_reward)
         self.forward_step = float(forward_step)
         self.turn_angle = math.radians(turn_angle_deg)
         self.actuation_noise = actuation_noise
@@ -342,6 +346,8 @@ class ImageGoalNavEnv(gym.Env):
         if self.reward == "paper":
             progress = PAPER_PROGRESS_SCALE * max(progress, 0.0)
         reward = progress + self.slack_reward
+        if result.collided:
+            reward += self.collision_reward
         terminated = act == Action.STOP
         self.stopped = terminated
         self.stuck = (not terminated and self.max_stuck_steps is not None

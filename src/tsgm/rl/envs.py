@@ -52,6 +52,7 @@ def env_kwargs(env_cfg: Any) -> dict[str, Any]:
         "success_reward": float(env_cfg.success_reward),
         "slack_reward": float(env_cfg.slack_reward),
         "reward": str(env_cfg.get("reward", "progress")),
+        "collision_reward": float(env_cfg.get("collision_reward", 0.0)),
         "detector": env_cfg.detector,
         "sliding": bool(env_cfg.sliding),
         "max_stuck_steps": env_cfg.max_stuck_steps,

@@ -39,6 +39,8 @@ class FinetuneEnvConfig:
     #: progress: d_{t-1} - d_t + slack + success_reward; paper: the authors' 0.2 max(progress,
     #: 0) + slack + success_reward * SPL (with slack_reward -0.001 as theirs)
     reward: str = "paper"
+    #: added on every blocked move (slides included); 0: the paper's reward, negative: a penalty
+    collision_reward: float = 0.0
     detector: str = "gt"  # gt | noisy
     sliding: bool = True  # blocked forward steps slide along the obstacle (habitat-sim)
     max_stuck_steps: int | None = None  # truncate after this many blocked steps in a row
