@@ -69,6 +69,10 @@ def test_two_updates_replay_exact_diagnostics_and_checkpoint(tmp_path):
     # best.pt: a checkpoint every update here, so the first update of the highest success
     success = [window_success([r]) for r in m["history"]]
     assert any(s is not None for s in success), success  # the random policy STOPs early
+    for row in m["history"]:  # finished episodes' figures, collisions (the penalty's) among them
+        if row["episodes"]:
+            assert row["episode_collisions"] <= row["episode_steps"]
+            assert row["episode_success"] <= row["episode_reached"] <= 1
     best = max(s for s in success if s is not None)
     assert m["best_success"] == best
     assert m["best_checkpoint"] == str(out / "checkpoints" / "best.pt")

@@ -602,7 +602,7 @@ def log_row(learner: Learner, storage: RolloutStorage, ro: Rollout, returns: Ten
                    rollout_steps_mean=workers.mean(ro.steps),
                    weight_spread=workers.weight_spread(learner.params))
     if ro.episodes:
-        for key in ("success", "spl", "soft_spl", "steps"):
+        for key in ("success", "spl", "soft_spl", "steps", "collisions", "reached"):
             row[f"episode_{key}"] = float(np.mean([e[key] for e in ro.episodes]))
     return row
 
@@ -813,6 +813,8 @@ def summarize_history(history: list[dict[str, Any]], fraction: float = 0.25) -> 
         "success_last": mean_over(history[-n:], "success"),
         "spl_first": mean_over(history[:n], "spl"),
         "spl_last": mean_over(history[-n:], "spl"),
+        "collisions_first": mean_over(history[:n], "collisions"),
+        "collisions_last": mean_over(history[-n:], "collisions"),
         **{k: last[k] for k in ("approx_kl", "clipfrac", "explained_variance", "entropy",
                                 "replay_logprob_error") if k in last},
     }
