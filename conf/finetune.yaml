@@ -58,6 +58,7 @@ ppo:                        # habitat-baselines PPO defaults (src/tsgm/rl/schema
   lr: 2.5e-4                # from scratch
   lr_from_bc: 3.0e-6        # from a bc_checkpoint (the paper's range); null: lr
   critic_lr: null           # the critic's own rate; null: lr
+  critic_hidden_dim: 0      # the value head: 0 linear; N one tanh layer of N units
   critic_warmup_updates: 0  # PIRLNav: critic-only updates first (the actor held)
   actor_lr_warmup_updates: 0  # ... then the actor's rate ramps from 0 over this many
   anneal_lr: true

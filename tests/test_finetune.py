@@ -124,6 +124,33 @@ def test_resume_continues_from_the_newest_checkpoint(tmp_path):
     assert ckpt["update"] == 4 and ckpt["global_step"] == 64
 
 
+def test_a_hidden_layer_critic_trains_resumes_and_refuses_another_width(tmp_path):
+    """ppo.critic_hidden_dim=16: the value head is Linear(h, 16) -> tanh -> Linear(16, 1), its
+    four tensors take every minibatch step (updates x epochs x minibatches), the checkpoint
+    records the width, a resume at that width plays on, and one at another is refused."""
+    first = tmp_path / "first"
+    cfg = ft_cfg(first, "preset=smoke", "ppo.critic_hidden_dim=16")
+    m = finetune(cfg, first)
+    ckpt = torch.load(first / "checkpoints" / "last.pt", weights_only=True)
+    assert ckpt["hyper_parameters"]["critic_hidden_dim"] == 16
+    shapes = {k: tuple(v.shape) for k, v in ckpt["critic"].items()}
+    h = cfg.model.policy.hidden_dim
+    assert shapes == {"0.weight": (16, h), "0.bias": (16,), "2.weight": (1, 16), "2.bias": (1,)}
+    steps = m["updates"] * cfg.ppo.update_epochs * cfg.ppo.num_minibatches
+    critic_ids = ckpt["optimizer"]["param_groups"][1]["params"]
+    assert [int(ckpt["optimizer"]["state"][i]["step"]) for i in critic_ids] == [steps] * 4
+    assert all(np.isfinite(r["value_loss"]) for r in m["history"])
+    with pytest.raises(ValueError, match=r"critic_hidden_dim=16, the config "
+                                         r"ppo.critic_hidden_dim=0"):
+        finetune(ft_cfg(tmp_path / "bad", "preset=smoke", "ppo.total_frames=64",
+                        f"ckpt_path={first / 'checkpoints'}"), tmp_path / "bad")
+    second = tmp_path / "second"
+    m2 = finetune(ft_cfg(second, "preset=smoke", "ppo.total_frames=64",
+                         "ppo.critic_hidden_dim=16", f"ckpt_path={first / 'checkpoints'}"),
+                  second)
+    assert m2["updates"] == 2 * m["updates"]
+
+
 TIMING = ("sps", "env_fraction", "env_seconds", "act_seconds", "update_seconds")
 
 
@@ -199,6 +226,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
     (["env.vector=threads"], "env.vector='threads'"),
     (["ppo.critic_warmup_updates=-1"], "ppo.critic_warmup_updates=-1"),
     (["ppo.critic_lr=0"], "ppo.critic_lr=0.0 must be > 0"),
+    (["ppo.critic_hidden_dim=-1"], "ppo.critic_hidden_dim=-1 must be >= 0"),
 ])
 def test_bad_settings_fail_naming_the_field(tmp_path, overrides, message):
     out = tmp_path / "run"

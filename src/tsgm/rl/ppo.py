@@ -94,14 +94,25 @@ CHECKPOINT_KIND = "tsgm-finetune"
 
 
 class ActorCritic(nn.Module):
-    """The agent (actor, aux heads) plus a linear value head on its recurrent output."""
+    """The agent (actor, aux heads) plus a value head on its recurrent output: linear
+    (``critic_hidden_dim`` 0, habitat-baselines' head) or one tanh hidden layer of that width
+    (CleanRL's critic), which can fit returns the BC-trained features hold non-linearly."""
 
-    def __init__(self, agent: TSGMAgent) -> None:
+    def __init__(self, agent: TSGMAgent, critic_hidden_dim: int = 0) -> None:
         super().__init__()
         self.agent = agent
-        self.critic = nn.Linear(agent.policy.hidden_dim, 1)
-        nn.init.orthogonal_(self.critic.weight, gain=1.0)
-        nn.init.zeros_(self.critic.bias)
+        self.critic_hidden_dim = int(critic_hidden_dim)
+        h = agent.policy.hidden_dim
+        if critic_hidden_dim == 0:
+            self.critic = nn.Linear(h, 1)
+            nn.init.orthogonal_(self.critic.weight, gain=1.0)
+            nn.init.zeros_(self.critic.bias)
+        else:
+            self.critic = nn.Sequential(nn.Linear(h, critic_hidden_dim), nn.Tanh(),
+                                        nn.Linear(critic_hidden_dim, 1))
+            for layer, gain in ((self.critic[0], math.sqrt(2)), (self.critic[2], 1.0)):
+                nn.init.orthogonal_(layer.weight, gain=gain)
+                nn.init.zeros_(layer.bias)
 
     def value(self, features: Tensor) -> Tensor:
         return self.critic(features.float()).squeeze(-1)
@@ -130,9 +141,16 @@ def load_actor_critic(path: str | Path) -> tuple[ActorCritic, dict[str, Any], di
     if ckpt.get("kind") != CHECKPOINT_KIND:
         raise ValueError(f"ckpt_path={path}: a {ckpt.get('kind', 'tsgm-train')} checkpoint, not "
                          "a tsgm-finetune one (start from it with bc_checkpoint=...)")
-    ac = ActorCritic(agent_from_checkpoint(ckpt, f"ckpt_path={path}"))
+    ac = ActorCritic(agent_from_checkpoint(ckpt, f"ckpt_path={path}"),
+                     critic_hidden_dim(ckpt))
     ac.critic.load_state_dict(ckpt["critic"])
     return ac, ckpt["hyper_parameters"]["model"], ckpt
+
+
+def critic_hidden_dim(ckpt: dict[str, Any]) -> int:
+    """The value head's hidden width a ``tsgm-finetune`` checkpoint was written with (0, linear,
+    for checkpoints from before the option)."""
+    return int(ckpt["hyper_parameters"].get("critic_hidden_dim", 0))
 
 
 def save_checkpoint(path: Path, ac: ActorCritic, model_cfg: dict[str, Any],
@@ -141,7 +159,8 @@ def save_checkpoint(path: Path, ac: ActorCritic, model_cfg: dict[str, Any],
     payload = {
         "kind": CHECKPOINT_KIND,
         "hyper_parameters": {"model": model_cfg,
-                             "graph_encoder_arch": ac.agent.graph_encoder_arch},
+                             "graph_encoder_arch": ac.agent.graph_encoder_arch,
+                             "critic_hidden_dim": ac.critic_hidden_dim},
         "state_dict": {f"agent.{k}": v for k, v in ac.agent.state_dict().items()},
         "critic": ac.critic.state_dict(),
         "optimizer": optimizer.state_dict(),
@@ -172,10 +191,10 @@ def build_actor_critic(cfg: DictConfig) -> tuple[ActorCritic, dict[str, Any], st
             raise FileNotFoundError(f"bc_checkpoint={cfg.bc_checkpoint} does not exist")
         ckpt = read_agent_checkpoint(path, f"bc_checkpoint={path}")
         model_cfg = ckpt["hyper_parameters"]["model"]
-        return (ActorCritic(agent_from_checkpoint(ckpt, f"bc_checkpoint={path}")), model_cfg,
-                str(path))
+        return (ActorCritic(agent_from_checkpoint(ckpt, f"bc_checkpoint={path}"),
+                            cfg.ppo.critic_hidden_dim), model_cfg, str(path))
     model_cfg = model_kwargs(cfg.model)
-    ac = ActorCritic(build_agent(model_cfg))
+    ac = ActorCritic(build_agent(model_cfg), cfg.ppo.critic_hidden_dim)
     with torch.no_grad():
         ac.agent.policy.actor.bias[int(Action.STOP)] = float(cfg.ppo.stop_logit_bias)
     return ac, model_cfg, "scratch"
@@ -310,6 +329,9 @@ def check_ppo_config(p: Any, workers: Workers | None = None) -> None:
     if p.critic_warmup_updates < 0 or p.actor_lr_warmup_updates < 0:
         raise ValueError(f"ppo.critic_warmup_updates={p.critic_warmup_updates} and "
                          f"ppo.actor_lr_warmup_updates={p.actor_lr_warmup_updates} must be >= 0")
+    if p.critic_hidden_dim < 0:
+        raise ValueError(f"ppo.critic_hidden_dim={p.critic_hidden_dim} must be >= 0 (0: a "
+                         "linear value head)")
     if p.critic_lr is not None and p.critic_lr <= 0:
         raise ValueError(f"ppo.critic_lr={p.critic_lr} must be > 0 (null: ppo.lr)")
     if p.env_groups < 1 or p.num_envs % p.env_groups:
@@ -384,6 +406,10 @@ def make_learner(cfg: DictConfig, workers: Workers | None = None,
     resume = resolve_checkpoint(cfg.ckpt_path, ".pt")
     if resume is not None:
         ac, model_cfg, ckpt = load_actor_critic(resume)
+        if ac.critic_hidden_dim != cfg.ppo.critic_hidden_dim:
+            raise ValueError(f"ckpt_path={resume}: its value head has critic_hidden_dim="
+                             f"{ac.critic_hidden_dim}, the config ppo.critic_hidden_dim="
+                             f"{cfg.ppo.critic_hidden_dim}; resume with the checkpoint's")
         source = str(resume)
     else:
         ac, model_cfg, source = build_actor_critic(cfg)

@@ -62,6 +62,9 @@ class PPOConfig:
     #: the critic's own rate (a fresh linear head: at the actor's 3e-6 from a BC start it
     #: learns next to nothing in a CPU run's few hundred updates); null: lr
     critic_lr: float | None = None
+    #: the value head: 0, linear on the recurrent output (habitat-baselines'); N, one tanh
+    #: hidden layer of N units (CleanRL's). A resumed run must keep its checkpoint's
+    critic_hidden_dim: int = 0
     #: PIRLNav's (Ramrakhya et al. 2023) BC -> RL schedule: the first N updates train the critic
     #: alone (the actor's gradients are dropped), so the advantages mean something before the
     #: policy moves; then the actor's rate ramps linearly from 0 over actor_lr_warmup_updates
