@@ -93,26 +93,31 @@ __all__ = ["ActorCritic", "NonFiniteLossError", "finetune", "load_actor_critic",
 CHECKPOINT_KIND = "tsgm-finetune"
 
 
+def value_head(input_dim: int, hidden_dim: int = 0) -> nn.Module:
+    """PPO's value head on an ``input_dim`` recurrent output: linear (``hidden_dim`` 0,
+    habitat-baselines' head) or one tanh hidden layer of ``hidden_dim`` units (CleanRL's
+    critic), which can fit returns the BC-trained features hold non-linearly."""
+    if hidden_dim == 0:
+        head: nn.Module = nn.Linear(input_dim, 1)
+        layers = [(head, 1.0)]
+    else:
+        head = nn.Sequential(nn.Linear(input_dim, hidden_dim), nn.Tanh(),
+                             nn.Linear(hidden_dim, 1))
+        layers = [(head[0], math.sqrt(2)), (head[2], 1.0)]
+    for layer, gain in layers:
+        nn.init.orthogonal_(layer.weight, gain=gain)
+        nn.init.zeros_(layer.bias)
+    return head
+
+
 class ActorCritic(nn.Module):
-    """The agent (actor, aux heads) plus a value head on its recurrent output: linear
-    (``critic_hidden_dim`` 0, habitat-baselines' head) or one tanh hidden layer of that width
-    (CleanRL's critic), which can fit returns the BC-trained features hold non-linearly."""
+    """The agent (actor, aux heads) plus :func:`value_head` on its recurrent output."""
 
     def __init__(self, agent: TSGMAgent, critic_hidden_dim: int = 0) -> None:
         super().__init__()
         self.agent = agent
         self.critic_hidden_dim = int(critic_hidden_dim)
-        h = agent.policy.hidden_dim
-        if critic_hidden_dim == 0:
-            self.critic = nn.Linear(h, 1)
-            nn.init.orthogonal_(self.critic.weight, gain=1.0)
-            nn.init.zeros_(self.critic.bias)
-        else:
-            self.critic = nn.Sequential(nn.Linear(h, critic_hidden_dim), nn.Tanh(),
-                                        nn.Linear(critic_hidden_dim, 1))
-            for layer, gain in ((self.critic[0], math.sqrt(2)), (self.critic[2], 1.0)):
-                nn.init.orthogonal_(layer.weight, gain=gain)
-                nn.init.zeros_(layer.bias)
+        self.critic = value_head(agent.policy.hidden_dim, self.critic_hidden_dim)
 
     def value(self, features: Tensor) -> Tensor:
         return self.critic(features.float()).squeeze(-1)
