@@ -10,15 +10,16 @@ config; a time-limit end is terminal, as in the PPO loop; each lane's unfinished
 is dropped). Episodes alternate between a fitting half and a held-out half. Then it fits
 value heads on the fitting half with PPO's optimiser (Adam, eps 1e-5, 0.5 MSE, minibatches of
 ``--batch`` steps) and prints the held-out explained variance after each number of steps,
-beside the bounds: the fitting half's mean (about 0) and the least-squares linear fit (the
-best a linear head can do on these features).
+pooled and per rollout as PPO's log averages it, beside the fitting half's mean (0 pooled)
+and the least-squares linear fit (the best linear head on these features, in-sample).
 
 PPO-3's recipe (``ppo.critic_lr=2.5e-4``, 2 epochs x 2 minibatches) takes 4 critic steps an
 update, so 80 steps are its 20 critic-only updates and 1,280 its first 320 updates. In PPO
 the value loss also trains the agent's trunk (at the actor's rate); here the features are
 fixed, so this measures the head alone.
 
-    .venv/bin/python benchmarks/critic_fit.py                 # R9, PPO-3's env, 40 rollouts
+    .venv/bin/python benchmarks/critic_fit.py --save outputs/critic_fit.pt   # R9, PPO-3's env
+    .venv/bin/python benchmarks/critic_fit.py --load outputs/critic_fit.pt --heads 64@1e-3
     .venv/bin/python benchmarks/critic_fit.py --rollouts 4 --steps 20,80 \\
         --overrides preset=smoke --checkpoint <a tsgm-train .ckpt>
 """
@@ -108,10 +109,32 @@ def explained_variance(pred: torch.Tensor, y: torch.Tensor) -> float:
     return 1.0 - float((y - pred).var() / y.var())
 
 
-def fit_head(head: nn.Module, x: torch.Tensor, y: torch.Tensor, x_test: torch.Tensor,
-             y_test: torch.Tensor, lr: float, steps: list[int], batch: int,
-             seed: int) -> list[float]:
-    """Held-out explained variance after each of ``steps`` Adam steps (0 included)."""
+class HeldOut:
+    """The held-out steps, scored two ways: pooled (one explained variance over all of them)
+    and as PPO logs it (``explained_variance`` of each update's rollout, averaged over the
+    rollouts; the rollouts whose held-out returns do not vary are skipped)."""
+
+    def __init__(self, x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor,
+                 rollout_steps: int) -> None:
+        self.x, self.y, self.mask = x, y, mask  # [T, B, h], [T, B], [T, B]
+        self.chunks = [(t, t + rollout_steps) for t in range(0, len(y), rollout_steps)]
+
+    def score(self, predict) -> tuple[float, float]:
+        with torch.no_grad():
+            v = predict(self.x)
+        pooled = explained_variance(v[self.mask], self.y[self.mask])
+        per = []
+        for t0, t1 in self.chunks:
+            m = self.mask[t0:t1]
+            yc = self.y[t0:t1][m]
+            if len(yc) > 1 and float(yc.var()) > 0:
+                per.append(explained_variance(v[t0:t1][m], yc))
+        return pooled, sum(per) / max(len(per), 1)
+
+
+def fit_head(head: nn.Module, x: torch.Tensor, y: torch.Tensor, held_out: HeldOut, lr: float,
+             steps: list[int], batch: int, seed: int) -> list[tuple[float, float]]:
+    """The held-out scores after each of ``steps`` Adam steps (0 included)."""
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(head.parameters(), lr=lr, eps=1e-5)
     out, done = [], 0
@@ -123,8 +146,7 @@ def fit_head(head: nn.Module, x: torch.Tensor, y: torch.Tensor, x_test: torch.Te
             loss.backward()
             opt.step()
         done = target
-        with torch.no_grad():
-            out.append(explained_variance(head(x_test).squeeze(-1), y_test))
+        out.append(held_out.score(lambda f: head(f).squeeze(-1)))
     return out
 
 
@@ -137,41 +159,55 @@ def main() -> None:
     ap.add_argument("--heads", default="0@2.5e-4,0@2.5e-3,256@2.5e-4,256@2.5e-3",
                     help="critic_hidden_dim@lr, comma-separated")
     ap.add_argument("--overrides", nargs="*", default=PPO3_ENV)
+    ap.add_argument("--save", help="write the collected features, rewards and dones here")
+    ap.add_argument("--load", help="fit on a --save file instead of collecting")
     a = ap.parse_args()
     steps = [0, *(int(s) for s in a.steps.split(","))]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("finetune", overrides=[*a.overrides, f"bc_checkpoint={a.checkpoint}"])
-    t0 = time.perf_counter()
-    feats, rewards, dones = collect(cfg, a.rollouts)
-    seconds = time.perf_counter() - t0
+    if a.load:
+        saved = torch.load(a.load, weights_only=True)
+        feats, rewards, dones, seconds = (saved[k] for k in ("features", "rewards", "dones",
+                                                             "seconds"))
+    else:
+        t0 = time.perf_counter()
+        feats, rewards, dones = collect(cfg, a.rollouts)
+        seconds = time.perf_counter() - t0
+        if a.save:
+            torch.save({"features": feats, "rewards": rewards, "dones": dones,
+                        "seconds": seconds}, a.save)
+    feats = feats.float()
     returns, episode = episode_returns(rewards, dones, float(cfg.ppo.gamma))
+    T, B = returns.shape
+    lane = torch.arange(B).expand(T, B)
     keep = episode >= 0
-    x, y, ep = feats[keep].float(), returns[keep], episode[keep]
-    lane = torch.arange(feats.shape[1]).expand(feats.shape[:2])[keep]
-    test = (ep + lane) % 2 == 1  # alternate episodes, staggered across lanes
-    xf, yf, xt, yt = x[~test], y[~test], x[test], y[test]
-    n_eps = int(sum(int(dones[:, b].sum()) for b in range(dones.shape[1])))
-    print(f"{a.checkpoint}: {a.rollouts} rollouts, {feats.shape[0] * feats.shape[1]} frames in "
-          f"{seconds:.0f} s; {n_eps} finished episodes, {len(yf)} fitting / {len(yt)} held-out "
-          f"steps; returns mean {float(y.mean()):.3f}, std {float(y.std()):.3f}, "
-          f"max {float(y.max()):.2f}")
-    mean_ev = explained_variance(torch.full_like(yt, float(yf.mean())), yt)
+    test = keep & ((episode + lane) % 2 == 1)  # alternate episodes, staggered across lanes
+    fit = keep & ~test
+    xf, yf = feats[fit], returns[fit]
+    held_out = HeldOut(feats, returns, test, int(cfg.ppo.num_steps))
+    y = returns[keep]
+    print(f"{a.checkpoint}: {T // int(cfg.ppo.num_steps)} rollouts, {T * B} frames in "
+          f"{seconds:.0f} s; {int(dones.sum())} finished episodes, {len(yf)} fitting / "
+          f"{int(test.sum())} held-out steps; returns mean {float(y.mean()):.3f}, std "
+          f"{float(y.std()):.3f}, max {float(y.max()):.2f}")
+    print("held-out explained variance, pooled / per rollout (as PPO logs it)\n")
+    print("| head | lr | " + " | ".join(f"after {s} steps" for s in steps) + " |")
+    print("|---|---|" + "---:|" * len(steps))
+    mean = float(yf.mean())
+    pooled, per = held_out.score(lambda f: torch.full(f.shape[:-1], mean))
+    print(f"| the fitting half's mean | | {pooled:.3f} / {per:.3f} |")
     design = torch.cat([xf, torch.ones(len(xf), 1)], 1)
     coef = torch.linalg.lstsq(design, yf[:, None]).solution
-    lstsq_ev = explained_variance((torch.cat([xt, torch.ones(len(xt), 1)], 1) @ coef)
-                                  .squeeze(-1), yt)
-    print(f"bounds (held-out EV): the fitting half's mean {mean_ev:.3f}; least-squares linear "
-          f"{lstsq_ev:.3f}\n")
-    h = feats.shape[-1]
-    print("| head | lr | " + " | ".join(f"EV after {s}" for s in steps) + " |")
-    print("|---|---|" + "---:|" * len(steps))
+    pooled, per = held_out.score(lambda f: (f @ coef[:-1] + coef[-1]).squeeze(-1))
+    print(f"| least-squares linear (closed form) | | {pooled:.3f} / {per:.3f} |")
     for spec in a.heads.split(","):
         width, lr = spec.split("@")
         torch.manual_seed(0)
-        head = value_head(h, int(width))
-        evs = fit_head(head, xf, yf, xt, yt, float(lr), steps, a.batch, seed=0)
+        head = value_head(feats.shape[-1], int(width))
+        scores = fit_head(head, xf, yf, held_out, float(lr), steps, a.batch, seed=0)
         name = "linear" if int(width) == 0 else f"tanh {width} + linear"
-        print(f"| {name} | {lr} | " + " | ".join(f"{v:.3f}" for v in evs) + " |")
+        print(f"| {name} | {lr} | " + " | ".join(f"{p:.3f} / {q:.3f}" for p, q in scores)
+              + " |")
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from tsgm.rl.ppo import (
     NonFiniteLossError,
     finetune,
     learning_rates,
+    pooled_explained_variance,
     split_optimizer_groups,
     window_success,
 )
@@ -63,6 +64,11 @@ def test_two_updates_replay_exact_diagnostics_and_checkpoint(tmp_path):
             row["pg_loss"] + p["vf_coef"] * row["value_loss"] - p["ent_coef"] * row["entropy"]
             + p["aux_coef"] * row["aux_loss"], rel=1e-5, abs=1e-7)
         assert np.isfinite(row["explained_variance"]) and row["approx_kl"] >= 0
+        # one rollout pooled is that rollout's own figure (a variance ratio, so the
+        # population variances kept for pooling give the same value)
+        assert row["value_samples"] == 2 * 8
+        assert pooled_explained_variance([row]) == pytest.approx(row["explained_variance"],
+                                                                 rel=1e-5, abs=1e-6)
         # a policy from scratch is near uniform over the 4 actions (a STOP bias aside)
         assert 0.8 * np.log(4) < row["entropy"] <= np.log(4)
     assert m["history"][1]["lr"] < m["history"][0]["lr"]  # linear annealing
@@ -326,6 +332,20 @@ def test_a_one_group_optimiser_state_splits_into_actor_and_critic_groups():
     with pytest.raises(ValueError, match=r"ckpt_path=x.pt: its optimiser state has 1 parameter "
                                          r"group\(s\) of \[3\] tensors"):
         split_optimizer_groups(old.state_dict(), 3, "ckpt_path=x.pt")
+
+
+def test_pooled_explained_variance_is_that_of_the_rollouts_taken_together():
+    """Rollout 1: returns 0,0,0,0 (no variance: its own EV is undefined), values 1,-1,1,-1;
+    rollout 2: returns 0,4,0,4, values 2,2,2,2 (own EV 1 - 4/4 = 0). Together the returns
+    have mean 1 and variance (6 x 1 + 2 x 9)/8 = 3, the residuals -1,1,-1,1,-2,2,-2,2 mean 0
+    and variance (4 x 1 + 4 x 4)/8 = 2.5: EV = 1 - 2.5/3 = 1/6."""
+    rows = [{"value_samples": 4, "returns_mean": 0.0, "returns_var": 0.0,
+             "residual_mean": 0.0, "residual_var": 1.0},
+            {"value_samples": 4, "returns_mean": 2.0, "returns_var": 4.0,
+             "residual_mean": 0.0, "residual_var": 4.0}]
+    assert pooled_explained_variance(rows) == pytest.approx(1 / 6)
+    assert pooled_explained_variance(rows[:1]) is None  # returns that never vary
+    assert pooled_explained_variance([{"update": 1}]) is None  # rows from before the keys
 
 
 def test_window_success_weights_updates_by_their_episodes():

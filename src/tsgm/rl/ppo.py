@@ -618,12 +618,18 @@ def log_row(learner: Learner, storage: RolloutStorage, ro: Rollout, returns: Ten
     y, v = returns.flatten(), storage.values.flatten()
     var_y = float(y.var())
     explained = float("nan") if var_y == 0 else 1.0 - float((y - v).var()) / var_y
+    residual = y - v
     row: dict[str, Any] = {
         "update": learner.update + 1, "frames": learner.global_step, "lr": lr,
         "sps": ro.frames / seconds, "env_fraction": ro.env_seconds / seconds,
         "env_seconds": ro.env_seconds, "act_seconds": rollout_seconds - ro.env_seconds,
         "update_seconds": seconds - rollout_seconds,
         "explained_variance": explained, "replay_logprob_error": replay_error,
+        # what pooled_explained_variance needs to score a window of updates as one sample
+        "value_samples": int(y.numel()),
+        "returns_mean": float(y.mean()), "returns_var": float(y.var(unbiased=False)),
+        "residual_mean": float(residual.mean()),
+        "residual_var": float(residual.var(unbiased=False)),
         "episodes": len(ro.episodes),
         **{k: float(np.mean(vals)) for k, vals in stats.items()},
     }
@@ -827,9 +833,32 @@ def window_success(rows: list[dict[str, Any]]) -> float | None:
     return episode_mean(rows, "success")
 
 
+def pooled_explained_variance(rows: list[dict[str, Any]]) -> float | None:
+    """The critic's explained variance over all the frames of ``rows`` taken together.
+
+    Each row's own ``explained_variance`` is of one rollout, whose returns often hardly vary
+    (no episode ended in success), so a critic whose values vary at all scores far below 0
+    there, and their mean with it (``benchmarks/critic_fit.py``: a fit at +0.02 over held-out
+    steps averages -6.7 per rollout). Pooled from the rows' sample counts, means and
+    population variances (None: no row has them, or the returns never varied)."""
+    rows = [r for r in rows if r.get("value_samples")]
+    if not rows:
+        return None
+
+    def pooled_var(key: str) -> float:
+        n = sum(r["value_samples"] for r in rows)
+        mean = sum(r["value_samples"] * r[f"{key}_mean"] for r in rows) / n
+        return sum(r["value_samples"] * (r[f"{key}_var"] + (r[f"{key}_mean"] - mean) ** 2)
+                   for r in rows) / n
+
+    var_y = pooled_var("returns")
+    return None if var_y == 0 else 1.0 - pooled_var("residual") / var_y
+
+
 def summarize_history(history: list[dict[str, Any]], fraction: float = 0.25) -> dict[str, Any]:
-    """Episode success / SPL over the first and the last ``fraction`` of the updates (the
-    learning signal in one number each) and the last update's PPO diagnostics."""
+    """Episode success / SPL / collisions and the critic's pooled explained variance over the
+    first and the last ``fraction`` of the updates (the learning signal in one number each)
+    and the last update's PPO diagnostics."""
     if not history:
         return {}
     n = max(1, int(math.ceil(len(history) * fraction)))
@@ -846,6 +875,8 @@ def summarize_history(history: list[dict[str, Any]], fraction: float = 0.25) -> 
         "spl_last": mean_over(history[-n:], "spl"),
         "collisions_first": mean_over(history[:n], "collisions"),
         "collisions_last": mean_over(history[-n:], "collisions"),
+        "explained_variance_pooled_first": pooled_explained_variance(history[:n]),
+        "explained_variance_pooled_last": pooled_explained_variance(history[-n:]),
         **{k: last[k] for k in ("approx_kl", "clipfrac", "explained_variance", "entropy",
                                 "replay_logprob_error") if k in last},
     }
