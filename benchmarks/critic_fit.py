@@ -54,8 +54,9 @@ class FeatureRecorder(nn.Module):
         return features.new_zeros(features.shape[0], 1)
 
 
-def collect(cfg, rollouts: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(features [T, B, h], rewards [T, B], dones [T, B])`` over ``rollouts`` rollouts."""
+def collect(cfg, rollouts: int) -> dict[str, torch.Tensor]:
+    """``features [T, B, h]``, ``rewards``, ``dones``, and the env's own ``progress`` and
+    ``goal_sensor`` of each step's observation (``[T, B]``), over ``rollouts`` rollouts."""
     p = cfg.ppo
     set_threads(cfg.num_threads)
     learner = make_learner(cfg)
@@ -64,7 +65,9 @@ def collect(cfg, rollouts: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tenso
     B, T, G = int(p.num_envs), int(p.num_steps), int(p.env_groups)
     groups = [EnvGroup(make_vector_env(cfg.env, B // G), slice(gi * B // G, (gi + 1) * B // G),
                        learner.agent.initial_state(B // G)) for gi in range(G)]
-    feats, rewards, dones = [], [], []
+    keys = ("rewards", "dones", "progress", "goal_sensor")
+    feats: list[torch.Tensor] = []
+    kept: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
     try:
         for gi, g in enumerate(groups):
             g.reset(cfg.seed + 7919 + gi * B // G)
@@ -76,12 +79,31 @@ def collect(cfg, rollouts: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tenso
             # act_group's value calls come step by step, group by group, in lane order
             feats.append(torch.stack([torch.cat(recorder.calls[t * G:(t + 1) * G])
                                       for t in range(T)]))
-            rewards.append(storage.rewards.clone())
-            dones.append(storage.dones.clone())
+            for k in keys:
+                kept[k].append(getattr(storage, k).clone())
     finally:
         for g in groups:
             g.envs.close()
-    return torch.cat(feats), torch.cat(rewards), torch.cat(dones)
+    return {"features": torch.cat(feats), **{k: torch.cat(v) for k, v in kept.items()}}
+
+
+def elapsed_steps(dones: torch.Tensor) -> torch.Tensor:
+    """Per step, the steps its episode had taken before it (the lanes start fresh at 0)."""
+    out = torch.zeros(dones.shape)
+    for t in range(1, len(dones)):
+        out[t] = torch.where(dones[t - 1], 0.0, out[t - 1] + 1)
+    return out
+
+
+def critic_inputs(data: dict[str, torch.Tensor], max_steps: int) -> dict[str, torch.Tensor]:
+    """The inputs a head can read: ``feat``, the agent's recurrent features (what PPO's
+    critic reads); ``priv``, privileged state the env knows and the agent does not (progress
+    1 - d/d0, the goal sensor d < 1 m, and the episode's elapsed fraction of its time limit:
+    an asymmetric critic, Pinto et al. 2018; the time input as Pardo et al. 2018); ``both``."""
+    priv = torch.stack([data["progress"], data["goal_sensor"].float(),
+                        elapsed_steps(data["dones"]) / max_steps], -1)
+    feat = data["features"].float()
+    return {"feat": feat, "priv": priv, "both": torch.cat([feat, priv], -1)}
 
 
 def episode_returns(rewards: torch.Tensor, dones: torch.Tensor, gamma: float
@@ -156,35 +178,33 @@ def main() -> None:
     ap.add_argument("--rollouts", type=int, default=40)
     ap.add_argument("--steps", default="80,320,1280,5120")
     ap.add_argument("--batch", type=int, default=128)  # PPO-3: 2 lanes x 64 steps
-    ap.add_argument("--heads", default="0@2.5e-4,0@2.5e-3,256@2.5e-4,256@2.5e-3",
-                    help="critic_hidden_dim@lr, comma-separated")
+    ap.add_argument("--heads", default="0@2.5e-4,0@2.5e-3,256@2.5e-4,priv:0@2.5e-3,"
+                    "priv:64@2.5e-3,both:0@2.5e-3,both:256@2.5e-4",
+                    help="[feat|priv|both:]critic_hidden_dim@lr, comma-separated")
     ap.add_argument("--overrides", nargs="*", default=PPO3_ENV)
-    ap.add_argument("--save", help="write the collected features, rewards and dones here")
+    ap.add_argument("--save", help="write what was collected here (features, rewards, ...)")
     ap.add_argument("--load", help="fit on a --save file instead of collecting")
     a = ap.parse_args()
     steps = [0, *(int(s) for s in a.steps.split(","))]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("finetune", overrides=[*a.overrides, f"bc_checkpoint={a.checkpoint}"])
     if a.load:
-        saved = torch.load(a.load, weights_only=True)
-        feats, rewards, dones, seconds = (saved[k] for k in ("features", "rewards", "dones",
-                                                             "seconds"))
+        data = torch.load(a.load, weights_only=True)
     else:
         t0 = time.perf_counter()
-        feats, rewards, dones = collect(cfg, a.rollouts)
-        seconds = time.perf_counter() - t0
+        data = collect(cfg, a.rollouts)
+        data["seconds"] = torch.tensor(time.perf_counter() - t0)
         if a.save:
-            torch.save({"features": feats, "rewards": rewards, "dones": dones,
-                        "seconds": seconds}, a.save)
-    feats = feats.float()
+            torch.save(data, a.save)
+    rewards, dones, seconds = data["rewards"], data["dones"], float(data["seconds"])
+    inputs = critic_inputs(data, int(cfg.env.max_steps))
     returns, episode = episode_returns(rewards, dones, float(cfg.ppo.gamma))
     T, B = returns.shape
     lane = torch.arange(B).expand(T, B)
     keep = episode >= 0
     test = keep & ((episode + lane) % 2 == 1)  # alternate episodes, staggered across lanes
     fit = keep & ~test
-    xf, yf = feats[fit], returns[fit]
-    held_out = HeldOut(feats, returns, test, int(cfg.ppo.num_steps))
+    yf = returns[fit]
     y = returns[keep]
     print(f"{a.checkpoint}: {T // int(cfg.ppo.num_steps)} rollouts, {T * B} frames in "
           f"{seconds:.0f} s; {int(dones.sum())} finished episodes, {len(yf)} fitting / "
@@ -194,21 +214,28 @@ def main() -> None:
     print("| head | lr | " + " | ".join(f"after {s} steps" for s in steps) + " |")
     print("|---|---|" + "---:|" * len(steps))
     mean = float(yf.mean())
+    held_out = HeldOut(inputs["feat"], returns, test, int(cfg.ppo.num_steps))
     pooled, per = held_out.score(lambda f: torch.full(f.shape[:-1], mean))
     print(f"| the fitting half's mean | | {pooled:.3f} / {per:.3f} |")
-    design = torch.cat([xf, torch.ones(len(xf), 1)], 1)
-    coef = torch.linalg.lstsq(design, yf[:, None]).solution
-    pooled, per = held_out.score(lambda f: (f @ coef[:-1] + coef[-1]).squeeze(-1))
-    print(f"| least-squares linear (closed form) | | {pooled:.3f} / {per:.3f} |")
+    for name, x in inputs.items():
+        xf = x[fit]
+        design = torch.cat([xf, torch.ones(len(xf), 1)], 1)
+        coef = torch.linalg.lstsq(design, yf[:, None]).solution
+        held_out.x = x
+        pooled, per = held_out.score(lambda f, c=coef: (f @ c[:-1] + c[-1]).squeeze(-1))
+        print(f"| {name}: least-squares linear (closed form) | | {pooled:.3f} / {per:.3f} |")
     for spec in a.heads.split(","):
-        width, lr = spec.split("@")
+        source, _, head_spec = spec.rpartition(":")
+        source = source or "feat"
+        width, lr = head_spec.split("@")
+        x = inputs[source]
+        held_out.x = x
         torch.manual_seed(0)
-        head = value_head(feats.shape[-1], int(width))
-        scores = fit_head(head, xf, yf, held_out, float(lr), steps, a.batch, seed=0)
+        head = value_head(x.shape[-1], int(width))
+        scores = fit_head(head, x[fit], yf, held_out, float(lr), steps, a.batch, seed=0)
         name = "linear" if int(width) == 0 else f"tanh {width} + linear"
-        print(f"| {name} | {lr} | " + " | ".join(f"{p:.3f} / {q:.3f}" for p, q in scores)
+        print(f"| {source}: {name} | {lr} | " + " | ".join(f"{p:.3f} / {q:.3f}" for p, q in scores)
               + " |")
-
 
 if __name__ == "__main__":
     main()
