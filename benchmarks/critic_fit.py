@@ -34,8 +34,14 @@ from hydra import compose, initialize_config_dir
 from torch import nn
 
 from tsgm.config import CONF_DIR
-from tsgm.rl.envs import make_vector_env
-from tsgm.rl.ppo import EnvGroup, make_learner, rollout, value_head
+from tsgm.rl.ppo import (
+    EnvGroup,
+    explained_variance,
+    group_seed,
+    make_learner,
+    rollout,
+    value_head,
+)
 from tsgm.rl.storage import RolloutStorage
 from tsgm.train.common import set_threads
 
@@ -63,14 +69,14 @@ def collect(cfg, rollouts: int) -> dict[str, torch.Tensor]:
     recorder = FeatureRecorder()
     learner.ac.critic = recorder
     B, T, G = int(p.num_envs), int(p.num_steps), int(p.env_groups)
-    groups = [EnvGroup(make_vector_env(cfg.env, B // G), slice(gi * B // G, (gi + 1) * B // G),
-                       learner.agent.initial_state(B // G)) for gi in range(G)]
+    groups: list[EnvGroup] = []
     keys = ("rewards", "dones", "progress", "goal_sensor")
     feats: list[torch.Tensor] = []
     kept: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
     try:
-        for gi, g in enumerate(groups):
-            g.reset(cfg.seed + 7919 + gi * B // G)
+        for gi in range(G):
+            groups.append(EnvGroup.make(cfg.env, learner.agent, B, G, gi))
+            groups[-1].reset(group_seed(cfg.seed, 0, gi * B // G))
         storage = RolloutStorage(T, B)
         for _ in range(rollouts):
             recorder.calls.clear()
@@ -127,23 +133,17 @@ def episode_returns(rewards: torch.Tensor, dones: torch.Tensor, gamma: float
     return returns, episode
 
 
-def explained_variance(pred: torch.Tensor, y: torch.Tensor) -> float:
-    return 1.0 - float((y - pred).var() / y.var())
-
-
 class HeldOut:
     """The held-out steps, scored two ways: pooled (one explained variance over all of them)
-    and as PPO logs it (``explained_variance`` of each update's rollout, averaged over the
+    and as PPO logs it (the explained variance of each update's rollout, averaged over the
     rollouts; the rollouts whose held-out returns do not vary are skipped)."""
 
-    def __init__(self, x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor,
-                 rollout_steps: int) -> None:
-        self.x, self.y, self.mask = x, y, mask  # [T, B, h], [T, B], [T, B]
+    def __init__(self, y: torch.Tensor, mask: torch.Tensor, rollout_steps: int) -> None:
+        self.y, self.mask = y, mask  # [T, B] each
         self.chunks = [(t, t + rollout_steps) for t in range(0, len(y), rollout_steps)]
 
-    def score(self, predict) -> tuple[float, float]:
-        with torch.no_grad():
-            v = predict(self.x)
+    def score(self, v: torch.Tensor) -> tuple[float, float]:
+        """``v``: a value for every step, ``[T, B]``."""
         pooled = explained_variance(v[self.mask], self.y[self.mask])
         per = []
         for t0, t1 in self.chunks:
@@ -154,21 +154,25 @@ class HeldOut:
         return pooled, sum(per) / max(len(per), 1)
 
 
-def fit_head(head: nn.Module, x: torch.Tensor, y: torch.Tensor, held_out: HeldOut, lr: float,
-             steps: list[int], batch: int, seed: int) -> list[tuple[float, float]]:
-    """The held-out scores after each of ``steps`` Adam steps (0 included)."""
+def fit_head(head: nn.Module, x: torch.Tensor, fit: torch.Tensor, y: torch.Tensor,
+             held_out: HeldOut, lr: float, steps: list[int], batch: int,
+             seed: int) -> list[tuple[float, float]]:
+    """On the ``fit`` steps of inputs ``x`` ``[T, B, d]`` and returns ``y``, the held-out
+    scores after each of ``steps`` Adam steps (0 included)."""
+    xf, yf = x[fit], y[fit]
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(head.parameters(), lr=lr, eps=1e-5)
     out, done = [], 0
     for target in steps:
         for _ in range(target - done):
-            idx = torch.randint(0, len(x), (batch,), generator=gen)
-            loss = 0.5 * (head(x[idx]).squeeze(-1) - y[idx]).pow(2).mean()
+            idx = torch.randint(0, len(xf), (batch,), generator=gen)
+            loss = 0.5 * (head(xf[idx]).squeeze(-1) - yf[idx]).pow(2).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
         done = target
-        out.append(held_out.score(lambda f: head(f).squeeze(-1)))
+        with torch.no_grad():
+            out.append(held_out.score(head(x).squeeze(-1)))
     return out
 
 
@@ -204,6 +208,9 @@ def main() -> None:
     keep = episode >= 0
     test = keep & ((episode + lane) % 2 == 1)  # alternate episodes, staggered across lanes
     fit = keep & ~test
+    if not bool(test.any()) or not bool(fit.any()):
+        raise SystemExit(f"{int(dones.sum())} finished episode(s) in {T * B} frames: too few to "
+                         "fit and hold out; collect more --rollouts")
     yf = returns[fit]
     y = returns[keep]
     print(f"{a.checkpoint}: {T // int(cfg.ppo.num_steps)} rollouts, {T * B} frames in "
@@ -213,29 +220,27 @@ def main() -> None:
     print("held-out explained variance, pooled / per rollout (as PPO logs it)\n")
     print("| head | lr | " + " | ".join(f"after {s} steps" for s in steps) + " |")
     print("|---|---|" + "---:|" * len(steps))
-    mean = float(yf.mean())
-    held_out = HeldOut(inputs["feat"], returns, test, int(cfg.ppo.num_steps))
-    pooled, per = held_out.score(lambda f: torch.full(f.shape[:-1], mean))
+    held_out = HeldOut(returns, test, int(cfg.ppo.num_steps))
+    pooled, per = held_out.score(torch.full((T, B), float(yf.mean())))
     print(f"| the fitting half's mean | | {pooled:.3f} / {per:.3f} |")
     for name, x in inputs.items():
         xf = x[fit]
         design = torch.cat([xf, torch.ones(len(xf), 1)], 1)
         coef = torch.linalg.lstsq(design, yf[:, None]).solution
-        held_out.x = x
-        pooled, per = held_out.score(lambda f, c=coef: (f @ c[:-1] + c[-1]).squeeze(-1))
+        pooled, per = held_out.score((x @ coef[:-1] + coef[-1]).squeeze(-1))
         print(f"| {name}: least-squares linear (closed form) | | {pooled:.3f} / {per:.3f} |")
     for spec in a.heads.split(","):
         source, _, head_spec = spec.rpartition(":")
         source = source or "feat"
         width, lr = head_spec.split("@")
         x = inputs[source]
-        held_out.x = x
         torch.manual_seed(0)
         head = value_head(x.shape[-1], int(width))
-        scores = fit_head(head, x[fit], yf, held_out, float(lr), steps, a.batch, seed=0)
+        scores = fit_head(head, x, fit, returns, held_out, float(lr), steps, a.batch, seed=0)
         name = "linear" if int(width) == 0 else f"tanh {width} + linear"
         print(f"| {source}: {name} | {lr} | " + " | ".join(f"{p:.3f} / {q:.3f}" for p, q in scores)
               + " |")
+
 
 if __name__ == "__main__":
     main()

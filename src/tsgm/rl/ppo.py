@@ -231,6 +231,14 @@ class EnvGroup:
         self.acted: tuple[Tensor, Tensor, Tensor] | None = None  # action, logprob, value
         self._result: Any = None
 
+    @classmethod
+    def make(cls, env_cfg: Any, agent: TSGMAgent, num_envs: int, env_groups: int,
+             index: int) -> EnvGroup:
+        """Group ``index`` of ``env_groups``: its share of the ``num_envs`` envs and lanes."""
+        n = num_envs // env_groups
+        return cls(make_vector_env(env_cfg, n), slice(index * n, (index + 1) * n),
+                   agent.initial_state(n))
+
     def reset(self, seed: int) -> None:
         self.obs, info = self.envs.reset(seed=seed)
         self.aux = (info["progress"], info["goal_sensor"])
@@ -260,6 +268,12 @@ class EnvGroup:
         self.obs = arrays_of(d["obs"])
         self.aux = tuple(arrays_of(d["aux"]))
         self.starts = d["starts"].clone()
+
+
+def group_seed(seed: int, update: int, first_env: int) -> int:
+    """The reset seed of the env group whose first env is env ``first_env`` of the run, when
+    the run starts (or resumes) at ``update``."""
+    return seed + 7919 * (update + 1) + first_env
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -616,15 +630,13 @@ def log_row(learner: Learner, storage: RolloutStorage, ro: Rollout, returns: Ten
     (``ro.episodes``: every worker's); every worker computes it (its figures are collectives)."""
     workers = learner.workers
     y, v = returns.flatten(), storage.values.flatten()
-    var_y = float(y.var())
-    explained = float("nan") if var_y == 0 else 1.0 - float((y - v).var()) / var_y
     residual = y - v
     row: dict[str, Any] = {
         "update": learner.update + 1, "frames": learner.global_step, "lr": lr,
         "sps": ro.frames / seconds, "env_fraction": ro.env_seconds / seconds,
         "env_seconds": ro.env_seconds, "act_seconds": rollout_seconds - ro.env_seconds,
         "update_seconds": seconds - rollout_seconds,
-        "explained_variance": explained, "replay_logprob_error": replay_error,
+        "explained_variance": explained_variance(v, y), "replay_logprob_error": replay_error,
         # what pooled_explained_variance needs to score a window of updates as one sample
         "value_samples": int(y.numel()),
         "returns_mean": float(y.mean()), "returns_var": float(y.var(unbiased=False)),
@@ -723,9 +735,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
     groups: list[EnvGroup] = []
     try:
         for gi in range(G):
-            groups.append(EnvGroup(make_vector_env(cfg.env, B // G),
-                                   slice(gi * B // G, (gi + 1) * B // G),
-                                   agent.initial_state(B // G)))
+            groups.append(EnvGroup.make(cfg.env, agent, B, G, gi))
         fitted = 0
         if agent.graph_encoders is not None and not bool(agent.graph_encoders.fitted):
             fitted = fit_on_env_walks(agent, [g.envs for g in groups], cfg.fit_frames, cfg.seed)
@@ -733,7 +743,7 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
         learner.forward = wrap_for_update(learner)
         first_env = workers.rank * B  # env i of the run (over all workers) gets seed + i
         for gi, g in enumerate(groups):
-            g.reset(cfg.seed + 7919 * (learner.update + 1) + first_env + gi * B // G)
+            g.reset(group_seed(cfg.seed, learner.update, first_env + gi * B // G))
         resume_envs(learner, groups)
         storage = RolloutStorage(T, B, pin_memory=learner.device.type == "cuda")
         t_start = time.perf_counter()
@@ -831,6 +841,12 @@ def episode_mean(rows: list[dict[str, Any]], key: str) -> float | None:
 def window_success(rows: list[dict[str, Any]]) -> float | None:
     """Rollout episode success over ``rows`` (what ``best.pt`` is chosen by)."""
     return episode_mean(rows, "success")
+
+
+def explained_variance(values: Tensor, returns: Tensor) -> float:
+    """1 - Var(returns - values) / Var(returns) (nan where the returns do not vary)."""
+    var_y = float(returns.var())
+    return float("nan") if var_y == 0 else 1.0 - float((returns - values).var()) / var_y
 
 
 def pooled_explained_variance(rows: list[dict[str, Any]]) -> float | None:
