@@ -88,6 +88,12 @@ def test_return_trip_revisits_places():
         assert 0.0 < s["revisit_random_node"] < 1.0
         # back at old places the newest node (made at the goal) is the wrong one
         assert s["revisit_newest_node"] < s["revisit_accuracy"], (v, s)
+        # every wrong revisit step is one of: stayed, localised elsewhere, made a node
+        wrong = [s[f"revisit_wrong_{k}"] for k in ("stay", "localized", "new")]
+        assert s["revisit_accuracy"] + sum(wrong) == pytest.approx(1.0), (v, s)
+    # on images alone a view that passes tau_i against the current node passes the whole test
+    # there (no CO gate), so the image-only graph never stays
+    assert loc["no_objects"]["revisit_wrong_stay"] == 0.0
 
 
 @pytest.mark.slow  # ~18 s: the experiment end to end

@@ -40,6 +40,10 @@ __all__ = ["VARIANTS", "AgentLocalization", "LocalizationGraphConfig", "localiza
            "run_localization", "summarize_agent_localization", "with_return_trips"]
 
 VARIANTS = ("objects", "no_objects")
+#: a wrong revisit step by what the builder did there: stayed at its current node (the view
+#: passed tau_i against it, no node passed the localisation test), localised to another node
+#: that was not the closest, or made a node (full memory: dropped) that is not the closest
+WRONG_REVISIT_KINDS = ("stay", "localized", "new")
 _DIFFICULTIES = ("easy", "medium", "hard")
 
 
@@ -195,6 +199,8 @@ def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, s
     from tsgm.memory import GraphEvent, NodePositionRecorder, RevisitDetector
 
     builders = _builders(graph)
+    wrong_kind = {int(GraphEvent.STAY): 0, int(GraphEvent.LOCALIZED): 1,
+                  int(GraphEvent.NEW_NODE): 2, int(GraphEvent.DROPPED): 2}
     recorders = {v: NodePositionRecorder(1, graph.max_image_nodes, position_dim=2)
                  for v in VARIANTS}
     revisits = RevisitDetector(1, graph.revisit_radius, graph.revisit_min_age)
@@ -206,8 +212,9 @@ def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, s
             recorders[v].reset()
         revisits.reset()
         # correct, evaluable, re-localised, re-localised correctly; on revisit steps: correct,
-        # a random node's expected correctness, the newest node correct; the current node
-        counts = {v: [0, 0, 0, 0, 0, 0.0, 0] for v in VARIANTS}
+        # a random node's expected correctness, the newest node correct, and the wrong ones
+        # by what the builder did (stayed, localised to a wrong node, made a node)
+        counts = {v: [0, 0, 0, 0, 0, 0.0, 0, 0, 0, 0] for v in VARIANTS}
         current = dict.fromkeys(VARIANTS, -1)
         steps = revisit_steps = 0
         for leg in ([i, n + i] if return_trip else [i]):
@@ -246,6 +253,8 @@ def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, s
                         c[4] += ok
                         c[5] += float(random[0])
                         c[6] += bool(newest[0])
+                        if not ok:
+                            c[7 + wrong_kind[int(ev[0])]] += 1
                     current[v] = int(node[0])
                 if done:
                     break
@@ -268,6 +277,8 @@ def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, s
                     f"{v}_relocalized": c[2], f"{v}_relocalized_correct": c[3],
                     f"{v}_revisit_correct": c[4], f"{v}_revisit_random": c[5],
                     f"{v}_revisit_newest": c[6],
+                    **{f"{v}_revisit_wrong_{name}": c[7 + k]
+                       for k, name in enumerate(WRONG_REVISIT_KINDS)},
                     f"{v}_image_nodes": int(s.num_image_nodes[0]),
                     f"{v}_object_nodes": int(s.num_object_nodes[0]) if v == "objects" else 0}
         rows.append(row)
@@ -300,7 +311,8 @@ def summarize_localization(rows: list[dict[str, Any]]) -> dict[str, Any]:
                       else float("nan"),
                   "revisit_steps": rev, "revisit_accuracy": on_revisits("correct"),
                   "revisit_random_node": on_revisits("random"),
-                  "revisit_newest_node": on_revisits("newest")}
+                  "revisit_newest_node": on_revisits("newest"),
+                  **{f"revisit_wrong_{k}": on_revisits(f"wrong_{k}") for k in WRONG_REVISIT_KINDS}}
     return out
 
 
@@ -323,12 +335,15 @@ def localization_markdown(summary: dict[str, Any], title: str) -> str:
     rev = summary[VARIANTS[0]]["revisit_steps"]
     lines += ["", f"On the {rev} revisit steps (back within the revisit radius of a place "
               "stood on at least the minimum age earlier; the same steps for both graphs):", "",
-              "| Graph | Current node | Random valid node (expected) | Newest node |",
-              "| --- | ---: | ---: | ---: |"]
+              "| Graph | Current node | Random valid node (expected) | Newest node "
+              "| Wrong: stayed | Wrong: localised elsewhere | Wrong: new node |",
+              "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for v in VARIANTS:
         s = summary[v]
+        wrong = " | ".join(pct(s[f"revisit_wrong_{k}"]) for k in WRONG_REVISIT_KINDS)
         lines.append(f"| {names[v]} | {pct(s['revisit_accuracy'])} | "
-                     f"{pct(s['revisit_random_node'])} | {pct(s['revisit_newest_node'])} |")
+                     f"{pct(s['revisit_random_node'])} | {pct(s['revisit_newest_node'])} "
+                     f"| {wrong} |")
     lines += ["", "Localisation accuracy (%): steps whose current node is the image node created "
               "closest to the agent, over all steps of the walked episodes. Re-localisations: "
               "steps that moved the current node to an older node (place recognition), and the "
