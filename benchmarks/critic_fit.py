@@ -76,7 +76,7 @@ def collect(cfg, rollouts: int) -> dict[str, torch.Tensor]:
     try:
         for gi in range(G):
             groups.append(EnvGroup.make(cfg.env, learner.agent, B, G, gi))
-            groups[-1].reset(group_seed(cfg.seed, 0, gi * B // G))
+            groups[-1].reset(group_seed(cfg.seed, 0, groups[-1].lanes.start))
         storage = RolloutStorage(T, B)
         for _ in range(rollouts):
             recorder.calls.clear()

@@ -199,8 +199,10 @@ def run_localization(env, image_fn, object_fn, indices: list[int], graph: Any, s
     from tsgm.memory import GraphEvent, NodePositionRecorder, RevisitDetector
 
     builders = _builders(graph)
-    wrong_kind = {int(GraphEvent.STAY): 0, int(GraphEvent.LOCALIZED): 1,
-                  int(GraphEvent.NEW_NODE): 2, int(GraphEvent.DROPPED): 2}
+    # the builder's event -> its column among the wrong revisit kinds
+    wrong_kind = {int(e): WRONG_REVISIT_KINDS.index(k) for e, k in (
+        (GraphEvent.STAY, "stay"), (GraphEvent.LOCALIZED, "localized"),
+        (GraphEvent.NEW_NODE, "new"), (GraphEvent.DROPPED, "new"))}
     recorders = {v: NodePositionRecorder(1, graph.max_image_nodes, position_dim=2)
                  for v in VARIANTS}
     revisits = RevisitDetector(1, graph.revisit_radius, graph.revisit_min_age)

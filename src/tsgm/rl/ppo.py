@@ -742,8 +742,8 @@ def finetune(cfg: DictConfig, out: Path) -> dict[str, Any]:
         workers.broadcast_module(learner.ac)  # rank zero's fit and weights everywhere
         learner.forward = wrap_for_update(learner)
         first_env = workers.rank * B  # env i of the run (over all workers) gets seed + i
-        for gi, g in enumerate(groups):
-            g.reset(group_seed(cfg.seed, learner.update, first_env + gi * B // G))
+        for g in groups:
+            g.reset(group_seed(cfg.seed, learner.update, first_env + g.lanes.start))
         resume_envs(learner, groups)
         storage = RolloutStorage(T, B, pin_memory=learner.device.type == "cuda")
         t_start = time.perf_counter()
