@@ -20,6 +20,7 @@ goal_sensor_threshold: null  # checkpoint agent: STOP also where the goal sensor
 goal_similarity_threshold: null  # checkpoint agent (model.goal_similarity=true): STOP also where cos(frozen observation, frozen goal) >= this; null: off
 goal_similarity_gate: null  # checkpoint agent (model.goal_similarity=true): never STOP where that cosine is below this (a veto on every STOP, the policy's own draw included); null: off
 tuned_stop: true           # stop_threshold null: use the rule the training's selection tuned and stored in the checkpoint (selection.stop_thresholds), if any
+graph_rules: {}            # checkpoint agent: graph rules over the ones it was trained with, e.g. +graph_rules.co_threshold=0.5 (tsgm.memory.graph.GraphConfig's fields; the weights are unchanged)
 detector: gt               # gt | noisy (the paper tests with a real detector)
 device: cpu                # checkpoint agent: where it runs (cpu | cuda)
 seed: 0                    # episode i is reset with seed + i; the random agent's seed

@@ -195,6 +195,59 @@ def test_stop_rule_through_the_evaluator(tmp_path, trained_ckpt, rule):
     assert m[rule] == 1e-9
 
 
+def test_graph_rules_change_how_a_trained_agent_builds_its_memory(trained_ckpt):
+    """graph_rules over the checkpoint's own: with tau_i = tau_o = -1 and an empty CO passing,
+    every view passes Algorithm 1's localisation test against the current node (any cosine is
+    >= -1; every detection matches, so CO = 1, or there are none), so the graph never grows
+    past its first node in 12 steps. Bad rules are refused by name before any step."""
+    import gymnasium as gym
+
+    import tsgm.env  # noqa: F401
+    from tsgm.eval.evaluate import CheckpointAgent, run_episode
+
+    rules = {"image_threshold": -1.0, "object_threshold": -1.0, "co_threshold": 0.0,
+             "empty_co_passes": True}
+    env = gym.make("tsgm/ImageGoalNav-v0", episodes="test_mini", max_steps=12)
+    try:
+        agent = CheckpointAgent(str(trained_ckpt), True, 0, 1, graph_rules=rules)
+        row = run_episode(env, agent, 0, 0)
+        assert int(row["steps"]) == 12  # the smoke agent never stops (the test above)
+        assert agent.state.graph.image_mask[0].sum().item() == 1
+        plain = CheckpointAgent(str(trained_ckpt), True, 0, 1)
+        run_episode(env, plain, 0, 0)
+        assert plain.state.graph.image_mask[0].sum().item() > 1  # its own tau_i: it adds nodes
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match=r"unknown rule\(s\) \['co_thresold'\]"):
+        CheckpointAgent(str(trained_ckpt), True, 0, 1, graph_rules={"co_thresold": 0.5})
+    with pytest.raises(ValueError, match=r"co_threshold must be in \[0, 1\].*got 2"):
+        CheckpointAgent(str(trained_ckpt), True, 0, 1, graph_rules={"co_threshold": 2})
+    from tsgm.models.checkpoint import with_graph_rules
+
+    blind = {"hyper_parameters": {"model": {"memory": {"type": "none"}}}, "state_dict": {}}
+    with pytest.raises(ValueError, match="the agent of rgbd.ckpt has no graph memory"):
+        with_graph_rules(blind, {"co_threshold": 0.5}, "rgbd.ckpt")
+    assert with_graph_rules(blind, {}, "rgbd.ckpt") == blind
+
+
+def test_graph_rules_on_the_command_line(tmp_path, trained_ckpt):
+    """+graph_rules.<rule>=v reaches the agent and the run's record; a misspelt rule fails
+    naming it, before an episode is written."""
+    out = tmp_path / "a"
+    res = run_stage("evaluate", ["agent=checkpoint", f"ckpt_path={trained_ckpt}",
+                                 "max_episodes=1", "max_steps=5", "+graph_rules.co_threshold=0.5",
+                                 f"hydra.run.dir={out}"], tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["graph_rules"] == {"co_threshold": 0.5}
+    assert "{'co_threshold': 0.5}" in (out / "results.md").read_text()
+    bad = tmp_path / "b"
+    res = run_stage("evaluate", ["agent=checkpoint", f"ckpt_path={trained_ckpt}",
+                                 "+graph_rules.co_thresold=0.5", f"hydra.run.dir={bad}"], tmp_path)
+    assert res.returncode != 0 and "co_thresold" in res.stderr
+    assert not (bad / "episodes.jsonl").exists()
+
+
 def test_a_goal_similarity_rule_needs_an_agent_with_the_cue(tmp_path, trained_ckpt):
     from tsgm.eval.evaluate import evaluate
 

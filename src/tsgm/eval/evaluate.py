@@ -30,14 +30,14 @@ import json
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from hydra.core.config_store import ConfigStore
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from tsgm.config import plain_config, run_dir, stage_main
 from tsgm.env.measures import MEASURE_NAMES
@@ -75,6 +75,7 @@ class EvaluateConfig:
     goal_similarity_threshold: float | None = None  # ... or iff cos(frozen obs, goal) >= this
     goal_similarity_gate: float | None = None  # ... and never where that cosine is below this
     tuned_stop: bool = True  # stop_threshold null: the rule tuned at training, if the ckpt has one
+    graph_rules: dict[str, Any] = field(default_factory=dict)  # checkpoint: rules over its own
     blind_data: str | None = "data/trajectories/small"  # agent=blind: the n-gram's training data
     detector: str = "gt"
     device: str = "cpu"  # the agent's: cpu | auto (CUDA when visible) | cuda | cuda:<n>
@@ -211,12 +212,15 @@ class CheckpointAgent:
 
     def __init__(self, path: str | Any, deterministic: bool, seed: int, num_lanes: int,
                  device: str = "cpu", stop_threshold: float | None = None,
-                 tuned_stop: bool = False, **rules: float | None) -> None:
+                 tuned_stop: bool = False, graph_rules: Mapping[str, Any] | None = None,
+                 **rules: float | None) -> None:
         """``path``: a ``tsgm-train`` checkpoint, or a ``TSGMAgent`` already in memory (the
         training-time selection evaluates the module's own agent). ``tuned_stop``: the stop
         rule the checkpoint carries, if any (its selection's ``stop_threshold``, or the rules
         ``tsgm-release --stop-rule`` stored), for each rule given here as None (``stop_rule``
-        records whether one was used). ``rules``: the other stop rules of
+        records whether one was used). ``graph_rules``: graph rules over the ones the agent
+        was trained with (:func:`~tsgm.models.checkpoint.with_graph_rules`, e.g.
+        ``{"co_threshold": 0.5}``; a file path only). ``rules``: the other stop rules of
         :data:`STOP_RULES` (:func:`~tsgm.models.agent.choose_actions`), e.g.
         ``goal_sensor_threshold``: STOP also (or, alone, only) where the goal sensor's
         estimate reaches it."""
@@ -226,16 +230,20 @@ class CheckpointAgent:
             STOP_RULE_KEY,
             agent_from_checkpoint,
             read_agent_checkpoint,
+            with_graph_rules,
         )
 
         self.stop_rule = "config"
         if not isinstance(path, (str, Path)):
+            if graph_rules:
+                raise ValueError("graph_rules apply to a checkpoint file, not an agent in memory")
             self.agent = path
             device = str(path.device)
         elif not Path(path).is_file():
             raise FileNotFoundError(f"ckpt_path: no checkpoint at {path}")
         else:
-            ckpt = read_agent_checkpoint(path, map_location=device)
+            ckpt = with_graph_rules(read_agent_checkpoint(path, map_location=device),
+                                    graph_rules or {}, path)
             self.agent = agent_from_checkpoint(ckpt, path).to(device).eval()
             tuned = ckpt.get(STOP_RULE_KEY)
             if tuned_stop and tuned is not None:  # what the call leaves None, the ckpt gives
@@ -329,6 +337,7 @@ def make_agent(cfg: DictConfig, num_lanes: int = 1):
         device = str(resolve_device(cfg.device))
         return CheckpointAgent(cfg.ckpt_path, cfg.deterministic, cfg.seed, num_lanes, device,
                                cfg.stop_threshold, cfg.tuned_stop,
+                               OmegaConf.to_container(cfg.graph_rules),
                                **{name: cfg[name] for name in STOP_RULES})
     raise ValueError(f"agent={cfg.agent!r}: choose one of {', '.join(AGENTS)}")
 
@@ -819,7 +828,10 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
         w.writeheader()
         w.writerows(rows)
     name = _agent_name(cfg)
-    page = f"# {name} on {cfg.episodes} ({len(rows)} episodes)\n\n" + markdown_tables(summary, name)
+    page = f"# {name} on {cfg.episodes} ({len(rows)} episodes)\n\n"
+    if cfg.graph_rules:
+        page += f"Graph rules over the checkpoint's: {dict(cfg.graph_rules)}.\n\n"
+    page += markdown_tables(summary, name)
     if localization is not None:
         page += "\n" + localization_table(localization)
     stop_rows = profile.summary()  # this run's played steps (a resumed run: its new ones)
@@ -843,7 +855,7 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
             "stop_threshold": getattr(agent, "stop_threshold", None),
             **{name: getattr(agent, "rules", {}).get(name) for name in STOP_RULES},
             "stop_rule": getattr(agent, "stop_rule", None),
-            "config": plain_config(cfg)}
+            "graph_rules": dict(cfg.graph_rules), "config": plain_config(cfg)}
 
 
 @stage_main("evaluate")

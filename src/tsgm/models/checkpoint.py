@@ -17,7 +17,7 @@ from tsgm.models.agent import TSGMAgent
 from tsgm.models.encoders import CheckpointError  # one error type for unusable checkpoints
 
 __all__ = ["STOP_RULE_KEY", "CheckpointError", "agent_from_checkpoint", "build_agent",
-           "load_agent", "model_kwargs", "read_agent_checkpoint"]
+           "load_agent", "model_kwargs", "read_agent_checkpoint", "with_graph_rules"]
 
 #: the stop rule tuned on validation (tsgm.train.selection), stored in a checkpoint under this key
 STOP_RULE_KEY = "tsgm_stop_rule"
@@ -69,6 +69,34 @@ def load_agent(path: str | Path, map_location: str | torch.device = "cpu") -> TS
     the frozen encoders' weights and the fitted descriptor are inside the checkpoint)."""
     ckpt = read_agent_checkpoint(path, map_location=map_location)
     return agent_from_checkpoint(ckpt, path).to(map_location).eval()
+
+
+def with_graph_rules(ckpt: Mapping[str, Any], rules: Mapping[str, Any],
+                     source: str | Path = "checkpoint") -> dict[str, Any]:
+    """``ckpt`` with graph rules (:class:`~tsgm.memory.graph.GraphConfig` fields, e.g.
+    ``{"co_threshold": 0.5}``) over the ones its agent was trained with: a test-time change of
+    how the memory is built, the weights untouched (none of them depends on a rule). Unknown
+    names, bad values and an agent without a graph memory are refused, naming ``source``."""
+    from dataclasses import fields
+
+    from tsgm.memory.graph import GraphConfig
+
+    hp = ckpt["hyper_parameters"]
+    memory = dict(model_kwargs(hp.get("model", {})).get("memory") or {})
+    if not rules:
+        return dict(ckpt)
+    if memory.get("type", "graph") != "graph":
+        raise ValueError(f"graph_rules={dict(rules)}: the agent of {source} has no graph memory "
+                         f"(model.memory.type={memory.get('type')!r})")
+    known = {f.name for f in fields(GraphConfig)}
+    unknown = sorted(set(rules) - known)
+    if unknown:
+        raise ValueError(f"graph_rules: unknown rule(s) {unknown}; the rules are "
+                         f"{', '.join(sorted(known))}")
+    memory.update(rules)
+    GraphConfig.from_node(memory)  # the rules' own checks, before any episode runs
+    model = {**model_kwargs(hp["model"]), "memory": memory}
+    return {**ckpt, "hyper_parameters": {**hp, "model": model}}
 
 
 def agent_from_checkpoint(ckpt: Mapping[str, Any], source: str | Path = "checkpoint"
