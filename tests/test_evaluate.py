@@ -220,8 +220,8 @@ def test_graph_rules_change_how_a_trained_agent_builds_its_memory(trained_ckpt):
         env.close()
     with pytest.raises(ValueError, match=r"unknown rule\(s\) \['co_thresold'\]"):
         CheckpointAgent(str(trained_ckpt), True, 0, 1, graph_rules={"co_thresold": 0.5})
-    with pytest.raises(ValueError, match=r"co_threshold must be in \[0, 1\].*got 2"):
-        CheckpointAgent(str(trained_ckpt), True, 0, 1, graph_rules={"co_threshold": 2})
+    with pytest.raises(ValueError, match="co_threshold must be a number, got 'high'"):
+        CheckpointAgent(str(trained_ckpt), True, 0, 1, graph_rules={"co_threshold": "high"})
     from tsgm.models.checkpoint import with_graph_rules
 
     blind = {"hyper_parameters": {"model": {"memory": {"type": "none"}}}, "state_dict": {}}

@@ -921,8 +921,9 @@ def test_graph_config_is_the_one_source_of_the_rules():
         GraphBuilder(1, 100)  # the old positional max_image_nodes
     with pytest.raises(ValueError, match="co_mode"):
         GraphBuilder(1, co_mode="memry")
-    # the thresholds are a cosine (tau_i, tau_o) and a share of detections (CO)
-    with pytest.raises(ValueError, match=r"image_threshold must be in \[-1, 1\].*got 1.5"):
-        GraphConfig(image_threshold=1.5)
-    with pytest.raises(ValueError, match=r"co_threshold must be in \[0, 1\].*got -0.1"):
-        GraphConfig(co_threshold=-0.1)
+    # a threshold must be a number (past the measure's range is allowed: SMT's tau_i = 1.01)
+    with pytest.raises(ValueError, match="image_threshold must be a number, got nan"):
+        GraphConfig(image_threshold=float("nan"))
+    with pytest.raises(ValueError, match="co_threshold must be a number, got 'high'"):
+        GraphConfig(co_threshold="high")
+    assert GraphConfig(image_threshold=1.01).image_threshold == 1.01

@@ -326,11 +326,12 @@ class GraphConfig:
             raise ValueError(f"neighbor_hops must be 0 or 1, got {self.neighbor_hops}")
         if self.num_candidates < 1 or self.max_neighbor_nodes < 0:
             raise ValueError("num_candidates must be >= 1 and max_neighbor_nodes >= 0")
-        for name in ("image_threshold", "object_threshold"):  # cosines
-            if not -1.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [-1, 1] (a cosine), got {getattr(self, name)}")
-        if not 0.0 <= self.co_threshold <= 1.0:  # a share of detections
-            raise ValueError(f"co_threshold must be in [0, 1] (a share), got {self.co_threshold}")
+        # a threshold past its measure's range is a rule too (SMT's tau_i = 1.01: no view is
+        # ever "the same place"); a NaN or a string would fail every comparison silently
+        for name in ("image_threshold", "object_threshold", "co_threshold"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
+                raise ValueError(f"{name} must be a number, got {value!r}")
 
 
 @functools.cache
