@@ -300,6 +300,11 @@ class GraphConfig:
     relocalize_feature_update: FeatureUpdate = FeatureUpdate.other
 
     @classmethod
+    def unknown_rules(cls, names: Any) -> list[str]:
+        """The names among ``names`` that are no graph rule (no field of this class), sorted."""
+        return sorted(set(names) - {f.name for f in fields(cls)})
+
+    @classmethod
     def from_node(cls, node: Any, **overrides: Any) -> GraphConfig:
         """The rules out of any mapping or schema node that holds them (a config node such as
         ``model.memory`` has more keys; they are ignored), with ``overrides`` on top."""
@@ -526,7 +531,7 @@ class GraphBuilder(nn.Module):
             raise TypeError(f"GraphBuilder(num_envs, config): config must be a GraphConfig (or "
                             f"None), got {config!r}; give single rules by name, e.g. "
                             "max_image_nodes=100")
-        unknown = sorted(set(rules) - {f.name for f in fields(GraphConfig)})
+        unknown = GraphConfig.unknown_rules(rules)
         if unknown:
             raise TypeError(f"GraphBuilder: unknown graph rule(s) {unknown}; the rules are "
                             f"GraphConfig's fields: {[f.name for f in fields(GraphConfig)]}")

@@ -81,22 +81,21 @@ def with_graph_rules(ckpt: Mapping[str, Any], rules: Mapping[str, Any],
 
     from tsgm.memory.graph import GraphConfig
 
-    hp = ckpt["hyper_parameters"]
-    memory = dict(model_kwargs(hp.get("model", {})).get("memory") or {})
     if not rules:
         return dict(ckpt)
+    hp = ckpt["hyper_parameters"]
+    model = model_kwargs(hp.get("model", {}))
+    memory = dict(model.get("memory") or {})
     if memory.get("type", "graph") != "graph":
         raise ValueError(f"graph_rules={dict(rules)}: the agent of {source} has no graph memory "
                          f"(model.memory.type={memory.get('type')!r})")
-    known = {f.name for f in fields(GraphConfig)}
-    unknown = sorted(set(rules) - known)
+    unknown = GraphConfig.unknown_rules(rules)
     if unknown:
         raise ValueError(f"graph_rules: unknown rule(s) {unknown}; the rules are "
-                         f"{', '.join(sorted(known))}")
+                         f"{', '.join(sorted(f.name for f in fields(GraphConfig)))}")
     memory.update(rules)
     GraphConfig.from_node(memory)  # the rules' own checks, before any episode runs
-    model = {**model_kwargs(hp["model"]), "memory": memory}
-    return {**ckpt, "hyper_parameters": {**hp, "model": model}}
+    return {**ckpt, "hyper_parameters": {**hp, "model": {**model, "memory": memory}}}
 
 
 def agent_from_checkpoint(ckpt: Mapping[str, Any], source: str | Path = "checkpoint"
