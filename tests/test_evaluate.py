@@ -363,6 +363,48 @@ def test_resume_drops_a_torn_line_and_refuses_another_set(tmp_path):
         evaluate(_cfg(max_episodes=1), other)
 
 
+def test_resume_refuses_rows_played_with_other_settings(tmp_path, trained_ckpt):
+    """A run directory's finished episodes count only for the settings they were played with:
+    another seed, stop rule or a retrained checkpoint at the same path is refused by name, and
+    the finished rows are kept; settings that do not change an episode (num_envs, max_episodes,
+    an oracle's deterministic flag) resume."""
+    import torch
+
+    from tsgm.eval.evaluate import PLAYED_WITH_FILE, evaluate
+
+    out = tmp_path / "random"
+    out.mkdir()
+    evaluate(_cfg(agent="random", max_episodes=2, max_steps=10), out)
+    log = (out / "episodes.jsonl").read_text()
+    with pytest.raises(ValueError, match=r"seed: 0 there, 1 now.*fresh hydra.run.dir"):
+        evaluate(_cfg(agent="random", max_episodes=3, max_steps=10, seed=1), out)
+    with pytest.raises(ValueError, match="max_steps: 10 there, 11 now"):
+        evaluate(_cfg(agent="random", max_episodes=3, max_steps=11), out)
+    assert (out / "episodes.jsonl").read_text() == log  # nothing lost, nothing added
+    m = evaluate(_cfg(agent="random", max_episodes=3, max_steps=10, num_envs=2, vector="sync",
+                      deterministic=False), out)  # the random agent has no argmax
+    assert m["resumed"] == 2 and m["evaluated"] == 1
+
+    ckpt = tmp_path / "last.ckpt"
+    ckpt.write_bytes(trained_ckpt.read_bytes())
+    out = tmp_path / "ckpt"
+    out.mkdir()
+    common = {"agent": "checkpoint", "ckpt_path": str(ckpt), "max_steps": 8}
+    evaluate(_cfg(**common, max_episodes=1), out)
+    assert json.loads((out / PLAYED_WITH_FILE).read_text())["deterministic"] is True
+    with pytest.raises(ValueError, match="deterministic: True there, False now"):
+        evaluate(_cfg(**common, max_episodes=2, deterministic=False), out)
+    with pytest.raises(ValueError, match=r"graph_rules: \{\} there, \{'co_threshold': 0.5\} now"):
+        evaluate(_cfg(**common, max_episodes=2, graph_rules={"co_threshold": 0.5}), out)
+    state = torch.load(ckpt, weights_only=True)  # "retrained": one weight changed, same path
+    name = next(k for k, v in state["state_dict"].items() if v.is_floating_point())
+    state["state_dict"][name] = state["state_dict"][name] + 1.0
+    torch.save(state, ckpt)
+    with pytest.raises(ValueError, match="ckpt_sha256: '[0-9a-f]{64}' there"):
+        evaluate(_cfg(**common, max_episodes=2), out)
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 1
+
+
 def test_stop_profile_bins_by_hand():
     import math
     from types import SimpleNamespace

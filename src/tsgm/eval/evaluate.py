@@ -766,6 +766,46 @@ def _read_log(log: Path, episode_set) -> list[dict]:
     return rows
 
 
+# What an episode's outcome depends on, per agent (num_envs, vector, figures and max_episodes
+# do not change it: see run_vector). A resumed run must match the finished rows on these.
+_PLAYED_WITH_COMMON = ("agent", "episodes", "seed", "max_steps", "sliding", "max_stuck_steps",
+                       "detector")
+_PLAYED_WITH_AGENT = {
+    "oracle": (), "random": (), "blind": ("blind_data",),
+    "checkpoint": ("deterministic", "stop_threshold", "goal_sensor_threshold",
+                   "goal_similarity_threshold", "goal_similarity_gate", "tuned_stop",
+                   "graph_rules"),
+}
+PLAYED_WITH_FILE = "played_with.json"
+
+
+def played_with(cfg: DictConfig) -> dict[str, Any]:
+    """The settings the episodes of this run are played with; a checkpoint by its sha256, so a
+    retrained ``last.ckpt`` at the same path counts as another agent."""
+    from tsgm.data.shards import sha256_file
+
+    keys = _PLAYED_WITH_COMMON + _PLAYED_WITH_AGENT[cfg.agent]
+    sig = {k: plain_config(cfg)[k] for k in keys}
+    if cfg.agent == "checkpoint":
+        sig["ckpt_sha256"] = sha256_file(cfg.ckpt_path)
+    return sig
+
+
+def _check_resume(out: Path, sig: dict[str, Any], resuming: bool) -> None:
+    """Refuse to mix episodes played with other settings into this run's tables; then record
+    this run's settings. A run directory from before the record is taken as it is."""
+    path = out / PLAYED_WITH_FILE
+    if resuming and path.exists():
+        old = json.loads(path.read_text())
+        diff = [k for k in dict.fromkeys([*old, *sig]) if old.get(k) != sig.get(k)]
+        if diff:
+            shown = ", ".join(f"{k}: {old.get(k)!r} there, {sig.get(k)!r} now" for k in diff)
+            raise ValueError(f"{path}: the finished episodes in {out / 'episodes.jsonl'} were "
+                             f"played with other settings ({shown}): rerun with theirs to "
+                             "resume, or evaluate into a fresh hydra.run.dir")
+    path.write_text(json.dumps(sig, indent=1) + "\n")
+
+
 def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
     import gymnasium as gym
 
@@ -781,7 +821,8 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
     finished = {r["index"] for r in done_rows}
     todo = [i for i in indices if i not in finished]
     num_envs = max(1, min(cfg.num_envs, len(todo)))
-    agent = make_agent(cfg, num_envs)
+    agent = make_agent(cfg, num_envs)  # a missing or unreadable checkpoint fails here
+    _check_resume(out, played_with(cfg), resuming=bool(done_rows))
     figures = _Figures(cfg, episode_set, todo[:cfg.figures], out) if cfg.figures else None
     env_kwargs = {"episodes": cfg.episodes, "detector": cfg.detector,
                   "max_steps": cfg.max_steps, "sliding": cfg.sliding,
