@@ -24,13 +24,17 @@ seed: 0
 stop_examples: 0          # K STOP-labelled steps added at each goal's end (turns in place,
                           # forward steps that stay within the oracle's stop radius)
 goals_per_episode: 1      # goals chained in one episode (the memory kept), as the reference's 5
-rollout:                  # who drives; the oracle labels every visited state either way
+rollout:                  # who drives; the expert (oracle or explorer) labels every visited state
   policy: oracle          # oracle | dart (noise injection) | dagger (a checkpoint drives)
   noise: 0.25             # dart: chance a step executes a random other move
   checkpoint: null        # dagger: the tsgm-train / tsgm-finetune checkpoint rolled out
   beta: 0.0               # dagger: chance a step executes the oracle's action instead
   deterministic: false    # dagger: the agent's argmax instead of a sample
   round: 0                # recorded in the manifest
+  expert: oracle          # who labels: oracle (shortest path, the paper's) | explorer (searches
+                          # frontiers until the goal is in sight, then the oracle; tsgm.sim.explorer)
+  view_radius: 3.0        # explorer: metres a pose sees (line of sight) for its seen map
+  goal_view_radius: 3.0   # explorer: the goal is in sight within this many metres (line of sight)
 workers: 2                # spawned processes, each with its own env; <= 1: in-process
 num_jobs: 1
 job_index: 0

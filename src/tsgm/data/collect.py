@@ -22,6 +22,12 @@ Who drives (``rollout.policy``); the shortest-path oracle labels every visited s
   (with its own graph memory and recurrent state), and each step executes the oracle's action
   instead with probability ``rollout.beta``; its previous action is what was executed.
 
+Who labels (``rollout.expert``): ``oracle`` (above, the paper's), or ``explorer``
+(:class:`tsgm.sim.explorer.ExplorerExpert`): an expert that does not know where the goal is
+until it has been in sight (``rollout.goal_view_radius``), and searches the nearest frontier of
+what it has seen (``rollout.view_radius``) before. It labels any driver's states from the
+poses visited so far, so ``dart`` and ``dagger`` work with it unchanged.
+
 ``stop_examples: K`` adds K STOP-labelled steps at each goal segment's end: the first K times
 the oracle says STOP, a turn in place (or a forward step that stays within the oracle's stop radius)
 is executed instead, so the data holds K + 1 STOP states around the goal rather than one.
@@ -87,6 +93,7 @@ from tsgm.sim.actions import (
 DET_KEYS = ("det_boxes", "det_categories", "det_scores", "det_instance_ids", "det_mask")
 MAX_SAMPLING_ATTEMPTS = 8
 POLICIES = ("oracle", "dart", "dagger")
+EXPERTS = ("oracle", "explorer")
 OFF_PATH_DISTANCE = 0.125  # metres: half a forward step
 OFF_PATH_HEADING = math.radians(5.0)  # half a turn
 
@@ -117,6 +124,9 @@ class CollectRolloutConfig:
     beta: float = 0.0  # dagger: chance a step executes the oracle's action instead
     deterministic: bool = False  # dagger: the agent's argmax instead of a sample
     round: int = 0  # the DAgger round (recorded in the manifest)
+    expert: str = "oracle"  # who labels: oracle (shortest path) | explorer (tsgm.sim.explorer)
+    view_radius: float = 3.0  # explorer: metres a pose sees for its seen map
+    goal_view_radius: float = 3.0  # explorer: the goal is in sight within this, line of sight
 
 
 @dataclass
@@ -236,7 +246,16 @@ def rollout_config(rollout: Any) -> dict[str, Any]:
             raise ValueError(f"rollout.{key}={r[key]!r} must be in [0, 1]")
     if r["round"] < 0:
         raise ValueError(f"rollout.round must be >= 0, got {r['round']}")
-    out = {"policy": policy, "round": int(r["round"])}
+    out: dict[str, Any] = {"policy": policy, "round": int(r["round"])}
+    expert = r.get("expert", "oracle")
+    if expert not in EXPERTS:
+        raise ValueError(f"rollout.expert={expert!r}: choose one of {list(EXPERTS)}")
+    if expert == "explorer":  # recorded only when not the default: older manifests still match
+        view, goal_view = float(r["view_radius"]), float(r["goal_view_radius"])
+        if not 0 < goal_view <= view:
+            raise ValueError(f"rollout.goal_view_radius={goal_view} must be in (0, "
+                             f"rollout.view_radius={view}]")
+        out["expert"] = {"name": expert, "view_radius": view, "goal_view_radius": goal_view}
     if policy == "dart":
         out["noise"] = float(r["noise"])
     if policy != "dagger":
@@ -361,6 +380,39 @@ class AgentDriver(OracleDriver):
         self.state.goal = None  # act re-encodes the goal; graph and recurrent state go on
 
 
+class Labeler:
+    """Who labels every visited state: the env's shortest-path oracle, or with ``expert`` (a
+    recorded ``rollout.expert``) the exploring expert (:class:`~tsgm.sim.explorer.
+    ExplorerExpert`), which must see every pose: :meth:`label` is called at each one."""
+
+    def __init__(self, expert: dict[str, Any] | None = None) -> None:
+        self.expert = expert
+        self.explorer: Any = None
+
+    def start(self, env: Any) -> None:
+        """A new episode (after ``env.reset``)."""
+        if self.expert is None:
+            return
+        from tsgm.sim.explorer import ExplorerExpert
+
+        u = env.unwrapped
+        self.explorer = ExplorerExpert(
+            u.sim.house.navgrid, u.new_oracle(), view_radius=self.expert["view_radius"],
+            goal_view_radius=self.expert["goal_view_radius"], forward_step=u.forward_step,
+            turn_angle=u.turn_angle)
+
+    def new_goal(self, env: Any) -> None:
+        """A new goal segment of the same episode: the explorer keeps what it has seen."""
+        if self.explorer is not None:
+            self.explorer.new_goal(env.unwrapped.new_oracle())
+
+    def label(self, env: Any) -> int:
+        u = env.unwrapped
+        if self.explorer is None:
+            return u.oracle_action()
+        return self.explorer.next_action(u.position, u.heading)
+
+
 def make_driver(rollout: dict[str, Any]) -> OracleDriver:
     """The driver of a recorded ``rollout`` config (:func:`rollout_config`)."""
     if rollout["policy"] == "dart":
@@ -460,17 +512,17 @@ def _reset(env: Any, seed: int, house_seed: int, index: int, difficulty: str
 
 
 def _run_segment(env: Any, obs: dict[str, np.ndarray], info: dict[str, Any],
-                 driver: OracleDriver, rng: np.random.Generator, stop_examples: int
+                 driver: OracleDriver, rng: np.random.Generator, stop_examples: int,
+                 labeler: Labeler,
                  ) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, Any], bool, int]:
     """Drive one goal segment to its end; returns (steps, last obs, last info, whether it
     ended on a successful STOP, stop examples taken)."""
-    u = env.unwrapped
     path = oracle_path(env)
     rows: dict[str, list[Any]] = {k: [] for k in STEP_FIELDS if k not in ("episode", "t")}
     extra_stops = 0
     done = terminated = False
     while not done:
-        label = u.oracle_action()
+        label = labeler.label(env)
         executed = driver.choose(obs, label)
         if label == STOP and extra_stops < stop_examples:
             executed = stop_example_move(env, rng)
@@ -498,6 +550,7 @@ def _run_segment(env: Any, obs: dict[str, np.ndarray], info: dict[str, Any],
 def collect_episode(
     env, seed: int, house_seed: int, index: int, difficulty: str,
     driver: OracleDriver | None = None, stop_examples: int = 0, goals: int = 1,
+    expert: dict[str, Any] | None = None,
 ) -> list[tuple[dict[str, np.ndarray], dict[str, Any]]]:
     """Run episode ``index`` of the env's house with ``driver`` (default: the oracle), the
     oracle labelling every step; returns its goal segments as (steps, meta) pairs.
@@ -507,7 +560,8 @@ def collect_episode(
     on a successful STOP is followed by a new goal of the same difficulty from where the agent
     stands (:func:`tsgm.env.episodes.next_goal`), the driver's memory kept, up to ``goals``
     segments; each segment's meta has its own goal, ``goal_index`` and ``chained`` (it
-    continues the previous segment's episode)."""
+    continues the previous segment's episode). ``expert``: a recorded ``rollout.expert``
+    labels instead of the oracle (:class:`Labeler`)."""
     from tsgm.env.episodes import next_goal
 
     u = env.unwrapped
@@ -515,6 +569,8 @@ def collect_episode(
     obs, info, reset_seed = _reset(env, seed, house_seed, index, difficulty)
     rng = driver_rng(seed, house_seed, index)
     driver.start(rng)
+    labeler = Labeler(expert)
+    labeler.start(env)
     segments = []
     for k in range(goals):
         if k:  # the next goal, from here; the episode (and the driver's memory) goes on
@@ -525,8 +581,9 @@ def collect_episode(
                 break
             obs, info = env.reset(options={"episode": ep})
             driver.new_goal()
+            labeler.new_goal(env)
         steps, obs, info, reached, extra_stops = _run_segment(env, obs, info, driver, rng,
-                                                              stop_examples)
+                                                              stop_examples, labeler)
         ep = u.episode
         meta = {
             # stored ids are ours: the env numbers every sampled episode 0
@@ -613,6 +670,7 @@ def collect_shard(
                     segments = collect_episode(
                         env, data_cfg["seed"], task.house_seed, index, difficulty, driver,
                         data_cfg["stop_examples"], data_cfg["goals_per_episode"],
+                        data_cfg["rollout"].get("expert"),
                     )
                 except Exception as e:
                     raise RuntimeError(f"{task.name}: episode {index} ({difficulty}): {e}") from e

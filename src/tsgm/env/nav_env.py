@@ -495,18 +495,25 @@ class ImageGoalNavEnv(gym.Env):
             raise RuntimeError("goal_field before reset()")
         return self._field
 
+    def new_oracle(self) -> ShortestPathFollower:
+        """A fresh shortest-path follower to the current goal, with the env's step and stop
+        radius (the one :meth:`oracle_action` uses, or one for another expert to call)."""
+        if self.episode is None:
+            raise RuntimeError("new_oracle() before reset()")
+        return ShortestPathFollower(
+            self.sim.house.navgrid,
+            self._field,
+            forward_step=self.forward_step,
+            turn_angle=self.turn_angle,
+            stop_radius=self.oracle_stop_radius,
+        )
+
     def oracle_action(self) -> int:
         """The shortest-path follower's next action from the current pose."""
         if self.episode is None:
             raise RuntimeError("oracle_action() before reset()")
         if self._oracle is None:
-            self._oracle = ShortestPathFollower(
-                self.sim.house.navgrid,
-                self._field,
-                forward_step=self.forward_step,
-                turn_angle=self.turn_angle,
-                stop_radius=self.oracle_stop_radius,
-            )
+            self._oracle = self.new_oracle()
         return int(self._oracle.next_action(self.position, self.heading))
 
     def render(self):

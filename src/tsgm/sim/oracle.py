@@ -36,6 +36,7 @@ from __future__ import annotations
 import heapq
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -49,6 +50,12 @@ __all__ = ["RolloutResult", "ShortestPathFollower", "rollout_oracle"]
 
 _TIE_EPS = 1e-6  # metres per turn: breaks exact score ties toward the fewest turns
 _TURN_COST = 0.01  # metres-equivalent cost of a turn in the escape search
+
+
+class SupportsNextAction(Protocol):
+    """An expert: an action id for a pose."""
+
+    def next_action(self, position: ArrayLike, heading: float) -> int: ...
 
 
 class ShortestPathFollower:
@@ -319,6 +326,7 @@ def rollout_oracle(
     noise: ActuationNoise | None = None,
     rng: np.random.Generator | None = None,
     sliding: bool = True,
+    expert: SupportsNextAction | None = None,
 ) -> RolloutResult:
     """Run :class:`ShortestPathFollower` with :func:`~tsgm.sim.motion.apply_action`.
 
@@ -327,8 +335,11 @@ def rollout_oracle(
     (1 m in the paper). ``path_length`` sums the distances actually moved. ``sliding`` is the
     motion rule (:func:`~tsgm.sim.motion.apply_action`); the follower itself only plans free
     moves, so it matters only when actuation noise makes a planned move collide.
+
+    ``expert`` acts instead of a follower built from the arguments (e.g. a
+    :class:`~tsgm.sim.explorer.ExplorerExpert`); ``field`` still measures the episode.
     """
-    follower = ShortestPathFollower(
+    follower = expert or ShortestPathFollower(
         navgrid, field, forward_step, turn_angle, stop_radius, lookahead, search_budget
     )
     pos = np.array(start_pos, dtype=np.float64).reshape(2)
