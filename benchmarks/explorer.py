@@ -20,7 +20,7 @@ from collections import defaultdict
 import numpy as np
 
 from tsgm.env.episodes import load_episode_set, resolve_episode_file
-from tsgm.sim.explorer import ExplorerExpert
+from tsgm.sim.explorer import GOAL_VIEW_RADIUS, VIEW_RADIUS, ExplorerExpert
 from tsgm.sim.house import generate_house
 from tsgm.sim.oracle import ShortestPathFollower, rollout_oracle
 
@@ -30,8 +30,8 @@ def main() -> None:
     ap.add_argument("--episodes", default="val")
     ap.add_argument("--max-episodes", type=int, default=None)
     ap.add_argument("--max-steps", type=int, default=500)
-    ap.add_argument("--view-radius", type=float, default=3.0)
-    ap.add_argument("--goal-view-radius", type=float, default=3.0)
+    ap.add_argument("--view-radius", type=float, default=VIEW_RADIUS)
+    ap.add_argument("--goal-view-radius", type=float, default=GOAL_VIEW_RADIUS)
     ap.add_argument("--budget", type=int, default=200,
                     help="also report success within this many steps (the CPU evaluations')")
     a = ap.parse_args()

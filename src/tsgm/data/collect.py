@@ -89,6 +89,7 @@ from tsgm.sim.actions import (
     TURN_LEFT,
     TURN_RIGHT,
 )
+from tsgm.sim.explorer import GOAL_VIEW_RADIUS, VIEW_RADIUS
 
 DET_KEYS = ("det_boxes", "det_categories", "det_scores", "det_instance_ids", "det_mask")
 MAX_SAMPLING_ATTEMPTS = 8
@@ -125,8 +126,8 @@ class CollectRolloutConfig:
     deterministic: bool = False  # dagger: the agent's argmax instead of a sample
     round: int = 0  # the DAgger round (recorded in the manifest)
     expert: str = "oracle"  # who labels: oracle (shortest path) | explorer (tsgm.sim.explorer)
-    view_radius: float = 3.0  # explorer: metres a pose sees for its seen map
-    goal_view_radius: float = 3.0  # explorer: the goal is in sight within this, line of sight
+    view_radius: float = VIEW_RADIUS  # explorer: metres a pose sees for its seen map
+    goal_view_radius: float = GOAL_VIEW_RADIUS  # explorer: the goal in sight within this
 
 
 @dataclass

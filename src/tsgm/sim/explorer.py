@@ -40,7 +40,10 @@ from tsgm.sim.actions import DEFAULT_FORWARD_STEP, DEFAULT_TURN_ANGLE, Action
 from tsgm.sim.navgrid import NavGrid
 from tsgm.sim.oracle import ShortestPathFollower
 
-__all__ = ["ExplorerExpert"]
+__all__ = ["GOAL_VIEW_RADIUS", "VIEW_RADIUS", "ExplorerExpert"]
+
+VIEW_RADIUS = 3.0  # metres a pose sees for the seen map
+GOAL_VIEW_RADIUS = 3.0  # metres within which the goal, in line of sight, counts as in sight
 
 
 class ExplorerExpert:
@@ -61,7 +64,7 @@ class ExplorerExpert:
     """
 
     def __init__(self, navgrid: NavGrid, goal_follower: ShortestPathFollower,
-                 view_radius: float = 3.0, goal_view_radius: float = 3.0,
+                 view_radius: float = VIEW_RADIUS, goal_view_radius: float = GOAL_VIEW_RADIUS,
                  min_frontier_distance: float = 0.5, min_frontier_cells: int = 5,
                  rays: int = 360,
                  forward_step: float = DEFAULT_FORWARD_STEP,
@@ -101,10 +104,6 @@ class ExplorerExpert:
         self.found = False
         self.target: tuple[int, int] | None = None
         self._follower: ShortestPathFollower | None = None
-
-    @property
-    def phase(self) -> str:
-        return "approach" if self.found else "search"
 
     def observe(self, position: ArrayLike) -> None:
         """Mark what is seen from ``position``; the goal is found once it is in sight."""
