@@ -784,8 +784,8 @@ def played_with(cfg: DictConfig) -> dict[str, Any]:
     retrained ``last.ckpt`` at the same path counts as another agent."""
     from tsgm.data.shards import sha256_file
 
-    keys = _PLAYED_WITH_COMMON + _PLAYED_WITH_AGENT[cfg.agent]
-    sig = {k: plain_config(cfg)[k] for k in keys}
+    plain = plain_config(cfg)
+    sig = {k: plain[k] for k in _PLAYED_WITH_COMMON + _PLAYED_WITH_AGENT[cfg.agent]}
     if cfg.agent == "checkpoint":
         sig["ckpt_sha256"] = sha256_file(cfg.ckpt_path)
     return sig
