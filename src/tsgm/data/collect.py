@@ -89,7 +89,7 @@ from tsgm.sim.actions import (
     TURN_LEFT,
     TURN_RIGHT,
 )
-from tsgm.sim.explorer import GOAL_VIEW_RADIUS, VIEW_RADIUS
+from tsgm.sim.explorer import GOAL_VIEW_RADIUS, VIEW_RADIUS, ExplorerExpert
 
 DET_KEYS = ("det_boxes", "det_categories", "det_scores", "det_instance_ids", "det_mask")
 MAX_SAMPLING_ATTEMPTS = 8
@@ -394,8 +394,6 @@ class Labeler:
         """A new episode (after ``env.reset``)."""
         if self.expert is None:
             return
-        from tsgm.sim.explorer import ExplorerExpert
-
         u = env.unwrapped
         self.explorer = ExplorerExpert(
             u.sim.house.navgrid, u.new_oracle(), view_radius=self.expert["view_radius"],

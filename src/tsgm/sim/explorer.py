@@ -89,6 +89,8 @@ class ExplorerExpert:
         # (rays, samples, 2) offsets of the sight samples from the pose
         self._ray_offsets = radii[None, :, None] * np.stack([np.cos(angles), np.sin(angles)],
                                                             -1)[:, None, :]
+        # world (x, y) of every cell centre, for the bearings of the frontier cost
+        self._cell_xy = navgrid.cell_to_world(np.stack(np.indices(navgrid.shape), -1))
         self.seen = np.zeros(navgrid.shape, dtype=bool)
         #: steps the oracle acted before the goal was in sight (no frontier left or reachable)
         self.fallbacks = 0
@@ -115,8 +117,8 @@ class ExplorerExpert:
         c = np.where(inside, rc[..., 1], 0)
         clear = inside & ~g.occupied[r, c]
         visible = np.cumprod(clear, axis=1).astype(bool)  # up to the first obstacle
-        self.seen[r[visible], c[visible]] = True
-        self.seen &= g.navigable  # the map of where one can go: only navigable cells count
+        mark = visible & g.navigable[r, c]  # the map of where one can go: navigable cells
+        self.seen[r[mark], c[mark]] = True
         if not self.found:
             goal = g.world_to_cell(self.goal_follower.field.goal_point)
             near = visible[:, : self._goal_samples]
@@ -133,10 +135,11 @@ class ExplorerExpert:
 
     # -- acting --------------------------------------------------------------------------------
 
-    def _choose_target(self, position: NDArray[np.float64], heading: float) -> bool:
-        """The frontier cell nearest in actions (see the module docstring); False when no
-        frontier is reachable."""
-        front = self.frontier()
+    def _choose_target(self, position: NDArray[np.float64], heading: float,
+                       front: NDArray[np.bool_]) -> bool:
+        """The cell of ``front`` (the frontier) nearest in actions (see the module docstring);
+        False when no frontier is reachable."""
+        front = front.copy()
         if self.min_frontier_cells > 1 and front.any():
             labels, n = ndimage.label(front, structure=np.ones((3, 3), dtype=bool))
             sizes = np.bincount(labels.ravel(), minlength=n + 1)
@@ -146,7 +149,7 @@ class ExplorerExpert:
         dist = self.navgrid.geodesic_field(position).distances  # symmetric: from the agent
         d = np.where(front, dist, np.inf)
         # actions to get there: forward steps plus the turns to face the cell first
-        xy = self.navgrid.cell_to_world(np.stack(np.indices(d.shape), -1))
+        xy = self._cell_xy
         bearing = np.arctan2(xy[..., 1] - position[1], xy[..., 0] - position[0])
         turns = np.abs((bearing - heading + math.pi) % (2 * math.pi) - math.pi)
         cost = d / self.forward_step + turns / self.turn_angle
@@ -168,11 +171,12 @@ class ExplorerExpert:
         it first marks what the pose sees."""
         p = np.asarray(position, dtype=np.float64).reshape(2)
         self.observe(p)
+        front = None if self.found else self.frontier()  # this pose's; fixed until the next
         for _ in range(2):  # a reached target gets one replacement at this pose
-            if self.found:
+            if front is None:
                 break
-            stale = self.target is None or not self.frontier()[self.target]
-            if stale and not self._choose_target(p, heading):
+            stale = self.target is None or not front[self.target]
+            if stale and not self._choose_target(p, heading, front):
                 break  # nothing left to search: the oracle takes over
             assert self._follower is not None
             act = self._follower.next_action(p, heading)
