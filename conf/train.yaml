@@ -66,6 +66,9 @@ loss:
   stop_weight: 1.0          # action-loss weight on STOP labels; 1 = off
   prev_action_dropout: 0.0  # probability a training step's previous-action input is hidden; 0 = off
   direction_weight: 0.0     # goal-relative heads (model.policy.direction_bins > 0): CE of the goal / path direction + smooth L1 of log distance; 0 = off
+  attention_weight: 0.0     # graph agents: NLL of the observation query's attention on the image node created closest to the agent (the stored poses label it); 0 = off
+  goal_attention_weight: 0.0  # graph agents: NLL of the goal query's attention on the node closest to the goal, or its null slot if none is within goal_attention_radius; 0 = off
+  goal_attention_radius: 2.0  # metres
 optim:
   lr: 5.0e-4
   weight_decay: 1.0e-4

@@ -54,6 +54,8 @@ episode_key               ()               int64    the episode's index in this 
 house_seed, episode_index ()               int64    where the episode comes from
 difficulty, path_type     ()               int64    codes into DIFFICULTY_LABELS / PATH_TYPES
 geodesic_distance         ()               float32
+goal_position             (2,)             float32  the goal's position (a label: the goal
+                                                    attention loss's target, never an input)
 graph_image_features      (T, Di)          float32  only with ``features_dir``: cached frozen
 graph_object_features     (T, K, Do)       float32  features (:mod:`tsgm.data.features`), zeros
 graph_goal_features       (Di,)            float32  in padding; batched: ``FEATURE_KEYS`` shapes
@@ -461,6 +463,7 @@ class TrajectoryDataset(Dataset):
         out["difficulty"] = torch.tensor(int(e["difficulty"][row]))
         out["path_type"] = torch.tensor(int(e["path_type"][row]))
         out["geodesic_distance"] = torch.tensor(float(e["geodesic_distance"][row]))
+        out["goal_position"] = torch.from_numpy(np.asarray(e["goal_position"][row], np.float32))
         return out
 
     def _directions(self, reader: ShardReader, row: int, start: int, n: int, length: int,
@@ -554,6 +557,7 @@ class TrajectoryDataset(Dataset):
             out[key] = torch.tensor(0)
         out["episode_key"] = torch.tensor(-1)
         out["geodesic_distance"] = torch.tensor(0.0)
+        out["goal_position"] = torch.zeros(2)
         if self.feature_readers is not None:  # as the live path: zeros, the zero goal's feature
             di, do = self.feature_dims["Di"], self.feature_dims["Do"]
             out["graph_image_features"] = torch.from_numpy(np.zeros((t, di), np.float32))

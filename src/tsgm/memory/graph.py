@@ -40,7 +40,7 @@ from torch import Tensor, nn
 from tsgm.memory import native
 
 __all__ = ["BACKENDS", "CapacityPolicy", "CoMode", "FeatureUpdate", "GraphBackend", "GraphBuilder",
-           "GraphConfig", "GraphEvent", "GraphState", "Stat"]
+           "GraphConfig", "GraphEvent", "GraphState", "Stat", "store_created_positions"]
 
 
 
@@ -94,12 +94,23 @@ class Stat(enum.IntEnum):
     TRUNCATED_NEIGHBORS = 6  #: new-node steps whose last node had > max_neighbor_nodes neighbours
 
 
+def store_created_positions(table: Tensor, events: Tensor, current_node: Tensor,
+                            positions: Tensor) -> Tensor:
+    """Write ``positions`` (B, P) into ``table`` (B, N, P) at the node each env's update just
+    created (``events`` NEW_NODE, the new node is ``current_node``); other rows untouched (a
+    re-localised node keeps the place it was created at). Returns the envs written (E,)."""
+    new = (events.to(table.device) == int(GraphEvent.NEW_NODE)).nonzero().squeeze(1)
+    table[new, current_node.to(table.device)[new]] = positions.to(table)[new]
+    return new
+
+
 # Fill value of every state field in an empty graph (used by reset).
 _EMPTY: dict[str, float | int | bool] = {
     "image_features": 0.0,
     "image_mask": False,
     "image_created": -1,
     "image_last_visit": -1,
+    "image_position": 0.0,
     "A_im": False,
     "node_objects": -1,
     "object_features": 0.0,
@@ -126,6 +137,9 @@ class GraphState:
     image_created: Tensor  #: (B, N) long, step at which the node was created, -1 empty
     #: (B, N) long, last step the node was created, localised to or current; -1 empty
     image_last_visit: Tensor
+    #: (B, N, 2) float, where the agent stood when the node was created, if ``update`` was
+    #: given positions (training labels and evaluation only: no policy reads it), else 0
+    image_position: Tensor
     A_im: Tensor  #: (B, N, N) bool, symmetric image affinity, zero diagonal
     #: (B, N, Kn) long, ids of the objects connected to each node (the ones of A_c's row),
     #: left-packed, -1 padded
@@ -157,6 +171,7 @@ class GraphState:
             "image_mask": ((B, N), torch.bool),
             "image_created": ((B, N), torch.long),
             "image_last_visit": ((B, N), torch.long),
+            "image_position": ((B, N, 2), dtype),
             "A_im": ((B, N, N), torch.bool),
             "node_objects": ((B, N, Kn), torch.long),
             "object_features": ((B, M, object_dim), dtype),
@@ -692,6 +707,7 @@ class GraphBuilder(nn.Module):
         object_scores: Tensor,
         object_mask: Tensor,
         active: Tensor | None = None,
+        positions: Tensor | None = None,
     ) -> Tensor:
         """Apply one step of Algorithm 1 to every env.
 
@@ -702,6 +718,8 @@ class GraphBuilder(nn.Module):
             object_scores: (B, K) detection scores.
             object_mask: (B, K) bool, valid detections.
             active: optional (B,) bool; envs where it is False are left untouched.
+            positions: optional (B, 2) agent positions, stored as ``image_position`` of the
+                nodes this step creates (a label: nothing in the update reads it).
 
         Returns:
             (B,) long ``GraphEvent`` codes.
@@ -718,6 +736,8 @@ class GraphBuilder(nn.Module):
                         ("object_mask", object_mask)):
             if tuple(x.shape) != (B, K):
                 raise ValueError(f"{name} must be (B={B}, K={K}), got {tuple(x.shape)}")
+        if positions is not None and tuple(positions.shape) != (B, 2):
+            raise ValueError(f"positions must be (B={B}, 2), got {tuple(positions.shape)}")
         if self._state is None:
             self.image_dim = self.image_dim or image_features.shape[1]
             self.object_dim = self.object_dim or object_features.shape[2]
@@ -738,6 +758,8 @@ class GraphBuilder(nn.Module):
         with torch.inference_mode(), torch.autocast(s.device.type, enabled=False):
             events = step(s, image_features, object_features, object_categories, object_scores,
                           object_mask, active)
+            if positions is not None:
+                store_created_positions(s.image_position, events, s.current_node, positions)
         return events.clone()
 
     def uses_native(self) -> bool:

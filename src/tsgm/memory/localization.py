@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from tsgm.memory.graph import GraphEvent
+from tsgm.memory.graph import GraphEvent, store_created_positions
 
 __all__ = ["NodePositionRecorder", "RevisitDetector", "localization_accuracy",
            "localization_correct"]
@@ -140,10 +140,9 @@ class NodePositionRecorder:
         """Store the agent position for the envs whose update created a node (current_node)."""
         dev = self.mask.device
         events = events.to(dev)
-        b = (events == int(GraphEvent.NEW_NODE)).nonzero().squeeze(1)
-        node = current_node.to(dev)[b]
         pos = torch.as_tensor(agent_positions, dtype=self.positions.dtype).to(dev)
-        self.positions[b, node] = pos[b]
+        b = store_created_positions(self.positions, events, current_node, pos)
+        node = current_node.to(dev)[b]
         self.mask[b, node] = True
         self.created[b, node] = self.steps[b]
         self.steps += events != int(GraphEvent.INACTIVE)

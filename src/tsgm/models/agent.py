@@ -389,6 +389,7 @@ class MemoryView:
     image_mask: Tensor  #: (G, n) bool
     A_im: Tensor  #: (G, n, n) bool, no self loops
     image_last_visit: Tensor | None = None  #: (G, n) long graph step of the last visit, -1 pad
+    image_position: Tensor | None = None  #: (G, n, 2) where each node was created (labels only)
     current_node: Tensor | None = None  #: (G,) long the current node, -1 for an empty graph
     node_objects: Tensor | None = None  #: (G, n, Kn) long object ids < m, -1 padded
     object_features: Tensor | None = None  #: (G, m, Do)
@@ -405,6 +406,7 @@ class MemoryView:
             image_mask=s.image_mask[lanes, :n],
             A_im=s.A_im[lanes, :n, :n],
             image_last_visit=s.image_last_visit[lanes, :n],
+            image_position=s.image_position[lanes, :n],
             current_node=s.current_node[lanes],
         )
         if objects:
@@ -430,6 +432,7 @@ class MemoryView:
                                for v in views]),
             "image_last_visit": torch.cat([_pad_dim(v.image_last_visit, 1, n, -1)
                                            for v in views]),
+            "image_position": torch.cat([_pad_dim(v.image_position, 1, n, 0.0) for v in views]),
             "current_node": torch.cat([v.current_node for v in views]),
         }
         if views[0].object_mask is not None:
@@ -619,8 +622,13 @@ class AgentState:
     @classmethod
     def from_state_dict(cls, d: Mapping[str, Any], device: torch.device | str) -> AgentState:
         rnn = [h.to(device) for h in d["rnn"]]
-        graph = None if d["graph"] is None else GraphState(
-            **{k: v.to(device) for k, v in d["graph"].items()})
+        graph = None
+        if d["graph"] is not None:
+            g = {k: v.to(device) for k, v in d["graph"].items()}
+            if "image_position" not in g:  # a checkpoint from before node positions were kept
+                g["image_position"] = g["image_features"].new_zeros(
+                    *g["image_mask"].shape, 2)
+            graph = GraphState(**g)
         return cls(tuple(rnn) if len(rnn) == 2 else rnn[0], graph, d["prev_action"].to(device))
 
 
@@ -640,6 +648,11 @@ class AgentOutput(NamedTuple):
     distance: Tensor | None = None  #: (B, T) metres to the goal
     #: (B, T) cos(frozen observation, frozen goal) image features (``model.goal_similarity``)
     goal_similarity: Tensor | None = None
+    goal_attention: Tensor | None = None  #: (B, T, n) the goal query's attention over image nodes
+    #: (B, T, n, 2) where each image node of the step's graph was created (given the poses, as
+    #: BC windows give them; zeros otherwise) and (B, T, n) which nodes exist: attention labels
+    node_positions: Tensor | None = None
+    node_mask: Tensor | None = None
 
 
 def batch_observations(obs: Mapping[str, Any], device: torch.device | str | None = None
@@ -1000,6 +1013,8 @@ class TSGMAgent(nn.Module):
         if not self.use_objects:  # the builder sees no detections: one always-masked slot
             cats, scores = cats[..., :1], scores[..., :1]
             det_mask, obj = torch.zeros_like(det_mask[..., :1]), obj[:, :, :1]
+        # the poses of BC windows give each node's place, for the attention labels only
+        positions = batch["position"].to(dev).float() if "position" in batch else None
         views, lanes, steps = [], [], []
         source = torch.empty(B, T, dtype=torch.long, device=dev)
         events = torch.empty(B, T, dtype=torch.long, device=dev)
@@ -1012,7 +1027,8 @@ class TSGMAgent(nn.Module):
             if bool(starts[:, t].any()):
                 builder.reset(starts[:, t])
             ev = builder.update(img[:, t], obj[:, t], cats[:, t], scores[:, t], det_mask[:, t],
-                                active=mask[:, t])
+                                active=mask[:, t], positions=positions if positions is None
+                                else positions[:, t])
             s = builder.state
             changed = starts[:, t] | ~torch.isin(ev, unchanged)
             if t == 0:
@@ -1159,7 +1175,7 @@ class TSGMAgent(nn.Module):
         frozen = None if mem.image_features is None else mem.image_features.flatten(0, 1)
         x_t = self._observation(pano, frozen)  # (B T, d), b-major
         parts: list[Tensor] = []
-        attention = None
+        attention = goal_attention = node_positions = node_mask = None
         if self.has_graph:
             v = mem.view
             hi = self.image_node(v.image_features)
@@ -1180,6 +1196,9 @@ class TSGMAgent(nn.Module):
             ci, w_i = self.image_attention(queries, nodes, v.image_mask[src])
             parts += [ci[:, 0], ci[:, 1]]
             attention = w_i[:, 1].view(B, T, -1)
+            goal_attention = w_i[:, 0].view(B, T, -1)
+            node_mask = v.image_mask[src].view(B, T, -1)
+            node_positions = v.image_position[src].view(B, T, -1, 2)
             if self.use_objects:
                 co, _ = self.object_attention(queries, mo[src], v.object_mask[src])
                 parts += [co[:, 0], co[:, 1]]
@@ -1209,7 +1228,8 @@ class TSGMAgent(nn.Module):
             AgentOutput(out.logits, out.progress, out.goal_sensor, out.features, attention,
                         mem.events, mem.num_image_nodes, mem.num_object_nodes,
                         out.goal_direction, out.path_direction, out.distance,
-                        None if sim is None else sim.view(B, T)),
+                        None if sim is None else sim.view(B, T), goal_attention,
+                        node_positions, node_mask),
             new_state,
         )
 

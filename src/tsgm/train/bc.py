@@ -139,15 +139,58 @@ def direction_losses(out: AgentOutput, batch: dict[str, Tensor]) -> dict[str, Te
     return out_terms
 
 
+def attention_targets(node_positions: Tensor, node_mask: Tensor, targets: Tensor,
+                      radius: float | None = None) -> Tensor:
+    """Per step, the memory slot an attention should read: an index into ``[null, node 0, ...,
+    node n-1]`` (the null slot first, as :class:`~tsgm.models.attention.MemoryAttention`
+    prepends it). ``1 + i`` for the existing node ``i`` created closest to ``targets`` (B, T, 2)
+    (``node_positions`` (B, T, n, 2), ``node_mask`` (B, T, n)); 0, the null slot, where no node
+    exists or, with a ``radius`` (m), where the closest is farther than it."""
+    d = torch.linalg.vector_norm(node_positions.float() - targets.float()[..., None, :], dim=-1)
+    d = d.masked_fill(~node_mask.bool(), float("inf"))
+    closest, idx = d.min(-1)
+    near = torch.isfinite(closest)
+    if radius is not None:
+        near &= closest <= radius
+    return torch.where(near, idx + 1, 0)
+
+
+def attention_nll(weights: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+    """Mean over the ``valid`` (B, T) steps of -log of the attention ``weights`` (B, T, n, the
+    null slot left out, so it holds ``1 - sum``) on the ``target`` slot of
+    :func:`attention_targets`."""
+    w = weights.float()
+    p = torch.cat([(1.0 - w.sum(-1, keepdim=True)).clamp(min=0.0), w], -1)
+    nll = -torch.log(p.gather(-1, target[..., None]).squeeze(-1).clamp(min=1e-6))
+    return torch.where(valid, nll, 0.0).sum() / valid.sum().clamp(min=1)
+
+
+def attention_labels(out: AgentOutput, batch: dict[str, Tensor], goal_radius: float
+                     ) -> dict[str, tuple[Tensor, Tensor]]:
+    """``{"attention": (target, valid), "goal_attention": (target, valid)}`` (B, T) each: the
+    current observation's query should read the node created closest to the agent (steps with
+    a node), the goal's query the node closest to the goal within ``goal_radius``, else its
+    null slot (every real step). Labels from the stored poses, which no input carries."""
+    real = batch["mask"].bool()
+    here = attention_targets(out.node_positions, out.node_mask, batch["position"])
+    goal = batch["goal_position"][:, None].expand_as(batch["position"])
+    there = attention_targets(out.node_positions, out.node_mask, goal, goal_radius)
+    return {"attention": (here, real & out.node_mask.any(-1)), "goal_attention": (there, real)}
+
+
 def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float,
               inflection_weight: float = 1.0, stop_weight: float = 1.0,
-              direction_weight: float = 0.0) -> dict[str, Tensor]:
+              direction_weight: float = 0.0, attention_weight: float = 0.0,
+              goal_attention_weight: float = 0.0, goal_attention_radius: float | None = None
+              ) -> dict[str, Tensor]:
     """``loss = L_act + aux_weight * (MSE(p^, p*) + MSE(s^, s*))`` over the real steps
     (``batch["mask"]``): whatever the padded steps hold, outputs or targets, the loss is that
     of the batch without them. ``L_act`` is the weighted mean of the steps' NLL,
     ``sum(w NLL) / sum(w)`` with :func:`action_weights` (the plain mean when both weights
     are 1), as in Habitat-Web's inflection-weighted imitation loss. With goal-relative heads
-    ``direction_weight`` times the sum of :func:`direction_losses` is added."""
+    ``direction_weight`` times the sum of :func:`direction_losses` is added, and with a graph
+    ``attention_weight`` / ``goal_attention_weight`` times the :func:`attention_nll` of the two
+    queries' attention against :func:`attention_labels`."""
     real = batch["mask"].bool()
     mask = real.to(out.progress.dtype)
     n = mask.sum().clamp(min=1.0)
@@ -170,6 +213,16 @@ def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float,
         terms = direction_losses(out, batch)
         losses["loss"] = losses["loss"] + direction_weight * sum(terms.values())
         losses.update(terms)
+    if out.node_mask is not None and (attention_weight > 0 or goal_attention_weight > 0):
+        if goal_attention_radius is None:
+            raise ValueError("the attention losses need goal_attention_radius")
+        labels = attention_labels(out, batch, goal_attention_radius)
+        for key, weight, weights in (("attention", attention_weight, out.image_attention),
+                                     ("goal_attention", goal_attention_weight,
+                                      out.goal_attention)):
+            if weight > 0:
+                losses[f"loss_{key}"] = attention_nll(weights, *labels[key])
+                losses["loss"] = losses["loss"] + weight * losses[f"loss_{key}"]
     return losses
 
 
@@ -186,8 +239,10 @@ def drop_previous_actions(prev_action: Tensor, p: float, generator: torch.Genera
 
 
 @torch.no_grad()
-def step_counts(out: AgentOutput, batch: dict[str, Tensor]) -> dict[str, Any]:
-    """Counts and sums for the accuracy / error figures of one batch (python numbers)."""
+def step_counts(out: AgentOutput, batch: dict[str, Tensor],
+                goal_attention_radius: float | None = None) -> dict[str, Any]:
+    """Counts and sums for the accuracy / error figures of one batch (python numbers); the
+    attention figures where the batch has poses and ``goal_attention_radius`` is given."""
     mask = batch["mask"].bool()
     act = batch["action"]
     pred = out.logits.argmax(-1)
@@ -217,6 +272,21 @@ def step_counts(out: AgentOutput, batch: dict[str, Tensor]) -> dict[str, Any]:
                 target[labelled], minlength=getattr(out, key).shape[-1]).tolist()
         counts["distance_abs_err"] = float((out.distance.float()
                                             - batch["distance_to_goal"]).abs()[mask].sum())
+    if (out.node_mask is not None and goal_attention_radius is not None
+            and "goal_position" in batch and "position" in batch):
+        labels = attention_labels(out, batch, goal_attention_radius)
+        target, valid = labels["attention"]  # the paper's measure: the top node, null aside
+        counts["attention_total"] = int(valid.sum())
+        counts["attention_correct"] = int(((out.image_attention.argmax(-1) + 1 == target)
+                                           & valid).sum())
+        newest = out.node_mask.sum(-1)  # slot count = 1 + the last (newest) node's index
+        counts["attention_newest"] = int(((newest == target) & valid).sum())
+        target, valid = labels["goal_attention"]
+        w = out.goal_attention.float()
+        slots = torch.cat([1.0 - w.sum(-1, keepdim=True), w], -1)
+        counts["goal_attention_total"] = int(valid.sum())
+        counts["goal_attention_correct"] = int(((slots.argmax(-1) == target) & valid).sum())
+        counts["goal_attention_null"] = int(((target == 0) & valid).sum())
     if infl is not None:
         counts["inflection_total"] = int(infl.sum())
         counts["inflection_correct"] = int(((pred == act) & infl).sum())
@@ -265,10 +335,20 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
             hist = np.sum([r[f"{key}_histogram"] for r in records if f"{key}_histogram" in r], 0)
             out[f"{key}_accuracy"] = sum(r[f"{key}_correct"] for r in records) / total
             out[f"{key}_majority"] = float(hist.max() / total)
+    total = sum(r.get("attention_total", 0) for r in records)
+    if total:  # the top-attention node is the closest; beside it the newest node
+        out["attention_accuracy"] = sum(r["attention_correct"] for r in records) / total
+        out["attention_newest_baseline"] = sum(r["attention_newest"] for r in records) / total
+    total = sum(r.get("goal_attention_total", 0) for r in records)
+    if total:  # the goal query's top slot; beside it the share of null labels (always null)
+        out["goal_attention_accuracy"] = (sum(r["goal_attention_correct"] for r in records)
+                                          / total)
+        out["goal_attention_null_baseline"] = (sum(r["goal_attention_null"] for r in records)
+                                               / total)
     if any("distance_abs_err" in r for r in records):
         out["distance_mae"] = sum(r.get("distance_abs_err", 0.0) for r in records) / max(n, 1)
     for key in ("loss", "loss_action", "loss_progress", "loss_goal_sensor", "loss_goal_direction",
-                "loss_path_direction", "loss_distance"):
+                "loss_path_direction", "loss_distance", "loss_attention", "loss_goal_attention"):
         if key in records[0]:
             w = [r["n"] for r in records]
             out[key] = float(np.average([r[key] for r in records], weights=w)) if n else None
@@ -411,6 +491,19 @@ class BCModule(L.LightningModule):
         self.stop_weight = float(loss.get("stop_weight", 1.0))
         self.prev_action_dropout = float(loss.get("prev_action_dropout", 0.0))
         self.direction_weight = float(loss.get("direction_weight", 0.0))
+        self.attention_weight = float(loss.get("attention_weight", 0.0))
+        self.goal_attention_weight = float(loss.get("goal_attention_weight", 0.0))
+        self.goal_attention_radius = float(loss.get("goal_attention_radius", 2.0))
+        for key in ("attention_weight", "goal_attention_weight"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"loss.{key} must be >= 0 (0 = off), got {getattr(self, key)}")
+            if getattr(self, key) > 0 and not self.agent.has_graph:
+                raise ValueError(f"loss.{key}={getattr(self, key)} supervises the memory "
+                                 f"attention, and this agent has no memory graph "
+                                 f"(model.memory.type=none): set it to 0")
+        if not self.goal_attention_radius > 0:
+            raise ValueError(f"loss.goal_attention_radius must be > 0 (metres), got "
+                             f"{self.goal_attention_radius}")
         heads = self.agent.policy.direction_bins > 0
         if heads != (self.direction_weight > 0):  # heads nothing trains, or a weight on nothing
             raise ValueError(
@@ -471,6 +564,11 @@ class BCModule(L.LightningModule):
             self._lanes = self.agent.initial_state(batch_size)
         return self._lanes
 
+    def _losses(self, out: AgentOutput, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        return bc_losses(out, batch, self.aux_weight, self.inflection_weight, self.stop_weight,
+                         self.direction_weight, self.attention_weight, self.goal_attention_weight,
+                         self.goal_attention_radius)
+
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         self.progress.consumed += 1
         state = self._lane_state(batch["mask"].shape[0])
@@ -481,8 +579,7 @@ class BCModule(L.LightningModule):
                                                               self.prev_action_dropout)}
         out, state = self.agent.forward_memory(seen, mem, state)
         self._lanes = state.detach()  # truncated BPTT: the state crosses, the gradient doesn't
-        losses = bc_losses(out, batch, self.aux_weight, self.inflection_weight, self.stop_weight,
-                           self.direction_weight)
+        losses = self._losses(out, batch)
         if self.debug_nan_at_step is not None and self.global_step == self.debug_nan_at_step:
             losses["loss"] = losses["loss"] * float("nan")
         finite = torch.isfinite(losses["loss"].detach()).float()
@@ -496,7 +593,7 @@ class BCModule(L.LightningModule):
                 f"the update. The last good checkpoint is the newest in the checkpoint "
                 f"directory (resume from it with ckpt_path=...)"
             )
-        counts = step_counts(out, batch)
+        counts = step_counts(out, batch, self.goal_attention_radius)
         n = max(counts["n"], 1)
         keys = batch["episode_key"]
         self.episodes_seen.update(int(k) for k in keys[keys >= 0].tolist())
@@ -516,7 +613,7 @@ class BCModule(L.LightningModule):
         self.log("train/loss", losses["loss"], prog_bar=True, batch_size=n,
                  sync_dist=self.trainer.world_size > 1)
         for k in ("loss_action", "loss_progress", "loss_goal_sensor", "loss_goal_direction",
-                  "loss_path_direction", "loss_distance"):
+                  "loss_path_direction", "loss_distance", "loss_attention", "loss_goal_attention"):
             if k in losses:
                 self.log(f"train/{k}", losses[k], batch_size=n)
         self.log("train/action_accuracy", counts["correct"] / n, prog_bar=True, batch_size=n)
@@ -563,9 +660,8 @@ class BCModule(L.LightningModule):
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         out, state = self.agent.forward_sequence(batch, self._val_lanes)
         self._val_lanes = state.detach()
-        losses = bc_losses(out, batch, self.aux_weight, self.inflection_weight, self.stop_weight,
-                           self.direction_weight)
-        counts = step_counts(out, batch)
+        losses = self._losses(out, batch)
+        counts = step_counts(out, batch, self.goal_attention_radius)
         self._val_records.append({**counts, **{k: float(v) for k, v in losses.items()}})
         self.log("val/loss", losses["loss"], batch_size=max(counts["n"], 1), prog_bar=True)
 
@@ -576,7 +672,7 @@ class BCModule(L.LightningModule):
             self.log("val/progress_mae", float(self.val_summary["progress_mae"]))
             self.log("val/goal_sensor_accuracy", float(self.val_summary["goal_sensor_accuracy"]))
             for key in ("goal_direction_accuracy", "path_direction_accuracy", "distance_mae",
-                        "inflection_accuracy"):
+                        "inflection_accuracy", "attention_accuracy", "goal_attention_accuracy"):
                 if key in self.val_summary:
                     self.log(f"val/{key}", float(self.val_summary[key]))
             for name, acc in self.val_summary["per_action_accuracy"].items():
@@ -910,6 +1006,11 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
             if f"{key}_accuracy" in va:
                 print(f"validation {key.replace('_', ' ')} accuracy {va[f'{key}_accuracy']:.3f} "
                       f"(majority bin {va[f'{key}_majority']:.3f})")
+        if "attention_accuracy" in va:
+            print(f"validation top-attention node is the closest {va['attention_accuracy']:.3f} "
+                  f"(newest node {va['attention_newest_baseline']:.3f}); goal query's top slot "
+                  f"{va['goal_attention_accuracy']:.3f} (always null "
+                  f"{va['goal_attention_null_baseline']:.3f})")
     return metrics
 
 

@@ -180,13 +180,19 @@ class LossConfig:
     ``prev_action_dropout``: the probability a training step's previous-action input is
     hidden (0 = off); ``direction_weight``: the goal-relative heads' loss (cross-entropy of the
     goal and path directions, smooth L1 of log(1 + distance)), needed exactly when
-    ``model.policy.direction_bins > 0``."""
+    ``model.policy.direction_bins > 0``; ``attention_weight`` / ``goal_attention_weight``: the
+    memory attention supervised by the stored poses (a graph agent only; 0 = off): the current
+    observation's query onto the image node created closest to the agent, the goal's onto the
+    node closest to the goal within ``goal_attention_radius`` metres, else its null slot."""
 
     aux_weight: float = 1.0
     inflection_weight: float = 1.0
     stop_weight: float = 1.0
     prev_action_dropout: float = 0.0
     direction_weight: float = 0.0
+    attention_weight: float = 0.0
+    goal_attention_weight: float = 0.0
+    goal_attention_radius: float = 2.0
 
 
 @dataclass
