@@ -26,6 +26,7 @@ device: cpu                # checkpoint agent: where it runs (cpu | cuda)
 seed: 0                    # episode i is reset with seed + i; the random agent's seed
 num_envs: 1                # >1: episodes spread over this many envs, the agent batched over them
 vector: async              # num_envs > 1: async (one process per env, spawn) | sync (in-process)
+num_threads: 1             # the agent's torch threads (null: torch's default, one per core). With the default two evaluations side by side on 2 cores each played ~1.8 episodes a minute; with 1, 24-30 (spinning threads oversubscribe the cores)
 figures: 0                 # draw the first n evaluated episodes into <run dir>/figures/
 video: false               # figures: also a GIF per drawn episode
 video_every: 0             # GIF: one frame every k steps (0: about 60 frames in all)

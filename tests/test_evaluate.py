@@ -442,3 +442,11 @@ def test_stop_profile_bins_by_hand():
     assert rows["0-0.5 m"]["goal_similarity"] == pytest.approx(0.8)
     assert rows["4-inf m"]["goal_similarity"] == pytest.approx(-0.1)
     assert rows["1-2 m"]["goal_similarity"] is None  # no step there
+
+
+def test_a_bad_thread_count_is_refused_before_anything_is_played(tmp_path):
+    from tsgm.eval.evaluate import evaluate
+
+    with pytest.raises(ValueError, match=r"num_threads=0: must be >= 1"):
+        evaluate(_cfg(agent="random", max_episodes=1, num_threads=0), tmp_path)
+    assert not (tmp_path / "episodes.jsonl").exists()

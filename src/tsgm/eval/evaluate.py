@@ -82,6 +82,7 @@ class EvaluateConfig:
     seed: int = 0
     num_envs: int = 1
     vector: str = "async"  # async | sync
+    num_threads: int | None = 1  # the agent's torch intra-op threads (null: torch's default)
     figures: int = 0
     video: bool = False
     video_every: int = 0
@@ -726,6 +727,9 @@ def _check(cfg: DictConfig) -> None:
         raise ValueError(f"agent={cfg.agent!r}: choose one of {', '.join(AGENTS)}")
     if cfg.num_envs < 1:
         raise ValueError(f"num_envs={cfg.num_envs}: must be >= 1")
+    if cfg.num_threads is not None and cfg.num_threads < 1:
+        raise ValueError(f"num_threads={cfg.num_threads}: must be >= 1 (or null: torch's "
+                         f"default)")
     if cfg.vector not in ("async", "sync"):
         raise ValueError(f"vector={cfg.vector!r}: choose 'async' or 'sync'")
     if cfg.figures < 0:
@@ -813,6 +817,10 @@ def evaluate(cfg: DictConfig, out: Path) -> dict[str, Any]:
     from tsgm.env.episodes import load_episode_set, resolve_episode_file
 
     _check(cfg)
+    if cfg.num_threads is not None:
+        import torch
+
+        torch.set_num_threads(int(cfg.num_threads))
     episode_set = load_episode_set(resolve_episode_file(cfg.episodes))
     n = len(episode_set)
     indices = list(range(n if cfg.max_episodes is None else min(n, cfg.max_episodes)))
