@@ -134,3 +134,24 @@ def test_where_the_episodes_ended_by_hand():
     assert table["steps"] == ["176.7", "60.0", "295.0", "196.7"]
     old = outcome_table(summarize(rows()))
     assert "| reached the 1 m radius (%) | - | - | - | - |" in old
+
+
+def test_across_checkpoints_groups_training_seeds_into_one_row(tmp_path):
+    """Two trainings (two checkpoints) played with the same settings: by default two rows of
+    one run each; with across_checkpoints one row, the mean of success 4/6 and 3/6 and the
+    sample std |a - b| / sqrt 2."""
+    b_episodes = [(1, "easy", "straight", 0, 0.0, 0.9, 20), *EPISODES[1:]]
+    for k, eps in ((0, EPISODES), (1, b_episodes)):
+        config = {"agent": "checkpoint", "ckpt_path": f"s{k}/last.ckpt", "episodes": "test_mini",
+                  "detector": "gt", "deterministic": False, "max_steps": 500, "seed": 0}
+        write_metrics(tmp_path / "runs" / f"s{k}",
+                      {**summarize(rows(eps)), "episodes": 6, "agent": "checkpoint",
+                       "config": config})
+    assert len(aggregate([tmp_path / "runs"])["groups"]) == 2
+    (group,) = aggregate([tmp_path / "runs"], across_checkpoints=True)["groups"]
+    assert group["checkpoints"] == ["s0/last.ckpt", "s1/last.ckpt"]
+    assert group["overall"]["success"]["mean"] == pytest.approx(7 / 12)
+    assert group["overall"]["success"]["std"] == pytest.approx((1 / 6) / math.sqrt(2))
+    t1 = (tmp_path / "runs" / "results.md").read_text().split("## Table 2")[0]
+    label = "checkpoint (2 checkpoints, 2 runs)"
+    assert table_rows(t1, label)[0][:2] == [label, "50.0 ± 23.6"]
