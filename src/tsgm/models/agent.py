@@ -1027,8 +1027,8 @@ class TSGMAgent(nn.Module):
             if bool(starts[:, t].any()):
                 builder.reset(starts[:, t])
             ev = builder.update(img[:, t], obj[:, t], cats[:, t], scores[:, t], det_mask[:, t],
-                                active=mask[:, t], positions=positions if positions is None
-                                else positions[:, t])
+                                active=mask[:, t],
+                                positions=None if positions is None else positions[:, t])
             s = builder.state
             changed = starts[:, t] | ~torch.isin(ev, unchanged)
             if t == 0:
