@@ -155,12 +155,18 @@ def attention_targets(node_positions: Tensor, node_mask: Tensor, targets: Tensor
     return torch.where(near, idx + 1, 0)
 
 
+def with_null_slot(weights: Tensor) -> Tensor:
+    """Attention ``weights`` (..., n; the null slot left out) as (..., 1 + n) slot weights with
+    the null slot first, holding ``1 - sum``."""
+    w = weights.float()
+    return torch.cat([(1.0 - w.sum(-1, keepdim=True)).clamp(min=0.0), w], -1)
+
+
 def attention_nll(weights: Tensor, target: Tensor, valid: Tensor) -> Tensor:
     """Mean over the ``valid`` (B, T) steps of -log of the attention ``weights`` (B, T, n, the
     null slot left out, so it holds ``1 - sum``) on the ``target`` slot of
     :func:`attention_targets`."""
-    w = weights.float()
-    p = torch.cat([(1.0 - w.sum(-1, keepdim=True)).clamp(min=0.0), w], -1)
+    p = with_null_slot(weights)
     nll = -torch.log(p.gather(-1, target[..., None]).squeeze(-1).clamp(min=1e-6))
     return torch.where(valid, nll, 0.0).sum() / valid.sum().clamp(min=1)
 
@@ -282,8 +288,7 @@ def step_counts(out: AgentOutput, batch: dict[str, Tensor],
         newest = out.node_mask.sum(-1)  # slot count = 1 + the last (newest) node's index
         counts["attention_newest"] = int(((newest == target) & valid).sum())
         target, valid = labels["goal_attention"]
-        w = out.goal_attention.float()
-        slots = torch.cat([1.0 - w.sum(-1, keepdim=True), w], -1)
+        slots = with_null_slot(out.goal_attention)
         counts["goal_attention_total"] = int(valid.sum())
         counts["goal_attention_correct"] = int(((slots.argmax(-1) == target) & valid).sum())
         counts["goal_attention_null"] = int(((target == 0) & valid).sum())
