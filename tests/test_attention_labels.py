@@ -122,7 +122,7 @@ def test_the_loss_moves_the_attention_onto_the_labelled_node(trained):
     losses = []
     for _ in range(30):
         out, _ = agent.forward_memory(batch, mem, state.clone())
-        terms = module._losses(out, batch)
+        terms, _ = module._losses_and_counts(out, batch)
         loss = terms["loss_attention"] + terms["loss_goal_attention"]
         opt.zero_grad()
         loss.backward()

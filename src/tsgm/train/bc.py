@@ -187,8 +187,8 @@ def attention_labels(out: AgentOutput, batch: dict[str, Tensor], goal_radius: fl
 def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float,
               inflection_weight: float = 1.0, stop_weight: float = 1.0,
               direction_weight: float = 0.0, attention_weight: float = 0.0,
-              goal_attention_weight: float = 0.0, goal_attention_radius: float | None = None
-              ) -> dict[str, Tensor]:
+              goal_attention_weight: float = 0.0, goal_attention_radius: float | None = None,
+              labels: dict[str, tuple[Tensor, Tensor]] | None = None) -> dict[str, Tensor]:
     """``loss = L_act + aux_weight * (MSE(p^, p*) + MSE(s^, s*))`` over the real steps
     (``batch["mask"]``): whatever the padded steps hold, outputs or targets, the loss is that
     of the batch without them. ``L_act`` is the weighted mean of the steps' NLL,
@@ -196,7 +196,8 @@ def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float,
     are 1), as in Habitat-Web's inflection-weighted imitation loss. With goal-relative heads
     ``direction_weight`` times the sum of :func:`direction_losses` is added, and with a graph
     ``attention_weight`` / ``goal_attention_weight`` times the :func:`attention_nll` of the two
-    queries' attention against :func:`attention_labels`."""
+    queries' attention against :func:`attention_labels` (``labels``, when the caller has them
+    already)."""
     real = batch["mask"].bool()
     mask = real.to(out.progress.dtype)
     n = mask.sum().clamp(min=1.0)
@@ -220,9 +221,10 @@ def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float,
         losses["loss"] = losses["loss"] + direction_weight * sum(terms.values())
         losses.update(terms)
     if out.node_mask is not None and (attention_weight > 0 or goal_attention_weight > 0):
-        if goal_attention_radius is None:
-            raise ValueError("the attention losses need goal_attention_radius")
-        labels = attention_labels(out, batch, goal_attention_radius)
+        if labels is None:
+            if goal_attention_radius is None:
+                raise ValueError("the attention losses need goal_attention_radius")
+            labels = attention_labels(out, batch, goal_attention_radius)
         for key, weight, weights in (("attention", attention_weight, out.image_attention),
                                      ("goal_attention", goal_attention_weight,
                                       out.goal_attention)):
@@ -246,9 +248,11 @@ def drop_previous_actions(prev_action: Tensor, p: float, generator: torch.Genera
 
 @torch.no_grad()
 def step_counts(out: AgentOutput, batch: dict[str, Tensor],
-                goal_attention_radius: float | None = None) -> dict[str, Any]:
+                goal_attention_radius: float | None = None,
+                labels: dict[str, tuple[Tensor, Tensor]] | None = None) -> dict[str, Any]:
     """Counts and sums for the accuracy / error figures of one batch (python numbers); the
-    attention figures where the batch has poses and ``goal_attention_radius`` is given."""
+    attention figures where the batch has poses and ``goal_attention_radius`` is given (or
+    the :func:`attention_labels` are, as ``labels``)."""
     mask = batch["mask"].bool()
     act = batch["action"]
     pred = out.logits.argmax(-1)
@@ -278,9 +282,10 @@ def step_counts(out: AgentOutput, batch: dict[str, Tensor],
                 target[labelled], minlength=getattr(out, key).shape[-1]).tolist()
         counts["distance_abs_err"] = float((out.distance.float()
                                             - batch["distance_to_goal"]).abs()[mask].sum())
-    if (out.node_mask is not None and goal_attention_radius is not None
-            and "goal_position" in batch and "position" in batch):
+    if labels is None and (out.node_mask is not None and goal_attention_radius is not None
+                           and "goal_position" in batch and "position" in batch):
         labels = attention_labels(out, batch, goal_attention_radius)
+    if labels is not None:
         target, valid = labels["attention"]  # the paper's measure: the top node, null aside
         counts["attention_total"] = int(valid.sum())
         counts["attention_correct"] = int(((out.image_attention.argmax(-1) + 1 == target)
@@ -569,10 +574,17 @@ class BCModule(L.LightningModule):
             self._lanes = self.agent.initial_state(batch_size)
         return self._lanes
 
-    def _losses(self, out: AgentOutput, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        return bc_losses(out, batch, self.aux_weight, self.inflection_weight, self.stop_weight,
-                         self.direction_weight, self.attention_weight, self.goal_attention_weight,
-                         self.goal_attention_radius)
+    def _losses_and_counts(self, out: AgentOutput, batch: dict[str, Tensor]
+                           ) -> tuple[dict[str, Tensor], dict[str, Any]]:
+        """The step's losses and its figures, from one computation of the attention labels."""
+        labels = None
+        if (out.node_mask is not None and "goal_position" in batch and "position" in batch):
+            with torch.no_grad():
+                labels = attention_labels(out, batch, self.goal_attention_radius)
+        losses = bc_losses(out, batch, self.aux_weight, self.inflection_weight,
+                           self.stop_weight, self.direction_weight, self.attention_weight,
+                           self.goal_attention_weight, self.goal_attention_radius, labels)
+        return losses, step_counts(out, batch, labels=labels)
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         self.progress.consumed += 1
@@ -584,7 +596,7 @@ class BCModule(L.LightningModule):
                                                               self.prev_action_dropout)}
         out, state = self.agent.forward_memory(seen, mem, state)
         self._lanes = state.detach()  # truncated BPTT: the state crosses, the gradient doesn't
-        losses = self._losses(out, batch)
+        losses, counts = self._losses_and_counts(out, batch)
         if self.debug_nan_at_step is not None and self.global_step == self.debug_nan_at_step:
             losses["loss"] = losses["loss"] * float("nan")
         finite = torch.isfinite(losses["loss"].detach()).float()
@@ -598,7 +610,6 @@ class BCModule(L.LightningModule):
                 f"the update. The last good checkpoint is the newest in the checkpoint "
                 f"directory (resume from it with ckpt_path=...)"
             )
-        counts = step_counts(out, batch, self.goal_attention_radius)
         n = max(counts["n"], 1)
         keys = batch["episode_key"]
         self.episodes_seen.update(int(k) for k in keys[keys >= 0].tolist())
@@ -665,8 +676,7 @@ class BCModule(L.LightningModule):
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         out, state = self.agent.forward_sequence(batch, self._val_lanes)
         self._val_lanes = state.detach()
-        losses = self._losses(out, batch)
-        counts = step_counts(out, batch, self.goal_attention_radius)
+        losses, counts = self._losses_and_counts(out, batch)
         self._val_records.append({**counts, **{k: float(v) for k, v in losses.items()}})
         self.log("val/loss", losses["loss"], batch_size=max(counts["n"], 1), prog_bar=True)
 
