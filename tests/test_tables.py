@@ -155,3 +155,7 @@ def test_across_checkpoints_groups_training_seeds_into_one_row(tmp_path):
     t1 = (tmp_path / "runs" / "results.md").read_text().split("## Table 2")[0]
     label = "checkpoint (2 checkpoints, 2 runs)"
     assert table_rows(t1, label)[0][:2] == [label, "50.0 ± 23.6"]
+    fresh = tmp_path / "new" / "agg"  # --out naming a directory not made yet
+    aggregate([tmp_path / "runs"], out=fresh, across_checkpoints=True)
+    assert (fresh / "results.md").read_text() == (tmp_path / "runs" / "results.md").read_text()
+    assert json.loads((fresh / "aggregate.json").read_text())["runs"] == 2

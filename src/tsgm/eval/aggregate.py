@@ -104,6 +104,7 @@ def aggregate(dirs: Sequence[str | Path], out: str | Path | None = None,
     header = (f"# Mean ± std over seeds ({len(runs)} runs; episode set "
               f"{', '.join(sets)})\n\nSuccess / SPL in %, mean ± sample std over the runs of "
               "each row.\n\n")
+    out.mkdir(parents=True, exist_ok=True)  # --out may name a new directory
     (out / "results.md").write_text(header + tables(methods))
     result = {"runs": len(runs), "groups": summary}
     from tsgm.utils import write_metrics
