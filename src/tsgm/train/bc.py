@@ -187,7 +187,7 @@ def attention_labels(out: AgentOutput, batch: dict[str, Tensor], goal_radius: fl
 def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float,
               inflection_weight: float = 1.0, stop_weight: float = 1.0,
               direction_weight: float = 0.0, attention_weight: float = 0.0,
-              goal_attention_weight: float = 0.0, goal_attention_radius: float | None = None,
+              goal_attention_weight: float = 0.0,
               labels: dict[str, tuple[Tensor, Tensor]] | None = None) -> dict[str, Tensor]:
     """``loss = L_act + aux_weight * (MSE(p^, p*) + MSE(s^, s*))`` over the real steps
     (``batch["mask"]``): whatever the padded steps hold, outputs or targets, the loss is that
@@ -196,8 +196,7 @@ def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float,
     are 1), as in Habitat-Web's inflection-weighted imitation loss. With goal-relative heads
     ``direction_weight`` times the sum of :func:`direction_losses` is added, and with a graph
     ``attention_weight`` / ``goal_attention_weight`` times the :func:`attention_nll` of the two
-    queries' attention against :func:`attention_labels` (``labels``, when the caller has them
-    already)."""
+    queries' attention against their :func:`attention_labels` (``labels``)."""
     real = batch["mask"].bool()
     mask = real.to(out.progress.dtype)
     n = mask.sum().clamp(min=1.0)
@@ -222,9 +221,7 @@ def bc_losses(out: AgentOutput, batch: dict[str, Tensor], aux_weight: float,
         losses.update(terms)
     if out.node_mask is not None and (attention_weight > 0 or goal_attention_weight > 0):
         if labels is None:
-            if goal_attention_radius is None:
-                raise ValueError("the attention losses need goal_attention_radius")
-            labels = attention_labels(out, batch, goal_attention_radius)
+            raise ValueError("the attention losses need the attention_labels of the batch")
         for key, weight, weights in (("attention", attention_weight, out.image_attention),
                                      ("goal_attention", goal_attention_weight,
                                       out.goal_attention)):
@@ -248,11 +245,9 @@ def drop_previous_actions(prev_action: Tensor, p: float, generator: torch.Genera
 
 @torch.no_grad()
 def step_counts(out: AgentOutput, batch: dict[str, Tensor],
-                goal_attention_radius: float | None = None,
                 labels: dict[str, tuple[Tensor, Tensor]] | None = None) -> dict[str, Any]:
     """Counts and sums for the accuracy / error figures of one batch (python numbers); the
-    attention figures where the batch has poses and ``goal_attention_radius`` is given (or
-    the :func:`attention_labels` are, as ``labels``)."""
+    attention figures where the batch's :func:`attention_labels` are given (``labels``)."""
     mask = batch["mask"].bool()
     act = batch["action"]
     pred = out.logits.argmax(-1)
@@ -282,9 +277,6 @@ def step_counts(out: AgentOutput, batch: dict[str, Tensor],
                 target[labelled], minlength=getattr(out, key).shape[-1]).tolist()
         counts["distance_abs_err"] = float((out.distance.float()
                                             - batch["distance_to_goal"]).abs()[mask].sum())
-    if labels is None and (out.node_mask is not None and goal_attention_radius is not None
-                           and "goal_position" in batch and "position" in batch):
-        labels = attention_labels(out, batch, goal_attention_radius)
     if labels is not None:
         target, valid = labels["attention"]  # the paper's measure: the top node, null aside
         counts["attention_total"] = int(valid.sum())
@@ -576,14 +568,15 @@ class BCModule(L.LightningModule):
 
     def _losses_and_counts(self, out: AgentOutput, batch: dict[str, Tensor]
                            ) -> tuple[dict[str, Tensor], dict[str, Any]]:
-        """The step's losses and its figures, from one computation of the attention labels."""
+        """The step's losses and its figures, from one computation of the attention labels
+        (where the agent has a graph and the batch has poses)."""
         labels = None
-        if (out.node_mask is not None and "goal_position" in batch and "position" in batch):
+        if out.node_mask is not None and "goal_position" in batch and "position" in batch:
             with torch.no_grad():
                 labels = attention_labels(out, batch, self.goal_attention_radius)
         losses = bc_losses(out, batch, self.aux_weight, self.inflection_weight,
                            self.stop_weight, self.direction_weight, self.attention_weight,
-                           self.goal_attention_weight, self.goal_attention_radius, labels)
+                           self.goal_attention_weight, labels)
         return losses, step_counts(out, batch, labels=labels)
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
