@@ -1,7 +1,8 @@
 # @package _global_
 # the 2-core scale: 4 envs (one process each) over all training houses and difficulties, in
 # two groups stepped in turn (the learner acts for one while the other's processes step),
-# 2 learner threads in the update (the envs wait then), 64-step rollouts, up to 20k frames or
+# 2 learner threads in the update (the envs wait then; beside another job use update_threads=1:
+# two threads on a shared core made an update 4x slower, docs/rl.md), 64-step rollouts, up to 20k frames or
 # 20 minutes (benchmarks/ppo_fps.py; docs/rl.md). Start it from the CPU BC run:
 #   tsgm-finetune preset=cpu bc_checkpoint=outputs/train/<run>/checkpoints/last.ckpt
 # (from scratch, the model is the BC CPU preset's: d = 64, small encoder).
