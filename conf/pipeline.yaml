@@ -25,6 +25,8 @@ eval_num_envs: 2
 eval_device: cpu            # the evaluated agents': cpu | auto (CUDA when visible) | cuda
 eval_deterministic: false   # sampled actions (habitat-baselines' evaluation); true: argmax
 eval_figures: 2             # trajectory figures per learned agent (into the report)
+released: []                # released agents played beside the trained ones (eval_released_<name>):
+                            # names in data/checkpoints/manifest.json, e.g. [tsgm,tsgm_ppo], or paths
 bounds: true                # oracle and random too
 seed: 0
 launcher: local             # local | submitit_local | submitit_slurm: each step one job, submitted when the one before finished

@@ -70,7 +70,8 @@ def test_default_wiring_pretrained_encoders_and_measured_thresholds(demo_root):
         "bc_checkpoint=/ck/train_tsgm/last"
     evals = _args(eval_steps(cfg, demo_root))
     assert list(evals) == ["eval_oracle", "eval_random", "eval_tsgm_bc", "eval_vgm_bc",
-                           "eval_rgbd_rl_bc", "eval_tsgm_ppo"]
+                           "eval_rgbd_rl_bc", "eval_tsgm_ppo", "eval_released_tsgm",
+                           "eval_released_tsgm_ppo"]
     assert "ckpt_path=/ck/finetune_tsgm/last" in evals["eval_tsgm_ppo"]
     assert "ckpt_path=/ck/train_vgm/last" in evals["eval_vgm_bc"]
     assert f"episodes={demo_root / 'eval_episodes.json'}" in evals["eval_oracle"]
@@ -309,3 +310,28 @@ def test_the_gpu_pipeline_evaluates_its_agents_on_the_gpu(demo_root):
 
     cfg = compose_stage("evaluate", demo_root, "preset=gpu")
     assert cfg.device == "auto" and cfg.num_envs == 16
+
+
+def test_released_agents_play_the_trained_agents_episodes_and_a_misspelt_one_fails(demo_root):
+    """The demo plays the released TSGM agents beside the ones it trains: same episodes, same
+    evaluation arguments, the files of data/checkpoints/; a name that is neither released nor a
+    file fails before any step runs, naming it and the released names."""
+    released = Path(__file__).resolve().parents[1] / "data" / "checkpoints"
+    cfg = compose_stage("pipeline", demo_root, "preset=demo")
+    evals = _args(eval_steps(cfg, demo_root))
+    assert list(evals)[-2:] == ["eval_released_tsgm", "eval_released_tsgm_ppo"]
+    ppo = evals["eval_released_tsgm_ppo"]
+    assert f"ckpt_path={released / 'tsgm_ppo.ckpt'}" in ppo
+    assert ppo[:2] == ["agent=checkpoint", "figures=2"]
+    # everything after the checkpoint is the trained agents' evaluation, episodes included
+    assert ppo[3:] == evals["eval_tsgm_bc"][3:]
+    assert f"episodes={demo_root / 'eval_episodes.json'}" in ppo
+    mine = demo_root / "mine.ckpt"
+    mine.write_bytes(b"")
+    cfg = compose_stage("pipeline", demo_root, "preset=demo", f"released=[{mine}]")
+    assert f"ckpt_path={mine}" in _args(eval_steps(cfg, demo_root))["eval_released_mine"]
+    assert "eval_released_mine" not in _args(eval_steps(
+        compose_stage("pipeline", demo_root, "preset=demo", "released=[]"), demo_root))
+    bad = compose_stage("pipeline", demo_root, "preset=demo", "released=[tsgm_ppo2]")
+    with pytest.raises(ValueError, match=r"released=\[tsgm_ppo2\].*tsgm_ppo"):
+        data_and_encoder_steps(bad, demo_root)

@@ -42,8 +42,8 @@ from tsgm.config import run_dir, stage_main
 
 __all__ = ["PipelineConfig", "Step", "budgets_of", "checkpoint_of", "dagger_steps",
            "data_and_encoder_steps", "eval_steps", "export_checkpoint_encoders",
-           "final_train_step", "finetune_steps", "main", "scaling_table", "train_step",
-           "train_steps"]
+           "final_train_step", "finetune_steps", "main", "released_checkpoint", "scaling_table",
+           "train_step", "train_steps"]
 
 
 #: ``checkpoint=`` -> the training stages' metrics.json key naming that checkpoint
@@ -91,6 +91,10 @@ class PipelineConfig:
     #: by imitation pushes into a wall until the step limit (the oracle data has no collisions)
     eval_deterministic: bool = False
     eval_figures: int = 2  # trajectory figures (map, path, graph nodes) per learned agent
+    #: released agents played beside the trained ones on the same episodes, each as
+    #: ``eval_released_<name>``: names in data/checkpoints/manifest.json (tsgm, tsgm_ppo, ...)
+    #: or checkpoint paths (the demo's 20 min train agents that do not navigate yet; these do)
+    released: list[str] = field(default_factory=list)
     bounds: bool = True  # evaluate the oracle (upper) and a random agent (lower) too
     seed: int = 0
     #: where each step's command runs: local (a subprocess here) | submitit_local |
@@ -137,6 +141,8 @@ def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
         if cfg.il_rounds:
             raise ValueError(f"budgets={list(cfg.budgets)} with il_rounds={cfg.il_rounds}: the "
                              "scaling curve trains on the oracle data only; set il_rounds=0")
+    for name in cfg.released:
+        released_checkpoint(name)  # a misspelt name fails before any step runs
     unknown = [a for a in cfg.finetune if a not in cfg.agents]
     if unknown:
         raise ValueError(f"finetune={list(cfg.finetune)}: {unknown} not among agents="
@@ -310,7 +316,8 @@ def finetune_steps(cfg: DictConfig, root: Path) -> list[Step]:
 
 
 def eval_steps(cfg: DictConfig, root: Path) -> list[Step]:
-    """Evaluation of the bounds and of every trained agent's ``checkpoint`` (after training)."""
+    """Evaluation of the bounds, of every trained agent's ``checkpoint`` (after training) and
+    of the ``released`` agents."""
     episodes = str(root / "eval_episodes.json") if cfg.eval_per_difficulty else cfg.eval_episodes
     common = [f"episodes={episodes}", f"num_envs={cfg.eval_num_envs}", "progress=false",
               f"device={cfg.eval_device}",
@@ -326,6 +333,9 @@ def eval_steps(cfg: DictConfig, root: Path) -> list[Step]:
     agents += [(name, ["agent=checkpoint", figures,
                        f"ckpt_path={checkpoint_of(root, step, cfg.checkpoint)}"])
                for name, step in trained]
+    agents += [(f"released_{Path(r).stem}", ["agent=checkpoint", figures,
+                                              f"ckpt_path={released_checkpoint(r)}"])
+               for r in cfg.released]
     return [Step(f"eval_{name}", "evaluate", [*args, *common]) for name, args in agents]
 
 
@@ -345,6 +355,20 @@ def scaling_table(cfg: DictConfig, root: Path) -> list[dict[str, Any]]:
                             for d in ("overall", "easy", "medium", "hard")
                             for k in ("success", "spl")}})
     return rows
+
+
+def released_checkpoint(name: str) -> Path:
+    """The file of a released agent: a name in ``data/checkpoints/manifest.json`` or the path
+    of a checkpoint; an unknown one raises naming it and the released names."""
+    from tsgm.release import RELEASE_DIR, read_manifest
+
+    entries = read_manifest(RELEASE_DIR)["checkpoints"]
+    if name in entries:
+        return RELEASE_DIR / entries[name]["file"]
+    if Path(name).is_file():
+        return Path(name)
+    raise ValueError(f"released=[{name}]: neither a released agent ({', '.join(sorted(entries))}"
+                     f" in {RELEASE_DIR / 'manifest.json'}) nor a checkpoint file")
 
 
 def _extra(cfg: DictConfig, kind: str) -> list[str]:
