@@ -335,3 +335,17 @@ def test_released_agents_play_the_trained_agents_episodes_and_a_misspelt_one_fai
     bad = compose_stage("pipeline", demo_root, "preset=demo", "released=[tsgm_ppo2]")
     with pytest.raises(ValueError, match=r"released=\[tsgm_ppo2\].*tsgm_ppo"):
         data_and_encoder_steps(bad, demo_root)
+
+
+def test_released_agents_without_a_release_directory_fail_naming_it(demo_root, monkeypatch):
+    """Installed from a wheel there is no data/checkpoints/: the demo's released names fail
+    naming the missing manifest and the way out, before any step runs."""
+    import tsgm.release
+
+    monkeypatch.setattr(tsgm.release, "RELEASE_DIR", demo_root / "no_release")
+    cfg = compose_stage("pipeline", demo_root, "preset=demo")
+    with pytest.raises(FileNotFoundError, match=r"released=\[tsgm\]: .*no_release/manifest.json "
+                                                r"does not exist.*released=\[\]"):
+        data_and_encoder_steps(cfg, demo_root)
+    assert data_and_encoder_steps(compose_stage("pipeline", demo_root, "preset=demo",
+                                                "released=[]"), demo_root)

@@ -93,7 +93,7 @@ class PipelineConfig:
     eval_figures: int = 2  # trajectory figures (map, path, graph nodes) per learned agent
     #: released agents played beside the trained ones on the same episodes, each as
     #: ``eval_released_<name>``: names in data/checkpoints/manifest.json (tsgm, tsgm_ppo, ...)
-    #: or checkpoint paths (the demo's 20 min train agents that do not navigate yet; these do)
+    #: or checkpoint paths (the demo: its minutes of training give agents that do not navigate)
     released: list[str] = field(default_factory=list)
     bounds: bool = True  # evaluate the oracle (upper) and a random agent (lower) too
     seed: int = 0
@@ -360,13 +360,17 @@ def scaling_table(cfg: DictConfig, root: Path) -> list[dict[str, Any]]:
 def released_checkpoint(name: str) -> Path:
     """The file of a released agent: a name in ``data/checkpoints/manifest.json`` or the path
     of a checkpoint; an unknown one raises naming it and the released names."""
-    from tsgm.release import RELEASE_DIR, read_manifest
+    from tsgm.release import MANIFEST, RELEASE_DIR, read_manifest
 
+    if Path(name).is_file():
+        return Path(name)
+    if not (RELEASE_DIR / MANIFEST).is_file():  # a wheel install: the weights stay in the checkout
+        raise FileNotFoundError(f"released=[{name}]: {RELEASE_DIR / MANIFEST} does not exist (the "
+                                "released weights live in the repository's data/checkpoints/); "
+                                "give checkpoint paths, or released=[]")
     entries = read_manifest(RELEASE_DIR)["checkpoints"]
     if name in entries:
         return RELEASE_DIR / entries[name]["file"]
-    if Path(name).is_file():
-        return Path(name)
     raise ValueError(f"released=[{name}]: neither a released agent ({', '.join(sorted(entries))}"
                      f" in {RELEASE_DIR / 'manifest.json'}) nor a checkpoint file")
 
