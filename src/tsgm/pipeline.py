@@ -364,15 +364,16 @@ def released_checkpoint(name: str) -> Path:
 
     if Path(name).is_file():
         return Path(name)
-    if not (RELEASE_DIR / MANIFEST).is_file():  # a wheel install: the weights stay in the checkout
-        raise FileNotFoundError(f"released=[{name}]: {RELEASE_DIR / MANIFEST} does not exist (the "
-                                "released weights live in the repository's data/checkpoints/); "
-                                "give checkpoint paths, or released=[]")
+    manifest = RELEASE_DIR / MANIFEST
+    if not manifest.is_file():  # a wheel install: the weights stay in the checkout
+        raise FileNotFoundError(f"released=[{name}]: {manifest} does not exist (the released "
+                                "weights live in the repository's data/checkpoints/); give "
+                                "checkpoint paths, or released=[]")
     entries = read_manifest(RELEASE_DIR)["checkpoints"]
     if name in entries:
         return RELEASE_DIR / entries[name]["file"]
     raise ValueError(f"released=[{name}]: neither a released agent ({', '.join(sorted(entries))}"
-                     f" in {RELEASE_DIR / 'manifest.json'}) nor a checkpoint file")
+                     f" in {manifest}) nor a checkpoint file")
 
 
 def _extra(cfg: DictConfig, kind: str) -> list[str]:
