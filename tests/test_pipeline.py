@@ -335,6 +335,13 @@ def test_released_agents_play_the_trained_agents_episodes_and_a_misspelt_one_fai
     bad = compose_stage("pipeline", demo_root, "preset=demo", "released=[tsgm_ppo2]")
     with pytest.raises(ValueError, match=r"released=\[tsgm_ppo2\].*tsgm_ppo"):
         data_and_encoder_steps(bad, demo_root)
+    # a path whose stem is a released name would share its step: both eval_released_tsgm
+    (demo_root / "other").mkdir()
+    (demo_root / "other" / "tsgm.ckpt").write_bytes(b"")
+    twice = compose_stage("pipeline", demo_root, "preset=demo",
+                          f"released=[tsgm,{demo_root / 'other' / 'tsgm.ckpt'}]")
+    with pytest.raises(ValueError, match=r"\['tsgm'\] named twice"):
+        data_and_encoder_steps(twice, demo_root)
 
 
 def test_released_agents_without_a_release_directory_fail_naming_it(demo_root, monkeypatch):

@@ -143,6 +143,12 @@ def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
                              "scaling curve trains on the oracle data only; set il_rounds=0")
     for name in cfg.released:
         released_checkpoint(name)  # a misspelt name fails before any step runs
+    stems = [Path(r).stem for r in cfg.released]
+    twice = sorted({s for s in stems if stems.count(s) > 1})
+    if twice:  # each is evaluated as eval_released_<stem>: the second would be skipped as done
+        raise ValueError(f"released={list(cfg.released)}: {twice} named twice (each entry is "
+                         "evaluated as eval_released_<file stem>); rename the checkpoint files "
+                         "or drop the repeats")
     unknown = [a for a in cfg.finetune if a not in cfg.agents]
     if unknown:
         raise ValueError(f"finetune={list(cfg.finetune)}: {unknown} not among agents="
