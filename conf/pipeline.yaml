@@ -27,7 +27,7 @@ eval_deterministic: false   # sampled actions (habitat-baselines' evaluation); t
 eval_figures: 2             # trajectory figures per learned agent (into the report)
 released: []                # released agents played beside the trained ones (eval_released_<name>):
                             # names in data/checkpoints/manifest.json, e.g. [tsgm,tsgm_ppo], or paths
-bounds: true                # oracle and random too
+bounds: true                # oracle, random and blind (the previous-action 3-gram fit on this run's collection) too
 seed: 0
 launcher: local             # local | submitit_local | submitit_slurm: each step one job, submitted when the one before finished
 launcher_params: null       # a mapping of submitit's: timeout_min, slurm_partition, gpus_per_node, cpus_per_task, mem_gb, ...

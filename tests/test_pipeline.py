@@ -69,13 +69,16 @@ def test_default_wiring_pretrained_encoders_and_measured_thresholds(demo_root):
     assert _args(finetune_steps(cfg, demo_root))["finetune_tsgm"][1] == \
         "bc_checkpoint=/ck/train_tsgm/last"
     evals = _args(eval_steps(cfg, demo_root))
-    assert list(evals) == ["eval_oracle", "eval_random", "eval_tsgm_bc", "eval_vgm_bc",
-                           "eval_rgbd_rl_bc", "eval_tsgm_ppo", "eval_released_tsgm",
+    assert list(evals) == ["eval_oracle", "eval_random", "eval_blind", "eval_tsgm_bc",
+                           "eval_vgm_bc", "eval_rgbd_rl_bc", "eval_tsgm_ppo", "eval_released_tsgm",
                            "eval_released_tsgm_ppo"]
     assert "ckpt_path=/ck/finetune_tsgm/last" in evals["eval_tsgm_ppo"]
     assert "ckpt_path=/ck/train_vgm/last" in evals["eval_vgm_bc"]
     assert f"episodes={demo_root / 'eval_episodes.json'}" in evals["eval_oracle"]
     assert not any(a.startswith("ckpt_path") for a in evals["eval_random"])
+    # the blind bound moves like this run's oracle data, on the same episodes
+    assert evals["eval_blind"][:2] == ["agent=blind", f"blind_data={demo_root / 'data'}"]
+    assert evals["eval_blind"][2:] == evals["eval_random"][1:]
 
 
 def test_best_checkpoints_paper_thresholds_and_descriptors(demo_root):
@@ -198,8 +201,8 @@ def test_smoke_pipeline_runs_reports_and_resumes(tmp_path):
     assert record["status"] == "completed"
     steps = [s["step"] for s in record["steps"]]
     assert steps == ["collect", "train_tsgm", "collect_tsgm_r1", "train_tsgm_r1",
-                     "finetune_tsgm", "eval_oracle", "eval_random", "eval_tsgm_bc",
-                     "eval_tsgm_ppo", "report"]
+                     "finetune_tsgm", "eval_oracle", "eval_random", "eval_blind",
+                     "eval_tsgm_bc", "eval_tsgm_ppo", "report"]
     report = (out / "report" / "report.md").read_text()
     oracle = next(line for line in report.splitlines() if line.startswith("| eval_oracle |"))
     assert oracle.split("|")[-3].strip() == "100.0"  # the upper bound: overall success
@@ -302,7 +305,7 @@ def test_the_gpu_pipeline_evaluates_its_agents_on_the_gpu(demo_root):
     for step in ("train_smt", "finetune_vgm", "finetune_rgbd_rl", "finetune_smt"):
         _stub(demo_root, step, checkpoint=f"/ck/{step}/last", best_checkpoint=f"/ck/{step}/best")
     evals = _args(eval_steps(compose_stage("pipeline", demo_root, "preset=gpu"), demo_root))
-    assert len(evals) == 2 + 4 + 4  # the bounds, four agents after BC and after PPO
+    assert len(evals) == 3 + 4 + 4  # the bounds, four agents after BC and after PPO
     assert all("device=auto" in args for args in evals.values())
     evals = _args(eval_steps(compose_stage("pipeline", demo_root), demo_root))
     assert all("device=cpu" in args for args in evals.values())

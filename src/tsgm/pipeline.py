@@ -1,6 +1,6 @@
 """``tsgm-pipeline``: the whole job in one command - collect -> pretrain the two encoders ->
 behaviour cloning of TSGM and the baselines -> a short PPO fine-tuning -> evaluation of every
-agent and the two bounds on a fixed episode set -> the report.
+agent and the three bounds (oracle, random, blind) on a fixed episode set -> the report.
 
 Each step is one stage, run as its console script in a fresh process (as a user would), with
 its run directory ``<root>/<step>`` and its output in ``<root>/<step>.log``; a step whose run
@@ -95,7 +95,7 @@ class PipelineConfig:
     #: ``eval_released_<name>``: names in data/checkpoints/manifest.json (tsgm, tsgm_ppo, ...)
     #: or checkpoint paths (the demo: its minutes of training give agents that do not navigate)
     released: list[str] = field(default_factory=list)
-    bounds: bool = True  # evaluate the oracle (upper) and a random agent (lower) too
+    bounds: bool = True  # evaluate the oracle (upper), a random and a blind agent (lower) too
     seed: int = 0
     #: where each step's command runs: local (a subprocess here) | submitit_local |
     #: submitit_slurm (one job per step, submitted when the step before it finished: the
@@ -322,16 +322,17 @@ def finetune_steps(cfg: DictConfig, root: Path) -> list[Step]:
 
 
 def eval_steps(cfg: DictConfig, root: Path) -> list[Step]:
-    """Evaluation of the bounds, of every trained agent's ``checkpoint`` (after training) and
-    of the ``released`` agents."""
+    """Evaluation of the bounds (oracle, random, and the blind previous-action 3-gram), of
+    every trained agent's ``checkpoint`` (after training) and of the ``released`` agents."""
     episodes = str(root / "eval_episodes.json") if cfg.eval_per_difficulty else cfg.eval_episodes
     common = [f"episodes={episodes}", f"num_envs={cfg.eval_num_envs}", "progress=false",
               f"device={cfg.eval_device}",
               f"deterministic={str(cfg.eval_deterministic).lower()}", f"seed={cfg.seed}",
               *_extra(cfg, "evaluate")]
     agents: list[tuple[str, list[str]]] = []
-    if cfg.bounds:
-        agents += [("oracle", ["agent=oracle"]), ("random", ["agent=random"])]
+    if cfg.bounds:  # the blind 3-gram is fit on this run's own oracle collection
+        agents += [("oracle", ["agent=oracle"]), ("random", ["agent=random"]),
+                   ("blind", ["agent=blind", f"blind_data={root / 'data'}"])]
     figures = f"figures={cfg.eval_figures}"
     trained = [(f"{a}_bc" + ("" if b is None else f"_{_budget_tag(b)}"),
                 train_step(a, int(cfg.il_rounds), b)) for a in cfg.agents for b in budgets_of(cfg)]
