@@ -330,7 +330,7 @@ def eval_steps(cfg: DictConfig, root: Path) -> list[Step]:
               f"deterministic={str(cfg.eval_deterministic).lower()}", f"seed={cfg.seed}",
               *_extra(cfg, "evaluate")]
     agents: list[tuple[str, list[str]]] = []
-    if cfg.bounds:  # the blind 3-gram is fit on this run's own oracle collection
+    if cfg.bounds:  # the blind 3-gram is fit on this run's own collection (its expert's labels)
         agents += [("oracle", ["agent=oracle"]), ("random", ["agent=random"]),
                    ("blind", ["agent=blind", f"blind_data={root / 'data'}"])]
     figures = f"figures={cfg.eval_figures}"

@@ -2,7 +2,7 @@
 # The scaling curve (issue 16): TSGM-IL success on the 300-episode val set against the BC
 # budget, 15 / 30 / 60 / 120 minutes, each a fresh run from scratch on the cpu-preset data and
 # encoders with its cosine schedule fitted to the cap (optim.fit_to_time), last.ckpt played
-# with sampled actions; the oracle and random bounds on the same episodes. About 6 h on 2
+# with sampled actions; the oracle, random and blind bounds on the same episodes. About 6 h on 2
 # cores (BC 3 h 45 min, four val evaluations). The report draws success against the budget
 # (report/figures/scaling.png, from <root>/scaling.json). Rerunning the same hydra.run.dir
 # resumes. Data size at a second point: the same with 'extra.collect=["episodes_per_house=52"]'

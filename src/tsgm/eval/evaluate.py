@@ -62,7 +62,7 @@ AGENTS = ("oracle", "random", "blind", "checkpoint")
 class EvaluateConfig:
     """Typed schema of conf/evaluate.yaml."""
 
-    agent: str = "oracle"  # oracle | random | checkpoint
+    agent: str = "oracle"  # oracle | random | blind | checkpoint
     ckpt_path: str | None = None
     episodes: str = "test_mini"
     max_episodes: int | None = None

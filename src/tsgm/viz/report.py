@@ -7,7 +7,7 @@ The page (``report.md`` in the report's run directory, figures beside it):
 
 - **Navigation** (``evaluate`` runs): the paper's Table 1 (success / SPL per difficulty and
   overall, %) with one row per run, and Table 2 (straight / curved); runs are named by their
-  directory; the oracle and random agents are the bounds. Evaluation figures
+  directory; the oracle, random and blind agents are the bounds. Evaluation figures
   (``figures/*.png``) are linked when present.
 - **Training** (``train``, ``finetune``): final figures and a learning-curve PNG per run from
   its CSV log (``csv/metrics.csv``).
