@@ -79,6 +79,9 @@ def test_default_wiring_pretrained_encoders_and_measured_thresholds(demo_root):
     # the blind bound moves like this run's oracle data, on the same episodes
     assert evals["eval_blind"][:2] == ["agent=blind", f"blind_data={demo_root / 'data'}"]
     assert evals["eval_blind"][2:] == evals["eval_random"][1:]
+    unbounded = _args(eval_steps(compose_stage("pipeline", demo_root, "preset=demo",
+                                               "bounds=false"), demo_root))
+    assert list(unbounded) == list(evals)[3:]  # only the three bounds go
 
 
 def test_best_checkpoints_paper_thresholds_and_descriptors(demo_root):
