@@ -42,8 +42,8 @@ from tsgm.config import run_dir, stage_main
 
 __all__ = ["PipelineConfig", "Step", "budgets_of", "checkpoint_of", "dagger_steps",
            "data_and_encoder_steps", "eval_steps", "export_checkpoint_encoders",
-           "final_train_step", "finetune_steps", "main", "released_checkpoint", "scaling_table",
-           "train_step", "train_steps"]
+           "final_train_step", "finetune_steps", "main", "released_checkpoint", "released_name",
+           "scaling_table", "train_step", "train_steps"]
 
 
 #: ``checkpoint=`` -> the training stages' metrics.json key naming that checkpoint
@@ -143,9 +143,9 @@ def data_and_encoder_steps(cfg: DictConfig, root: Path) -> list[Step]:
                              "scaling curve trains on the oracle data only; set il_rounds=0")
     for name in cfg.released:
         released_checkpoint(name)  # a misspelt name fails before any step runs
-    stems = [Path(r).stem for r in cfg.released]
-    twice = sorted({s for s in stems if stems.count(s) > 1})
-    if twice:  # each is evaluated as eval_released_<stem>: the second would be skipped as done
+    names = [released_name(r) for r in cfg.released]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:  # one step per name: the second entry's would be skipped as done
         raise ValueError(f"released={list(cfg.released)}: {twice} named twice (each entry is "
                          "evaluated as eval_released_<file stem>); rename the checkpoint files "
                          "or drop the repeats")
@@ -340,8 +340,8 @@ def eval_steps(cfg: DictConfig, root: Path) -> list[Step]:
     agents += [(name, ["agent=checkpoint", figures,
                        f"ckpt_path={checkpoint_of(root, step, cfg.checkpoint)}"])
                for name, step in trained]
-    agents += [(f"released_{Path(r).stem}", ["agent=checkpoint", figures,
-                                              f"ckpt_path={released_checkpoint(r)}"])
+    agents += [(f"released_{released_name(r)}", ["agent=checkpoint", figures,
+                                                 f"ckpt_path={released_checkpoint(r)}"])
                for r in cfg.released]
     return [Step(f"eval_{name}", "evaluate", [*args, *common]) for name, args in agents]
 
@@ -362,6 +362,12 @@ def scaling_table(cfg: DictConfig, root: Path) -> list[dict[str, Any]]:
                             for d in ("overall", "easy", "medium", "hard")
                             for k in ("success", "spl")}})
     return rows
+
+
+def released_name(entry: str) -> str:
+    """The name a ``released`` entry is evaluated under (``eval_released_<name>``): a manifest
+    name, or a checkpoint path's file stem."""
+    return Path(entry).stem
 
 
 def released_checkpoint(name: str) -> Path:
