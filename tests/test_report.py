@@ -132,3 +132,31 @@ def test_a_scaling_table_becomes_a_section_with_a_success_by_budget_figure(tmp_p
     img = np.asarray(Image.open(tmp_path / "out" / "figures" / "scaling.png").convert("RGB"))
     line = (np.abs(img.astype(int) - [31, 119, 180]).max(-1) < 40)  # tsgm in C0
     assert line.sum() > 100  # the curves are drawn, not only the axes
+
+
+def test_two_pipeline_roots_scaling_curves_share_one_figure_labelled(tmp_path):
+    """``scaling={today: root, cue: root}``: each root's rows appear with the agent labelled,
+    both curves are drawn (C0 and C1), and a root without scaling.json is named."""
+    for label, success in (("today", (0.1, 0.2)), ("cue", (0.3, 0.5))):
+        (tmp_path / label).mkdir()
+        rows = [{"agent": "tsgm", "budget_minutes": b, "steps": int(40 * b),
+                 "success_overall": o, "spl_overall": o / 2, "success_easy": o,
+                 "success_medium": o, "success_hard": o}
+                for b, o in zip((15.0, 30.0), success, strict=True)]
+        (tmp_path / label / "scaling.json").write_text(json.dumps(rows))
+    out = tmp_path / "rep"
+    res = run_stage("report", [f"scaling={{today:{tmp_path / 'today'},cue:{tmp_path / 'cue'}}}",
+                               f"hydra.run.dir={out}"], tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    text = (out / "report.md").read_text()
+    assert "| tsgm (today) | 30 | 1200 | 20.0 | 20.0 | 20.0 | 20.0 / 10.0 |" in text
+    assert "| tsgm (cue) | 15 | 600 | 30.0 | 30.0 | 30.0 | 30.0 / 15.0 |" in text
+    img = np.asarray(Image.open(out / "figures" / "scaling.png").convert("RGB")).astype(int)
+    for rgb in ([31, 119, 180], [255, 127, 14]):  # matplotlib's C0 (today) and C1 (cue)
+        assert (np.abs(img - rgb).max(-1) < 40).sum() > 100
+    res = run_stage("report", [f"scaling={{gone:{tmp_path / 'nowhere'}}}",
+                               f"hydra.run.dir={tmp_path / 'rep2'}"], tmp_path)
+    assert res.returncode != 0 and "scaling.gone=" in res.stderr
+    res = run_stage("report", [f"scaling=[{tmp_path / 'cue'}]", f"hydra.run.dir={tmp_path / 'r3'}"],
+                    tmp_path)
+    assert res.returncode != 0 and "give a mapping of label to pipeline root" in res.stderr

@@ -16,7 +16,8 @@ The page (``report.md`` in the report's run directory, figures beside it):
 - **Data** (``collect``): episodes, steps, throughput.
 - **Scaling** (a ``root`` holding the pipeline's ``scaling.json``, ``budgets=[...]``): success
   and SPL against the BC budget in minutes, a table and a figure with one line per agent
-  (overall, and per difficulty dashed).
+  (overall, and per difficulty dashed). ``scaling={label: root, ...}`` adds the curves of other
+  pipeline roots, their agents labelled, e.g. today's recipe and a new one side by side.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from __future__ import annotations
 import csv
 import math
 import shutil
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,7 +40,7 @@ from tsgm.eval.evaluate import block_of, tables
 from tsgm.utils import read_json
 
 __all__ = ["Run", "ReportConfig", "build_report", "find_runs", "learning_curves", "main",
-           "scaling_figure"]
+           "labelled_scaling_rows", "scaling_figure"]
 
 DIFFICULTIES = ("easy", "medium", "hard", "overall")
 #: curves drawn per stage (the keys present in the run's CSV log are used)
@@ -58,6 +60,10 @@ class ReportConfig:
     runs: list[str] = field(default_factory=list)  # run directories
     root: str | None = None  # or: every run below this directory
     title: str = "tsgm report"
+    #: more scaling curves on one figure, ``{label: pipeline root or its scaling.json}``: each
+    #: table's agents are drawn as ``<agent> (<label>)``, e.g. two recipes side by side
+    #: (untyped: 'scaling={...}' replaces the None, where a typed empty dict refuses new keys)
+    scaling: Any = None
 
 
 ConfigStore.instance().store(name="report_schema", node=ReportConfig)
@@ -193,6 +199,15 @@ def scaling_figure(rows: list[dict[str, Any]], out_png: Path) -> Path:
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
     return out_png
+
+
+def labelled_scaling_rows(label: str, where: Path) -> list[dict[str, Any]]:
+    """The rows of a pipeline root's ``scaling.json`` (or of that file), each agent renamed
+    ``<agent> (<label>)``; a missing file raises naming ``scaling.<label>``."""
+    path = where / "scaling.json" if where.is_dir() else where
+    rows = read_json(path, f"scaling.{label}={where}: no {path} (the pipeline writes it with "
+                           "budgets=[...] once every budget's evaluation ran)")
+    return [{**r, "agent": f"{r['agent']} ({label})"} for r in rows]
 
 
 def scaling_rows(rows: list[dict[str, Any]]) -> str:
@@ -348,12 +363,19 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     runs = [load_run(p) for p in cfg.runs]
     if cfg.root:
         runs += [r for r in find_runs(cfg.root) if r.path.resolve() != out.resolve()]
-    if not runs:
-        raise ValueError("no runs: give runs=[<run dir>,...] or root=<directory of runs>")
+    if not isinstance(cfg.scaling or {}, Mapping):
+        raise ValueError(f"scaling={cfg.scaling}: give a mapping of label to pipeline root, "
+                         "e.g. 'scaling={today:outputs/scaling/today,cue:outputs/scaling/cue}'")
+    extra = dict(cfg.scaling or {})
+    if not runs and not extra:
+        raise ValueError("no runs: give runs=[<run dir>,...], root=<directory of runs> or "
+                         "scaling={label: <pipeline root>}")
     scaling_file = Path(cfg.root) / "scaling.json" if cfg.root else None
     scaling = (read_json(scaling_file, f"{scaling_file}: no scaling table")
-               if scaling_file is not None and scaling_file.is_file() else None)
-    report = build_report(runs, out, cfg.title, scaling)
+               if scaling_file is not None and scaling_file.is_file() else [])
+    for label, where in extra.items():
+        scaling += labelled_scaling_rows(label, Path(where))
+    report = build_report(runs, out, cfg.title, scaling or None)
     metrics = {"report": str(report), "runs": [str(r.path) for r in runs],
                "stages": sorted({r.stage for r in runs})}
     write_metrics(out, metrics)
