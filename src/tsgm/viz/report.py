@@ -363,10 +363,10 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     runs = [load_run(p) for p in cfg.runs]
     if cfg.root:
         runs += [r for r in find_runs(cfg.root) if r.path.resolve() != out.resolve()]
-    if not isinstance(cfg.scaling or {}, Mapping):
-        raise ValueError(f"scaling={cfg.scaling}: give a mapping of label to pipeline root, "
+    extra = cfg.scaling or {}
+    if not isinstance(extra, Mapping):
+        raise ValueError(f"scaling={extra}: give a mapping of label to pipeline root, "
                          "e.g. 'scaling={today:outputs/scaling/today,cue:outputs/scaling/cue}'")
-    extra = dict(cfg.scaling or {})
     if not runs and not extra:
         raise ValueError("no runs: give runs=[<run dir>,...], root=<directory of runs> or "
                          "scaling={label: <pipeline root>}")
