@@ -199,6 +199,18 @@ def two_house_data(tmp_path_factory) -> Path:
     return out
 
 
+def test_train_fraction_trains_on_half_the_houses(two_house_data, tmp_path):
+    """data.train_fraction=0.5 of two houses (no validation): round(0.5 * 2) = 1 house, its one
+    episode, trained on; a fraction outside (0, 1] fails naming the field before training."""
+    out = tmp_path / "half"
+    m = run(train_cfg(out, "preset=smoke", f"data_dir={two_house_data}",
+                      "data.train_fraction=0.5", "trainer.max_steps=1"), out)
+    assert m["train_houses"] == 1 and m["train_episodes"] == 1
+    with pytest.raises(ValueError, match="train_fraction must be in \\(0, 1\\], got 0.0"):
+        run(train_cfg(tmp_path / "zero", "preset=smoke", f"data_dir={two_house_data}",
+                      "data.train_fraction=0", "trainer.max_steps=1"), tmp_path / "zero")
+
+
 def test_validation_keeps_the_best_checkpoint(two_house_data, tmp_path):
     """data.val_fraction=0.1 holds out one of the two houses, whole (at least one house is held
     out when the fraction is > 0); validating every 2 steps, ``best.ckpt`` is the checkpoint at

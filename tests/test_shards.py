@@ -25,6 +25,7 @@ from tsgm.data.dataset import (
     TrajectoryDataset,
     augmented_index,
     held_out_houses,
+    kept_training_houses,
     mirror_boxes,
     roll_boxes,
 )
@@ -326,6 +327,34 @@ def test_lane_sampler_carries_episodes_lane_by_lane(collection):
     assert len(ranks[0]) == len(ranks[1])
     eps = [{int(ds.window_episode[i]) for b in s for i in b if i != PAD_INDEX} for s in ranks]
     assert eps[0].isdisjoint(eps[1]) and eps[0] | eps[1] == set(range(6))
+
+
+def test_train_fraction_trains_on_nested_whole_houses_beside_the_same_validation(tmp_path):
+    """The data-size knob: with 10 houses and val_fraction=0.2, 2 houses are held out and 8
+    are left; train_fraction=0.5 trains on round(0.5 * 8) = 4 of them, 0.25 on 2, both whole
+    houses and the 2 within the 4, the validation houses the same at every fraction."""
+    houses = list(range(20, 30))
+    write_collection(tmp_path / "c", [[3, 2]] * 10, house=houses)
+    trained, val = {}, set()
+    for f in (1.0, 0.5, 0.25):
+        dm = TrajectoryDataModule(tmp_path / "c", seq_len=4, batch_size=2, val_fraction=0.2,
+                                  train_fraction=f)
+        dm.setup()
+        seen = {int(dm.train_set.readers[s].attrs["house_seed"])
+                for s in dm.train_set.episode_shard}
+        assert seen == set(dm.train_houses)  # every kept house's episodes, no other house's
+        assert dm.train_set.num_episodes == 2 * len(seen)
+        trained[f] = seen
+        val.add(tuple(dm.val_houses))
+    assert len(val) == 1 and len(next(iter(val))) == 2
+    assert [len(trained[f]) for f in (1.0, 0.5, 0.25)] == [8, 4, 2]
+    assert trained[0.25] < trained[0.5] < trained[1.0]
+    assert trained[1.0].isdisjoint(next(iter(val)))
+    assert len(kept_training_houses(houses, [], 0.01)) == 1  # at least one house
+    for bad in (0.0, 1.5):
+        dm = TrajectoryDataModule(tmp_path / "c", val_fraction=0.2, train_fraction=bad)
+        with pytest.raises(ValueError, match=f"train_fraction must be in \\(0, 1\\], got {bad}"):
+            dm.setup()
 
 
 def test_datamodule_holds_out_whole_houses_and_worker_processes(tmp_path):

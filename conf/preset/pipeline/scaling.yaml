@@ -6,7 +6,8 @@
 # cores (BC 3 h 45 min, four val evaluations). The report draws success against the budget
 # (report/figures/scaling.png, from <root>/scaling.json). Rerunning the same hydra.run.dir
 # resumes. Data size at a second point: the same with 'extra.collect=["episodes_per_house=52"]'
-# (4x the episodes) into another root. The new recipe beside it: checkpoint=best and
+# (4x the episodes) into another root, or a fraction of this collection's houses with
+# 'extra.train=["data.train_fraction=0.5"]' (no second collection). The new recipe beside it: checkpoint=best and
 # extra.train with selection.episodes=val_mini (docs/imitation.md).
 stage_preset: cpu
 agents: [tsgm]

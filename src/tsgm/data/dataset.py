@@ -672,12 +672,17 @@ def _house_hash(house_seed: int) -> float:
     return float(v) / 2**32
 
 
-def validation_houses(roots: Sequence[str | Path], fraction: float) -> list[int]:
-    """:func:`held_out_houses` over every house the collections ``roots`` hold."""
+def collection_houses(roots: Sequence[str | Path]) -> list[int]:
+    """Every house the collections ``roots`` hold (from their manifests), sorted."""
     from tsgm.data.shards import read_manifest
 
-    houses = [info.house_seed for r in roots for info in read_manifest(r).shards.values()]
-    return held_out_houses(houses, fraction)
+    return sorted({int(info.house_seed) for r in roots
+                   for info in read_manifest(r).shards.values()})
+
+
+def validation_houses(roots: Sequence[str | Path], fraction: float) -> list[int]:
+    """:func:`held_out_houses` over every house the collections ``roots`` hold."""
+    return held_out_houses(collection_houses(roots), fraction)
 
 
 def held_out_houses(houses: Sequence[int], fraction: float) -> list[int]:
@@ -698,6 +703,20 @@ def held_out_houses(houses: Sequence[int], fraction: float) -> list[int]:
     return sorted(sorted(houses, key=_house_hash)[:n])
 
 
+def kept_training_houses(houses: Sequence[int], held: Sequence[int],
+                         fraction: float) -> list[int]:
+    """The houses trained on at ``train_fraction=fraction``: of ``houses`` not in ``held``
+    (the validation houses), the ``round(fraction * n)`` (at least one) with the lowest stable
+    hash, the same order :func:`held_out_houses` uses. So a smaller fraction's houses are a
+    subset of a larger one's, and a data-size curve is over nested sets of whole houses, with
+    the validation houses the same at every point."""
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"train_fraction must be in (0, 1], got {fraction}")
+    gone = set(int(h) for h in held)
+    rest = sorted((h for h in set(int(h) for h in houses) if h not in gone), key=_house_hash)
+    return sorted(rest[:max(1, round(fraction * len(rest)))])
+
+
 try:  # a LightningDataModule when lightning is installed (it is a dependency)
     import lightning as L
 
@@ -710,7 +729,9 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
     """Train/val loaders over one or more collection directories (an aggregate).
 
     ``val_fraction`` of the collections' houses (:func:`held_out_houses`) go to validation,
-    whole: no episode of a validation house is trained on. ``carry_state=True`` uses
+    whole: no episode of a validation house is trained on. ``train_fraction`` < 1 trains on
+    that fraction of the other houses only (:func:`kept_training_houses`, nested sets: a
+    data-size curve without a second collection). ``carry_state=True`` uses
     :class:`EpisodeLaneBatchSampler` (stateful truncated BPTT; with DDP pass
     ``use_distributed_sampler=False`` to the Trainer - the sampler shards by rank itself);
     ``False`` shuffles windows independently. ``features_dir``: cached frozen features joined
@@ -727,6 +748,7 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
         seed: int = 0,
         verify: str = "sha256",
         keys: Sequence[str] | None = None,
+        train_fraction: float = 1.0,
         successful_only: bool = True,
         pin_memory: bool = False,
         features_dir: str | Path | Sequence[str | Path] | None = None,
@@ -737,6 +759,7 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
         self.roots = _paths(root)
         self.root = self.roots[0]
         self.seq_len = seq_len
+        self.train_fraction = train_fraction
         self.batch_size = batch_size
         self.num_workers = num_workers
         self.carry_state = carry_state
@@ -755,12 +778,15 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
             return
         self.val_houses = validation_houses(self.roots, self.val_fraction)
         held = set(self.val_houses)
+        self.train_houses = kept_training_houses(collection_houses(self.roots), self.val_houses,
+                                                 self.train_fraction)
+        kept = set(self.train_houses)
         kw = dict(seq_len=self.seq_len, keys=self.keys, successful_only=self.successful_only,
                   features_dir=self.features_dir)
         self.train_set = TrajectoryDataset(
             self.roots,
             verify=self.verify,
-            episode_filter=lambda m: m["house_seed"] not in held,
+            episode_filter=lambda m: m["house_seed"] in kept,
             **kw,
         )
         if held:

@@ -66,6 +66,8 @@ from tsgm.data.dataset import (
     EpisodeLaneBatchSampler,
     TrajectoryDataModule,
     collate_windows,
+    collection_houses,
+    kept_training_houses,
     validation_houses,
 )
 from tsgm.data.features import cache_features
@@ -884,8 +886,11 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
             agent.graph_encoders.load_state_dict(
                 {k[len(prefix):]: v for k, v in saved.items() if k.startswith(prefix)})
     else:
+        houses = collection_houses(roots)  # the fit sees only the houses trained on
+        trained = set(kept_training_houses(
+            houses, validation_houses(roots, cfg.data.val_fraction), cfg.data.train_fraction))
         fitted = fit_on_shards(agent, root, cfg.model.memory.fit_frames, cfg.seed,
-                                    validation_houses(roots, cfg.data.val_fraction))
+                               [h for h in houses if h not in trained])
     augment = Augment(**OmegaConf.to_container(cfg.data.augment, resolve=True))
     if augment.active and cfg.data.cache_features and agent.graph_encoders is not None:
         raise ValueError(
@@ -910,7 +915,8 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
     d = cfg.data
     data = BCDataModule(roots, progress, collate=collate, augment=augment, seq_len=d.seq_len,
                         batch_size=d.batch_size, num_workers=d.num_workers,
-                        val_fraction=d.val_fraction, seed=cfg.seed, verify=d.verify,
+                        val_fraction=d.val_fraction, train_fraction=d.train_fraction,
+                        seed=cfg.seed, verify=d.verify,
                         successful_only=d.successful_only, features_dir=features)
     data.setup()
     module = BCModule(model=model_kwargs(cfg.model),
@@ -935,6 +941,7 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
         "train_steps": data.train_set.num_steps,
         "val_episodes": 0 if data.val_set is None else data.val_set.num_episodes,
         "val_houses": data.val_houses,
+        "train_houses": len(data.train_houses),
         "resumed_from": ckpt_path, "descriptor_fit_frames": fitted,
         "features_dir": None if features is None else str(features[0]),
         "features_dirs": None if features is None else [str(f) for f in features],

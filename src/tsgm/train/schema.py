@@ -167,6 +167,7 @@ class DataConfig:
     cache_features: bool = False  # frozen features cached beside the shards (features/<hash>/)
     cache_threads: int | None = None  # torch threads of the one-off caching (None: every core)
     val_fraction: float = 0.05  # of the houses, held out whole
+    train_fraction: float = 1.0  # of the other houses, trained on (nested sets: a data-size curve)
     verify: str = "size"  # none | size | sha256 (the shards' check when opening)
     successful_only: bool = True
     augment: AugmentConfig = field(default_factory=AugmentConfig)
