@@ -37,7 +37,8 @@ data:
   cache_threads: null       # torch threads of that one-off pass; null = every core (set your
                             # share when other runs use the machine: they thrash otherwise)
   val_fraction: 0.05        # houses held out whole (stable hash) for validation
-  train_fraction: 1.0       # of the other houses, the fraction trained on (nested: 0.25's within 0.5's); a data-size point without a second collection
+  train_fraction: 1.0       # of the other houses, the fraction trained on, whole (nested: 0.25's
+                            # within 0.5's): a data-size point without a second collection
   verify: size              # shard check on opening: none | size | sha256
   successful_only: true
   augment:                  # training windows only; needs cache_features=false (live features)

@@ -7,8 +7,8 @@
 # (report/figures/scaling.png, from <root>/scaling.json). Rerunning the same hydra.run.dir
 # resumes. Data size at a second point: the same with 'extra.collect=["episodes_per_house=52"]'
 # (4x the episodes) into another root, or a fraction of this collection's houses with
-# 'extra.train=["data.train_fraction=0.5"]' (no second collection). The new recipe beside it: checkpoint=best and
-# extra.train with selection.episodes=val_mini (docs/imitation.md).
+# 'extra.train=["data.train_fraction=0.5"]' (no second collection). The new recipe beside it:
+# checkpoint=best and extra.train with selection.episodes=val_mini (docs/imitation.md).
 stage_preset: cpu
 agents: [tsgm]
 finetune: []

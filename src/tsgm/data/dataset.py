@@ -680,11 +680,6 @@ def collection_houses(roots: Sequence[str | Path]) -> list[int]:
                    for info in read_manifest(r).shards.values()})
 
 
-def validation_houses(roots: Sequence[str | Path], fraction: float) -> list[int]:
-    """:func:`held_out_houses` over every house the collections ``roots`` hold."""
-    return held_out_houses(collection_houses(roots), fraction)
-
-
 def held_out_houses(houses: Sequence[int], fraction: float) -> list[int]:
     """The validation houses: ``round(fraction * len(houses))`` of them (at least one when
     ``fraction > 0``), the ones with the lowest stable hash, so the choice does not depend on
@@ -715,6 +710,15 @@ def kept_training_houses(houses: Sequence[int], held: Sequence[int],
     gone = set(int(h) for h in held)
     rest = sorted((h for h in set(int(h) for h in houses) if h not in gone), key=_house_hash)
     return sorted(rest[:max(1, round(fraction * len(rest)))])
+
+
+def house_split(roots: Sequence[str | Path], val_fraction: float,
+                train_fraction: float = 1.0) -> tuple[list[int], list[int], list[int]]:
+    """``(houses, validation, trained)`` of the collections ``roots``: every house, the
+    :func:`held_out_houses` and the :func:`kept_training_houses`, the manifests read once."""
+    houses = collection_houses(roots)
+    held = held_out_houses(houses, val_fraction)
+    return houses, held, kept_training_houses(houses, held, train_fraction)
 
 
 try:  # a LightningDataModule when lightning is installed (it is a dependency)
@@ -776,11 +780,9 @@ class TrajectoryDataModule(_DataModuleBase):  # type: ignore[misc,valid-type]
     def setup(self, stage: str | None = None) -> None:
         if self.train_set is not None:
             return
-        self.val_houses = validation_houses(self.roots, self.val_fraction)
-        held = set(self.val_houses)
-        self.train_houses = kept_training_houses(collection_houses(self.roots), self.val_houses,
-                                                 self.train_fraction)
-        kept = set(self.train_houses)
+        _, self.val_houses, self.train_houses = house_split(self.roots, self.val_fraction,
+                                                             self.train_fraction)
+        held, kept = set(self.val_houses), set(self.train_houses)
         kw = dict(seq_len=self.seq_len, keys=self.keys, successful_only=self.successful_only,
                   features_dir=self.features_dir)
         self.train_set = TrajectoryDataset(
@@ -844,5 +846,6 @@ __all__ = [
     "collate_windows",
     "direction_bins",
     "held_out_houses",
-    "validation_houses",
+    "house_split",
+    "kept_training_houses",
 ]

@@ -66,9 +66,7 @@ from tsgm.data.dataset import (
     EpisodeLaneBatchSampler,
     TrajectoryDataModule,
     collate_windows,
-    collection_houses,
-    kept_training_houses,
-    validation_houses,
+    house_split,
 )
 from tsgm.data.features import cache_features
 from tsgm.models.agent import AgentOutput, AgentState, GraphEncoders, TSGMAgent
@@ -886,11 +884,9 @@ def run(cfg: DictConfig, out: Path) -> dict[str, Any]:
             agent.graph_encoders.load_state_dict(
                 {k[len(prefix):]: v for k, v in saved.items() if k.startswith(prefix)})
     else:
-        houses = collection_houses(roots)  # the fit sees only the houses trained on
-        trained = set(kept_training_houses(
-            houses, validation_houses(roots, cfg.data.val_fraction), cfg.data.train_fraction))
-        fitted = fit_on_shards(agent, root, cfg.model.memory.fit_frames, cfg.seed,
-                               [h for h in houses if h not in trained])
+        houses, _, trained = house_split(roots, cfg.data.val_fraction, cfg.data.train_fraction)
+        fitted = fit_on_shards(agent, root, cfg.model.memory.fit_frames, cfg.seed,  # trained on
+                               sorted(set(houses) - set(trained)))
     augment = Augment(**OmegaConf.to_container(cfg.data.augment, resolve=True))
     if augment.active and cfg.data.cache_features and agent.graph_encoders is not None:
         raise ValueError(
